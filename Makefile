@@ -1,0 +1,36 @@
+# spffo-jax: every entry point a user types. PY is the project's virtual environment.
+PY ?= .venv/bin/python
+TASK ?= synthetic
+SEEDS ?= 3
+OPTIONS ?= 4
+EPOCHS ?= 300
+OUT ?= runs
+
+.PHONY: install test train sweep bench clean
+
+install:
+	test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+
+test:
+	$(PY) -m pytest tests
+
+# Until the task datasets exist (environments/demonstrations issues), TASK=synthetic fits SPFFO on a
+# generated switching-linear-system dataset with a hidden mode.
+data/synthetic/switching.npz:
+	$(PY) -m spffo_jax.synthetic --out $@
+
+train: data/synthetic/switching.npz
+	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) --seeds 0 \
+	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo
+
+sweep: data/synthetic/switching.npz
+	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) \
+	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep
+
+bench:
+	$(PY) experiments/bench_inference.py --out results
+
+clean:
+	rm -rf runs .pytest_cache
