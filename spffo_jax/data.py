@@ -1,0 +1,377 @@
+"""Demonstration datasets: one container, one file format, one validator.
+
+A dataset holds N padded trajectories of horizon T (DESIGN.md section 4):
+
+    obs     [N, T, obs_dim]  float (or integer, for tabular problems)
+    act     [N, T, act_dim]  float (or integer, for tabular problems)
+    mask    [N, T]           bool, True on valid steps; valid steps come first
+    mode    [N, T]           int >= 0 or None: the hidden ground-truth mode, used only to
+                             score option recovery and never given to learners
+    reward  [N, T]           float or None
+    meta    dict             JSON-serialisable (task, expert return, generator, seed, ...)
+
+Validation policy
+-----------------
+* ``Demonstrations(...)`` stores what it is given and does not validate, so that code
+  building datasets step by step is not fighting the checks. ``Demonstrations.create``
+  converts its inputs to numpy and validates; ``load`` and ``save`` always validate.
+* Padded steps (mask False) may hold anything, including nan: every value check
+  (finite floats, mode >= 0) looks at valid steps only. Our generators pad with zeros.
+* ``validate`` requires ``mask`` to be a bool array. ``create`` and ``load`` also accept
+  an integer mask holding only 0 and 1 and convert it to bool, because many tools
+  write masks as 0/1 integers; any other value, and float masks, are rejected.
+* Errors are ``DataError`` with one message naming the field and the index of the first
+  problem found, e.g. ``obs[2, 17, 0] is nan``.
+
+File format: a single ``.npz`` (``numpy.savez``, no pickles) with one array per field
+that is not None, plus ``meta_json``, the metadata as a JSON string.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import secrets
+import sys
+from typing import Any, NamedTuple
+
+import numpy as np
+
+_FILE_FIELDS = ("obs", "act", "mask", "mode", "reward")
+_REQUIRED_FILE_KEYS = ("obs", "act", "mask", "meta_json")
+
+
+class DataError(ValueError):
+    """Bad demonstration data; the message names the field and index of the problem."""
+
+
+class DemoBatch(NamedTuple):
+    """What a learner may see of a dataset, as JAX arrays (a pytree, so jit/vmap-able).
+
+    ``mode`` is deliberately absent: it is the hidden variable learners must infer.
+    """
+
+    obs: Any  # [N, T, obs_dim]
+    act: Any  # [N, T, act_dim]
+    mask: Any  # [N, T] bool
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Demonstrations:
+    """A padded batch of demonstrations; see the module docstring for fields and rules.
+
+    Construct with ``Demonstrations.create(...)`` to validate; the plain constructor
+    does not.
+    """
+
+    obs: np.ndarray
+    act: np.ndarray
+    mask: np.ndarray
+    mode: np.ndarray | None = None
+    reward: np.ndarray | None = None
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    # ----------------------------------------------------------------- construction
+    @classmethod
+    def create(cls, obs, act, mask=None, mode=None, reward=None, meta=None) -> "Demonstrations":
+        """Convert inputs to numpy arrays and validate. ``mask=None`` means all steps valid."""
+        obs = np.asarray(obs)
+        act = np.asarray(act)
+        if mask is None:
+            mask = np.ones(obs.shape[:2], dtype=bool)
+        demos = cls(
+            obs=obs,
+            act=act,
+            mask=_coerce_mask(np.asarray(mask)),
+            mode=None if mode is None else np.asarray(mode),
+            reward=None if reward is None else np.asarray(reward),
+            meta={} if meta is None else meta,
+        )
+        demos.validate()
+        return demos
+
+    # ------------------------------------------------------------------- properties
+    @property
+    def num_trajectories(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[2])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.act.shape[2])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """int [N]: number of valid steps per trajectory."""
+        return self.mask.sum(axis=1).astype(np.int64)
+
+    def __repr__(self) -> str:
+        # The dataclass default would print every array.
+        return (
+            f"Demonstrations(N={self.num_trajectories}, T={self.horizon}, "
+            f"obs_dim={self.obs_dim}, act_dim={self.act_dim}, "
+            f"mode={'yes' if self.mode is not None else 'no'}, "
+            f"reward={'yes' if self.reward is not None else 'no'}, "
+            f"task={self.meta.get('task')!r})"
+        )
+
+    # ------------------------------------------------------------------- validation
+    def validate(self) -> "Demonstrations":
+        """Raise DataError on the first problem found; return self if all is well."""
+        _validate(self)
+        return self
+
+    # ------------------------------------------------------------------------ views
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The fields that are not None, as a name -> numpy array dict."""
+        return {k: getattr(self, k) for k in _FILE_FIELDS if getattr(self, k) is not None}
+
+    def to_jax(self) -> DemoBatch:
+        """Learner-visible arrays as JAX arrays: floats as float32, integers as int32."""
+        import jax.numpy as jnp  # lazy: numpy-only users (the dataset CLI) skip the jax import
+
+        def convert(x):
+            dtype = jnp.float32 if np.issubdtype(x.dtype, np.floating) else jnp.int32
+            return jnp.asarray(x, dtype=dtype)
+
+        return DemoBatch(obs=convert(self.obs), act=convert(self.act), mask=jnp.asarray(self.mask))
+
+    def subset(self, indices) -> "Demonstrations":
+        """Trajectories ``indices`` (int array, in the given order, or a bool [N] mask)."""
+        n = self.num_trajectories
+        idx = np.asarray(indices)
+        if idx.dtype == bool:
+            if idx.shape != (n,):
+                raise DataError(f"subset: bool indices must have shape ({n},), got {idx.shape}")
+            idx = np.flatnonzero(idx)
+        if idx.ndim != 1 or not (idx.size == 0 or np.issubdtype(idx.dtype, np.integer)):
+            raise DataError(f"subset: indices must be a 1-D integer array, got {idx.dtype} {idx.shape}")
+        if idx.size == 0:
+            raise DataError("subset: no trajectories selected")
+        bad = np.flatnonzero((idx < -n) | (idx >= n))
+        if bad.size:
+            raise DataError(f"subset: indices[{bad[0]}] = {idx[bad[0]]} is out of range for {n} trajectories")
+        return Demonstrations(
+            obs=self.obs[idx],
+            act=self.act[idx],
+            mask=self.mask[idx],
+            mode=None if self.mode is None else self.mode[idx],
+            reward=None if self.reward is None else self.reward[idx],
+            meta=dict(self.meta),
+        )
+
+    def split(self, test_fraction: float, seed: int) -> tuple["Demonstrations", "Demonstrations"]:
+        """Random disjoint (train, test) split of trajectories, deterministic given seed.
+
+        The test set has round(test_fraction * N) trajectories, clipped to [1, N - 1]
+        so both parts are non-empty; needs N >= 2 and 0 < test_fraction < 1. Each part
+        keeps the original trajectory order and records the split in ``meta['split']``.
+        """
+        n = self.num_trajectories
+        if not 0.0 < float(test_fraction) < 1.0:
+            raise DataError(f"split: test_fraction must be in (0, 1), got {test_fraction}")
+        if n < 2:
+            raise DataError(f"split: need at least 2 trajectories for a train/test split, have {n}")
+        n_test = int(np.clip(round(float(test_fraction) * n), 1, n - 1))
+        perm = np.random.default_rng(seed).permutation(n)
+        test_idx, train_idx = np.sort(perm[:n_test]), np.sort(perm[n_test:])
+        parts = []
+        for part, idx in (("train", train_idx), ("test", test_idx)):
+            sub = self.subset(idx)
+            sub.meta["split"] = {
+                "part": part,
+                "test_fraction": float(test_fraction),
+                "seed": int(seed),
+                "parent_num_trajectories": n,
+            }
+            parts.append(sub)
+        return parts[0], parts[1]
+
+    # --------------------------------------------------------------------------- io
+    def save(self, path: str | os.PathLike) -> None:
+        """Validate, then write one .npz at exactly ``path``, atomically.
+
+        The file is written to a temporary name in the same directory and renamed over
+        ``path`` only once complete, so an error never leaves a half-written file (nor
+        clobbers an existing one). Parent directories are created.
+        """
+        self.validate()
+        meta_json = json.dumps(self.meta, allow_nan=False, sort_keys=True)
+        path = os.fspath(path)
+        parent = os.path.dirname(os.path.abspath(path))
+        os.makedirs(parent, exist_ok=True)
+        # Same directory so the rename is atomic; open(..., "xb") rather than mkstemp so the
+        # file gets the usual umask permissions, not mkstemp's 0600.
+        tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+        try:
+            with open(tmp, "xb") as f:
+                np.savez(f, meta_json=np.array(meta_json), **self.arrays())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Demonstrations":
+        """Read a file written by ``save`` and validate it; DataError (prefixed by path) if bad."""
+        path = os.fspath(path)
+        if not os.path.isfile(path):
+            raise DataError(f"{path}: no such file")
+        try:
+            npz = np.load(path, allow_pickle=False)
+            if not isinstance(npz, np.lib.npyio.NpzFile):
+                raise ValueError("it holds a single .npy array, not an .npz archive")
+            with npz:
+                contents = {k: npz[k] for k in npz.files}
+        except Exception as e:  # zipfile/pickle/format errors all mean "not our file"
+            raise DataError(f"{path}: cannot read as a .npz dataset ({type(e).__name__}: {e})") from None
+        for key in _REQUIRED_FILE_KEYS:
+            if key not in contents:
+                raise DataError(f"{path}: missing field '{key}' (file has {sorted(contents)})")
+        raw = contents["meta_json"]
+        if raw.shape != () or raw.dtype.kind != "U":
+            raise DataError(f"{path}: meta_json must be a single JSON string, got {raw.dtype} {raw.shape}")
+        try:
+            meta = json.loads(str(raw))
+        except json.JSONDecodeError as e:
+            raise DataError(f"{path}: meta_json is not valid JSON ({e})") from None
+        try:
+            return cls.create(
+                obs=contents["obs"],
+                act=contents["act"],
+                mask=contents["mask"],
+                mode=contents.get("mode"),
+                reward=contents.get("reward"),
+                meta=meta,
+            )
+        except DataError as e:
+            raise DataError(f"{path}: {e}") from None
+
+
+def load_or_exit(path: str | os.PathLike) -> Demonstrations:
+    """``Demonstrations.load`` for CLIs: on DataError print the message and exit with code 2."""
+    try:
+        return Demonstrations.load(path)
+    except DataError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+# ------------------------------------------------------------------------ helpers
+def _coerce_mask(mask: np.ndarray) -> np.ndarray:
+    """Accept a 0/1 integer mask as bool; leave anything else for ``_validate`` to reject."""
+    if mask.dtype == bool or not np.issubdtype(mask.dtype, np.integer):
+        return mask
+    bad = np.argwhere((mask != 0) & (mask != 1))
+    if bad.size:
+        i = tuple(int(v) for v in bad[0])
+        raise DataError(f"mask{_fmt(i)} is {mask[i]}; an integer mask may hold only 0 and 1")
+    return mask.astype(bool)
+
+
+def _fmt(index) -> str:
+    return "[" + ", ".join(str(int(i)) for i in index) + "]"
+
+
+def _first(bad: np.ndarray):
+    """Index tuple of the first True of ``bad`` in C order, or None."""
+    flat = np.flatnonzero(bad)
+    return None if flat.size == 0 else np.unravel_index(flat[0], bad.shape)
+
+
+def _check_array(name: str, x, ndim: int) -> None:
+    if not isinstance(x, np.ndarray):
+        raise DataError(f"{name} must be a numpy array, got {type(x).__name__}")
+    if x.ndim != ndim:
+        layout = "[N, T, dim]" if ndim == 3 else "[N, T]"
+        raise DataError(f"{name} must be {ndim}-D {layout}, got shape {x.shape}")
+
+
+def _check_finite(name: str, x: np.ndarray, mask: np.ndarray) -> None:
+    if not np.issubdtype(x.dtype, np.floating):
+        return  # integers are always finite
+    valid = mask if x.ndim == 2 else mask[:, :, None]
+    i = _first(~np.isfinite(x) & valid)
+    if i is not None:
+        raise DataError(f"{name}{_fmt(i)} is {x[i]} on a valid step; values must be finite")
+
+
+def _validate(d: Demonstrations) -> None:
+    # Structure first, so that the value checks below can index safely.
+    fields = [("obs", d.obs, 3), ("act", d.act, 3), ("mask", d.mask, 2)]
+    fields += [(n, x, 2) for n, x in (("mode", d.mode), ("reward", d.reward)) if x is not None]
+    for name, x, ndim in fields:
+        _check_array(name, x, ndim)
+    n, t = d.obs.shape[:2]
+    if n < 1:
+        raise DataError(f"obs.shape[0] = {n}: need at least one trajectory")
+    if t < 1:
+        raise DataError(f"obs.shape[1] = {t}: need at least one time step")
+    for name, x, _ in fields[1:]:
+        for axis, (want, what) in enumerate(((n, "N"), (t, "T"))):
+            if x.shape[axis] != want:
+                raise DataError(
+                    f"{name}.shape[{axis}] = {x.shape[axis]} but obs.shape[{axis}] = {want} "
+                    f"({what} must agree across fields)"
+                )
+    for name, x in (("obs", d.obs), ("act", d.act)):
+        if x.shape[2] < 1:
+            raise DataError(f"{name}.shape[2] = 0: need at least one feature")
+        if x.dtype == bool or not np.issubdtype(x.dtype, np.number) or np.iscomplexobj(x):
+            raise DataError(f"{name} must have a real numeric dtype (float, or integer for tabular), got {x.dtype}")
+    if d.mask.dtype != bool:
+        raise DataError(f"mask must be bool (create/load accept 0/1 integers), got {d.mask.dtype}")
+    if d.mode is not None and not np.issubdtype(d.mode.dtype, np.integer):
+        raise DataError(f"mode must have an integer dtype, got {d.mode.dtype}")
+    if d.reward is not None and not np.issubdtype(d.reward.dtype, np.floating):
+        raise DataError(f"reward must have a float dtype, got {d.reward.dtype}")
+
+    # Mask: a prefix of valid steps, at least one per trajectory.
+    empty = ~d.mask.any(axis=1)
+    rises = ~d.mask[:, :-1] & d.mask[:, 1:]  # False at t then True at t+1
+    bad = np.flatnonzero(empty | rises.any(axis=1))
+    if bad.size:  # report the earliest trajectory with either problem
+        i = int(bad[0])
+        if empty[i]:
+            raise DataError(f"mask[{i}] has no valid step; every trajectory needs at least one")
+        s = int(np.argmax(rises[i]))
+        raise DataError(
+            f"mask[{i}]: valid steps must come first (True...True then False...False), "
+            f"found False at t={s} then True at t={s + 1}"
+        )
+
+    # Values, on valid steps only: padding may hold anything.
+    if d.mode is not None:
+        i = _first((d.mode < 0) & d.mask)
+        if i is not None:
+            raise DataError(f"mode{_fmt(i)} is {d.mode[i]} on a valid step; modes must be >= 0")
+    _check_finite("obs", d.obs, d.mask)
+    _check_finite("act", d.act, d.mask)
+    if d.reward is not None:
+        _check_finite("reward", d.reward, d.mask)
+
+    _validate_meta(d.meta)
+
+
+def _validate_meta(meta) -> None:
+    if not isinstance(meta, dict):
+        raise DataError(f"meta must be a dict, got {type(meta).__name__}")
+    for key, value in meta.items():
+        if not isinstance(key, str):
+            raise DataError(f"meta key {key!r} must be a string (JSON object keys are strings)")
+        try:
+            # allow_nan=False: NaN/Infinity are not JSON and other tools would choke on them.
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise DataError(f"meta[{key!r}] is not JSON-serialisable ({type(value).__name__}: {e})") from None
