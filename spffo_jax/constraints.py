@@ -1,0 +1,106 @@
+"""Constraints of the SPFFO M-step, handled by a Lagrangian with projected dual ascent.
+
+The M-step solves  min_theta max_{lambda >= 0}  L(theta, lambda) = -Q(theta) + sum_j lambda_j c_j(theta)
+for constraints c_j(theta) <= 0 (or = 0). Each train step takes one Adam step on theta and
+one dual step  lambda_j <- max(0, lambda_j + eta_j c_j(theta))  (no projection for
+equalities), so a violated constraint's multiplier grows until the primal step respects it.
+
+Normalisation of pi_H, the constraint the paper names, holds exactly in the neural model
+(softmax head, models.py) and yields the closed-form M-step of the tabular model
+(tabular.py); it therefore needs no multiplier here. What goes through this module:
+  - option usage: every option keeps an average mass >= epsilon (no collapse onto one);
+  - task constraints: a slot that later issues fill (the biped's Table 1 physics limits).
+
+A constraint is a function of `ConstraintInputs` returning c (any shape, each entry a
+separate constraint with its own multiplier). It must be differentiable in the policy
+outputs: those carry the gradient to theta.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+
+class ConstraintInputs(NamedTuple):
+    """What a constraint may look at: a batch, its fixed posterior and the model's heads."""
+
+    obs: Float[Array, "B T ds"]  # raw (unnormalised) observations
+    act: Float[Array, "B T da"]
+    mask: Bool[Array, "B T"]
+    gamma: Float[Array, "B T K"]  # p(o_t | tau), stop-gradient, zero on padding
+    prev_gamma: Float[Array, "B T K+1"]  # p(o_{t-1} | tau) with the start symbol at t = 0
+    log_pi_h: Float[Array, "B T K+1 K"]  # differentiable in theta
+    act_mean: Float[Array, "B T K da"]  # differentiable in theta
+    act_log_std: Float[Array, "B T K da"]
+
+
+class Constraint(NamedTuple):
+    """c(inputs) <= 0 (inequality) or == 0 (equality), with its dual step size and initial lambda."""
+
+    name: str
+    fn: Callable[[ConstraintInputs], Array]
+    equality: bool = False
+    step_size: float = 0.1
+    init_multiplier: float = 0.0
+
+
+def option_usage(inputs: ConstraintInputs) -> Float[Array, "K"]:
+    """Average predicted mass of each option over valid steps, differentiable in pi_H.
+
+    u_k = mean_t sum_{o'} p(o_{t-1} = o' | tau) pi_H(k | s_t, o'): the usage the high level
+    predicts given the posterior over the previous option. At an EM fixed point it equals
+    the posterior usage mean_t gamma_t(k), which itself carries no gradient in the M-step.
+    """
+    predicted = jnp.einsum("btp,btpk->btk", inputs.prev_gamma, jnp.exp(inputs.log_pi_h))
+    weights = inputs.mask.astype(predicted.dtype)
+    return jnp.einsum("btk,bt->k", predicted, weights) / jnp.maximum(weights.sum(), 1.0)
+
+
+def min_option_usage(epsilon: float, step_size: float = 1.0) -> Constraint:
+    """c_k = epsilon - u_k <= 0 for every option k."""
+    return Constraint("option_usage", lambda inputs: epsilon - option_usage(inputs), step_size=step_size)
+
+
+class DualState(NamedTuple):
+    """One multiplier array per constraint, shaped like that constraint's value."""
+
+    multipliers: tuple[Array, ...]
+
+
+def init_duals(constraints: Sequence[Constraint], inputs: ConstraintInputs) -> DualState:
+    shapes = [jax.eval_shape(c.fn, inputs).shape for c in constraints]
+    return DualState(tuple(jnp.full(s, c.init_multiplier, jnp.float32) for c, s in zip(constraints, shapes)))
+
+
+def evaluate(constraints: Sequence[Constraint], inputs: ConstraintInputs) -> tuple[Array, ...]:
+    return tuple(jnp.asarray(c.fn(inputs), jnp.float32) for c in constraints)
+
+
+def penalty(values: Sequence[Array], duals: DualState) -> Array:
+    """sum_j lambda_j c_j(theta), the multipliers held fixed (they move only by dual ascent)."""
+    total = jnp.zeros((), jnp.float32)
+    for value, lam in zip(values, duals.multipliers):
+        total = total + jnp.sum(jax.lax.stop_gradient(lam) * value)
+    return total
+
+
+def dual_ascent(constraints: Sequence[Constraint], values: Sequence[Array], duals: DualState) -> DualState:
+    """lambda <- max(0, lambda + eta c) for inequalities, lambda + eta c for equalities."""
+    new = []
+    for c, value, lam in zip(constraints, values, duals.multipliers):
+        lam = lam + c.step_size * jax.lax.stop_gradient(value)
+        new.append(lam if c.equality else jnp.maximum(lam, 0.0))
+    return DualState(tuple(new))
+
+
+def violation(constraints: Sequence[Constraint], values: Sequence[Array], tol: float = 1e-6) -> tuple[Array, ...]:
+    """Fraction of each constraint's entries that are violated (|c| > tol for equalities)."""
+    out = []
+    for c, value in zip(constraints, values):
+        bad = jnp.abs(value) > tol if c.equality else value > tol
+        out.append(jnp.mean(bad.astype(jnp.float32)))
+    return tuple(out)

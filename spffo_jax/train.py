@@ -1,0 +1,184 @@
+"""Command line: fit SPFFO on a demonstrations file, many seeds in one compiled program.
+
+    python -m spffo_jax.train --data FILE --options K --seeds 0 1 2 --max-epochs N --out DIR
+
+Writes to DIR: config.json, metrics.jsonl (one row per seed and epoch: loss, Q, train and
+held-out log-likelihood, multipliers, option usage), checkpoints/ (orbax; --resume continues
+a killed run), model.msgpack (best parameters per seed and the normaliser), summary.json and
+curves.png. Bad input exits with code 2, a one-line message and no output written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+from spffo_jax import spffo
+from spffo_jax.data import DataError, Demonstrations
+from spffo_jax.metrics import option_recovery
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    defaults = spffo.Config()
+    p = argparse.ArgumentParser(prog="python -m spffo_jax.train", description=__doc__.splitlines()[0])
+    p.add_argument("--data", required=True, help="demonstrations .npz (spffo_jax.data format)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--options", type=int, default=defaults.num_options, help="number of options K")
+    p.add_argument("--seeds", type=int, nargs="+", default=[defaults.seed], help="training seeds (a vmap axis)")
+    p.add_argument("--max-epochs", type=int, default=defaults.max_epochs)
+    p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden_sizes), help="MLP hidden sizes")
+    p.add_argument("--lr", type=float, default=defaults.learning_rate)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    p.add_argument("--grad-clip", type=float, default=defaults.grad_clip)
+    p.add_argument("--patience", type=int, default=defaults.patience, help="early-stopping patience in epochs (0: off)")
+    p.add_argument("--eval-every", type=int, default=defaults.eval_every, help="epochs per compiled chunk")
+    p.add_argument("--checkpoint-every", type=int, default=None, help="epochs between checkpoints (default: every chunk)")
+    p.add_argument("--test-fraction", type=float, default=defaults.test_fraction)
+    p.add_argument("--min-usage", type=float, default=defaults.min_usage, help="option-usage constraint epsilon")
+    p.add_argument("--no-usage-constraint", action="store_true", help="switch the option-usage constraint off")
+    p.add_argument("--parallel-inference", action="store_true", help="associative-scan E-step")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> spffo.Config:
+    return spffo.Config(
+        num_options=args.options,
+        hidden_sizes=tuple(args.hidden),
+        learning_rate=args.lr,
+        batch_size=args.batch_size,
+        max_epochs=args.max_epochs,
+        grad_clip=args.grad_clip,
+        patience=args.patience or None,
+        seed=args.seeds[0],
+        eval_every=args.eval_every,
+        test_fraction=args.test_fraction,
+        min_usage=None if args.no_usage_constraint else args.min_usage,
+        parallel_inference=args.parallel_inference,
+    )
+
+
+def _fail(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
+def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
+    test = ds.subset(result.test_indices)
+    per_seed = []
+    for i, seed in enumerate(result.seeds):
+        row = {
+            "seed": seed,
+            "best_epoch": int(result.best_epoch[i]),
+            "heldout_log_likelihood_per_step": float(result.best_heldout[i]),
+        }
+        if test.mode is not None:
+            rec = option_recovery(np.asarray(spffo.segment(result, test, i)), test.mode, test.mask)
+            row["option_accuracy"] = rec["accuracy"]
+            row["option_nmi"] = rec["nmi"]
+        per_seed.append(row)
+
+    def mean_std(key):
+        vals = [r[key] for r in per_seed if key in r]
+        return {"mean": float(np.mean(vals)), "std": float(np.std(vals))} if vals else None
+
+    return {
+        "method": "SPFFO",
+        "num_options": result.cfg.num_options,
+        "epochs_run": result.epochs_run,
+        "wall_time_s": result.wall_time_s,
+        "device": str(jax.devices()[0].device_kind),
+        "host": platform.node(),
+        "heldout_log_likelihood_per_step": mean_std("heldout_log_likelihood_per_step"),
+        "option_accuracy": mean_std("option_accuracy"),
+        "option_nmi": mean_std("option_nmi"),
+        "seeds": per_seed,
+    }
+
+
+def plot_curves(result: spffo.FitResult, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    num_seeds = len(result.seeds)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for name, ax in zip(("log_likelihood", "heldout_ll"), axes):
+        values = result.history[name].reshape(-1, num_seeds)
+        epochs = np.arange(1, values.shape[0] + 1)
+        for s in range(num_seeds):
+            ok = np.isfinite(values[:, s])
+            ax.plot(epochs[ok], values[ok, s], marker="." if name == "heldout_ll" else None, label=f"seed {result.seeds[s]}")
+        ax.set_xlabel("epoch")
+        ax.set_title("train log-likelihood / step" if name == "log_likelihood" else "held-out log-likelihood / step")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"SPFFO, K={result.cfg.num_options}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def save_model(result: spffo.FitResult, path: str) -> None:
+    from flax import serialization
+
+    blob = serialization.to_bytes({"params": result.params, "normalizer": result.normalizer._asdict()})
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(blob)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as e:
+        return _fail(str(e))
+    try:
+        ds = Demonstrations.load(args.data)
+    except DataError as e:
+        return _fail(str(e))
+    if ds.num_trajectories < 2:
+        return _fail(f"{args.data}: needs at least 2 trajectories (one is held out), found {ds.num_trajectories}")
+    ckpt_dir = os.path.join(args.out, "checkpoints")
+    if not args.resume and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
+        return _fail(f"{args.out} already holds a run: pass --resume to continue it, or choose another --out")
+    if args.resume and os.path.exists(os.path.join(args.out, "config.json")):
+        with open(os.path.join(args.out, "config.json")) as f:
+            old = json.load(f)
+        if old.get("config") != cfg.to_json() or old.get("seeds") != args.seeds:
+            return _fail(f"--resume with settings that differ from those saved in {args.out}/config.json")
+
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+        json.dump({"config": cfg.to_json(), "seeds": args.seeds, "data": os.path.abspath(args.data), "meta": ds.meta}, f, indent=2)
+    t0 = time.time()
+    result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=args.out, resume=args.resume,
+                       checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+    summary = summarize(result, ds)
+    summary["total_time_s"] = time.time() - t0
+    save_model(result, os.path.join(args.out, "model.msgpack"))
+    plot_curves(result, os.path.join(args.out, "curves.png"))
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    ll = summary["heldout_log_likelihood_per_step"]
+    line = f"SPFFO K={cfg.num_options}, {len(args.seeds)} seed(s): held-out log-lik/step {ll['mean']:.3f} ± {ll['std']:.3f}"
+    if summary["option_accuracy"] is not None:
+        acc = summary["option_accuracy"]
+        line += f", option accuracy {acc['mean']:.3f} ± {acc['std']:.3f}"
+    print(line + f"  ({result.epochs_run} epochs, {summary['total_time_s']:.1f} s) -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
