@@ -31,38 +31,44 @@ class ConstraintInputs(NamedTuple):
     obs: Float[Array, "B T ds"]  # raw (unnormalised) observations
     act: Float[Array, "B T da"]
     mask: Bool[Array, "B T"]
-    gamma: Float[Array, "B T K"]  # p(o_t | tau), stop-gradient, zero on padding
-    prev_gamma: Float[Array, "B T K+1"]  # p(o_{t-1} | tau) with the start symbol at t = 0
+    # p(o_t | tau), zero on padding. Held fixed, unless a constraint sets needs_posterior_grad:
+    # then it is differentiated through the forward-backward pass.
+    gamma: Float[Array, "B T K"]
     log_pi_h: Float[Array, "B T K+1 K"]  # differentiable in theta
     act_mean: Float[Array, "B T K da"]  # differentiable in theta
     act_log_std: Float[Array, "B T K da"]
 
 
 class Constraint(NamedTuple):
-    """c(inputs) <= 0 (inequality) or == 0 (equality), with its dual step size and initial lambda."""
+    """c(inputs) <= 0 (inequality) or == 0 (equality), with its dual step size and initial lambda.
+
+    `needs_posterior_grad`: the constraint is a function of the posterior itself, so the
+    train step differentiates gamma through the E-step (about twice the cost of a step).
+    """
 
     name: str
     fn: Callable[[ConstraintInputs], Array]
     equality: bool = False
     step_size: float = 0.1
     init_multiplier: float = 0.0
+    needs_posterior_grad: bool = False
 
 
 def option_usage(inputs: ConstraintInputs) -> Float[Array, "K"]:
-    """Average predicted mass of each option over valid steps, differentiable in pi_H.
-
-    u_k = mean_t sum_{o'} p(o_{t-1} = o' | tau) pi_H(k | s_t, o'): the usage the high level
-    predicts given the posterior over the previous option. At an EM fixed point it equals
-    the posterior usage mean_t gamma_t(k), which itself carries no gradient in the M-step.
-    """
-    predicted = jnp.einsum("btp,btpk->btk", inputs.prev_gamma, jnp.exp(inputs.log_pi_h))
-    weights = inputs.mask.astype(predicted.dtype)
-    return jnp.einsum("btk,bt->k", predicted, weights) / jnp.maximum(weights.sum(), 1.0)
+    """u_k = mean over valid steps of p(o_t = k | tau): each option's average posterior mass."""
+    weights = inputs.mask.astype(inputs.gamma.dtype)
+    return jnp.einsum("btk,bt->k", inputs.gamma, weights) / jnp.maximum(weights.sum(), 1.0)
 
 
 def min_option_usage(epsilon: float, step_size: float = 1.0) -> Constraint:
-    """c_k = epsilon - u_k <= 0 for every option k."""
-    return Constraint("option_usage", lambda inputs: epsilon - option_usage(inputs), step_size=step_size)
+    """c_k = epsilon - u_k(theta) <= 0 for every option k (no collapse onto a few options).
+
+    u_k depends on theta through the E-step (both pi_H and pi_L shape the posterior), so the
+    constraint is differentiated through forward-backward.
+    """
+    return Constraint(
+        "option_usage", lambda inputs: epsilon - option_usage(inputs), step_size=step_size, needs_posterior_grad=True
+    )
 
 
 class DualState(NamedTuple):

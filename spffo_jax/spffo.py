@@ -51,7 +51,7 @@ class Config:
     test_fraction: float = 0.2  # held-out trajectories for early stopping and reporting
     split_seed: int = 0  # the split is shared by all training seeds, so they are comparable
     min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
-    usage_step_size: float = 1.0  # dual step size of the usage constraint
+    usage_step_size: float = 5.0  # dual step size of the usage constraint
     stay_bias: float = 2.0  # prior logit of o_t = o_{t-1} in pi_H (models.OptionPolicy)
     parallel_inference: bool = False  # associative-scan E-step instead of the sequential one
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
@@ -147,11 +147,13 @@ def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: 
 
 
 def _constraint_inputs(cfg, params, normalizer, batch, post) -> cons.ConstraintInputs:
+    """Constraint inputs at theta. Where a constraint needs it, gamma is recomputed with its gradient."""
     log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
-    gamma = jnp.exp(post.log_gamma)
-    start = jnp.zeros(gamma.shape[:2] + (1,), gamma.dtype).at[:, 0].set(1.0)
-    prev = jnp.concatenate([jnp.concatenate([jnp.zeros_like(gamma[:, :1]), gamma[:, :-1]], axis=1), start], axis=-1)
-    return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, gamma, prev, log_pi_h, mean, log_std)
+    if any(c.needs_posterior_grad for c in constraint_set(cfg)):
+        chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
+        fb = inference.forward_backward_parallel if cfg.parallel_inference else inference.forward_backward
+        post = jax.vmap(fb)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+    return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(post.log_gamma), log_pi_h, mean, log_std)
 
 
 # --------------------------------------------------------------------------- the train step

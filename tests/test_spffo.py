@@ -1,0 +1,209 @@
+"""Specifications of the SPFFO learner: EM identities, constraints, recovery, seeds, masks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spffo_jax import constraints as cons
+from spffo_jax import spffo, synthetic
+from spffo_jax.data import Demonstrations
+from spffo_jax.metrics import option_recovery
+
+
+@pytest.fixture(scope="module")
+def small_ds():
+    return synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=3, seed=1, min_length=10)
+
+
+@pytest.fixture(scope="module")
+def small_cfg():
+    return spffo.Config(num_options=3, hidden_sizes=(16, 16), batch_size=4, max_epochs=4, eval_every=2, patience=None)
+
+
+def test_fisher_identity_grad_of_log_likelihood_equals_grad_of_q(small_ds, small_cfg):
+    """At the current theta: grad log p(tau) = grad Q(theta; posteriors at theta held fixed)."""
+    state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
+    batch = spffo.make_batch(small_ds, np.arange(6))
+
+    def log_lik(params):
+        return jnp.sum(spffo.marginal_log_likelihood(small_cfg, params, state.normalizer, batch))
+
+    def q(params):
+        chain = spffo.potentials(small_cfg, params, state.normalizer, batch)
+        post = spffo.e_step(small_cfg, chain, batch.mask)
+        return spffo.expected_log_likelihood(chain, post)
+
+    g_ll, g_q = jax.grad(log_lik)(state.params), jax.grad(q)(state.params)
+    for a, b in zip(jax.tree.leaves(g_ll), jax.tree.leaves(g_q)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-4)
+    # And Q is not the likelihood: the identity is about gradients, not values.
+    assert abs(float(log_lik(state.params)) - float(q(state.params))) > 1.0
+
+
+def test_train_step_ignores_padded_steps(small_ds, small_cfg):
+    """Garbage on padded steps changes neither the loss nor the update."""
+    step = spffo.make_train_step(small_cfg)
+    state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
+    batch = spffo.make_batch(small_ds, np.arange(4))
+    assert not bool(batch.mask.all())
+    pad = ~batch.mask
+    noisy = batch._replace(
+        obs=jnp.where(pad[..., None], 1e3, batch.obs), act=jnp.where(pad[..., None], -1e3, batch.act)
+    )
+    s1, m1 = step(state, batch)
+    s2, m2 = step(state, noisy)
+    np.testing.assert_allclose(float(m1["loss"]), float(m2["loss"]), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    # One compiled program for both calls.
+    assert step._cache_size() == 1
+
+
+def test_parallel_e_step_gives_the_same_update(small_ds, small_cfg):
+    batch = spffo.make_batch(small_ds, np.arange(4))
+    state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
+    par_cfg = spffo.Config(**{**small_cfg.__dict__, "parallel_inference": True})
+    s1, m1 = spffo.make_train_step(small_cfg)(state, batch)
+    s2, m2 = spffo.make_train_step(par_cfg)(state, batch)
+    np.testing.assert_allclose(float(m1["loss"]), float(m2["loss"]), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_vmap_over_seeds_equals_separate_runs(small_ds, small_cfg):
+    joint = spffo.fit(small_ds, small_cfg, seeds=(3, 5), progress=False)
+    for i, seed in enumerate((3, 5)):
+        alone = spffo.fit(small_ds, small_cfg, seeds=(seed,), progress=False)
+        for a, b in zip(jax.tree.leaves(joint.member(i)), jax.tree.leaves(alone.member(0))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(joint.best_heldout[i], alone.best_heldout[0], rtol=1e-4)
+    # Different seeds really are different runs.
+    a, b = (jax.tree.leaves(joint.member(i))[0] for i in (0, 1))
+    assert not np.allclose(np.asarray(a), np.asarray(b))
+
+
+def test_dual_ascent_enforces_a_task_constraint(small_ds):
+    """A constraint the data violates: the mean of every option's action dimension 0 <= -1.
+
+    Unconstrained, pi_L fits the data (mean action ~0); with the Lagrangian the multiplier
+    grows while the constraint is violated and the fitted means end up near the bound
+    (gradient descent-ascent oscillates about it, so the test averages the last epochs).
+    """
+
+    def mean_action_bound(inputs: cons.ConstraintInputs):
+        w = inputs.gamma * inputs.mask[..., None]
+        mean0 = jnp.sum(w * inputs.act_mean[..., 0]) / jnp.sum(w)
+        return mean0 + 1.0
+
+    task = cons.Constraint("mean_action", mean_action_bound, step_size=0.5)
+    base = dict(num_options=2, hidden_sizes=(16,), batch_size=12, max_epochs=300, eval_every=50, patience=None,
+                min_usage=None, learning_rate=3e-3)
+    free = spffo.make_train_chunk(spffo.Config(**base), 12, 300)
+    held = spffo.make_train_chunk(spffo.Config(**base, task_constraints=(task,)), 12, 300)
+    data = spffo.make_batch(small_ds, np.arange(12))
+    s_free = spffo.init_state(spffo.Config(**base), small_ds, jax.random.PRNGKey(0))
+    s_held = spffo.init_state(spffo.Config(**base, task_constraints=(task,)), small_ds, jax.random.PRNGKey(0))
+    _, m_free = jax.jit(free)(s_free, data)
+    s_held, m_held = jax.jit(held)(s_held, data)
+    c = np.asarray(m_held["constraint/mean_action"])
+    assert c[0] > 0.5  # violated at the start
+    assert c[-100:].mean() < 0.1, c[-100:].mean()  # held on average once the duals have settled
+    assert np.asarray(m_held["multiplier/mean_action"]).max() > 1.0
+    assert float(m_free["q"][-100:].mean()) > float(m_held["q"][-100:].mean())  # and it costs likelihood
+
+
+def test_dual_ascent_projection():
+    c_ineq = cons.Constraint("a", lambda x: x, step_size=0.5)
+    c_eq = cons.Constraint("b", lambda x: x, equality=True, step_size=0.5)
+    duals = cons.DualState((jnp.array([0.2, 0.0]), jnp.array([0.0])))
+    new = cons.dual_ascent([c_ineq, c_eq], [jnp.array([-1.0, 2.0]), jnp.array([-1.0])], duals)
+    np.testing.assert_allclose(np.asarray(new.multipliers[0]), [0.0, 1.0])  # projected onto lambda >= 0
+    np.testing.assert_allclose(np.asarray(new.multipliers[1]), [-0.5])  # equalities are not projected
+
+
+def test_usage_constraint_prevents_collapse():
+    """Two true modes, three options: unconstrained EM lets an option die; epsilon keeps each alive.
+
+    Gradient descent-ascent oscillates about the constraint, so usage is averaged over the
+    last epochs (the averaged iterate is what the Lagrangian guarantees).
+    """
+    ds = synthetic.switching_linear(num_trajectories=16, horizon=40, num_modes=2, seed=2)
+    data = spffo.make_batch(ds, np.arange(16))
+    usage = {}
+    for eps in (None, 0.2):
+        cfg = spffo.Config(num_options=3, hidden_sizes=(16,), batch_size=16, max_epochs=600, eval_every=600,
+                           patience=None, min_usage=eps, usage_step_size=5.0, learning_rate=3e-3)
+        states = spffo._stack([spffo.init_state(cfg, ds, jax.random.PRNGKey(s)) for s in (0, 1)])
+        chunk = jax.jit(jax.vmap(spffo.make_train_chunk(cfg, 16, 600), in_axes=(0, None)))
+        _, m = chunk(states, data)
+        usage[eps] = np.asarray(m["usage"])[:, -200:].mean(1)  # [seed, K]
+    assert usage[None].min() < 0.1, usage[None]  # an option collapses without the constraint
+    assert usage[0.2].min() > 0.18, usage[0.2]  # and keeps its share with it
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="num_options"):
+        spffo.Config(num_options=0)
+    with pytest.raises(ValueError, match="test_fraction"):
+        spffo.Config(test_fraction=1.5)
+    with pytest.raises(ValueError, match="min_usage"):
+        spffo.Config(num_options=4, min_usage=0.3)
+
+
+def test_model_rejects_data_of_other_dimensions(small_ds, small_cfg):
+    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+    other = synthetic.switching_linear(num_trajectories=3, horizon=10, num_modes=2, obs_dim=3, seed=0)
+    with pytest.raises(ValueError, match="obs_dim=3"):
+        spffo.segment(result, other)
+
+
+def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg):
+    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+    params, init_carry, policy = spffo.make_policy(result)
+
+    def rollout(key):
+        def step(carry, key_t):
+            s, pc = carry
+            a, pc = policy(params, pc, s, key_t)
+            return (s + 0.1 * a, pc), (a, pc.option)
+
+        return jax.lax.scan(step, (jnp.zeros(2), init_carry()), jax.random.split(key, 25))[1]
+
+    acts, opts = jax.jit(jax.vmap(rollout))(jax.random.split(jax.random.PRNGKey(0), 8))
+    assert acts.shape == (8, 25, 2) and opts.shape == (8, 25)
+    assert np.all((np.asarray(opts) >= 0) & (np.asarray(opts) < small_cfg.num_options))
+    assert np.all(np.isfinite(np.asarray(acts)))
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+@pytest.fixture(scope="module")
+def recovery_data():
+    return synthetic.switching_linear(num_trajectories=200, horizon=100, num_modes=4, seed=0)
+
+
+@pytest.fixture(scope="module")
+def recovery_fit(recovery_data):
+    # Only the number of options, the epochs and the seed: the defaults must do the rest.
+    return spffo.fit(recovery_data, spffo.Config(num_options=4, max_epochs=600, seed=0), progress=False)
+
+
+def test_spffo_recovers_hidden_modes_on_held_out_trajectories(recovery_data, recovery_fit):
+    test = recovery_data.subset(recovery_fit.test_indices)
+    pred = np.asarray(spffo.segment(recovery_fit, test))
+    rec = option_recovery(pred, test.mode, test.mask)
+    assert rec["accuracy"] >= 0.9, rec
+    # Posterior marginals agree with the Viterbi path on most steps.
+    post = np.asarray(spffo.posterior(recovery_fit, test)).argmax(-1)
+    assert np.mean(post[test.mask] == pred[test.mask]) > 0.95
+
+
+def test_spffo_beats_markov_bc_on_held_out_likelihood(recovery_data, recovery_fit):
+    bc = spffo.fit(recovery_data, spffo.Config(num_options=1, max_epochs=600, seed=0), progress=False)
+    assert recovery_fit.best_heldout[0] > bc.best_heldout[0] + 0.5, (recovery_fit.best_heldout, bc.best_heldout)
+    test = recovery_data.subset(recovery_fit.test_indices)
+    # The reported held-out score is the per-step log-likelihood of the held-out trajectories.
+    ll = np.asarray(spffo.log_likelihood(recovery_fit, test))
+    np.testing.assert_allclose(ll.sum() / test.lengths.sum(), recovery_fit.best_heldout[0], rtol=1e-4)
