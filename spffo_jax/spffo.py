@@ -259,6 +259,7 @@ class FitResult(NamedTuple):
     best_epoch: np.ndarray  # [S]
     best_heldout: np.ndarray  # [S] held-out log-likelihood per valid step at best_epoch
     epochs_run: int
+    resumed_from: int  # the checkpoint epoch a resumed fit started at (0 for a fresh fit)
     wall_time_s: float
     test_indices: np.ndarray  # trajectories of the dataset held out from training
 
@@ -405,6 +406,7 @@ def fit(
         best_epoch=np.asarray(loop["best_epoch"]),
         best_heldout=np.asarray(loop["best_ll"]),
         epochs_run=epoch,
+        resumed_from=start_epoch,
         wall_time_s=time.time() - t0,
         test_indices=test_idx,
     )

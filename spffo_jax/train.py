@@ -94,6 +94,7 @@ def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
         "method": "SPFFO",
         "num_options": result.cfg.num_options,
         "epochs_run": result.epochs_run,
+        "resumed_from_epoch": result.resumed_from,
         "wall_time_s": result.wall_time_s,
         "device": str(jax.devices()[0].device_kind),
         "host": platform.node(),
@@ -156,7 +157,7 @@ def main(argv=None) -> int:
     if args.resume and os.path.exists(os.path.join(args.out, "config.json")):
         with open(os.path.join(args.out, "config.json")) as f:
             old = json.load(f)
-        if old.get("config") != cfg.to_json() or old.get("seeds") != args.seeds:
+        if old.get("config") != json.loads(json.dumps(cfg.to_json())) or old.get("seeds") != args.seeds:
             return _fail(f"--resume with settings that differ from those saved in {args.out}/config.json")
 
     os.makedirs(args.out, exist_ok=True)
