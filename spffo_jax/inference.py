@@ -237,23 +237,22 @@ def forward_backward_parallel(
     """The same E-step as `forward_backward` by `lax.associative_scan`: O(log T) depth.
 
     The forward message is row 0 of the prefix product M_0 ⊗ ... ⊗ M_t, the backward message
-    the row sums of the suffix product M_{t+1} ⊗ ... ⊗ M_{T-1} (⊗ is the log-semiring matrix
-    product). O(T K^3) work instead of O(T K^2): it pays where T is long and K small.
+    the row sums of the suffix product S_{t+1} = M_{t+1} ⊗ ... ⊗ M_{T-1} (⊗ is the log-semiring
+    matrix product, exact in float32 however wide the range of the terms). One scan does both:
+    S_t^T is the prefix product of the reversed sequence of transposes, so the two sequences
+    are stacked and scanned together, halving the sequential steps. O(T K^3) work instead of
+    O(T K^2): it pays where T is long and K small, on parallel hardware.
     """
     _check_shapes(log_init, log_trans, log_emit, mask)
     mask = jnp.asarray(mask, bool)
     mats = _step_matrices(log_init, log_trans, log_emit, mask)
-    zeros = jnp.zeros(mats.shape[0], mats.dtype)
+    both = jnp.stack([mats, jnp.swapaxes(mats, -1, -2)[::-1]])
+    prods, scales = lax.associative_scan(_combine, (both, jnp.zeros(both.shape[:2], mats.dtype)), axis=1)
+    prefix, suffix_t = prods[0], prods[1, ::-1]  # suffix_t[t] = S_t^T
 
-    prefix, prefix_scale = lax.associative_scan(_combine, (mats, zeros))
     log_alpha, _ = _normalize(prefix[:, 0, :])
-    log_lik = _lse(prefix[-1, 0, :]) + prefix_scale[-1]
-
-    # Suffix products by scanning the reversed sequence with the operands swapped.
-    flipped = (mats[::-1], zeros)
-    suffix, _ = lax.associative_scan(lambda x, y: _combine(y, x), flipped)
-    suffix = suffix[::-1]
-    log_beta_head, _ = _normalize(_lse(suffix[1:], axis=-1))
+    log_lik = _lse(prefix[-1, 0, :]) + scales[0, -1]
+    log_beta_head, _ = _normalize(_lse(suffix_t[1:], axis=-2))
     log_beta = jnp.concatenate([log_beta_head, jnp.zeros((1, mats.shape[-1]), mats.dtype)])
     return _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_lik)
 

@@ -160,16 +160,30 @@ def test_numerically_robust_at_twenty_thousand_steps(fb, num_options):
     # xi's marginals are the gammas: the two halves of the pass agree.
     np.testing.assert_allclose(xi[1:].sum(-2), gamma[1:], atol=1e-3)
     np.testing.assert_allclose(xi[1:].sum(-1), gamma[:-1], atol=1e-3)
-    np.testing.assert_allclose(float(post.log_likelihood), numpy_log_likelihood(*args), rtol=1e-5)
+    ref_gamma, ref_log_lik = numpy_forward_backward(*args[:3])
+    np.testing.assert_allclose(gamma, ref_gamma, atol=1e-3)
+    np.testing.assert_allclose(float(post.log_likelihood), ref_log_lik, rtol=1e-5)
 
 
-def numpy_log_likelihood(log_init, log_trans, log_emit, mask):
-    """A plain float64 forward pass, the reference for long chains."""
+def numpy_forward_backward(log_init, log_trans, log_emit):
+    """A plain float64 log-space forward-backward: the reference for long chains. -> (gamma, log p)."""
+    from scipy.special import logsumexp
+
     log_init, log_trans, log_emit = (np.asarray(a, np.float64) for a in (log_init, log_trans, log_emit))
-    log_alpha = log_init + log_emit[0]
-    for t in range(1, int(np.asarray(mask).sum())):
-        log_alpha = np.logaddexp.reduce(log_alpha[:, None] + log_trans[t], axis=0) + log_emit[t]
-    return float(np.logaddexp.reduce(log_alpha))
+    num_steps, num_options = log_emit.shape
+    alpha, beta = np.zeros((num_steps, num_options)), np.zeros((num_steps, num_options))
+    alpha[0] = log_init + log_emit[0]
+    log_lik = logsumexp(alpha[0])
+    alpha[0] -= log_lik
+    for t in range(1, num_steps):
+        x = logsumexp(alpha[t - 1][:, None] + log_trans[t], axis=0) + log_emit[t]
+        c = logsumexp(x)
+        alpha[t], log_lik = x - c, log_lik + c
+    for t in range(num_steps - 1, 0, -1):
+        x = logsumexp(log_trans[t] + (log_emit[t] + beta[t])[None, :], axis=1)
+        beta[t - 1] = x - logsumexp(x)
+    g = alpha + beta
+    return np.exp(g - logsumexp(g, axis=1, keepdims=True)), log_lik
 
 
 def test_parallel_agrees_with_sequential_on_a_long_batch():
