@@ -7,6 +7,8 @@
 Candidates, each computing gamma[T,K] and xi[T,K,K] of every trajectory (DESIGN.md 7):
   jax_seq        jit(vmap(spffo_jax.inference.forward_backward))            lax.scan over time
   jax_par        jit(vmap(spffo_jax.inference.forward_backward_parallel))   lax.associative_scan
+  jax_par_reduce the same with the log-semiring product as a [..., K, K, K] reduction instead of
+                 the unrolled elementwise form the library uses for K <= 8 (an implementation choice)
   dynamax        jit(vmap(dynamax hmm_smoother, compute_trans_probs=True))   scaled probability space
   numpy_loop     per-trajectory python loop over t in log space (how reference code does it)
   torch_loop     per-trajectory python loop over t with torch ops and logsumexp, in the style of
@@ -48,11 +50,12 @@ FULL_SIZES = [(n, t, k) for n in (64, 1024) for t in (1000, 10000) for k in (2, 
 # Small enough for a 2-core CPU in a few minutes, still covering K and a long horizon.
 QUICK_SIZES = [(64, 1000, 2), (64, 1000, 4), (64, 1000, 8), (256, 1000, 4), (16, 10000, 4)]
 
-CANDIDATES = ("jax_seq", "jax_par", "dynamax", "numpy_loop", "torch_loop", "torch_batched")
+CANDIDATES = ("jax_seq", "jax_par", "jax_par_reduce", "dynamax", "numpy_loop", "torch_loop", "torch_batched")
 SLOW_LOOPS = ("numpy_loop", "torch_loop", "torch_batched")
 LABELS = {
     "jax_seq": "JAX sequential",
     "jax_par": "JAX parallel",
+    "jax_par_reduce": "JAX parallel (reduce form)",
     "dynamax": "dynamax hmm_smoother",
     "numpy_loop": "NumPy loop",
     "torch_loop": "PyTorch loop",
@@ -230,7 +233,19 @@ def load_inference():
     try:
         from spffo_jax import inference
 
-        return {"jax_seq": inference.forward_backward, "jax_par": inference.forward_backward_parallel}
+        def reduce_form(*args):
+            # Traced with the unrolled product switched off: the alternative implementation.
+            saved, inference._UNROLL_MAX_OPTIONS = inference._UNROLL_MAX_OPTIONS, 0
+            try:
+                return inference.forward_backward_parallel(*args)
+            finally:
+                inference._UNROLL_MAX_OPTIONS = saved
+
+        return {
+            "jax_seq": inference.forward_backward,
+            "jax_par": inference.forward_backward_parallel,
+            "jax_par_reduce": reduce_form,
+        }
     except (ImportError, AttributeError) as err:
         log(f"spffo_jax.inference not available: {err}")
         return None
@@ -534,19 +549,26 @@ def bench_torch_batched(torch, size, inputs, opts):
 # --------------------------------------------------------------------------- EM train step
 
 
-def bench_em_step(opts, parallel: bool = False) -> dict:
+EM_VARIANTS = {  # row name -> Config overrides
+    "em_train_step": {"parallel_inference": False},
+    "em_train_step_parallel": {"parallel_inference": True},
+    "em_train_step_parallel_no_usage": {"parallel_inference": True, "min_usage": None},
+}
+
+
+def bench_em_step(opts, name: str) -> dict:
     """One full SPFFO EM train step (E-step, M-step update, dual update) at 64 x 1000,
-    obs 17, act 6, K=4, MLP 2x256: compile (first call) and median ms per step.
-    parallel=True: the same with Config(parallel_inference=True), the associative-scan E-step."""
+    obs 17, act 6, K=4, MLP 2x256: compile (first call) and median ms per step, with the
+    sequential or the associative-scan E-step, and with the option-usage constraint (on by
+    default; it differentiates a second E-step) or without it."""
     size = (64, 1000, 4)
-    name = "em_train_step_parallel" if parallel else "em_train_step"
-    label = "SPFFO EM train step (64 traj x 1000 steps, K=4, MLP 2x256)"
-    row = new_row(name, size, label=label + (", parallel_inference=True" if parallel else ""))
+    extra = EM_VARIANTS[name]
+    label = "SPFFO EM train step (64 traj x 1000 steps, K=4, MLP 2x256), " + ", ".join(f"{k}={v}" for k, v in extra.items())
+    row = new_row(name, size, label=label)
     try:
         from spffo_jax import spffo
         from spffo_jax.data import Demonstrations
 
-        extra = {"parallel_inference": True} if parallel else {}
         cfg = spffo.Config(num_options=4, hidden_sizes=(256, 256), batch_size=64, **extra)
         rng = np.random.default_rng(0)
         num_traj, num_steps, _ = size
@@ -613,7 +635,7 @@ def run_size(size, key, opts, deps, rows, deadline) -> None:
     if subset is not None and opts.f64_check:
         truth64 = np.stack([numpy_forward_backward(*(x[i].astype(np.float64) for x in subset))[0] for i in range(loop_n)])
 
-    for name in ("jax_seq", "jax_par"):
+    for name in ("jax_seq", "jax_par", "jax_par_reduce"):
         if name not in wanted:
             continue
         if deps["inference"] is None:
@@ -721,13 +743,14 @@ def fmt_num(x, spec: str) -> str:
 
 RATIOS = [  # (faster candidate, slower candidate): speed-up = time(slower) / time(faster)
     ("jax_par", "jax_seq"),
+    ("jax_par", "jax_par_reduce"),
     ("jax_seq", "dynamax"),
     ("jax_par", "dynamax"),
     ("jax_seq", "numpy_loop"),
     ("jax_seq", "torch_loop"),
     ("jax_seq", "torch_batched"),
 ]
-SHORT = {"jax_seq": "seq", "jax_par": "parallel", "dynamax": "dynamax", "numpy_loop": "numpy",
+SHORT = {"jax_seq": "seq", "jax_par": "parallel", "jax_par_reduce": "par-reduce", "dynamax": "dynamax", "numpy_loop": "numpy",
          "torch_loop": "torch", "torch_batched": "torch batched"}
 
 
@@ -872,9 +895,8 @@ def main(argv=None) -> int:
     # rewritten after every size for the same reason.
     em_rows = []
     if not opts.no_em:
-        for parallel in (False, True):
-            name = "em_train_step_parallel" if parallel else "em_train_step"
-            row = guarded(name, (64, 1000, 4), lambda: bench_em_step(opts, parallel))
+        for name in EM_VARIANTS:
+            row = guarded(name, (64, 1000, 4), lambda: bench_em_step(opts, name))
             em_rows.append(row[0] if isinstance(row, tuple) else row)
             log(format_progress(em_rows[-1], opts.start_time))
 

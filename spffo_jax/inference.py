@@ -196,9 +196,26 @@ def log_likelihood(
 # --------------------------------------------------------------------------- parallel
 
 
+_UNROLL_MAX_OPTIONS = 8
+
+
 def _log_matmul(a: Array, b: Array) -> Array:
-    """log(exp(a) @ exp(b)) over the last two axes, exactly (no underflow of small terms)."""
-    return _lse(a[..., :, :, None] + b[..., None, :, :], axis=-2)
+    """log(exp(a) @ exp(b)) over the last two axes, exactly (no underflow of small terms).
+
+    For small K the sum over the inner index is unrolled into K elementwise terms: XLA then
+    fuses the whole product into one elementwise kernel instead of materialising a
+    [..., K, K, K] tensor and reducing it twice (max, then sum), the costly part on a GPU.
+    """
+    num_options = a.shape[-1]
+    if num_options > _UNROLL_MAX_OPTIONS:
+        return _lse(a[..., :, :, None] + b[..., None, :, :], axis=-2)
+    terms = [a[..., :, k, None] + b[..., None, k, :] for k in range(num_options)]
+    peak = terms[0]
+    for term in terms[1:]:
+        peak = jnp.maximum(peak, term)
+    safe = jnp.where(jnp.isfinite(peak), peak, 0.0)
+    total = sum(jnp.exp(term - safe) for term in terms)
+    return jnp.log(total) + safe
 
 
 def _combine(earlier, later):

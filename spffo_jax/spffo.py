@@ -53,7 +53,10 @@ class Config:
     min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
     usage_step_size: float = 5.0  # dual step size of the usage constraint
     stay_bias: float = 2.0  # prior logit of o_t = o_{t-1} in pi_H (models.OptionPolicy)
-    parallel_inference: bool = False  # associative-scan E-step instead of the sequential one
+    # E-step by associative scan (True) or sequential scan (False); None picks by backend:
+    # parallel on accelerators, where it is ~8x faster (results/bench_inference_gpu.md), and
+    # sequential on CPU, where the parallel one's O(K^3) work makes it slower.
+    parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
 
     def __post_init__(self):
@@ -123,11 +126,15 @@ def potentials(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Cha
     return jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
 
 
+def _smoother(cfg: Config):
+    parallel = cfg.parallel_inference if cfg.parallel_inference is not None else jax.default_backend() != "cpu"
+    return inference.forward_backward_parallel if parallel else inference.forward_backward
+
+
 def e_step(cfg: Config, chain: ChainPotentials, mask: Array) -> inference.Posterior:
     """Posteriors over options of a batch, with no gradient to the parameters."""
-    fb = inference.forward_backward_parallel if cfg.parallel_inference else inference.forward_backward
     chain = jax.tree.map(jax.lax.stop_gradient, chain)
-    return jax.vmap(fb)(chain.log_init, chain.log_trans, chain.log_emit, mask)
+    return jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, mask)
 
 
 def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior) -> Float[Array, ""]:
@@ -151,8 +158,7 @@ def _constraint_inputs(cfg, params, normalizer, batch, post) -> cons.ConstraintI
     log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
     if any(c.needs_posterior_grad for c in constraint_set(cfg)):
         chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
-        fb = inference.forward_backward_parallel if cfg.parallel_inference else inference.forward_backward
-        post = jax.vmap(fb)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+        post = jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
     return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(post.log_gamma), log_pi_h, mean, log_std)
 
 

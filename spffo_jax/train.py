@@ -43,7 +43,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--test-fraction", type=float, default=defaults.test_fraction)
     p.add_argument("--min-usage", type=float, default=defaults.min_usage, help="option-usage constraint epsilon")
     p.add_argument("--no-usage-constraint", action="store_true", help="switch the option-usage constraint off")
-    p.add_argument("--parallel-inference", action="store_true", help="associative-scan E-step")
+    p.add_argument("--inference", choices=["auto", "sequential", "parallel"], default="auto",
+                   help="E-step: lax.scan, lax.associative_scan, or by backend (parallel on GPU)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
@@ -62,7 +63,7 @@ def config_from_args(args: argparse.Namespace) -> spffo.Config:
         eval_every=args.eval_every,
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
-        parallel_inference=args.parallel_inference,
+        parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
     )
 
 

@@ -197,3 +197,17 @@ def test_parallel_agrees_with_sequential_on_a_long_batch():
     np.testing.assert_allclose(np.exp(np.asarray(par.log_gamma)), np.exp(np.asarray(seq.log_gamma)), atol=1e-4)
     np.testing.assert_allclose(np.exp(np.asarray(par.log_xi)), np.exp(np.asarray(seq.log_xi)), atol=1e-4)
     np.testing.assert_allclose(np.asarray(par.log_likelihood), np.asarray(seq.log_likelihood), rtol=1e-5)
+
+
+@pytest.mark.parametrize("num_options", [3, 8, 12])
+def test_both_forms_of_the_log_semiring_product(num_options):
+    """K <= 8 takes the unrolled elementwise product, larger K the reduction: both exact."""
+    args = long_chain(300, num_options, seed=num_options)
+    seq, par = FB(*args), FB_PAR(*args)
+    np.testing.assert_allclose(np.exp(np.asarray(par.log_gamma)), np.exp(np.asarray(seq.log_gamma)), atol=1e-5)
+    np.testing.assert_allclose(np.exp(np.asarray(par.log_xi)), np.exp(np.asarray(seq.log_xi)), atol=1e-5)
+    np.testing.assert_allclose(float(par.log_likelihood), float(seq.log_likelihood), rtol=1e-6)
+    a = jax.random.normal(jax.random.PRNGKey(0), (2, num_options, num_options)) * 30
+    b = jax.random.normal(jax.random.PRNGKey(1), (2, num_options, num_options)) * 30
+    ref = np.logaddexp.reduce(np.asarray(a, np.float64)[:, :, :, None] + np.asarray(b, np.float64)[:, None, :, :], axis=2)
+    np.testing.assert_allclose(np.asarray(inference._log_matmul(a, b)), ref, rtol=1e-6)

@@ -63,8 +63,9 @@ def test_train_step_ignores_padded_steps(small_ds, small_cfg):
 def test_parallel_e_step_gives_the_same_update(small_ds, small_cfg):
     batch = spffo.make_batch(small_ds, np.arange(4))
     state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
+    seq_cfg = spffo.Config(**{**small_cfg.__dict__, "parallel_inference": False})
     par_cfg = spffo.Config(**{**small_cfg.__dict__, "parallel_inference": True})
-    s1, m1 = spffo.make_train_step(small_cfg)(state, batch)
+    s1, m1 = spffo.make_train_step(seq_cfg)(state, batch)
     s2, m2 = spffo.make_train_step(par_cfg)(state, batch)
     np.testing.assert_allclose(float(m1["loss"]), float(m2["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
