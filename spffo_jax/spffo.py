@@ -153,13 +153,23 @@ def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: 
     return jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
 
 
-def _constraint_inputs(cfg, params, normalizer, batch, post) -> cons.ConstraintInputs:
-    """Constraint inputs at theta. Where a constraint needs it, gamma is recomputed with its gradient."""
+def _e_and_constraint_inputs(cfg, params, normalizer, batch):
+    """The network heads once, the chain, its posterior, and what the constraints see.
+
+    The posterior that weights Q is held fixed (EM). A constraint on the posterior itself
+    (option usage) needs its gradient through forward-backward; then one differentiable pass
+    serves both, Q getting its stop-gradient copy, rather than running the E-step twice.
+    Returns (chain, fixed posterior, constraint inputs).
+    """
     log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
+    chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
     if any(c.needs_posterior_grad for c in constraint_set(cfg)):
-        chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
-        post = jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
-    return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(post.log_gamma), log_pi_h, mean, log_std)
+        live = jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+        post = jax.tree.map(jax.lax.stop_gradient, live)
+    else:
+        post = live = e_step(cfg, chain, batch.mask)
+    inputs = cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(live.log_gamma), log_pi_h, mean, log_std)
+    return chain, post, inputs
 
 
 # --------------------------------------------------------------------------- the train step
@@ -172,9 +182,7 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array) -> TrainState:
     init_key, rng = jax.random.split(key)
     params = model.init(init_key, jnp.zeros((1, ds.obs_dim), jnp.float32))
     batch = make_batch(ds, np.arange(min(ds.num_trajectories, 2)))
-    post = jax.eval_shape(lambda p: e_step(cfg, potentials(cfg, p, normalizer, batch), batch.mask), params)
-    dummy_post = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), post)
-    inputs = jax.eval_shape(lambda p: _constraint_inputs(cfg, p, normalizer, batch, dummy_post), params)
+    inputs = jax.eval_shape(lambda p: _e_and_constraint_inputs(cfg, p, normalizer, batch)[2], params)
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
     return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32))
@@ -197,11 +205,10 @@ def _train_step_fn(cfg: Config):
     constraint_fns = constraint_set(cfg)
 
     def loss_fn(params, state: TrainState, batch: Batch):
-        chain = potentials(cfg, params, state.normalizer, batch)
-        post = e_step(cfg, chain, batch.mask)
+        chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
         q = expected_log_likelihood(chain, post) / num_valid
-        values = cons.evaluate(constraint_fns, _constraint_inputs(cfg, params, state.normalizer, batch, post))
+        values = cons.evaluate(constraint_fns, inputs)
         loss = -q + cons.penalty(values, state.duals)
         usage = jnp.sum(jnp.exp(post.log_gamma), axis=(0, 1)) / num_valid
         aux = {"q": q, "log_likelihood": jnp.sum(post.log_likelihood) / num_valid, "usage": usage}
