@@ -237,12 +237,63 @@ def _step_matrices(log_init, log_trans, log_emit, mask) -> Float[Array, "T K K"]
 
     Padded steps are the log identity (0 on the diagonal, -inf off it): the product skips them.
     """
-    num_steps, num_options = log_emit.shape
+    num_options = log_emit.shape[-1]
     mats = log_trans + log_emit[:, None, :]
     first = jnp.broadcast_to(log_init + log_emit[0], (num_options, num_options))
     mats = mats.at[0].set(first)
-    eye = jnp.where(jnp.eye(num_options, dtype=bool), 0.0, -jnp.inf).astype(log_emit.dtype)
-    return jnp.where(mask[:, None, None], mats, eye)
+    return jnp.where(mask[:, None, None], mats, _log_identity(num_options, log_emit.dtype))
+
+
+def _log_identity(num_options: int, dtype) -> Array:
+    return jnp.where(jnp.eye(num_options, dtype=bool), 0.0, -jnp.inf).astype(dtype)
+
+
+def _vec_matmul(log_v: Array, log_m: Array) -> Array:
+    """log(exp(v) @ exp(m)) for a vector v[..., K] and matrices m[..., K, K]: O(K^2)."""
+    return _lse(log_v[..., :, None] + log_m, axis=-2)
+
+
+def _prefix_messages_scan(mats: Array, start: Array) -> tuple[Array, Array]:
+    """start ⊗ M_0 ⊗ ... ⊗ M_t for every t by one associative scan over matrices.
+
+    Returns (messages[T, K] unnormalised but bounded, log-scales[T]); the true message is
+    messages + scales.
+    """
+    prods, scales = lax.associative_scan(_combine, (mats, jnp.zeros(mats.shape[:1], mats.dtype)))
+    return _vec_matmul(start, prods), scales
+
+
+def _prefix_messages_blocked(mats: Array, start: Array, block_size: int) -> tuple[Array, Array]:
+    """The same prefix messages with blocks of `block_size` steps.
+
+    Inside each block the running products are built step by step, all blocks at once; an
+    associative scan runs over the T / block_size block totals only; each step's message is
+    then its block's entering vector times its local product, a vector-matrix product.
+    Fewer passes over memory than a scan over all T matrices, the same exact arithmetic.
+    """
+    num_steps, num_options, _ = mats.shape
+    num_blocks = -(-num_steps // block_size)
+    pad = num_blocks * block_size - num_steps
+    eye = jnp.broadcast_to(_log_identity(num_options, mats.dtype), (pad, num_options, num_options))
+    blocks = jnp.concatenate([mats, eye]).reshape(num_blocks, block_size, num_options, num_options)
+
+    run = (blocks[:, 0], jnp.zeros((num_blocks,), mats.dtype))
+    local = [run]
+    for b in range(1, block_size):
+        run = _combine(run, (blocks[:, b], jnp.zeros((num_blocks,), mats.dtype)))
+        local.append(run)
+    local_mats = jnp.stack([m for m, _ in local], axis=1)  # [C, B, K, K]
+    local_scales = jnp.stack([sc for _, sc in local], axis=1)  # [C, B]
+
+    totals, total_scales = lax.associative_scan(_combine, (local_mats[:, -1], local_scales[:, -1]))
+    entering = jnp.concatenate([start[None], _vec_matmul(start, totals[:-1])])  # [C, K]
+    entering_scales = jnp.concatenate([jnp.zeros((1,), mats.dtype), total_scales[:-1]])
+    messages = _vec_matmul(entering[:, None, :], local_mats)  # [C, B, K]
+    scales = entering_scales[:, None] + local_scales
+    return (
+        messages.reshape(-1, num_options)[:num_steps],
+        scales.reshape(-1)[:num_steps],
+    )
 
 
 def forward_backward_parallel(
@@ -250,6 +301,7 @@ def forward_backward_parallel(
     log_trans: Float[Array, "T K K"],
     log_emit: Float[Array, "T K"],
     mask: Bool[Array, "T"],
+    block_size: int | None = None,
 ) -> Posterior:
     """The same E-step as `forward_backward` by `lax.associative_scan`: O(log T) depth.
 
@@ -259,18 +311,30 @@ def forward_backward_parallel(
     S_t^T is the prefix product of the reversed sequence of transposes, so the two sequences
     are stacked and scanned together, halving the sequential steps. O(T K^3) work instead of
     O(T K^2): it pays where T is long and K small, on parallel hardware.
+
+    `block_size`: None scans all T step matrices; an integer B runs B sequential steps inside
+    blocks and the associative scan over the T / B block totals (depth B + log(T / B)).
     """
     _check_shapes(log_init, log_trans, log_emit, mask)
+    if block_size is not None and block_size < 1:
+        raise ValueError(f"block_size must be a positive integer or None, got {block_size}")
     mask = jnp.asarray(mask, bool)
+    num_options = log_emit.shape[-1]
     mats = _step_matrices(log_init, log_trans, log_emit, mask)
     both = jnp.stack([mats, jnp.swapaxes(mats, -1, -2)[::-1]])
-    prods, scales = lax.associative_scan(_combine, (both, jnp.zeros(both.shape[:2], mats.dtype)), axis=1)
-    prefix, suffix_t = prods[0], prods[1, ::-1]  # suffix_t[t] = S_t^T
+    # Row 0 of the forward products (all rows of M_0 are equal); row sums of the suffixes.
+    first = jnp.full((num_options,), -jnp.inf, mats.dtype).at[0].set(0.0)
+    starts = jnp.stack([first, jnp.zeros((num_options,), mats.dtype)])
+    if block_size is None:
+        messages, scales = jax.vmap(_prefix_messages_scan)(both, starts)
+    else:
+        messages, scales = jax.vmap(lambda m, v: _prefix_messages_blocked(m, v, block_size))(both, starts)
+    forward, backward = messages[0], messages[1, ::-1]  # backward[t] ∝ beta_{t-1}
 
-    log_alpha, _ = _normalize(prefix[:, 0, :])
-    log_lik = _lse(prefix[-1, 0, :]) + scales[0, -1]
-    log_beta_head, _ = _normalize(_lse(suffix_t[1:], axis=-2))
-    log_beta = jnp.concatenate([log_beta_head, jnp.zeros((1, mats.shape[-1]), mats.dtype)])
+    log_alpha, log_z = _normalize(forward)
+    log_lik = log_z[-1] + scales[0, -1]
+    log_beta_head, _ = _normalize(backward[1:])
+    log_beta = jnp.concatenate([log_beta_head, jnp.zeros((1, num_options), mats.dtype)])
     return _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_lik)
 
 

@@ -1,5 +1,6 @@
 """Specifications of the option-chain inference: brute force on tiny problems, invariants, numerics."""
 
+import functools
 import itertools
 
 import jax
@@ -13,6 +14,7 @@ jax.config.update("jax_enable_x64", False)
 
 FB = jax.jit(inference.forward_backward)
 FB_PAR = jax.jit(inference.forward_backward_parallel)
+FB_BLOCKED = jax.jit(functools.partial(inference.forward_backward_parallel, block_size=3))
 VIT = jax.jit(inference.viterbi)
 LL = jax.jit(inference.log_likelihood)
 
@@ -55,7 +57,7 @@ def test_forward_backward_and_viterbi_match_brute_force(num_options, num_steps, 
     length = int(rng.integers(1, num_steps + 1))
     args = random_chain(rng, num_steps, num_options, emit_scale=scale, length=length)
     gamma, xi, log_z, best = brute_force(*args)
-    for fb in (FB, FB_PAR):
+    for fb in (FB, FB_PAR, FB_BLOCKED):
         post = fb(*map(jnp.asarray, args))
         got_gamma = np.exp(np.asarray(post.log_gamma))
         got_xi = np.exp(np.asarray(post.log_xi))
@@ -81,7 +83,7 @@ def test_padding_changes_nothing_on_valid_steps():
     emit_pad[8:, 0] = -np.inf
     emit_pad[8:, 1] = 1e4
     padded = (log_init, trans_pad, emit_pad, np.arange(12) < 8)
-    for fb in (FB, FB_PAR):
+    for fb in (FB, FB_PAR, FB_BLOCKED):
         a, b = fb(*short), fb(*padded)
         np.testing.assert_allclose(np.asarray(b.log_gamma[:8]), np.asarray(a.log_gamma), atol=1e-5)
         np.testing.assert_allclose(np.exp(np.asarray(b.log_xi[:8])), np.exp(np.asarray(a.log_xi)), atol=1e-6)
@@ -107,7 +109,7 @@ def test_structural_zeros_in_transitions_are_allowed():
     log_trans[:, 0, 2] = -np.inf
     log_trans[:, 2, 0] = -np.inf
     gamma, xi, log_z, best = brute_force(log_init, log_trans, log_emit, mask)
-    for fb in (FB, FB_PAR):
+    for fb in (FB, FB_PAR, FB_BLOCKED):
         post = fb(log_init, log_trans, log_emit, mask)
         assert np.all(np.isfinite(np.asarray(post.log_gamma)) | (np.asarray(post.log_gamma) == -np.inf))
         np.testing.assert_allclose(np.exp(np.asarray(post.log_gamma)), gamma, atol=1e-5)
@@ -135,6 +137,8 @@ def test_shape_errors_name_the_argument():
         inference.forward_backward_parallel(log_init, log_trans, log_emit, mask[:4])
     with pytest.raises(ValueError, match="one trajectory"):
         inference.viterbi(log_init, log_trans, log_emit[None], mask)
+    with pytest.raises(ValueError, match="block_size"):
+        inference.forward_backward_parallel(log_init, log_trans, log_emit, mask, block_size=0)
 
 
 def long_chain(num_steps, num_options, seed):
@@ -147,7 +151,10 @@ def long_chain(num_steps, num_options, seed):
     return log_init, log_trans, log_emit, jnp.ones(num_steps, bool)
 
 
-@pytest.mark.parametrize("fb,num_options", [(FB, 64), (FB_PAR, 8)])
+FB_BLOCKED_32 = jax.jit(functools.partial(inference.forward_backward_parallel, block_size=32))
+
+
+@pytest.mark.parametrize("fb,num_options", [(FB, 64), (FB_PAR, 8), (FB_BLOCKED_32, 8)])
 def test_numerically_robust_at_twenty_thousand_steps(fb, num_options):
     args = long_chain(20_000, num_options, seed=num_options)
     post = fb(*args)
