@@ -168,12 +168,11 @@ class Demonstrations:
             meta=dict(self.meta),
         )
 
-    def split(self, test_fraction: float, seed: int) -> tuple["Demonstrations", "Demonstrations"]:
-        """Random disjoint (train, test) split of trajectories, deterministic given seed.
+    def split_indices(self, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sorted (train, test) trajectory indices of a random disjoint split, deterministic given seed.
 
         The test set has round(test_fraction * N) trajectories, clipped to [1, N - 1]
-        so both parts are non-empty; needs N >= 2 and 0 < test_fraction < 1. Each part
-        keeps the original trajectory order and records the split in ``meta['split']``.
+        so both parts are non-empty; needs N >= 2 and 0 < test_fraction < 1.
         """
         n = self.num_trajectories
         if not 0.0 < float(test_fraction) < 1.0:
@@ -182,7 +181,13 @@ class Demonstrations:
             raise DataError(f"split: need at least 2 trajectories for a train/test split, have {n}")
         n_test = int(np.clip(round(float(test_fraction) * n), 1, n - 1))
         perm = np.random.default_rng(seed).permutation(n)
-        test_idx, train_idx = np.sort(perm[:n_test]), np.sort(perm[n_test:])
+        return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+    def split(self, test_fraction: float, seed: int) -> tuple["Demonstrations", "Demonstrations"]:
+        """(train, test) datasets of `split_indices`; each keeps the original trajectory order
+        and records the split in ``meta['split']``."""
+        n = self.num_trajectories
+        train_idx, test_idx = self.split_indices(test_fraction, seed)
         parts = []
         for part, idx in (("train", train_idx), ("test", test_idx)):
             sub = self.subset(idx)

@@ -28,10 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Float, Int
 
 from spffo_jax import checkpoint, constraints as cons, inference
-from spffo_jax.data import Demonstrations
+from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, chain_potentials
 
 
@@ -82,12 +82,8 @@ class Config:
         return out
 
 
-class Batch(NamedTuple):
-    """Trajectories as the learner sees them (never the hidden mode)."""
-
-    obs: Float[Array, "B T ds"]
-    act: Float[Array, "B T da"]
-    mask: Bool[Array, "B T"]
+# Trajectories as the learner sees them (never the hidden mode): obs [B,T,ds], act [B,T,da], mask [B,T].
+Batch = DemoBatch
 
 
 class TrainState(NamedTuple):
@@ -189,10 +185,9 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array) -> TrainState:
 
 
 def make_batch(ds: Demonstrations, indices) -> Batch:
+    """Trajectories `indices` of `ds` as float32 JAX arrays."""
     idx = np.asarray(indices)
-    return Batch(
-        jnp.asarray(ds.obs[idx], jnp.float32), jnp.asarray(ds.act[idx], jnp.float32), jnp.asarray(ds.mask[idx], bool)
-    )
+    return Batch(*(jnp.asarray(x[idx], dtype) for x, dtype in ((ds.obs, jnp.float32), (ds.act, jnp.float32), (ds.mask, bool))))
 
 
 def make_train_step(cfg: Config) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
@@ -293,16 +288,6 @@ def _heldout_fn(cfg: Config, test: Batch):
     return jax.jit(jax.vmap(per_step, in_axes=(0, None)))
 
 
-def _split(ds: Demonstrations, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(cfg.split_seed)
-    order = rng.permutation(ds.num_trajectories)
-    num_test = int(round(cfg.test_fraction * ds.num_trajectories))
-    num_test = min(max(num_test, 1), ds.num_trajectories - 1)
-    if ds.num_trajectories < 2:
-        raise ValueError("fit needs at least 2 trajectories: one to train on and one held out")
-    return np.sort(order[num_test:]), np.sort(order[:num_test])
-
-
 def fit(
     ds: Demonstrations,
     cfg: Config,
@@ -323,7 +308,7 @@ def fit(
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
-    train_idx, test_idx = _split(ds, cfg)
+    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train = make_batch(ds, train_idx)
     test = make_batch(ds, test_idx)
     num_seeds = len(seeds)

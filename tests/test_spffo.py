@@ -7,7 +7,6 @@ import pytest
 
 from spffo_jax import constraints as cons
 from spffo_jax import spffo, synthetic
-from spffo_jax.data import Demonstrations
 from spffo_jax.metrics import option_recovery
 
 
