@@ -4,8 +4,9 @@
 
 Writes to DIR: config.json, metrics.jsonl (one row per seed and epoch: loss, Q, train and
 held-out log-likelihood, multipliers, option usage), checkpoints/ (orbax; --resume continues
-a killed run), model.msgpack (best parameters per seed and the normaliser), summary.json and
-curves.png. Bad input exits with code 2, a one-line message and no output written.
+a killed run), model.msgpack (best parameters per seed and the normaliser), summary.json,
+curves.png and, where the data has a hidden mode, options.png. Bad input exits with
+code 2, a one-line message and no output written.
 """
 
 from __future__ import annotations
@@ -130,6 +131,35 @@ def plot_curves(result: spffo.FitResult, path: str) -> None:
     plt.close(fig)
 
 
+def plot_options(result: spffo.FitResult, ds: Demonstrations, path: str, num_trajectories: int = 4) -> None:
+    """Inferred options (Viterbi, relabelled by the best match) against the hidden mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    test = ds.subset(result.test_indices)
+    pred = np.asarray(spffo.segment(result, test, 0))
+    mapping = option_recovery(pred, test.mode, test.mask)["mapping"]
+    pred, modes, masks = pred[:num_trajectories], test.mode[:num_trajectories], test.mask[:num_trajectories]
+    cmap = plt.get_cmap("tab10")
+    fig, axes = plt.subplots(len(pred), 1, figsize=(10, 0.9 * len(pred) + 0.8), squeeze=False)
+    for ax, p, m, valid in zip(axes[:, 0], pred, modes, masks):
+        length = int(valid.sum())
+        relabelled = np.array([mapping.get(int(o), -1) for o in p[:length]])
+        for row, labels in ((1, m[:length]), (0, relabelled)):
+            colors = [cmap(int(c) % 10) if c >= 0 else (0.8, 0.8, 0.8, 1.0) for c in labels]
+            ax.bar(np.arange(length), 1.0, bottom=row, width=1.0, color=colors, linewidth=0)
+        ax.set_yticks([0.5, 1.5], ["options", "hidden mode"])
+        ax.set_xlim(0, length)
+        ax.set_ylim(0, 2)
+    axes[-1, 0].set_xlabel("t")
+    fig.suptitle(f"SPFFO K={result.cfg.num_options}: Viterbi options (matched) vs the hidden mode, held-out trajectories")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def save_model(result: spffo.FitResult, path: str) -> None:
     from flax import serialization
 
@@ -171,6 +201,8 @@ def main(argv=None) -> int:
     summary["total_time_s"] = time.time() - t0
     save_model(result, os.path.join(args.out, "model.msgpack"))
     plot_curves(result, os.path.join(args.out, "curves.png"))
+    if ds.mode is not None:
+        plot_options(result, ds, os.path.join(args.out, "options.png"))
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     ll = summary["heldout_log_likelihood_per_step"]

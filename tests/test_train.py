@@ -68,7 +68,7 @@ def test_outputs_and_summary(data_file, tmp_path):
     out = str(tmp_path / "run")
     res = run(["--data", data_file, "--seeds", "4", "--max-epochs", "10", "--out", out] + COMMON)
     assert res.returncode == 0, res.stderr
-    for name in ("config.json", "metrics.jsonl", "model.msgpack", "summary.json", "curves.png"):
+    for name in ("config.json", "metrics.jsonl", "model.msgpack", "summary.json", "curves.png", "options.png"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert summary["num_options"] == 3 and summary["epochs_run"] == 10
