@@ -1,0 +1,84 @@
+"""Task registry: ``make(name, **overrides)`` for the nine SPFFO tasks.
+
+Every env returned follows Brax's ``Env`` API on the MJX backend
+(``reset(rng) -> State``, ``step(state, action) -> State``, ``observation_size``,
+``action_size``) with the task's standard termination in ``state.done``.
+
+Episode length. ``make`` returns the *unwrapped* env and records the horizon in
+the documented field ``env.episode_length`` (1000 for every task, as in Gym/Brax).
+It is not baked in as a wrapper because the two consumers want it differently:
+``envs.rollout.rollout`` scans a fixed number of steps and masks after the first
+done itself, while Brax's trainers add their own ``EpisodeWrapper`` via
+``brax.envs.training.wrap(env, episode_length=env.episode_length)`` (wrapping
+twice would double-count steps).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from brax.envs.base import Env
+
+from envs import brax_tasks
+
+#: Control steps per episode for every task (Gym/Brax convention).
+EPISODE_LENGTH = 1000
+
+NAMES: tuple[str, ...] = (
+    "humanoid",
+    "pusher",
+    "walker2d",
+    "swimmer",
+    "biped",
+    "humanoidstandup",
+    "ant",
+    "hopper",
+    "halfcheetah",
+)
+
+
+def _make_swimmer(**overrides: Any) -> Env:
+    from envs.swimmer import Swimmer
+
+    return Swimmer(**overrides)
+
+
+def _make_biped(**overrides: Any) -> Env:
+    # Imported here so the registry works before envs/biped.py exists.
+    try:
+        from envs.biped import Biped
+    except ModuleNotFoundError as e:
+        if e.name not in ("envs.biped",):
+            raise  # a real missing dependency inside envs/biped.py
+        raise ImportError(
+            "The 'biped' task is not available yet: envs/biped.py (class Biped) "
+            "has not been added to this checkout."
+        ) from e
+    return Biped(**overrides)
+
+
+def _brax(name: str) -> Callable[..., Env]:
+    return lambda **overrides: brax_tasks.make_brax_task(name, **overrides)
+
+
+_FACTORIES: dict[str, Callable[..., Env]] = {
+    **{name: _brax(name) for name in brax_tasks.BRAX_TASKS},
+    "swimmer": _make_swimmer,
+    "biped": _make_biped,
+}
+assert set(_FACTORIES) == set(NAMES)
+
+
+def make(name: str, **overrides: Any) -> Env:
+    """Build task ``name`` (one of ``NAMES``) on MJX.
+
+    ``overrides`` go to the env's constructor (e.g. ``ctrl_cost_weight=...``,
+    ``n_frames=...``, ``terminate_when_unhealthy=False``). The returned env carries
+    ``env.episode_length == EPISODE_LENGTH`` (see module docstring).
+    Raises ValueError for an unknown name (listing the valid ones).
+    """
+    if name not in _FACTORIES:
+        raise ValueError(f"Unknown env {name!r}; valid names: {', '.join(NAMES)}")
+    env = _FACTORIES[name](**overrides)
+    env.episode_length = EPISODE_LENGTH
+    return env
