@@ -5,6 +5,7 @@ SEEDS ?= 3
 OPTIONS ?= 4
 EPOCHS ?= 300
 OUT ?= runs
+BENCH_ARGS ?=
 
 .PHONY: install test train sweep bench clean
 
@@ -16,6 +17,8 @@ install:
 test:
 	$(PY) -m pytest tests
 
+# train writes a new timestamped run directory each time; sweep keeps one directory per
+# (task, seeds) and passes --resume, so a killed sweep continues where it stopped.
 # Until the task datasets exist (environments/demonstrations issues), TASK=synthetic fits SPFFO on a
 # generated switching-linear-system dataset with a hidden mode.
 data/synthetic/switching.npz:
@@ -23,14 +26,14 @@ data/synthetic/switching.npz:
 
 train: data/synthetic/switching.npz
 	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) --seeds 0 \
-	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo
+	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
 
 sweep: data/synthetic/switching.npz
 	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) \
-	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep
+	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
 
 bench:
-	$(PY) experiments/bench_inference.py --out results
+	$(PY) experiments/bench_inference.py --out results $(BENCH_ARGS)
 
 clean:
 	rm -rf runs .pytest_cache
