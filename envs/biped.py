@@ -50,6 +50,9 @@ state.info, each step (Table 1 quantities):
   'contact_force' [2, 3] force of the floor on each foot, summed over that foot's
                          contacts, same heading frame: (f_x, f_y) tangential, f_z normal, N
   'last_action' [10], 'step' (), 'truncation' ().
+Timing: 'torque' and 'contact_force' are what acted during the last 4 ms substep (MuJoCo
+computes constraint forces from the state before integrating); 'foot_pos' and the
+observation are the state after it (kinematics are refreshed once per control step).
 Reward terms are in state.metrics.
 
 Speed (measured on the project's 2-core CPU, 16 envs, jitted vmapped step, JAX 0.10.2
@@ -65,8 +68,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from brax import base
 from brax.envs.base import PipelineEnv, State
 from brax.io import mjcf
+from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support
 
 XML_PATH = os.path.join(os.path.dirname(__file__), 'assets', 'biped.xml')
@@ -269,6 +274,10 @@ class Biped(PipelineEnv):
       return d, (tau, power)
 
     data, (taus, powers) = jax.lax.scan(substep, data, (), self._n_frames)
+    # mjx.step leaves positions-derived fields (site_xpos, xpos, ...) at the state before
+    # its integration, as mj_step does; refresh them so that foot positions match qpos.
+    data = mjx.kinematics(self.sys, data)
+    data = data.replace(x=base.Transform(pos=data.xpos[1:], rot=data.xquat[1:]))
     return data, taus[-1], jnp.mean(powers)
 
   def step(self, state: State, action: jax.Array) -> State:
