@@ -4,7 +4,12 @@ Model (`envs/assets/biped.xml`): 25.0 kg (13 kg pelvis/torso box, 6 kg per leg: 
 link 0.7, hip roll link 0.7, thigh 2.5, shank 1.5, foot 0.6); thigh and shank 0.31 m,
 ankle axis to sole 0.05 m; hips 0.09 m either side of the pelvis centre, 0.05 m below
 it. Only the box feet collide, only with the floor; 4 ms physics steps, 5 per control
-step (50 Hz control, `dt = 0.02` s).
+step (50 Hz control, `dt = 0.02` s). Every joint has armature 0.08 kg*m^2 (reflected rotor
+inertia; it also keeps the explicit PD law stable at 4 ms) and passive damping 0.2.
+
+For model-based controllers: JOINTS, NOMINAL_POSE, `joint_state(data)`,
+`foot_pos_rel_hip(data, env.ids)`, `foot_contact_force(env.sys, data, env.ids)`,
+`pd_torque`, `action_to_target`/`target_to_action`, and `env.mj_model` for MuJoCo C.
 
 Joint order (JOINTS, also actuator order and action order), per leg left then right:
 hip yaw (z), hip roll (x), hip pitch (y), knee (y), ankle pitch (y). Nominal standing
@@ -55,8 +60,10 @@ computes constraint forces from the state before integrating); 'foot_pos' and th
 observation are the state after it (kinematics are refreshed once per control step).
 Reward terms are in state.metrics.
 
-Speed (measured on the project's 2-core CPU, 16 envs, jitted vmapped step, JAX 0.10.2
-CPU, MJX 3.17): see SPEED_NOTE; ~compile 15-25 s.
+Speed, measured on the project's 2-core CPU (JAX 0.10.2 CPU, MJX 3.17, 16 envs, one
+jitted vmapped step, nominal action): 3,500-4,000 control steps/s (17,500-20,000 physics
+steps/s); compiling reset and step takes about 25 s each. Random bang-bang actions for
+300 steps stay finite.
 """
 
 from __future__ import annotations
@@ -93,7 +100,7 @@ OBS_LAYOUT = {
     'last_action': (30, 40),
 }
 OBS_SIZE = 40
-SPEED_NOTE = 'not yet measured'
+SPEED_NOTE = '3,500-4,000 control steps/s at 16 envs on the project 2-core CPU'
 
 
 def pd_torque(q_target: jax.Array, q: jax.Array, qdot: jax.Array) -> jax.Array:
@@ -151,6 +158,11 @@ def foot_pos_rel_hip(data: Any, ids: BipedIds) -> jax.Array:
   """
   rel_world = data.site_xpos[ids.sole_sites] - data.site_xpos[ids.hip_sites]
   return rel_world @ heading_rot(data.qpos[3:7])  # rows: R^T v
+
+
+def joint_state(data: Any) -> tuple[jax.Array, jax.Array]:
+  """(q [10] rad, qdot [10] rad/s) in JOINTS order from an mjx.Data."""
+  return data.qpos[7:], data.qvel[6:]
 
 
 def foot_contact_force_world(sys: Any, data: Any, ids: BipedIds) -> jax.Array:

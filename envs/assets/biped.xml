@@ -9,8 +9,8 @@
      0.72, ankle -0.36 rad) puts each sole centre 0.630 m below its hip, inside Table 1's
      z range [-0.67, -0.59].
      Sign conventions: hip pitch < 0 swings the thigh forward; knee > 0 bends it
-     (shank backward); ankle < 0 lifts the toe relative to the shank; hip roll > 0 tilts
-     the leg towards -y ... i.e. rotation about +x; hip yaw about +z. -->
+     (shank backward); ankle < 0 lifts the toe relative to the shank; hip roll > 0 (about +x)
+     swings the foot towards +y; hip yaw is about +z. -->
 <mujoco model="spffo_biped">
   <compiler angle="radian" autolimits="true"/>
   <!-- Euler (MJX 3.17 has no 'implicit'); iterations/ls_iterations as Playground's humanoids. -->
