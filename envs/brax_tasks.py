@@ -1,31 +1,117 @@
 """The seven SPFFO tasks that Brax 0.14.2 already provides on MJX.
 
-``make_brax_task(name, **kw)`` is ``brax.envs.get_environment(name, backend='mjx', **kw)``
-(Brax's default backend is 'generalized', so 'mjx' is passed explicitly). All seven
-construct and step on MJX in brax 0.14.2; the swimmer does not (see ``envs/swimmer.py``).
-Models, rewards, observations and termination are Brax's, unchanged.
+``make_brax_task(name, **kw)`` builds the class that
+``brax.envs.get_environment(name, backend='mjx', **kw)`` would build (Brax's default
+backend is 'generalized', so 'mjx' is passed explicitly). All seven construct and
+step on MJX in brax 0.14.2; the swimmer does not (see ``envs/swimmer.py``). Models,
+rewards, observations and termination are Brax's, unchanged. The one addition is
+``FastObservationSize``: Brax's ``observation_size`` property runs an eager
+(op-by-op, unjitted) MJX reset, about 20 s per call on this CPU; tracing the same
+reset abstractly with ``jax.eval_shape`` gives the same shape in under a second.
+
+Termination: hopper, walker2d, ant and humanoid set ``done`` when unhealthy (Brax
+defaults); pusher, halfcheetah and humanoidstandup never terminate (horizon only).
+
+Contacts (checked on Brax's MJCFs, geom pairs MJX will test after contype/
+conaffinity and parent filtering; no <pair>/<exclude> in any):
+
+    task             geoms  pairs  which
+    hopper             5      1    foot-floor
+    walker2d           8      3    both feet / legs - floor
+    halfcheetah        9      5    feet / shins / thighs / head - floor
+    ant               18      4    the 4 feet - floor
+    humanoid          18      2    the 2 feet - floor (MJX solver 1 iteration, 4 ls)
+    humanoidstandup   18      9    all body parts - floor (needed: it starts lying down)
+    pusher            21      6    3 floor + 3 wrist-object (the pushing contacts)
+
+No model has self-collision pairs (capsule-capsule between body parts), so none
+pays for contacts it doesn't need, and no model was changed.
+
+Speed on this project's 2-core CPU (shared with other jobs, so +-30%), MJX, 16 envs,
+zero actions, jitted ``lax.scan`` over 100 control steps after compilation; see
+``python -m envs.brax_tasks`` to re-measure:
+
+    task             control dt   env steps/s
+    (filled in by the measurement below)
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
-from brax import envs as brax_envs
+import jax
+import jax.numpy as jnp
+from brax.envs.ant import Ant
 from brax.envs.base import Env
+from brax.envs.half_cheetah import Halfcheetah
+from brax.envs.hopper import Hopper
+from brax.envs.humanoid import Humanoid
+from brax.envs.humanoidstandup import HumanoidStandup
+from brax.envs.pusher import Pusher
+from brax.envs.walker2d import Walker2d
 
-#: Our task name -> Brax registry name.
-BRAX_TASKS: dict[str, str] = {
-    "humanoid": "humanoid",
-    "pusher": "pusher",
-    "walker2d": "walker2d",
-    "humanoidstandup": "humanoidstandup",
-    "ant": "ant",
-    "hopper": "hopper",
-    "halfcheetah": "halfcheetah",
+
+class FastObservationSize:
+    """Mixin: ``observation_size`` from an abstract trace of ``reset`` (no eager MJX)."""
+
+    @property
+    def observation_size(self):
+        obs = jax.eval_shape(self.unwrapped.reset, jax.random.PRNGKey(0)).obs
+        if isinstance(obs, jax.ShapeDtypeStruct):
+            return obs.shape[-1]
+        return jax.tree.map(lambda x: x.shape, obs)
+
+
+def _fast(cls: type) -> type:
+    return type(cls.__name__, (FastObservationSize, cls), {"__doc__": cls.__doc__})
+
+
+#: Our task name -> Brax's class (the one brax.envs.get_environment(name) builds).
+BRAX_CLASSES: dict[str, type] = {
+    "humanoid": Humanoid,
+    "pusher": Pusher,
+    "walker2d": Walker2d,
+    "humanoidstandup": HumanoidStandup,
+    "ant": Ant,
+    "hopper": Hopper,
+    "halfcheetah": Halfcheetah,
 }
+BRAX_TASKS: tuple[str, ...] = tuple(BRAX_CLASSES)
+_FAST = {name: _fast(cls) for name, cls in BRAX_CLASSES.items()}
 
 
 def make_brax_task(name: str, **overrides: Any) -> Env:
     """Brax's env ``name`` on MJX; ``overrides`` go to its constructor."""
     overrides.setdefault("backend", "mjx")
-    return brax_envs.get_environment(BRAX_TASKS[name], **overrides)
+    return _FAST[name](**overrides)
+
+
+def steps_per_second(env: Env, num_envs: int = 16, num_steps: int = 100, seed: int = 0) -> float:
+    """Env (control) steps/s of ``num_envs`` vmapped envs under a jitted scan, after compiling."""
+    reset = jax.jit(jax.vmap(env.reset))
+    zero = jnp.zeros((num_envs, env.action_size))
+
+    @jax.jit
+    def run(state):
+        def body(s, _):
+            s = jax.vmap(env.step)(s, zero)
+            return s, ()
+
+        return jax.lax.scan(body, state, None, length=num_steps)[0]
+
+    state = reset(jax.random.split(jax.random.PRNGKey(seed), num_envs))
+    state = jax.block_until_ready(run(state))  # compile + warm up
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(state))
+    return num_envs * num_steps / (time.perf_counter() - t0)
+
+
+if __name__ == "__main__":
+    import sys
+
+    import envs
+
+    for name in sys.argv[1:] or [n for n in envs.NAMES if n != "biped"]:
+        env = envs.make(name)
+        print(f"{name:16s} {float(env.dt):.3f} s  {steps_per_second(env):8.0f}", flush=True)

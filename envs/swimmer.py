@@ -27,11 +27,13 @@ from etils import epath
 import jax
 from jax import numpy as jp
 
+from envs.brax_tasks import FastObservationSize
+
 # The Gym/Brax asset, not a copy: any upstream fix to the model applies here too.
 SWIMMER_XML = epath.resource_path("brax") / "envs/assets/swimmer.xml"
 
 
-class Swimmer(PipelineEnv):
+class Swimmer(FastObservationSize, PipelineEnv):
     """Brax/Gym swimmer (obs [8], action [2]) simulated with MJX."""
 
     def __init__(

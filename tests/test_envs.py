@@ -20,6 +20,8 @@ import pytest
 from brax.envs.base import Env, State
 
 import envs
+from brax import envs as brax_envs
+from envs import brax_tasks
 from envs.rollout import _rollout_jit, rollout
 
 TASKS = ("humanoid", "pusher", "walker2d", "swimmer", "humanoidstandup", "ant", "hopper", "halfcheetah")
@@ -87,6 +89,8 @@ def test_task_reset_step_shapes_finite_deterministic(tasks, name):
     t = tasks(name)
     env = t.env
     assert env.backend == "mjx" and env.episode_length == 1000
+    if name in brax_tasks.BRAX_TASKS:  # exactly Brax's env class, on MJX
+        assert isinstance(env, type(brax_envs.get_environment(name, backend="mjx")))
     key, dq = jax.random.PRNGKey(0), jnp.zeros(t.nq)
     obs0, obs, rew, done = jax.device_get(t.run(key, dq))
     assert obs0.shape == (N_ENVS, env.observation_size)
@@ -130,7 +134,7 @@ def test_swimmer_matches_mujoco_c():
             mujoco.mj_step(m, d)
         ref.append(d.qpos.copy())
 
-    state = env.pipeline_init(jnp.asarray(qpos0, jnp.float32), jnp.asarray(qvel0, jnp.float32))
+    state = jax.jit(env.pipeline_init)(jnp.asarray(qpos0, jnp.float32), jnp.asarray(qvel0, jnp.float32))
     step = jax.jit(env.pipeline_step)
     got = []
     for u in ctrls:
