@@ -27,12 +27,26 @@ conaffinity and parent filtering; no <pair>/<exclude> in any):
 No model has self-collision pairs (capsule-capsule between body parts), so none
 pays for contacts it doesn't need, and no model was changed.
 
-Speed on this project's 2-core CPU (shared with other jobs, so +-30%), MJX, 16 envs,
-zero actions, jitted ``lax.scan`` over 100 control steps after compilation; see
-``python -m envs.brax_tasks`` to re-measure:
+Speed on this project's 2-core CPU, MJX, 16 envs, zero actions, jitted ``lax.scan``
+after compilation (``steps_per_second``; re-measure with ``python -m envs.brax_tasks``).
+Measured while other developers' jobs shared the 2 cores, so treat these as order
+of magnitude only (humanoid: 100 steps, the rest: 20 steps):
 
-    task             control dt   env steps/s
-    (filled in by the measurement below)
+    task             control dt   env steps/s (16 envs)
+    swimmer            0.040         32177   (no contacts)
+    humanoidstandup    0.015          1038
+    halfcheetah        0.050           848
+    humanoid           0.015           108
+    ant                0.050            25
+    walker2d           0.008            23
+    hopper             0.008            17
+    pusher             0.050            12
+
+The contact models are slow on CPU even with few contact pairs; the cause is not
+pinned down (candidates: Brax's default MJX solver settings for these tasks,
+Newton with ls_iterations=50 for all but ant/humanoid, and CPU contention during
+the measurement). Changing solver settings would change the dynamics, so nothing
+was changed here.
 """
 
 from __future__ import annotations
