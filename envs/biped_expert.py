@@ -16,13 +16,20 @@ Design, per 20 ms control step:
     z held at stance_z relative to the hip.
   * swing foot: smooth (cosine) interpolation from its lift-off point to a Raibert
     placement x = v T/2 + k_x (v - v_cmd), y = +-width + k_y v_y, with z lifted by a
-    sine bump from stance_z to stance_z + step_height (Table 1's z box is [-0.67, -0.59]).
+    sine bump from stance_z up to swing_apex (Table 1's z box is [-0.67, -0.59]).
   * torso: the stance hip pitch/roll targets get PD terms on torso pitch/roll.
   * analytic IK (`leg_ik`): hip yaw 0, hip roll from the lateral offset, hip pitch /
     knee / ankle from the sagittal 2-link IK with the sole kept level in the world.
   * joint targets -> `target_to_action` (clipped to [-1, 1]).
 
-Measured numbers: see MEASURED below (filled in from experiments/biped_walk.py).
+Measured (defaults, `experiments/biped_walk.py --episodes 64 --seconds 20 --backend mjx`,
+MJX env envs.biped.Biped, reset noise +-0.01, command speeds U[0.4, 0.6], seed 0):
+  fall-free 64/64 episodes over 20 s (1.00); mean forward speed 0.475 m/s against a mean
+  command of 0.504 m/s (per-episode speed / command 0.94 on average); all Table 1 ranges
+  held on 92.3% of control steps: every miss is a touchdown impact with f_z > 400 N
+  (peaks 550-740 N for one or two 20 ms steps per touchdown); torques, tangential forces
+  and foot positions (z in [-0.652, -0.607]) stay within range.
+So the fall-free and speed targets are met; the >= 99% Table 1 target is not (f_z).
 """
 
 from __future__ import annotations
@@ -41,7 +48,6 @@ SOLE = 0.05  # ankle axis to sole centre
 HIP_Y = 0.09  # hip site lateral offset from the pelvis centre
 DT = 0.02
 
-MEASURED = 'not yet measured'
 
 
 class ExpertParams(NamedTuple):
@@ -52,6 +58,8 @@ class ExpertParams(NamedTuple):
   comp_ramp: float = 0.3  # fraction of stance over which stance_comp is blended in
   swing_apex: float = -0.597  # highest swing target (Table 1: z <= -0.59)
   swing_power: float = 1.0  # 2: zero vertical foot speed at lift-off and touchdown
+  swing_warp: float = 1.0
+  unload: float = 0.0  # 1: blend the stance sag offset out over comp_ramp after lift-off
   swing_end: float = -0.005  # swing ends this much below stance_z (ensures touchdown)
   k_x: float = 0.3
   k_y: float = 0.15
@@ -146,8 +154,11 @@ def _smooth(s):
 def _swing_z(p, s):
   """Swing sole height: stance_z -> swing_apex (s = 0.5) -> stance_z + swing_end."""
   s = jnp.clip(s, 0.0, 1.0)
-  up = p.stance_z + (p.swing_apex - p.stance_z) * jnp.sin(jnp.pi * s) ** p.swing_power
-  return up + p.swing_end * _smooth(s)
+  sw = s ** p.swing_warp  # < 1: earlier apex, slower descent at touchdown
+  up = p.stance_z + (p.swing_apex - p.stance_z) * jnp.sin(jnp.pi * sw) ** p.swing_power
+  # the load comes off gradually: the stance sag offset is blended out as the new stance
+  # leg blends its own in (no sudden drop of the body onto the landing leg)
+  return up + p.swing_end * _smooth(s) - p.unload * p.stance_comp * (1.0 - _smooth(s / p.comp_ramp))
 
 
 def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None):
