@@ -13,23 +13,32 @@ Design, per 20 ms control step:
     right leg stands; phase >= 0.5 the other way round. At each switch the two feet's
     current positions (forward kinematics of the measured q and torso tilt) are latched.
   * stance foot: pushed back from its touchdown position at the (ramped) command speed,
-    z held at stance_z relative to the hip.
+    z target stance_z - stance_comp relative to the hip (blended in over comp_ramp of the
+    stance): the extra 2.5 cm offsets the PD sag under the body weight.
   * swing foot: smooth (cosine) interpolation from its lift-off point to a Raibert
-    placement x = v T/2 + k_x (v - v_cmd), y = +-width + k_y v_y, with z lifted by a
-    sine bump from stance_z up to swing_apex (Table 1's z box is [-0.67, -0.59]).
+    placement x = v T/2 + k_x (v - v_cmd), y = +-width + k_y v_y (v: filtered base
+    velocity, heading frame); z goes from its lift-off height to the measured stance-sole
+    height (where the floor is) + swing_end, with a sine bump up to swing_apex (Table 1's
+    z box is [-0.67, -0.59]). The command speed ramps up over ramp_time from standing.
   * torso: the stance hip pitch/roll targets get PD terms on torso pitch/roll.
   * analytic IK (`leg_ik`): hip yaw 0, hip roll from the lateral offset, hip pitch /
     knee / ankle from the sagittal 2-link IK with the sole kept level in the world.
   * joint targets -> `target_to_action` (clipped to [-1, 1]).
 
-Measured (defaults, `experiments/biped_walk.py --episodes 64 --seconds 20 --backend mjx`,
-MJX env envs.biped.Biped, reset noise +-0.01, command speeds U[0.4, 0.6], seed 0):
-  fall-free 64/64 episodes over 20 s (1.00); mean forward speed 0.475 m/s against a mean
-  command of 0.504 m/s (per-episode speed / command 0.94 on average); all Table 1 ranges
-  held on 92.3% of control steps: every miss is a touchdown impact with f_z > 400 N
-  (peaks 550-740 N for one or two 20 ms steps per touchdown); torques, tangential forces
-  and foot positions (z in [-0.652, -0.607]) stay within range.
-So the fall-free and speed targets are met; the >= 99% Table 1 target is not (f_z).
+Measured with the defaults (`experiments/biped_walk.py --episodes 64 --seconds 20
+--backend mjx`: MJX env envs.biped.Biped on CPU, reset noise +-0.01 on joints and
+velocities, command speeds U[0.4, 0.6], 1000 control steps = 20 s per episode):
+  seed 0: fall-free 64/64 (1.00); mean forward speed 0.449 m/s vs mean command 0.504 m/s
+          (per-episode distance/time over command: 0.89 on average; this includes the
+          2 s command ramp from standing); Table 1 ranges all held on 96.7% of steps.
+  seed 1: fall-free 64/64; speed/command 0.89; Table 1 on 96.5% of steps.
+Every Table 1 miss is a touchdown impact with f_z > 400 N (peaks up to ~580 N for one
+or two 20 ms steps per touchdown); torques (PD-clipped), tangential forces and foot
+positions (z in [-0.653, -0.608]) always stay in range. Targets: fall-free >= 95% met,
+speed within 20% met, Table 1 >= 99% not met (f_z impacts).
+Trade-off found while tuning: landing deeper (swing_end -0.01) gives 98.2% Table 1 but
+97% fall-free; -0.005 with a fixed landing height (ground_track 0) gives 100% fall-free,
+0.94 speed ratio and 92.3% Table 1.
 """
 
 from __future__ import annotations
@@ -60,7 +69,9 @@ class ExpertParams(NamedTuple):
   swing_power: float = 1.0  # 2: zero vertical foot speed at lift-off and touchdown
   swing_warp: float = 1.0
   unload: float = 0.0  # 1: blend the stance sag offset out over comp_ramp after lift-off
-  swing_end: float = -0.005  # swing ends this much below stance_z (ensures touchdown)
+  ground_track: float = 1.0  # 1: land at the measured stance-sole height (_swing_z_ground)
+  swing_x_frac: float = 1.0
+  swing_end: float = -0.0085  # swing ends this much below the floor height (ensures touchdown)
   k_x: float = 0.3
   k_y: float = 0.15
   width: float = 0.0  # extra lateral foot offset from the hip, m
@@ -68,7 +79,7 @@ class ExpertParams(NamedTuple):
   k_pitch_d: float = 0.3
   k_roll: float = 1.0
   k_roll_d: float = 0.1
-  ramp_time: float = 1.0
+  ramp_time: float = 2.0
   vel_filter: float = 0.3  # low-pass weight per step on the measured velocity
   pitch_ref: float = 0.0
 
@@ -161,6 +172,15 @@ def _swing_z(p, s):
   return up + p.swing_end * _smooth(s) - p.unload * p.stance_comp * (1.0 - _smooth(s / p.comp_ramp))
 
 
+def _swing_z_ground(p, s, z_start, z_ground):
+  """Swing sole height from its lift-off height to the measured stance-sole height (where
+  the floor is, relative to the hip) plus swing_end, with a sine bump up to swing_apex."""
+  s = jnp.clip(s, 0.0, 1.0)
+  b = _smooth(s)
+  base = z_start + b * (z_ground + p.swing_end - z_start)
+  return base + (p.swing_apex - base) * jnp.sin(jnp.pi * s) ** p.swing_power
+
+
 def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None):
   """One control step: (action [10], next carry). `key` is unused (deterministic)."""
   del key
@@ -192,6 +212,7 @@ def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None
 
   # stance foot: push back at the commanded speed
   st_start = jnp.where(left_swing, start_pos[1], start_pos[0])
+  st_now = jnp.where(left_swing, feet_now[1], feet_now[0])
   st = jnp.array([st_start[0] - v_cmd * t_in, st_start[1], p.stance_z - p.stance_comp * _smooth(s / p.comp_ramp)])
   # swing foot: Raibert placement
   sw_start = jnp.where(left_swing, start_pos[0], start_pos[1])
@@ -199,10 +220,11 @@ def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None
   y_td = side * p.width + vel[1] * p.step_time / 2 + p.k_y * vel[1]
   x_td = jnp.clip(x_td, -0.25, 0.25)
   y_td = jnp.clip(y_td, -0.12, 0.12)
-  b = _smooth(s)
+  b = _smooth(s / p.swing_x_frac)  # horizontal placement done by s = swing_x_frac
   sw = jnp.array([sw_start[0] + b * (x_td - sw_start[0]),
                   sw_start[1] + b * (y_td - sw_start[1]),
-                  _swing_z(p, s)])
+                  jnp.where(p.ground_track > 0, _swing_z_ground(p, s, sw_start[2], st_now[2]),
+                            _swing_z(p, s))])
 
   left_h = jnp.where(left_swing, sw, st)
   right_h = jnp.where(left_swing, st, sw)

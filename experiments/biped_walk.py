@@ -242,14 +242,17 @@ def main():
   ap.add_argument('--out', default='results')
   ap.add_argument('--no-video', action='store_true')
   ap.add_argument('--seed', type=int, default=0)
+  ap.add_argument('--params', default='{}', help='JSON overrides of ExpertParams fields')
   args = ap.parse_args()
   rng = np.random.default_rng(args.seed + 1)
   cmds = rng.uniform(args.command - args.spread, args.command + args.spread, args.episodes)
-  params_list = [E.ExpertParams(command_speed=float(c)) for c in cmds]
+  overrides = json.loads(args.params)
+  params_list = [E.ExpertParams(command_speed=float(c), **overrides) for c in cmds]
   t0 = time.time()
   recs = (run_c if args.backend == 'c' else run_mjx)(params_list, args.seconds, args.seed)
   summary = summarize(recs, cmds, args.seconds)
   summary['backend'] = args.backend
+  summary['params_overrides'] = overrides
   summary['wall_s'] = round(time.time() - t0, 1)
   os.makedirs(args.out, exist_ok=True)
   fig = os.path.join(args.out, f'biped_walk_{args.backend}.png')
