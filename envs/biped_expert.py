@@ -32,6 +32,7 @@ velocities, command speeds U[0.4, 0.6], 1000 control steps = 20 s per episode):
           (per-episode distance/time over command: 0.89 on average; this includes the
           2 s command ramp from standing); Table 1 ranges all held on 96.7% of steps.
   seed 1: fall-free 64/64; speed/command 0.89; Table 1 on 96.5% of steps.
+  MuJoCo C mirror (--backend c, 16 episodes x 20 s): 16/16, 0.89, Table 1 95.5%.
 Every Table 1 miss is a touchdown impact with f_z > 400 N (peaks up to ~580 N for one
 or two 20 ms steps per touchdown); torques (PD-clipped), tangential forces and foot
 positions (z in [-0.653, -0.608]) always stay in range. Targets: fall-free >= 95% met,

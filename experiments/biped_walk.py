@@ -143,7 +143,6 @@ def run_c(params_list, seconds, seed=0):
 
 # ----------------------------------------------------------------------------- MJX
 def run_mjx(params_list, seconds, seed=0):
-  from envs.rollout import rollout  # noqa: F401  (kept simple: own scan below)
   n = int(round(seconds / 0.02))
   env = B.Biped(episode_length=n + 1)
   params = jax.tree_util.tree_map(lambda *x: jnp.asarray(np.array(x), jnp.float32), *params_list)
