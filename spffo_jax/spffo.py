@@ -214,7 +214,7 @@ def _train_step_fn(cfg: Config):
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         duals = cons.dual_ascent(constraint_fns, values, state.duals)
-        metrics = dict(aux, loss=loss, grad_norm=optax.global_norm(grads))
+        metrics = dict(aux, loss=loss, grad_norm=optax.tree_utils.tree_norm(grads))
         for c, value, lam, bad in zip(constraint_fns, values, duals.multipliers, cons.violation(constraint_fns, values)):
             metrics[f"constraint/{c.name}"] = value
             metrics[f"multiplier/{c.name}"] = lam
