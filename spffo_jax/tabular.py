@@ -18,7 +18,6 @@ any integer and changes nothing.
 
 from __future__ import annotations
 
-import itertools
 from functools import partial
 from typing import Callable, NamedTuple, Optional, Union
 
@@ -28,6 +27,7 @@ import numpy as np
 from jax import lax
 
 from spffo_jax.inference import Posterior, forward_backward
+from spffo_jax.metrics import option_recovery
 
 Array = jax.Array
 # Signature of forward_backward (or forward_backward_parallel), for one trajectory:
@@ -448,19 +448,19 @@ def fit(
 
 
 def match_options(true_opt, pred_opt, mask, num_options: int) -> tuple[np.ndarray, float]:
-    """Best relabelling of learned options onto true ones, by brute force over K! permutations.
+    """Best relabelling of learned options onto true ones (`metrics.option_recovery`'s matching).
 
     Returns perm (int [K], learned option j <-> true option perm[j]) maximising the agreement
-    sum_{valid n,t} [perm[pred_opt] = true_opt], and that accuracy in [0, 1]. For K <= ~7.
+    sum_{valid n,t} [perm[pred_opt] = true_opt], and that accuracy in [0, 1]. Options that never
+    occur on a valid step get the true labels left over, so perm is always a permutation.
     """
-    K = num_options
-    m = np.asarray(mask, bool)
-    t, p = np.asarray(true_opt)[m], np.asarray(pred_opt)[m]
-    confusion = np.zeros((K, K))
-    np.add.at(confusion, (p, t), 1.0)
-    best = max(itertools.permutations(range(K)), key=lambda pm: confusion[np.arange(K), pm].sum())
-    perm = np.asarray(best)
-    return perm, float(confusion[np.arange(K), perm].sum() / max(m.sum(), 1))
+    rec = option_recovery(pred_opt, true_opt, mask)
+    perm = np.full(num_options, -1)
+    for option, mode in rec["mapping"].items():
+        perm[option] = mode
+    leftover = iter(sorted(set(range(num_options)) - set(perm.tolist())))
+    perm = np.array([p if p >= 0 else next(leftover) for p in perm])
+    return perm, rec["accuracy"]
 
 
 def relabel_options(params: TabularParams, perm) -> TabularParams:
