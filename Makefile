@@ -19,17 +19,22 @@ test:
 
 # train writes a new timestamped run directory each time; sweep keeps one directory per
 # (task, seeds) and passes --resume, so a killed sweep continues where it stopped.
-# Until the task datasets exist (environments/demonstrations issues), TASK=synthetic fits SPFFO on a
-# generated switching-linear-system dataset with a hidden mode.
+# TASK=synthetic (the default) fits SPFFO on a generated switching-linear-system dataset with a
+# hidden mode; any other TASK reads data/demos/$(TASK).npz.
+DATA = $(if $(filter synthetic,$(TASK)),data/synthetic/switching.npz,data/demos/$(TASK).npz)
+
 data/synthetic/switching.npz:
 	$(PY) -m spffo_jax.synthetic --out $@
 
-train: data/synthetic/switching.npz
-	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) --seeds 0 \
+data/demos/%.npz:
+	@echo "error: $@ does not exist: the demonstrations of the MuJoCo tasks are not made yet; TASK=synthetic works" >&2; exit 2
+
+train: $(DATA)
+	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) --seeds 0 \
 	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
 
-sweep: data/synthetic/switching.npz
-	$(PY) -m spffo_jax.train --data data/synthetic/switching.npz --options $(OPTIONS) \
+sweep: $(DATA)
+	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) \
 	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
 
 bench:
