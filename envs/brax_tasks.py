@@ -28,25 +28,24 @@ No model has self-collision pairs (capsule-capsule between body parts), so none
 pays for contacts it doesn't need, and no model was changed.
 
 Speed on this project's 2-core CPU, MJX, 16 envs, zero actions, jitted ``lax.scan``
-after compilation (``steps_per_second``; re-measure with ``python -m envs.brax_tasks``).
-Measured while other developers' jobs shared the 2 cores, so treat these as order
-of magnitude only (humanoid: 100 steps, the rest: 20 steps):
+after compilation (``steps_per_second``, 100 steps; re-measure with
+``python -m envs.brax_tasks``), measured with no other job on the machine:
 
     task             control dt   env steps/s (16 envs)
-    swimmer            0.040         32177   (no contacts)
-    humanoidstandup    0.015          1038
-    halfcheetah        0.050           848
-    humanoid           0.015           108
-    ant                0.050            25
-    walker2d           0.008            23
-    hopper             0.008            17
-    pusher             0.050            12
+    swimmer            0.040         24172   (no contacts)
+    ant                0.050          6064
+    hopper             0.008          6035
+    humanoid           0.015          4155
+    halfcheetah        0.050          3974
+    walker2d           0.008          3142
+    humanoidstandup    0.015          1799
+    pusher             0.050            17
 
-The contact models are slow on CPU even with few contact pairs; the cause is not
-pinned down (candidates: Brax's default MJX solver settings for these tasks,
-Newton with ls_iterations=50 for all but ant/humanoid, and CPU contention during
-the measurement). Changing solver settings would change the dynamics, so nothing
-was changed here.
+An earlier table here showed hopper, walker2d and ant at 17-25 steps/s: the timed call
+was compiling a second time (a stepped state differs from a reset one in weak types), now
+warmed up twice. Pusher's slowness is real (about 0.9 s per step of 16 envs, no
+recompilation; nv 11, 21 geoms, solver iterations 20, ls_iterations 50); its cause (its
+collision pairs or solver settings) is not pinned down, and nothing was changed.
 """
 
 from __future__ import annotations
@@ -115,7 +114,10 @@ def steps_per_second(env: Env, num_envs: int = 16, num_steps: int = 100, seed: i
         return jax.lax.scan(body, state, None, length=num_steps)[0]
 
     state = reset(jax.random.split(jax.random.PRNGKey(seed), num_envs))
-    state = jax.block_until_ready(run(state))  # compile + warm up
+    # Two warm-up calls: a stepped state can differ from a reset one in weak types, which
+    # compiles `run` a second time; timing the second call would time that compile.
+    state = jax.block_until_ready(run(state))
+    state = jax.block_until_ready(run(state))
     t0 = time.perf_counter()
     jax.block_until_ready(run(state))
     return num_envs * num_steps / (time.perf_counter() - t0)
