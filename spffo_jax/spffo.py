@@ -470,12 +470,11 @@ def _chains(result: FitResult, ds: Demonstrations, index: int) -> tuple[ChainPot
     return _potentials_jit(result.cfg, result.member(index), result.normalizer, batch), batch.mask
 
 
-@jax.jit
-def _posterior_batch(log_init, log_trans, log_emit, mask):
-    return jax.vmap(inference.forward_backward)(log_init, log_trans, log_emit, mask)
-
-
+# Jitted once at import, so repeated calls on the same shapes reuse the compiled program.
 _potentials_jit = jax.jit(potentials, static_argnums=0)
+_posterior_batch = jax.jit(jax.vmap(inference.forward_backward))
+_log_likelihood_batch = jax.jit(jax.vmap(inference.log_likelihood))
+_viterbi_batch = jax.jit(jax.vmap(inference.viterbi))
 
 
 def posterior(result: FitResult, ds: Demonstrations, index: int = 0) -> Float[Array, "N T K"]:
@@ -487,13 +486,13 @@ def posterior(result: FitResult, ds: Demonstrations, index: int = 0) -> Float[Ar
 def log_likelihood(result: FitResult, ds: Demonstrations, index: int = 0) -> Float[Array, "N"]:
     """log p(a_{0:L-1} | s) of every trajectory of `ds`."""
     chain, mask = _chains(result, ds, index)
-    return jax.jit(jax.vmap(inference.log_likelihood))(*chain, mask)
+    return _log_likelihood_batch(*chain, mask)
 
 
 def segment(result: FitResult, ds: Demonstrations, index: int = 0) -> Int[Array, "N T"]:
     """The most probable option path of every trajectory (Viterbi); -1 on padding."""
     chain, mask = _chains(result, ds, index)
-    return jax.jit(jax.vmap(inference.viterbi))(*chain, mask)
+    return _viterbi_batch(*chain, mask)
 
 
 class PolicyCarry(NamedTuple):
