@@ -100,7 +100,6 @@ OBS_LAYOUT = {
     'last_action': (30, 40),
 }
 OBS_SIZE = 40
-SPEED_NOTE = '3,500-4,000 control steps/s at 16 envs on the project 2-core CPU'
 
 
 def pd_torque(q_target: jax.Array, q: jax.Array, qdot: jax.Array) -> jax.Array:
@@ -303,7 +302,7 @@ class Biped(PipelineEnv):
     gravity = -rot[2]  # world -z in the pelvis frame: R^T (0, 0, -1)
     v_head = data.qvel[0:3] @ head  # world linear velocity -> heading frame
     yaw_rate = (rot @ data.qvel[3:6])[2]  # MuJoCo free-joint angvel is body-frame
-    q, qd = data.qpos[7:], data.qvel[6:]
+    q = data.qpos[7:]
 
     foot_pos = foot_pos_rel_hip(data, self.ids)
     force = foot_contact_force(self.sys, data, self.ids)

@@ -48,14 +48,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from envs.biped import NOMINAL_POSE, target_to_action
+from envs.biped import OBS_LAYOUT, target_to_action
 
 THIGH = 0.31
 SHANK = 0.31
 SOLE = 0.05  # ankle axis to sole centre
-HIP_Y = 0.09  # hip site lateral offset from the pelvis centre
 DT = 0.02
 
 
@@ -186,10 +184,8 @@ def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None
   """One control step: (action [10], next carry). `key` is unused (deterministic)."""
   del key
   p = params
-  g = obs[1:4]
-  v_body = obs[4:7]
-  w_body = obs[7:10]
-  q = obs[10:20]
+  part = lambda name: obs[slice(*OBS_LAYOUT[name])]
+  g, v_body, w_body, q = part('gravity'), part('base_linvel'), part('base_angvel'), part('joint_pos')
   pitch, roll = tilt_from_gravity(g)
   rot = tilt_rot(pitch, roll)
   v = rot @ v_body
@@ -208,7 +204,6 @@ def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None
   time = carry.time + DT
   v_cmd = p.command_speed * jnp.clip(time / p.ramp_time, 0.0, 1.0)
 
-  swing_idx = jnp.where(left_swing, 0, 1)
   side = jnp.where(left_swing, 1.0, -1.0)  # +y for the left leg
 
   # stance foot: push back at the commanded speed
@@ -243,5 +238,4 @@ def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None
   q_r = q_r + jnp.where(left_swing, 1.0, 0.0) * corr
   target = jnp.concatenate([q_l, q_r])
   action = jnp.clip(target_to_action(target), -1.0, 1.0)
-  del swing_idx
   return action, ExpertCarry(phase, time, start_pos, vel)

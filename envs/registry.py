@@ -74,11 +74,13 @@ def make(name: str, **overrides: Any) -> Env:
 
     ``overrides`` go to the env's constructor (e.g. ``ctrl_cost_weight=...``,
     ``n_frames=...``, ``terminate_when_unhealthy=False``). The returned env carries
-    ``env.episode_length == EPISODE_LENGTH`` (see module docstring).
+    ``env.episode_length``: EPISODE_LENGTH unless the env sets its own (see module docstring).
     Raises ValueError for an unknown name (listing the valid ones).
     """
     if name not in _FACTORIES:
         raise ValueError(f"Unknown env {name!r}; valid names: {', '.join(NAMES)}")
     env = _FACTORIES[name](**overrides)
-    env.episode_length = EPISODE_LENGTH
+    # An env that has its own horizon (the biped's episode_length argument) keeps it.
+    if not hasattr(env, "episode_length"):
+        env.episode_length = EPISODE_LENGTH
     return env
