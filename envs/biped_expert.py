@@ -161,11 +161,16 @@ def _smooth(s):
   return 0.5 - 0.5 * jnp.cos(jnp.pi * jnp.clip(s, 0.0, 1.0))
 
 
+def _bump(s):
+  # sin(pi * 1) is -8.7e-8 in float32, and a negative base to a traced float power is NaN.
+  return jnp.maximum(jnp.sin(jnp.pi * s), 0.0)
+
+
 def _swing_z(p, s):
   """Swing sole height: stance_z -> swing_apex (s = 0.5) -> stance_z + swing_end."""
   s = jnp.clip(s, 0.0, 1.0)
   sw = s ** p.swing_warp  # < 1: earlier apex, slower descent at touchdown
-  up = p.stance_z + (p.swing_apex - p.stance_z) * jnp.sin(jnp.pi * sw) ** p.swing_power
+  up = p.stance_z + (p.swing_apex - p.stance_z) * _bump(sw) ** p.swing_power
   # the load comes off gradually: the stance sag offset is blended out as the new stance
   # leg blends its own in (no sudden drop of the body onto the landing leg)
   return up + p.swing_end * _smooth(s) - p.unload * p.stance_comp * (1.0 - _smooth(s / p.comp_ramp))
@@ -177,7 +182,7 @@ def _swing_z_ground(p, s, z_start, z_ground):
   s = jnp.clip(s, 0.0, 1.0)
   b = _smooth(s)
   base = z_start + b * (z_ground + p.swing_end - z_start)
-  return base + (p.swing_apex - base) * jnp.sin(jnp.pi * s) ** p.swing_power
+  return base + (p.swing_apex - base) * _bump(s) ** p.swing_power
 
 
 def policy_fn(params: ExpertParams, carry: ExpertCarry, obs: jax.Array, key=None):

@@ -9,8 +9,8 @@ Candidates, each computing gamma[T,K] and xi[T,K,K] of every trajectory (DESIGN.
   jax_par        jit(vmap(spffo_jax.inference.forward_backward_parallel))   lax.associative_scan
   jax_par_reduce the same with the log-semiring product as a [..., K, K, K] reduction instead of
                  the unrolled elementwise form the library uses for K <= 8 (an implementation choice)
-  jax_par_blk32  forward_backward_parallel(..., block_size=32): 32 sequential steps inside blocks,
-                 the associative scan over the block totals only
+  jax_par_blkB   forward_backward_parallel(..., block_size=B) for B in 8, 16, 32, 64: B sequential
+                 steps inside blocks, the associative scan over the T / B block totals only
   dynamax        jit(vmap(dynamax hmm_smoother, compute_trans_probs=True))   scaled probability space
   numpy_loop     per-trajectory python loop over t in log space (how reference code does it)
   torch_loop     per-trajectory python loop over t with torch ops and logsumexp, in the style of
@@ -53,13 +53,15 @@ FULL_SIZES = [(n, t, k) for n in (64, 1024) for t in (1000, 10000) for k in (2, 
 # Small enough for a 2-core CPU in a few minutes, still covering K and a long horizon.
 QUICK_SIZES = [(64, 1000, 2), (64, 1000, 4), (64, 1000, 8), (256, 1000, 4), (16, 10000, 4)]
 
-CANDIDATES = ("jax_seq", "jax_par", "jax_par_reduce", "jax_par_blk32", "dynamax", "numpy_loop", "torch_loop", "torch_batched")
+BLOCK_SIZES = (8, 16, 32, 64)
+JAX_CANDIDATES = ("jax_seq", "jax_par", "jax_par_reduce", *(f"jax_par_blk{b}" for b in BLOCK_SIZES))
+CANDIDATES = (*JAX_CANDIDATES, "dynamax", "numpy_loop", "torch_loop", "torch_batched")
 SLOW_LOOPS = ("numpy_loop", "torch_loop", "torch_batched")
 LABELS = {
     "jax_seq": "JAX sequential",
     "jax_par": "JAX parallel",
     "jax_par_reduce": "JAX parallel (reduce form)",
-    "jax_par_blk32": "JAX parallel, blocks of 32",
+    **{f"jax_par_blk{b}": f"JAX parallel, blocks of {b}" for b in BLOCK_SIZES},
     "dynamax": "dynamax hmm_smoother",
     "numpy_loop": "NumPy loop",
     "torch_loop": "PyTorch loop",
@@ -249,7 +251,7 @@ def load_inference():
             "jax_seq": inference.forward_backward,
             "jax_par": inference.forward_backward_parallel,
             "jax_par_reduce": reduce_form,
-            "jax_par_blk32": functools.partial(inference.forward_backward_parallel, block_size=32),
+            **{f"jax_par_blk{b}": functools.partial(inference.forward_backward_parallel, block_size=b) for b in BLOCK_SIZES},
         }
     except (ImportError, AttributeError) as err:
         log(f"spffo_jax.inference not available: {err}")
@@ -640,7 +642,7 @@ def run_size(size, key, opts, deps, rows, deadline) -> None:
     if subset is not None and opts.f64_check:
         truth64 = np.stack([numpy_forward_backward(*(x[i].astype(np.float64) for x in subset))[0] for i in range(loop_n)])
 
-    for name in ("jax_seq", "jax_par", "jax_par_reduce", "jax_par_blk32"):
+    for name in JAX_CANDIDATES:
         if name not in wanted:
             continue
         if deps["inference"] is None:
@@ -749,14 +751,14 @@ def fmt_num(x, spec: str) -> str:
 RATIOS = [  # (faster candidate, slower candidate): speed-up = time(slower) / time(faster)
     ("jax_par", "jax_seq"),
     ("jax_par", "jax_par_reduce"),
-    ("jax_par_blk32", "jax_par"),
+    *((f"jax_par_blk{b}", "jax_par") for b in BLOCK_SIZES),
     ("jax_seq", "dynamax"),
     ("jax_par", "dynamax"),
     ("jax_seq", "numpy_loop"),
     ("jax_seq", "torch_loop"),
     ("jax_seq", "torch_batched"),
 ]
-SHORT = {"jax_seq": "seq", "jax_par": "parallel", "jax_par_reduce": "par-reduce", "jax_par_blk32": "par-blk32", "dynamax": "dynamax", "numpy_loop": "numpy",
+SHORT = {"jax_seq": "seq", "jax_par": "parallel", "jax_par_reduce": "par-reduce", **{f"jax_par_blk{b}": f"par-blk{b}" for b in BLOCK_SIZES}, "dynamax": "dynamax", "numpy_loop": "numpy",
          "torch_loop": "torch", "torch_batched": "torch batched"}
 
 

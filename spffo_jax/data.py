@@ -201,8 +201,8 @@ class Demonstrations:
         return parts[0], parts[1]
 
     # --------------------------------------------------------------------------- io
-    def save(self, path: str | os.PathLike) -> None:
-        """Validate, then write one .npz at exactly ``path``, atomically.
+    def save(self, path: str | os.PathLike, compress: bool = False) -> None:
+        """Validate, then write one .npz at exactly ``path``, atomically (zip-deflated if ``compress``).
 
         The file is written to a temporary name in the same directory and renamed over
         ``path`` only once complete, so an error never leaves a half-written file (nor
@@ -218,7 +218,7 @@ class Demonstrations:
         tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
         try:
             with open(tmp, "xb") as f:
-                np.savez(f, meta_json=np.array(meta_json), **self.arrays())
+                (np.savez_compressed if compress else np.savez)(f, meta_json=np.array(meta_json), **self.arrays())
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# One device call: several PPO experts at once, each in its own process on the one GPU (their
+# compiles overlap on the host's cores; their kernels share the GPU). Each process writes its
+# params and card after every evaluation, so a process stopped by its timeout keeps its last
+# policy. Everything is packed into OUT/experts.tar.gz (the device tool returns few files).
+# Usage (on the GPU machine, wheels installed): bash experiments/gpu_experts.sh OUT SECONDS task:steps ...
+set -u
+out=${1:?out dir}; limit=${2:?seconds}; shift 2
+mkdir -p "$out/experts" "$out/logs"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false JAX_DEFAULT_MATMUL_PRECISION=highest
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+for spec in "$@"; do
+  task=${spec%%:*}; steps=${spec##*:}
+  timeout "$limit" python3 experiments/train_experts.py --task "$task" --out "$out/experts" \
+    --timesteps "$steps" > "$out/logs/$task.log" 2>&1 &
+done
+wait
+for f in "$out"/logs/*.log; do echo "== $f"; grep -v -i "warn" "$f" | tail -2 | cut -c1-300; done
+tar czf "$out/experts.tar.gz" -C "$out" experts logs && rm -rf "$out/experts" "$out/logs"

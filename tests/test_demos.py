@@ -1,0 +1,94 @@
+"""Expert training and demonstration scripts at tiny budgets, and every shipped dataset."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from envs import commands, experts
+from experiments import make_demos, train_experts
+from spffo_jax import data as D
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_expert(tmp_path_factory):
+    """A swimmer expert from a few thousand PPO steps on CPU: the pipeline, not the skill."""
+    out = tmp_path_factory.mktemp("experts")
+    cfg = dataclasses.replace(train_experts.CONFIGS["swimmer"], **train_experts.TINY)
+    card = train_experts.train("swimmer", out, cfg, seed=0, log=lambda *_: None)
+    return out, card
+
+
+def test_train_experts_writes_params_and_card(tiny_expert):
+    out, card = tiny_expert
+    saved = json.loads((out / "swimmer.json").read_text())
+    assert saved["complete"] and saved["env_steps"] >= train_experts.TINY["num_timesteps"]
+    assert saved["ppo"]["num_envs"] == 4 and saved["ppo_source"].startswith("ours")
+    assert [e["env_steps"] for e in saved["evals"]] == sorted(e["env_steps"] for e in saved["evals"])
+    assert all(np.isfinite(e["episode_reward"]) for e in saved["evals"])
+    assert saved["network"]["observation_size"] == envs.make("swimmer").observation_size + 3  # + command one-hot
+
+
+def test_loaded_expert_acts_deterministically(tiny_expert):
+    out, _ = tiny_expert
+    expert = experts.load("swimmer", out)
+    env = commands.training_env("swimmer", envs.make("swimmer"))
+    obs = env.reset(jax.random.PRNGKey(0)).obs
+    a1, _ = expert.policy_fn(expert.params, (), obs, jax.random.PRNGKey(1))
+    a2, _ = expert.policy_fn(expert.params, (), obs, jax.random.PRNGKey(2))
+    s1, _ = expert.sample_fn(expert.params, (), obs, jax.random.PRNGKey(1))
+    assert a1.shape == (env.action_size,) and np.all(np.abs(np.asarray(a1)) <= 1)
+    np.testing.assert_array_equal(np.asarray(a1), np.asarray(a2))
+    assert not np.allclose(np.asarray(a1), np.asarray(s1))
+
+
+def test_missing_expert_says_how_to_train_one(tmp_path):
+    with pytest.raises(FileNotFoundError, match="train_experts.py --task ant"):
+        experts.load("ant", tmp_path)
+
+
+def test_make_demos_hides_the_command(tiny_expert, tmp_path):
+    out, _ = tiny_expert
+    make_demos.main(["--tasks", "swimmer", "--num", "4", "--horizon", "40", "--out", str(tmp_path),
+                     "--experts", str(out), "--bc-epochs", "0"])
+    demos = D.Demonstrations.load(tmp_path / "swimmer.npz")
+    control = D.Demonstrations.load(tmp_path / "swimmer_markov.npz")
+    plain = envs.make("swimmer").observation_size
+    assert demos.obs.shape == (4, 40, plain) and demos.obs.dtype == np.float16  # one-hot dropped
+    assert control.obs.shape == (4, 40, plain)
+    assert demos.mode.shape == (4, 40) and set(np.unique(demos.mode)) <= {0, 1, 2}
+    assert np.all(control.mode == 1)  # the middle speed, held
+    card = json.loads((tmp_path / "swimmer.json").read_text())
+    assert card["N"] == 4 and card["T"] == 40 and "SpeedCommand" in card["mechanism"]
+    assert np.isfinite(card["random_return_mean"]) and card["demos"]["file"] == "swimmer.npz"
+    # Deterministic: a second run writes the same arrays.
+    again = tmp_path / "again"
+    make_demos.main(["--tasks", "swimmer", "--num", "4", "--horizon", "40", "--out", str(again),
+                     "--experts", str(out), "--bc-epochs", "0"])
+    np.testing.assert_array_equal(D.Demonstrations.load(again / "swimmer.npz").act, demos.act)
+
+
+def test_make_demos_rejects_a_task_without_expert(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        make_demos.main(["--tasks", "ant", "--experts", str(tmp_path), "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "no expert" in capsys.readouterr().err
+
+
+SHIPPED = sorted((REPO / "data" / "demos").glob("*.npz"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_shipped_dataset_is_valid(path):
+    ds = D.Demonstrations.load(path)  # validates shapes, dtypes, finiteness, masks
+    card = json.loads((path.parent / f"{ds.meta['task']}.json").read_text())
+    assert ds.meta["task"] in envs.NAMES and ds.mode is not None and ds.reward is not None
+    assert ds.num_trajectories == card["N"] >= 25 and ds.horizon == card["T"] == 1000
+    if not ds.meta["markov_control"]:
+        check = card["hidden_variable_check"]
+        assert check["bc_with_mode_heldout_loglik"] > check["markov_bc_heldout_loglik"]
