@@ -7,7 +7,7 @@ EPOCHS ?= 300
 OUT ?= runs
 BENCH_ARGS ?=
 
-.PHONY: install test train sweep bench clean
+.PHONY: install test train sweep bench bench-envs demos clean
 
 install:
 	test -x $(PY) || python3 -m venv .venv
@@ -27,11 +27,17 @@ data/synthetic/switching.npz:
 	$(PY) -m spffo_jax.synthetic --out $@
 
 data/demos/%.npz:
-	@echo "error: $@ does not exist: the demonstrations of the MuJoCo tasks are not made yet; TASK=synthetic works" >&2; exit 2
+	@echo "error: $@ does not exist: make it with 'make demos TASKS=$*' (needs data/experts/$*.msgpack, except the biped); TASK=synthetic works" >&2; exit 2
 
+# TASK=<one of the nine> also evaluates the learned policy in the MJX env (spffo_jax.experiment).
 train: $(DATA)
+ifeq ($(TASK),synthetic)
 	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) --seeds 0 \
 	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
+else
+	$(PY) -m spffo_jax.experiment --task $(TASK) --data $(DATA) --options $(OPTIONS) --seeds 0 \
+	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
+endif
 
 sweep: $(DATA)
 	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) \
@@ -39,6 +45,15 @@ sweep: $(DATA)
 
 bench:
 	$(PY) experiments/bench_inference.py --out results $(BENCH_ARGS)
+
+# Env steps/s of the nine tasks: 16 envs on CPU, 1024 and 4096 on a GPU (results/bench_envs_<cpu,gpu>.md).
+bench-envs:
+	$(PY) experiments/bench_envs.py --out results $(BENCH_ARGS)
+
+# Demonstrations from the saved experts (TASKS= a subset; default the biped and every task with an expert).
+TASKS ?=
+demos:
+	$(PY) experiments/make_demos.py $(if $(TASKS),--tasks $(TASKS))
 
 clean:
 	rm -rf runs .pytest_cache

@@ -187,7 +187,33 @@ def main(argv=None) -> int:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")
     for task in tasks:
         make_task(task, opts)
+    if Path(opts.out).resolve() == (REPO_ROOT / "data" / "demos").resolve():
+        write_summary(Path(opts.out), REPO_ROOT / "results" / "demos.md")
     return 0
+
+
+def write_summary(demos_dir: Path, path: Path) -> None:
+    """results/demos.md: one row per dataset card in demos_dir."""
+    lines = ["# Demonstration datasets (data/demos)", "",
+             "Written by `experiments/make_demos.py` from the cards `data/demos/<task>.json`. Returns use the "
+             "task's own reward over the recorded steps (1000 unless the demonstrator fell). Hidden-variable "
+             "check: held-out action log-likelihood per step of a Markov BC (SPFFO with K=1) on the non-Markov "
+             "demos, against the same BC given the hidden mode as a one-hot; a positive gap means the hidden "
+             "variable carries information about the action that the state does not.", "",
+             "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
+             "| Markov BC | BC + mode | gap | MB |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for card_path in sorted(demos_dir.glob("*.json")):
+        c = json.loads(card_path.read_text())
+        d, m, h = c["demos"], c["markov_control"], c.get("hidden_variable_check", {})
+        fmt = lambda k: f"{h[k]:.2f}" if k in h else ""  # noqa: E731
+        lines.append(
+            f"| {c['task']} | {c['mechanism'].split(':')[0]} | {c['N']} x {c['T']} | "
+            f"{d['expert_return_mean']:.1f} ± {d['expert_return_std']:.1f} | "
+            f"{m['expert_return_mean']:.1f} ± {m['expert_return_std']:.1f} | "
+            f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
+            f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {(d['bytes'] + m['bytes']) / 1e6:.1f} |")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

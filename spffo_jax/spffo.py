@@ -297,6 +297,8 @@ def fit(
     checkpoint_every: int | None = None,
     progress: bool = True,
     callback: Callable[[int, dict], None] | None = None,
+    evaluate: Callable[[int, Any], dict] | None = None,
+    evaluate_every: int | None = None,
 ) -> FitResult:
     """Fit SPFFO on `ds` for every seed at once (one compiled program; seeds are a vmap axis).
 
@@ -304,6 +306,9 @@ def fit(
     checkpoints every `checkpoint_every` epochs (default: every chunk); `resume=True`
     continues from the last checkpoint and reaches the same final parameters as an
     uninterrupted run. `callback(epoch, metrics)` is called on the host after each chunk.
+    `evaluate(epoch, params)` (params with the leading seed axis) runs every `evaluate_every`
+    epochs (a multiple of eval_every; default every chunk) and after the last chunk; it returns
+    a dict of floats shown on the progress bar (e.g. the mean return of a jitted rollout).
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     if len(set(seeds)) != len(seeds):
@@ -347,6 +352,7 @@ def fit(
         return chunks[num_epochs](state, train)
 
     checkpoint_every = checkpoint_every or cfg.eval_every
+    last_eval: dict = {}
     bar = _progress(cfg.max_epochs, start_epoch, progress)
     t0 = time.time()
     epoch = start_epoch
@@ -383,6 +389,11 @@ def fit(
             "loss": float(np.mean([r["loss"] for r in last])),
             "heldout_ll": float(np.mean([r["heldout_ll"] for r in last])),
         }
+        done = epoch >= cfg.max_epochs or (cfg.patience is not None and bool(jnp.all(loop["stale"] >= cfg.patience)))
+        if evaluate is not None and (done or epoch % (evaluate_every or cfg.eval_every) < n):
+            last_eval = evaluate(epoch, state.params)
+        if evaluate is not None and last_eval:
+            summary.update(last_eval)
         if bar is not None:
             bar.update(n)
             bar.set_postfix(summary)

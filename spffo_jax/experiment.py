@@ -1,0 +1,223 @@
+"""Fit SPFFO on a task's demonstrations and evaluate the learned policy in the MJX env.
+
+    python -m spffo_jax.experiment --task biped                      # data/demos/biped.npz
+    python -m spffo_jax.experiment --task ant --seeds 0 1 2 --max-epochs 1000 --eval-episodes 256
+
+Writes OUT (default runs/<task>/spffo/<timestamp>/): everything `spffo_jax.train` writes
+(config.json, metrics.jsonl, checkpoints/, model.msgpack, curves.png, options.png) plus
+eval.jsonl (the learned policy's return in the env every --eval-every-epochs, all seeds
+and episodes in one jitted rollout between compiled training chunks), summary.json (return
+mean±std over seeds, normalised score, option recovery, held-out log-likelihood, wall time,
+device) and eval.png (evaluation return over training against the expert and random
+policies). The progress bar shows the live loss, held-out likelihood and last return.
+
+Evaluation: the policy samples o_t ~ pi_H(. | s_t, o_{t-1}) or takes its argmax
+("deterministic") and acts with the mean of pi_L(. | s_t, o_t), clipped to the range of
+the demonstrated actions (the PPO experts act in [-1, 1]). Normalised score =
+(R - R_random) / (R_expert - R_random) with both references from the dataset card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+from spffo_jax import spffo
+from spffo_jax import train as train_cli
+from spffo_jax.data import DataError, Demonstrations
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def default_eval_episodes() -> int:
+    """A small batch on a CPU, a large one where JAX sees an accelerator."""
+    return 8 if jax.default_backend() == "cpu" else 256
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", required=True, help="a registry name (envs.NAMES)")
+    p.add_argument("--data", default=None, help="default data/demos/<task>.npz")
+    p.add_argument("--out", default=None, help="default runs/<task>/spffo/<timestamp>")
+    p.add_argument("--options", type=int, default=4)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--max-epochs", type=int, default=1000)
+    p.add_argument("--patience", type=int, default=300)
+    p.add_argument("--eval-every", type=int, default=10, help="epochs per compiled chunk (held-out likelihood)")
+    p.add_argument("--eval-every-epochs", type=int, default=100, help="epochs between env evaluations")
+    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per seed (default 8 on CPU, 256 on GPU)")
+    p.add_argument("--episode-length", type=int, default=None, help="default: the dataset's horizon")
+    p.add_argument("--min-usage", type=float, default=0.05)
+    p.add_argument("--no-usage-constraint", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    return args
+
+
+def _fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def clipped(policy_fn, low, high):
+    def fn(params, carry, obs, key):
+        action, carry = policy_fn(params, carry, obs, key)
+        return jnp.clip(action, low, high), carry
+
+    return fn
+
+
+def make_evaluator(env, result_like, ds: Demonstrations, episodes: int, horizon: int, seed: int):
+    """evaluate(params[S, ...]) -> {'deterministic': [S, E], 'stochastic': [S, E]} episode returns.
+
+    One jitted program: a vmap over seeds of a vmapped rollout over episodes.
+    """
+    import envs
+
+    valid = ds.mask
+    low = jnp.asarray(ds.act[valid].min(0), jnp.float32)
+    high = jnp.asarray(ds.act[valid].max(0), jnp.float32)
+    fns = {}
+    for name, sample in (("deterministic", False), ("stochastic", True)):
+        _, init_carry, policy = spffo.make_policy(result_like, 0, sample_option=sample)
+        fns[name] = (init_carry, clipped(policy, low, high))
+
+    @jax.jit
+    def run(params):
+        out = {}
+        for name, (init_carry, policy) in fns.items():
+            def one(p):
+                return envs.rollout(env, policy, p, jax.random.PRNGKey(seed), episodes, horizon,
+                                    init_carry=init_carry).returns
+
+            out[name] = jax.vmap(one)(params)
+        return out
+
+    return run
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import envs
+
+    if args.task not in envs.NAMES:
+        return _fail(f"unknown task {args.task!r}; choose one of {', '.join(envs.NAMES)}")
+    data = Path(args.data or REPO_ROOT / "data" / "demos" / f"{args.task}.npz")
+    card_path = data.with_name(f"{args.task}.json")
+    try:
+        ds = Demonstrations.load(data)
+    except DataError as e:
+        return _fail(f"{e} (make it with `make demos TASKS={args.task}`)")
+    if ds.meta.get("task") not in (None, args.task):
+        return _fail(f"{data} holds demos of {ds.meta['task']!r}, not {args.task!r}")
+    card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    try:
+        cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
+                           eval_every=args.eval_every,
+                           min_usage=None if args.no_usage_constraint else args.min_usage)
+    except ValueError as e:
+        return _fail(str(e))
+    if args.eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
+        return _fail("--eval-every-epochs and --eval-episodes must be positive")
+    out = Path(args.out or REPO_ROOT / "runs" / args.task / "spffo" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    if (out / "checkpoints").exists():
+        return _fail(f"{out} already holds a run; choose another --out")
+
+    episodes = args.eval_episodes or default_eval_episodes()
+    horizon = args.episode_length or ds.horizon
+    env = envs.make(args.task)
+    if env.observation_size != ds.obs_dim or env.action_size != ds.act_dim:
+        return _fail(f"{data}: obs/act dims {ds.obs_dim}/{ds.act_dim} do not match the {args.task} env's "
+                     f"{env.observation_size}/{env.action_size}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"config": cfg.to_json(), "seeds": args.seeds, "task": args.task,
+                                                 "data": str(data), "eval_episodes": episodes, "horizon": horizon,
+                                                 "meta": ds.meta}, indent=2))
+
+    # make_policy needs the fit's config, normaliser and sizes before the fit exists; params
+    # are an argument of the policy, so a result without them serves (the same normaliser:
+    # fit computes it from the same training split).
+    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
+    normalizer = spffo.init_state(cfg, ds.subset(train_idx), jax.random.PRNGKey(0)).normalizer
+    shell = spffo.FitResult(cfg=cfg, seeds=(0,), params=None, normalizer=normalizer, obs_dim=ds.obs_dim,
+                            act_dim=ds.act_dim, history={}, best_epoch=np.zeros(1), best_heldout=np.zeros(1),
+                            epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
+    evaluator = make_evaluator(env, shell, ds, episodes, horizon, seed=12345)
+    eval_rows: list[dict] = []
+    start = time.time()
+
+    def evaluate(epoch, params):
+        rets = jax.device_get(evaluator(params))
+        row = {"epoch": epoch, "wall_s": time.time() - start}
+        for name, r in rets.items():
+            row[f"{name}_return_per_seed"] = np.asarray(r).mean(1).tolist()
+        eval_rows.append(row)
+        with open(out / "eval.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        return {"return": float(np.mean(row["deterministic_return_per_seed"]))}
+
+    result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=out, progress=not args.no_progress,
+                       evaluate=evaluate, evaluate_every=args.eval_every_epochs)
+    # The final numbers are those of the best held-out parameters (what fit returns).
+    final = jax.device_get(evaluator(result.params))
+    summary = train_cli.summarize(result, ds)
+    expert_r = card.get("demos", {}).get("expert_return_mean", ds.meta.get("expert_return_mean"))
+    random_r = card.get("random_return_mean")
+    for name, r in final.items():
+        per_seed = np.asarray(r).mean(1)
+        summary[f"return_{name}"] = {"mean": float(per_seed.mean()), "std": float(per_seed.std()),
+                                     "per_seed": per_seed.tolist(), "episodes_per_seed": episodes}
+        if expert_r is not None and random_r is not None and expert_r != random_r:
+            score = (per_seed - random_r) / (expert_r - random_r)
+            summary[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
+    summary.update(task=args.task, method="SPFFO", expert_return=expert_r, random_return=random_r,
+                   wall_time_s=time.time() - start, device=jax.devices()[0].device_kind,
+                   eval_horizon=horizon)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    train_cli.save_model(result, str(out / "model.msgpack"))
+    train_cli.plot_curves(result, str(out / "curves.png"))
+    if ds.mode is not None:
+        train_cli.plot_options(result, ds, str(out / "options.png"))
+    plot_eval(eval_rows, expert_r, random_r, str(out / "eval.png"), args.task)
+    r = summary["return_deterministic"]
+    acc = summary.get("option_accuracy") or {}
+    print(f"SPFFO on {args.task}: return {r['mean']:.1f} ± {r['std']:.1f} (expert {expert_r}, random {random_r}), "
+          f"option accuracy {acc.get('mean', float('nan')):.3f}, {summary['wall_time_s']:.0f} s -> {out}")
+    return 0
+
+
+def plot_eval(rows, expert_r, random_r, path, task):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    epochs = [r["epoch"] for r in rows]
+    for name, style in (("deterministic", "-"), ("stochastic", "--")):
+        vals = np.array([r[f"{name}_return_per_seed"] for r in rows])
+        if vals.size:
+            ax.plot(epochs, vals.mean(1), style, label=f"SPFFO ({name} options)")
+            ax.fill_between(epochs, vals.min(1), vals.max(1), alpha=0.2)
+    for value, label, color in ((expert_r, "expert", "k"), (random_r, "random", "gray")):
+        if value is not None:
+            ax.axhline(value, color=color, ls=":", label=label)
+    ax.set(xlabel="EM epoch", ylabel="episode return", title=f"{task}: learned policy in MJX")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

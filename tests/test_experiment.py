@@ -1,0 +1,60 @@
+"""`python -m spffo_jax.experiment`: fit, evaluate in the MJX env, summary and figures."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import make_demos
+from spffo_jax import data as D
+from spffo_jax import experiment
+
+
+@pytest.fixture(scope="module")
+def biped_demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    traj = make_demos.biped_trajectories(4, 30, seed=0, markov=False)
+    ds = D.Demonstrations.create(traj["obs"], traj["act"], traj["mask"], traj["mode"].astype(np.int8),
+                                 traj["reward"], {"task": "biped"})
+    ds.save(root / "biped.npz")
+    (root / "biped.json").write_text(json.dumps({"demos": {"expert_return_mean": 30.0}, "random_return_mean": -100.0}))
+    return root / "biped.npz"
+
+
+@pytest.fixture(scope="module")
+def run(biped_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "r"
+    code = experiment.main(["--task", "biped", "--data", str(biped_demos), "--max-epochs", "20", "--eval-every", "10",
+                            "--eval-every-epochs", "10", "--eval-episodes", "2", "--episode-length", "20",
+                            "--seeds", "0", "1", "--out", str(out), "--no-progress"])
+    assert code == 0
+    return out
+
+
+def test_summary_has_returns_scores_and_recovery(run):
+    s = json.loads((run / "summary.json").read_text())
+    for name in ("deterministic", "stochastic"):
+        r = s[f"return_{name}"]
+        assert len(r["per_seed"]) == 2 and np.all(np.isfinite(r["per_seed"])) and r["episodes_per_seed"] == 2
+        expected = (np.mean(r["per_seed"]) - (-100.0)) / (30.0 - (-100.0))
+        assert s[f"normalized_score_{name}"]["mean"] == pytest.approx(expected, rel=1e-5)
+    assert s["task"] == "biped" and s["method"] == "SPFFO" and s["option_accuracy"] is not None
+    assert np.isfinite(s["heldout_log_likelihood_per_step"]["mean"])
+
+
+def test_evaluations_between_chunks_and_figures(run):
+    rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [10, 20]
+    assert all(len(r["deterministic_return_per_seed"]) == 2 for r in rows)
+    for name in ("eval.png", "curves.png", "options.png", "model.msgpack", "metrics.jsonl"):
+        assert (run / name).stat().st_size > 0
+
+
+def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
+    assert experiment.main(["--task", "reacher", "--out", str(tmp_path / "a")]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert experiment.main(["--task", "hopper", "--data", str(biped_demos), "--out", str(tmp_path / "b")]) == 2
+    assert "biped" in capsys.readouterr().err
+    assert experiment.main(["--task", "biped", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "c")]) == 2
+    assert "make demos" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
