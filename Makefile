@@ -3,11 +3,11 @@ PY ?= .venv/bin/python
 TASK ?= synthetic
 SEEDS ?= 3
 OPTIONS ?= 4
-EPOCHS ?= 300
+EPOCHS ?= $(if $(filter synthetic,$(TASK)),300,3000)
 OUT ?= runs
 BENCH_ARGS ?=
 
-.PHONY: install test train sweep bench bench-envs demos clean
+.PHONY: install test train sweep table bench bench-envs demos clean
 
 install:
 	test -x $(PY) || python3 -m venv .venv
@@ -40,8 +40,17 @@ else
 endif
 
 sweep: $(DATA)
+ifeq ($(TASK),synthetic)
 	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) \
 	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
+else
+	$(PY) -m spffo_jax.experiment --task $(TASK) --data $(DATA) --options $(OPTIONS) \
+	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/sweep-$(SEEDS)seeds --resume
+endif
+
+# results/table2.{md,csv} from every runs/<task>/<method>/*/summary.json
+table:
+	$(PY) experiments/make_table.py --runs $(OUT) --out results
 
 bench:
 	$(PY) experiments/bench_inference.py --out results $(BENCH_ARGS)

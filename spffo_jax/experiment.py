@@ -59,6 +59,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episode-length", type=int, default=None, help="default: the dataset's horizon")
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     return args
@@ -130,8 +131,15 @@ def main(argv=None) -> int:
     if args.eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
         return _fail("--eval-every-epochs and --eval-episodes must be positive")
     out = Path(args.out or REPO_ROOT / "runs" / args.task / "spffo" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    if (out / "checkpoints").exists():
-        return _fail(f"{out} already holds a run; choose another --out")
+    resumed_epoch = 0
+    if (out / "checkpoints").exists() and any((out / "checkpoints").iterdir()):
+        if not args.resume:
+            return _fail(f"{out} already holds a run: pass --resume to continue it, or choose another --out")
+        from spffo_jax import checkpoint
+
+        ckpt = checkpoint.Checkpointer(str(out / "checkpoints"))
+        resumed_epoch = ckpt.latest() or 0
+        ckpt.close()
 
     episodes = args.eval_episodes or default_eval_episodes()
     horizon = args.episode_length or ds.horizon
@@ -154,6 +162,12 @@ def main(argv=None) -> int:
                             epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
     evaluator = make_evaluator(env, shell, ds, episodes, horizon, seed=12345)
     eval_rows: list[dict] = []
+    eval_path = out / "eval.jsonl"
+    if resumed_epoch and eval_path.exists():  # keep what the checkpoint covers, as fit does for metrics
+        eval_rows = [r for r in map(json.loads, eval_path.read_text().splitlines()) if r["epoch"] <= resumed_epoch]
+        eval_path.write_text("".join(json.dumps(r) + "\n" for r in eval_rows))
+    elif eval_path.exists():
+        eval_path.unlink()
     start = time.time()
 
     def evaluate(epoch, params):
@@ -162,11 +176,11 @@ def main(argv=None) -> int:
         for name, r in rets.items():
             row[f"{name}_return_per_seed"] = np.asarray(r).mean(1).tolist()
         eval_rows.append(row)
-        with open(out / "eval.jsonl", "a") as f:
+        with open(eval_path, "a") as f:
             f.write(json.dumps(row) + "\n")
         return {"return": float(np.mean(row["deterministic_return_per_seed"]))}
 
-    result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=out, progress=not args.no_progress,
+    result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=out, resume=args.resume, progress=not args.no_progress,
                        evaluate=evaluate, evaluate_every=args.eval_every_epochs)
     # The final numbers are those of the best held-out parameters (what fit returns).
     final = jax.device_get(evaluator(result.params))

@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int
 
 from spffo_jax import checkpoint, constraints as cons, inference
@@ -280,6 +281,27 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def seed_mesh(num_seeds: int, devices: Sequence[Any] | None = None) -> Mesh | None:
+    """A 1-D mesh ('seed',) over `devices` (default all), or None where sharding does not apply."""
+    chosen = list(jax.devices() if devices is None else devices)
+    if len(chosen) < 2:
+        return None
+    if num_seeds % len(chosen):
+        if devices is not None:
+            raise ValueError(f"{num_seeds} seeds cannot be split evenly over {len(chosen)} devices")
+        return None  # the default: fall back to one device rather than fail
+    return Mesh(np.array(chosen), ("seed",))
+
+
+def shard_seeds(tree, mesh: Mesh):
+    """Put every array with a leading seed axis on `mesh`, split along that axis; scalars replicated."""
+    def put(x):
+        spec = PartitionSpec("seed") if getattr(x, "ndim", 0) >= 1 else PartitionSpec()
+        return jax.device_put(x, NamedSharding(mesh, spec))
+
+    return jax.tree.map(put, tree)
+
+
 def _heldout_fn(cfg: Config, test: Batch):
     def per_step(params, normalizer):
         ll = marginal_log_likelihood(cfg, params, normalizer, test)
@@ -299,6 +321,7 @@ def fit(
     callback: Callable[[int, dict], None] | None = None,
     evaluate: Callable[[int, Any], dict] | None = None,
     evaluate_every: int | None = None,
+    devices: Sequence[Any] | None = None,
 ) -> FitResult:
     """Fit SPFFO on `ds` for every seed at once (one compiled program; seeds are a vmap axis).
 
@@ -309,6 +332,10 @@ def fit(
     `evaluate(epoch, params)` (params with the leading seed axis) runs every `evaluate_every`
     epochs (a multiple of eval_every; default every chunk) and after the last chunk; it returns
     a dict of floats shown on the progress bar (e.g. the mean return of a jitted rollout).
+
+    `devices`: the seed axis is sharded over these (default: all of `jax.devices()` when
+    there are several and they divide the number of seeds); the data is replicated. The
+    result is the same as on one device, up to floating-point reduction order.
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     if len(set(seeds)) != len(seeds):
@@ -330,6 +357,11 @@ def fit(
         "stale": jnp.zeros((num_seeds,), jnp.int32),
         "epoch": jnp.zeros((), jnp.int32),
     }
+    mesh = seed_mesh(num_seeds, devices)
+    if mesh is not None:
+        loop = shard_seeds(loop, mesh)
+        train, test = (jax.device_put(b, NamedSharding(mesh, PartitionSpec())) for b in (train, test))
+        heldout = _heldout_fn(cfg, test)
     history: dict[str, list] = {}
     ckpt = None
     if out_dir is not None:

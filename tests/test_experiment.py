@@ -58,3 +58,12 @@ def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
     assert experiment.main(["--task", "biped", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "c")]) == 2
     assert "make demos" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_rerun_needs_resume_and_resume_continues(run, biped_demos):
+    common = ["--task", "biped", "--data", str(biped_demos), "--eval-every", "10", "--eval-every-epochs", "10",
+              "--eval-episodes", "2", "--episode-length", "20", "--seeds", "0", "1", "--out", str(run), "--no-progress"]
+    assert experiment.main(common + ["--max-epochs", "20"]) == 2  # a run is there: no silent overwrite
+    assert experiment.main(common + ["--max-epochs", "30", "--resume"]) == 0
+    rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [10, 20, 30]

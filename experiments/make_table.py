@@ -1,0 +1,92 @@
+"""Table 2 from the runs: results/table2.md and results/table2.csv.
+
+    .venv/bin/python experiments/make_table.py --runs runs --out results
+
+Reads every runs/<task>/<method>/**/summary.json written by `spffo_jax.experiment`. For each
+(method, task) the run with the most seeds counts (the latest among equals). Cells are
+mean ± std over seeds of the episode return of the deterministic-option policy; a method
+not run on a task is empty; the best mean per column is bold where two or more methods ran. Two more tables follow in the
+markdown: normalised score and option-recovery accuracy against the hidden mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+TASKS = ("humanoid", "pusher", "walker2d", "swimmer", "biped", "humanoidstandup", "ant", "hopper", "halfcheetah")
+METHODS = ("SPFFO", "BC", "PFFO", "ISW-BC", "DVL", "HIPS", "Option-GAIL")
+
+
+def collect(runs: Path) -> dict:
+    """{(method, task): summary} keeping the run with most seeds, then the latest."""
+    best: dict = {}
+    for path in sorted(runs.glob("*/*/**/summary.json")):
+        s = json.loads(path.read_text())
+        if "return_deterministic" not in s or s.get("task") not in TASKS:
+            continue
+        key = (s.get("method", "SPFFO"), s["task"])
+        rank = (len(s["return_deterministic"]["per_seed"]), path.stat().st_mtime)
+        if key not in best or rank >= best[key][0]:
+            best[key] = (rank, s, str(path.parent))
+    return {k: (s, where) for k, (_, s, where) in best.items()}
+
+
+def _cell(stat):
+    return "" if stat is None else f"{stat['mean']:.1f} ± {stat['std']:.1f}"
+
+
+def _grid(found, get, fmt):
+    rows = []
+    methods = [m for m in METHODS if any(m == k[0] for k in found)] + sorted({k[0] for k in found} - set(METHODS))
+    for m in methods:
+        rows.append([m] + [get(found[(m, t)][0]) if (m, t) in found else None for t in TASKS])
+    best = {}  # marked only where at least two methods ran
+    for j, _ in enumerate(TASKS, start=1):
+        vals = [r[j]["mean"] for r in rows if r[j] is not None]
+        best[j] = max(vals) if len(vals) > 1 else None
+    lines = ["| method | " + " | ".join(TASKS) + " |", "|---" * (len(TASKS) + 1) + "|"]
+    for r in rows:
+        cells = []
+        for j, stat in enumerate(r[1:], start=1):
+            text = fmt(stat) if stat is not None else ""
+            cells.append(f"**{text}**" if stat is not None and stat["mean"] == best[j] else text)
+        lines.append(f"| {r[0]} | " + " | ".join(cells) + " |")
+    return rows, lines
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="results")
+    opts = p.parse_args(argv)
+    found = collect(Path(opts.runs))
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ret_rows, ret_lines = _grid(found, lambda s: s["return_deterministic"], lambda st: f"{st['mean']:.1f} ± {st['std']:.1f}")
+    _, score_lines = _grid(found, lambda s: s.get("normalized_score_deterministic"), lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    _, acc_lines = _grid(found, lambda s: s.get("option_accuracy"), lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    sources = [f"- {m} on {t}: `{where}` ({len(s['return_deterministic']['per_seed'])} seeds, "
+               f"{s['return_deterministic']['episodes_per_seed']} episodes each, {s.get('device', '?')})"
+               for (m, t), (s, where) in sorted(found.items())]
+    md = ["# Table 2: episode return (mean ± std over seeds)", "",
+          "Deterministic option choice, mean low-level action, in the MJX env; written by "
+          "`experiments/make_table.py` from the runs listed at the end. Empty: not run yet.", "", *ret_lines, "",
+          "## Normalised score (R - R_random) / (R_expert - R_random)", "", *score_lines, "",
+          "## Option recovery: accuracy against the hidden mode (held-out demos)", "", *acc_lines, "",
+          "## Runs", "", *(sources or ["- none yet"])]
+    (out / "table2.md").write_text("\n".join(md) + "\n")
+    with open(out / "table2.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", *TASKS])
+        for r in ret_rows:
+            w.writerow([r[0], *(_cell(c) for c in r[1:])])
+    print(f"{len(found)} (method, task) cells -> {out / 'table2.md'}, {out / 'table2.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
