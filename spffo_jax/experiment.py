@@ -37,6 +37,7 @@ from spffo_jax import train as train_cli
 from spffo_jax.data import DataError, Demonstrations
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+METHODS = {"spffo": "SPFFO", "bc": "BC"}  # --method -> the name Table 2 uses
 
 
 def default_eval_episodes() -> int:
@@ -47,6 +48,7 @@ def default_eval_episodes() -> int:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", required=True, help="a registry name (envs.NAMES)")
+    p.add_argument("--method", default="spffo", choices=sorted(METHODS), help="spffo (default) or a baseline")
     p.add_argument("--data", default=None, help="default data/demos/<task>.npz")
     p.add_argument("--out", default=None, help="default runs/<task>/spffo/<timestamp>")
     p.add_argument("--options", type=int, default=4)
@@ -78,8 +80,8 @@ def clipped(policy_fn, low, high):
     return fn
 
 
-def make_evaluator(env, result_like, ds: Demonstrations, episodes: int, horizon: int, seed: int):
-    """evaluate(params[S, ...]) -> {'deterministic': [S, E], 'stochastic': [S, E]} episode returns.
+def make_evaluator(env, policies: dict, ds: Demonstrations, episodes: int, horizon: int, seed: int):
+    """evaluate(params[S, ...]) -> {name: returns [S, E]} for each (init_carry, policy_fn) in `policies`.
 
     One jitted program: a vmap over seeds of a vmapped rollout over episodes.
     """
@@ -88,10 +90,7 @@ def make_evaluator(env, result_like, ds: Demonstrations, episodes: int, horizon:
     valid = ds.mask
     low = jnp.asarray(ds.act[valid].min(0), jnp.float32)
     high = jnp.asarray(ds.act[valid].max(0), jnp.float32)
-    fns = {}
-    for name, sample in (("deterministic", False), ("stochastic", True)):
-        _, init_carry, policy = spffo.make_policy(result_like, 0, sample_option=sample)
-        fns[name] = (init_carry, clipped(policy, low, high))
+    fns = {name: (init_carry, clipped(policy, low, high)) for name, (init_carry, policy) in policies.items()}
 
     @jax.jit
     def run(params):
@@ -105,6 +104,14 @@ def make_evaluator(env, result_like, ds: Demonstrations, episodes: int, horizon:
         return out
 
     return run
+
+
+def spffo_policies(result_like) -> dict:
+    out = {}
+    for name, sample in (("deterministic", False), ("stochastic", True)):
+        _, init_carry, policy = spffo.make_policy(result_like, 0, sample_option=sample)
+        out[name] = (init_carry, policy)
+    return out
 
 
 def main(argv=None) -> int:
@@ -130,7 +137,7 @@ def main(argv=None) -> int:
         return _fail(str(e))
     if args.eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
         return _fail("--eval-every-epochs and --eval-episodes must be positive")
-    out = Path(args.out or REPO_ROOT / "runs" / args.task / "spffo" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    out = Path(args.out or REPO_ROOT / "runs" / args.task / args.method / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     resumed_epoch = 0
     if (out / "checkpoints").exists() and any((out / "checkpoints").iterdir()):
         if not args.resume:
@@ -152,15 +159,26 @@ def main(argv=None) -> int:
                                                  "data": str(data), "eval_episodes": episodes, "horizon": horizon,
                                                  "meta": ds.meta}, indent=2))
 
-    # make_policy needs the fit's config, normaliser and sizes before the fit exists; params
-    # are an argument of the policy, so a result without them serves (the same normaliser:
-    # fit computes it from the same training split).
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    normalizer = spffo.init_state(cfg, ds.subset(train_idx), jax.random.PRNGKey(0)).normalizer
-    shell = spffo.FitResult(cfg=cfg, seeds=(0,), params=None, normalizer=normalizer, obs_dim=ds.obs_dim,
-                            act_dim=ds.act_dim, history={}, best_epoch=np.zeros(1), best_heldout=np.zeros(1),
-                            epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
-    evaluator = make_evaluator(env, shell, ds, episodes, horizon, seed=12345)
+    if args.method == "spffo":
+        # make_policy needs the fit's config, normaliser and sizes before the fit exists; params
+        # are an argument of the policy, so a result without them serves (the same normaliser:
+        # fit computes it from the same training split).
+        normalizer = spffo.init_state(cfg, ds.subset(train_idx), jax.random.PRNGKey(0)).normalizer
+        shell = spffo.FitResult(cfg=cfg, seeds=(0,), params=None, normalizer=normalizer, obs_dim=ds.obs_dim,
+                                act_dim=ds.act_dim, history={}, best_epoch=np.zeros(1), best_heldout=np.zeros(1),
+                                epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
+        policies = spffo_policies(shell)
+    else:
+        from spffo_jax.baselines import bc
+        from spffo_jax.models import Normalizer
+
+        bc_cfg = bc.Config(max_epochs=args.max_epochs, patience=args.patience, eval_every=args.eval_every)
+        normalizer = Normalizer.fit(*(lambda b: (b.obs, b.mask))(ds.subset(train_idx).to_jax()))
+        shell = bc.BCResult(bc_cfg, (0,), None, normalizer, ds.act_dim, np.zeros(1), np.zeros(1), 0, 0.0, test_idx)
+        _, init_carry, policy = bc.make_policy(shell._replace(params=()))
+        policies = {"deterministic": (init_carry, policy)}
+    evaluator = make_evaluator(env, policies, ds, episodes, horizon, seed=12345)
     eval_rows: list[dict] = []
     eval_path = out / "eval.jsonl"
     if resumed_epoch and eval_path.exists():  # keep what the checkpoint covers, as fit does for metrics
@@ -180,11 +198,22 @@ def main(argv=None) -> int:
             f.write(json.dumps(row) + "\n")
         return {"return": float(np.mean(row["deterministic_return_per_seed"]))}
 
-    result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=out, resume=args.resume, progress=not args.no_progress,
-                       evaluate=evaluate, evaluate_every=args.eval_every_epochs)
+    if args.method == "spffo":
+        result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=out, resume=args.resume, progress=not args.no_progress,
+                           evaluate=evaluate, evaluate_every=args.eval_every_epochs)
+        summary = train_cli.summarize(result, ds)
+    else:
+        if args.resume:
+            return _fail("--resume is for SPFFO runs; BC fits are short, run them again")
+        result = bc.fit(ds, bc_cfg, seeds=args.seeds, evaluate=evaluate, evaluate_every=args.eval_every_epochs,
+                        progress=not args.no_progress)
+        ll = np.asarray(result.best_heldout)
+        summary = {"heldout_log_likelihood_per_step": {"mean": float(ll.mean()), "std": float(ll.std()),
+                                                       "per_seed": ll.tolist()},
+                   "option_accuracy": None, "option_nmi": None, "epochs_run": result.epochs_run,
+                   "best_epoch": np.asarray(result.best_epoch).tolist(), "seeds": list(args.seeds)}
     # The final numbers are those of the best held-out parameters (what fit returns).
     final = jax.device_get(evaluator(result.params))
-    summary = train_cli.summarize(result, ds)
     expert_r = card.get("demos", {}).get("expert_return_mean", ds.meta.get("expert_return_mean"))
     random_r = card.get("random_return_mean")
     for name, r in final.items():
@@ -194,23 +223,30 @@ def main(argv=None) -> int:
         if expert_r is not None and random_r is not None and expert_r != random_r:
             score = (per_seed - random_r) / (expert_r - random_r)
             summary[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
-    summary.update(task=args.task, method="SPFFO", expert_return=expert_r, random_return=random_r,
+    summary.update(task=args.task, method=METHODS[args.method], expert_return=expert_r, random_return=random_r,
                    wall_time_s=time.time() - start, device=jax.devices()[0].device_kind,
                    eval_horizon=horizon)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    train_cli.save_model(result, str(out / "model.msgpack"))
-    train_cli.plot_curves(result, str(out / "curves.png"))
-    if ds.mode is not None:
-        train_cli.plot_options(result, ds, str(out / "options.png"))
-    plot_eval(eval_rows, expert_r, random_r, str(out / "eval.png"), args.task)
+    if args.method == "spffo":
+        train_cli.save_model(result, str(out / "model.msgpack"))
+        train_cli.plot_curves(result, str(out / "curves.png"))
+        if ds.mode is not None:
+            train_cli.plot_options(result, ds, str(out / "options.png"))
+    else:
+        import flax.serialization
+
+        (out / "model.msgpack").write_bytes(flax.serialization.to_bytes(result.params))
+    plot_eval(eval_rows, expert_r, random_r, str(out / "eval.png"), args.task, METHODS[args.method])
     r = summary["return_deterministic"]
     acc = summary.get("option_accuracy") or {}
-    print(f"SPFFO on {args.task}: return {r['mean']:.1f} ± {r['std']:.1f} (expert {expert_r}, random {random_r}), "
-          f"option accuracy {acc.get('mean', float('nan')):.3f}, {summary['wall_time_s']:.0f} s -> {out}")
+    line = f"{METHODS[args.method]} on {args.task}: return {r['mean']:.1f} ± {r['std']:.1f} (expert {expert_r}, random {random_r})"
+    if acc:
+        line += f", option accuracy {acc['mean']:.3f}"
+    print(line + f", {summary['wall_time_s']:.0f} s -> {out}")
     return 0
 
 
-def plot_eval(rows, expert_r, random_r, path, task):
+def plot_eval(rows, expert_r, random_r, path, task, method="SPFFO"):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -219,14 +255,14 @@ def plot_eval(rows, expert_r, random_r, path, task):
     fig, ax = plt.subplots(figsize=(6, 3.5))
     epochs = [r["epoch"] for r in rows]
     for name, style in (("deterministic", "-"), ("stochastic", "--")):
-        vals = np.array([r[f"{name}_return_per_seed"] for r in rows])
+        vals = np.array([r[f"{name}_return_per_seed"] for r in rows if f"{name}_return_per_seed" in r])
         if vals.size:
-            ax.plot(epochs, vals.mean(1), style, label=f"SPFFO ({name} options)")
+            ax.plot(epochs, vals.mean(1), style, label=f"{method} ({name})")
             ax.fill_between(epochs, vals.min(1), vals.max(1), alpha=0.2)
     for value, label, color in ((expert_r, "expert", "k"), (random_r, "random", "gray")):
         if value is not None:
             ax.axhline(value, color=color, ls=":", label=label)
-    ax.set(xlabel="EM epoch", ylabel="episode return", title=f"{task}: learned policy in MJX")
+    ax.set(xlabel="epoch", ylabel="episode return", title=f"{task}: learned policy in MJX")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

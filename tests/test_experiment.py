@@ -67,3 +67,14 @@ def test_rerun_needs_resume_and_resume_continues(run, biped_demos):
     assert experiment.main(common + ["--max-epochs", "30", "--resume"]) == 0
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [10, 20, 30]
+
+
+def test_bc_method_runs_through_the_same_pipeline(biped_demos, tmp_path):
+    out = tmp_path / "bc"
+    assert experiment.main(["--task", "biped", "--method", "bc", "--data", str(biped_demos), "--max-epochs", "20",
+                            "--eval-every", "10", "--eval-every-epochs", "10", "--eval-episodes", "2",
+                            "--episode-length", "20", "--seeds", "0", "1", "--out", str(out), "--no-progress"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "BC" and s["option_accuracy"] is None
+    assert len(s["return_deterministic"]["per_seed"]) == 2 and "return_stochastic" not in s
+    assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [10, 20]

@@ -1,0 +1,42 @@
+"""BC baseline: maximum likelihood of a Markov Gaussian MLP; SPFFO with K=1 is the same model."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from spffo_jax import spffo, synthetic
+from spffo_jax.baselines import bc
+
+
+@pytest.fixture(scope="module")
+def markov_ds():
+    return synthetic.markov_control(num_trajectories=40, horizon=50, seed=0)
+
+
+def test_spffo_with_one_option_has_exactly_the_bc_likelihood(markov_ds):
+    cfg = spffo.Config(num_options=1, hidden_sizes=(16,), min_usage=None)
+    state = spffo.init_state(cfg, markov_ds, jax.random.PRNGKey(0))
+    model = bc.GaussianPolicy(markov_ds.act_dim, (16,))
+    bc_params = model.init(jax.random.PRNGKey(1), jnp.zeros((1, markov_ds.obs_dim)))
+    # Put BC's network into SPFFO's low level; SPFFO's pi_H (one option) is the constant 1.
+    params = {"params": {**state.params["params"], "low": bc_params["params"]["low"]}}
+    batch = spffo.make_batch(markov_ds, np.arange(markov_ds.num_trajectories))
+    ll_spffo = float(jnp.sum(spffo.marginal_log_likelihood(cfg, params, state.normalizer, batch)))
+    ll_bc = float(bc.log_likelihood(model, bc_params, state.normalizer, batch))
+    assert ll_spffo == pytest.approx(ll_bc, rel=1e-5)
+
+
+def test_bc_learns_and_matches_spffo_k1(markov_ds):
+    cfg = bc.Config(hidden_sizes=(32,), max_epochs=400, eval_every=20, patience=None, learning_rate=3e-3)
+    res = bc.fit(markov_ds, cfg, seeds=[0, 1])
+    untrained = bc.fit(markov_ds, bc.Config(hidden_sizes=(32,), max_epochs=1, eval_every=1, learning_rate=1e-9))
+    assert np.all(res.best_heldout > untrained.best_heldout[0] + 1.0)  # it learned, by a wide margin
+    k1 = spffo.fit(markov_ds, spffo.Config(num_options=1, hidden_sizes=(32,), max_epochs=400, eval_every=20,
+                                           patience=None, learning_rate=3e-3, min_usage=None), seeds=[0, 1],
+                   progress=False)
+    assert abs(float(np.mean(res.best_heldout)) - float(np.mean(k1.best_heldout))) < 0.15
+    params, _, policy = bc.make_policy(res)
+    test = markov_ds.subset(res.test_indices)
+    act, _ = policy(params, (), jnp.asarray(test.obs[0, 0], jnp.float32), jax.random.PRNGKey(0))
+    assert act.shape == (markov_ds.act_dim,) and np.all(np.isfinite(np.asarray(act)))
