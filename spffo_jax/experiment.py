@@ -37,7 +37,7 @@ from spffo_jax import train as train_cli
 from spffo_jax.data import DataError, Demonstrations
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-METHODS = {"spffo": "SPFFO", "bc": "BC"}  # --method -> the name Table 2 uses
+METHODS = {"spffo": "SPFFO", "bc": "BC", "pffo": "PFFO"}  # --method -> the name Table 2 uses
 
 
 def default_eval_episodes() -> int:
@@ -170,14 +170,21 @@ def main(argv=None) -> int:
                                 epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
         policies = spffo_policies(shell)
     else:
-        from spffo_jax.baselines import bc
+        from spffo_jax.baselines import bc, pffo
         from spffo_jax.models import Normalizer
 
-        bc_cfg = bc.Config(max_epochs=args.max_epochs, patience=args.patience, eval_every=args.eval_every)
         normalizer = Normalizer.fit(*(lambda b: (b.obs, b.mask))(ds.subset(train_idx).to_jax()))
-        shell = bc.BCResult(bc_cfg, (0,), None, normalizer, ds.act_dim, np.zeros(1), np.zeros(1), 0, 0.0, test_idx)
-        _, init_carry, policy = bc.make_policy(shell._replace(params=()))
-        policies = {"deterministic": (init_carry, policy)}
+        common = dict(max_epochs=args.max_epochs, patience=args.patience, eval_every=args.eval_every)
+        if args.method == "bc":
+            base_cfg, module = bc.Config(**common), bc
+            shell = bc.BCResult(base_cfg, (0,), (), normalizer, ds.act_dim, np.zeros(1), np.zeros(1), 0, 0.0, test_idx)
+            _, init_carry, policy = bc.make_policy(shell)
+            policies = {"deterministic": (init_carry, policy)}
+        else:
+            base_cfg, module = pffo.Config(num_options=args.options, **common), pffo
+            shell = pffo.PFFOResult(base_cfg, (0,), (), normalizer, ds.act_dim, np.zeros(1), np.zeros(1), 0, 0.0, test_idx)
+            policies = {name: pffo.make_policy(shell, sample=sample)[1:]
+                        for name, sample in (("deterministic", False), ("stochastic", True))}
     evaluator = make_evaluator(env, policies, ds, episodes, horizon, seed=12345)
     eval_rows: list[dict] = []
     eval_path = out / "eval.jsonl"
@@ -204,14 +211,23 @@ def main(argv=None) -> int:
         summary = train_cli.summarize(result, ds)
     else:
         if args.resume:
-            return _fail("--resume is for SPFFO runs; BC fits are short, run them again")
-        result = bc.fit(ds, bc_cfg, seeds=args.seeds, evaluate=evaluate, evaluate_every=args.eval_every_epochs,
-                        progress=not args.no_progress)
+            return _fail("--resume is for SPFFO runs; baseline fits are short, run them again")
+        result = module.fit(ds, base_cfg, seeds=args.seeds, evaluate=evaluate, evaluate_every=args.eval_every_epochs,
+                            progress=not args.no_progress)
         ll = np.asarray(result.best_heldout)
         summary = {"heldout_log_likelihood_per_step": {"mean": float(ll.mean()), "std": float(ll.std()),
                                                        "per_seed": ll.tolist()},
                    "option_accuracy": None, "option_nmi": None, "epochs_run": result.epochs_run,
                    "best_epoch": np.asarray(result.best_epoch).tolist(), "seeds": list(args.seeds)}
+        if args.method == "pffo" and ds.mode is not None:
+            from spffo_jax.metrics import option_recovery
+
+            test = ds.subset(result.test_indices)
+            recs = [option_recovery(np.asarray(pffo.segment(result, test, i)), test.mode, test.mask)
+                    for i in range(len(args.seeds))]
+            for key, name in (("accuracy", "option_accuracy"), ("nmi", "option_nmi")):
+                vals = np.array([r[key] for r in recs])
+                summary[name] = {"mean": float(vals.mean()), "std": float(vals.std()), "per_seed": vals.tolist()}
     # The final numbers are those of the best held-out parameters (what fit returns).
     final = jax.device_get(evaluator(result.params))
     expert_r = card.get("demos", {}).get("expert_return_mean", ds.meta.get("expert_return_mean"))

@@ -69,12 +69,16 @@ def test_rerun_needs_resume_and_resume_continues(run, biped_demos):
     assert [r["epoch"] for r in rows] == [10, 20, 30]
 
 
-def test_bc_method_runs_through_the_same_pipeline(biped_demos, tmp_path):
-    out = tmp_path / "bc"
-    assert experiment.main(["--task", "biped", "--method", "bc", "--data", str(biped_demos), "--max-epochs", "20",
+@pytest.mark.parametrize("method,name", [("bc", "BC"), ("pffo", "PFFO")])
+def test_baselines_run_through_the_same_pipeline(biped_demos, tmp_path, method, name):
+    out = tmp_path / method
+    assert experiment.main(["--task", "biped", "--method", method, "--options", "2", "--data", str(biped_demos), "--max-epochs", "20",
                             "--eval-every", "10", "--eval-every-epochs", "10", "--eval-episodes", "2",
                             "--episode-length", "20", "--seeds", "0", "1", "--out", str(out), "--no-progress"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["method"] == "BC" and s["option_accuracy"] is None
-    assert len(s["return_deterministic"]["per_seed"]) == 2 and "return_stochastic" not in s
+    assert s["method"] == name and len(s["return_deterministic"]["per_seed"]) == 2
+    if method == "bc":  # Markov: no options to recover, no option sampling
+        assert s["option_accuracy"] is None and "return_stochastic" not in s
+    else:
+        assert 0 <= s["option_accuracy"]["mean"] <= 1 and "return_stochastic" in s
     assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [10, 20]

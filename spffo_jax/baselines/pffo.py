@@ -1,0 +1,249 @@
+"""PFFO: options *with* termination variables, fitted by EM (Daniel et al. 2016; the
+probabilistic framework analysed by Zhang & Paschalidis 2021).
+
+Latent per step: the option o_t in {0..K-1} and the termination b_t in {0, 1}.
+
+    b_t ~ pi_B(b_t | s_t, o_{t-1})                          (b_0 = 1: the first option is chosen)
+    o_t ~ pi_H(o_t | s_t)         if b_t = 1,   o_t = o_{t-1}   if b_t = 0
+    a_t ~ pi_L(a_t | s_t, o_t)
+
+The pair z_t = (o_t, b_t), index z = b K + o, is a Markov chain with 2K states whose
+transition depends on s_t and on o_{t-1} only:
+
+    log T_t[(i, b'), (j, 0)] = log(1 - beta_i(s_t)) + log [j = i]
+    log T_t[(i, b'), (j, 1)] = log beta_i(s_t) + log pi_H(j | s_t)
+    log e_t[(j, b)]          = log pi_L(a_t | s_t, j)
+
+so the E-step is the core library's forward-backward on that chain (tests/test_pffo.py
+checks it against brute-force enumeration of every (o, b) sequence), and the M-step
+ascends the expected complete-data log-likelihood
+Q = sum_t E[log e_t] + sum_t E[log T_t] + E[log init] with the posteriors held fixed,
+by Adam (as SPFFO, Table 3's settings), with held-out early stopping and seeds vmapped.
+SPFFO differs exactly here: it drops b_t and lets pi_H(o_t | s_t, o_{t-1}) carry the whole
+transition.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from spffo_jax import inference
+from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.models import LOG_STD_MAX, LOG_STD_MIN, MLP, ChainPotentials, Normalizer, gaussian_log_prob
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    num_options: int = 4
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    learning_rate: float = 3e-4
+    batch_size: int = 64
+    max_epochs: int = 3000
+    grad_clip: float = 1.0
+    patience: int | None = 300
+    eval_every: int = 10
+    test_fraction: float = 0.2
+    split_seed: int = 0
+    continue_bias: float = 2.0  # prior logit against terminating, the analogue of SPFFO's stay_bias
+    parallel_inference: bool | None = None  # None: parallel on accelerators
+
+
+class OptionsWithTermination(nn.Module):
+    """(log pi_H[..., K], log beta and log(1 - beta) [..., K] per previous option, mean, log_std [..., K, da])."""
+
+    num_options: int
+    act_dim: int
+    hidden_sizes: Sequence[int] = (64, 64)
+    continue_bias: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs):
+        k = self.num_options
+        log_pi_h = jax.nn.log_softmax(MLP(self.hidden_sizes, k, out_scale=0.01, name="high")(obs), axis=-1)
+        term_logit = MLP(self.hidden_sizes, k, out_scale=0.01, name="termination")(obs) - self.continue_bias
+        low = MLP(self.hidden_sizes, 2 * k * self.act_dim, name="low")(obs)
+        mean, log_std = jnp.split(low.reshape(obs.shape[:-1] + (k, 2 * self.act_dim)), 2, axis=-1)
+        return (log_pi_h, jax.nn.log_sigmoid(term_logit), jax.nn.log_sigmoid(-term_logit), mean,
+                jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+
+
+def joint_chain(log_pi_h, log_beta, log_cont, log_emit_o) -> ChainPotentials:
+    """The (o, b) chain of one trajectory. Inputs [T, K] (log_emit_o[t, j] = log pi_L(a_t | s_t, j)).
+
+    Returns ChainPotentials with 2K states (z = b K + o): log_init[2K], log_trans[T, 2K, 2K], log_emit[T, 2K].
+    """
+    num_steps, k = log_emit_o.shape
+    neg = jnp.full((num_steps, k, k), -jnp.inf, log_emit_o.dtype)
+    stay = jnp.where(jnp.eye(k, dtype=bool)[None], log_cont[:, :, None], neg)  # [T, i, j]: j = i, b = 0
+    switch = log_beta[:, :, None] + log_pi_h[:, None, :]  # [T, i, j]: b = 1
+    from_i = jnp.concatenate([stay, switch], axis=-1)  # [T, i, 2K]
+    log_trans = jnp.concatenate([from_i, from_i], axis=1)  # rows (i, b') for b' = 0, 1: same
+    log_init = jnp.concatenate([jnp.full((k,), -jnp.inf, log_emit_o.dtype), log_pi_h[0]])
+    return ChainPotentials(log_init, log_trans, jnp.concatenate([log_emit_o, log_emit_o], axis=-1))
+
+
+class PFFOResult(NamedTuple):
+    cfg: Config
+    seeds: tuple[int, ...]
+    params: Any  # leading seed axis
+    normalizer: Normalizer
+    act_dim: int
+    best_heldout: np.ndarray  # [S] held-out log-likelihood per valid step
+    best_epoch: np.ndarray
+    epochs_run: int
+    wall_time_s: float
+    test_indices: np.ndarray
+
+
+def _model(cfg: Config, act_dim: int) -> OptionsWithTermination:
+    return OptionsWithTermination(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.continue_bias)
+
+
+def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch) -> ChainPotentials:
+    """The joint chains of a batch (leading batch axis on every field)."""
+    log_pi_h, log_beta, log_cont, mean, log_std = _model(cfg, batch.act.shape[-1]).apply(params, normalizer(batch.obs))
+    log_emit = gaussian_log_prob(batch.act[..., None, :], mean, log_std)
+    return jax.vmap(joint_chain)(log_pi_h, log_beta, log_cont, log_emit)
+
+
+def _smoother(cfg: Config):
+    parallel = cfg.parallel_inference if cfg.parallel_inference is not None else jax.default_backend() != "cpu"
+    return inference.forward_backward_parallel if parallel else inference.forward_backward
+
+
+def _safe_mul(p, log_x):
+    """p * log_x with 0 where p = 0 (impossible transitions are -inf and carry no mass)."""
+    return jnp.where(p > 0, p * jnp.where(jnp.isfinite(log_x), log_x, 0.0), 0.0)
+
+
+def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior) -> jax.Array:
+    """Q of one trajectory (fields without a batch axis), the posterior held fixed."""
+    gamma, xi = jnp.exp(post.log_gamma), jnp.exp(post.log_xi)
+    return (jnp.sum(_safe_mul(gamma, chain.log_emit)) + jnp.sum(_safe_mul(xi, chain.log_trans))
+            + jnp.sum(_safe_mul(gamma[0], chain.log_init)))
+
+
+def option_marginals(post: inference.Posterior, num_options: int) -> jax.Array:
+    """log p(o_t | tau) [..., T, K] from the joint posterior over (o, b)."""
+    g = post.log_gamma
+    return jnp.logaddexp(g[..., :num_options], g[..., num_options:])
+
+
+def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
+        evaluate_every: int | None = None, progress: bool = False) -> PFFOResult:
+    """EM for every seed at once (seeds vmapped), early stopping on held-out likelihood."""
+    seeds = tuple(int(s) for s in seeds)
+    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
+    train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
+    normalizer = Normalizer.fit(train.obs, train.mask)
+    model = _model(cfg, ds.act_dim)
+    opt = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
+    smoother = jax.vmap(_smoother(cfg))
+    n_train = len(train_idx)
+    bs = min(cfg.batch_size, n_train)
+    steps_per_epoch = max(n_train // bs, 1)
+
+    def loss(params, b):
+        chain = chains(cfg, params, normalizer, b)
+        post = smoother(*jax.tree.map(jax.lax.stop_gradient, chain), b.mask)  # E-step, no gradient
+        q = jax.vmap(expected_log_likelihood)(chain, post)
+        return -jnp.sum(q) / jnp.maximum(jnp.sum(b.mask), 1)
+
+    def heldout(params):
+        chain = chains(cfg, params, normalizer, test)
+        ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
+        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+
+    def epoch(carry, _):
+        params, opt_state, key = carry
+        key, sub = jax.random.split(key)
+        order = jax.random.permutation(sub, n_train)[: steps_per_epoch * bs].reshape(steps_per_epoch, bs)
+
+        def step(c, idx):
+            p, o = c
+            value, grad = jax.value_and_grad(loss)(p, jax.tree.map(lambda x: x[idx], train))
+            updates, o = opt.update(grad, o, p)
+            return (optax.apply_updates(p, updates), o), value
+
+        (params, opt_state), values = jax.lax.scan(step, (params, opt_state), order)
+        return (params, opt_state, key), values.mean()
+
+    @jax.jit
+    def chunk(carry):
+        carry, losses = jax.vmap(lambda c: jax.lax.scan(epoch, c, None, length=cfg.eval_every))(carry)
+        return carry, losses, jax.vmap(heldout)(carry[0])
+
+    def init(key):
+        params = model.init(key, jnp.zeros((1, ds.obs_dim)))
+        return params, opt.init(params), key
+
+    carry = jax.vmap(init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    best_params, best_ll = carry[0], np.full(len(seeds), -np.inf)
+    best_epoch, stale = np.zeros(len(seeds), int), np.zeros(len(seeds), int)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.max_epochs, desc="PFFO EM", unit="epoch", dynamic_ncols=True)
+    t0, e, last_eval = time.time(), 0, {}
+    while e < cfg.max_epochs and not (cfg.patience is not None and np.all(stale >= cfg.patience)):
+        carry, losses, ll = chunk(carry)
+        e += cfg.eval_every
+        ll = np.asarray(ll)
+        better = ll > best_ll
+        best_params = jax.tree.map(lambda new, old: jnp.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+                                   carry[0], best_params)
+        best_ll, best_epoch = np.where(better, ll, best_ll), np.where(better, e, best_epoch)
+        stale = np.where(better, 0, stale + cfg.eval_every)
+        done = e >= cfg.max_epochs or (cfg.patience is not None and np.all(stale >= cfg.patience))
+        if evaluate is not None and (done or e % (evaluate_every or cfg.eval_every) < cfg.eval_every):
+            last_eval = evaluate(e, carry[0])
+        if bar is not None:
+            bar.update(cfg.eval_every)
+            bar.set_postfix({"loss": float(np.mean(losses)), "heldout_ll": float(ll.mean()), **last_eval})
+    if bar is not None:
+        bar.close()
+    return PFFOResult(cfg, seeds, best_params, normalizer, ds.act_dim, best_ll, best_epoch, e, time.time() - t0, test_idx)
+
+
+def segment(result: PFFOResult, ds: Demonstrations, index: int = 0) -> jax.Array:
+    """Most probable option path [N, T] (Viterbi over (o, b), then o); -1 on padding."""
+    params = jax.tree.map(lambda x: x[index], result.params)
+    batch = ds.to_jax()
+    chain = chains(result.cfg, params, result.normalizer, batch)
+    z = jax.vmap(inference.viterbi)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+    return jnp.where(z >= 0, z % result.cfg.num_options, -1)
+
+
+class Carry(NamedTuple):
+    option: jax.Array  # o_{t-1}; -1 before the first step
+
+
+def make_policy(result: PFFOResult, sample: bool = True):
+    """(params of seed 0, init_carry, policy_fn): b_t ~ pi_B (or b_t = [beta > 1/2]),
+    o_t ~ pi_H (or argmax) when b_t = 1, then the mean action of pi_L(. | s_t, o_t)."""
+    model = _model(result.cfg, result.act_dim)
+
+    def init_carry():
+        return Carry(jnp.asarray(-1, jnp.int32))
+
+    def policy_fn(params, carry, obs, key):
+        k_b, k_o = jax.random.split(key)
+        log_pi_h, log_beta, _, mean, _ = model.apply(params, result.normalizer(obs))
+        prev = jnp.maximum(carry.option, 0)
+        beta = jnp.exp(log_beta[prev])
+        terminate = (jax.random.uniform(k_b) < beta) if sample else beta > 0.5
+        terminate = terminate | (carry.option < 0)
+        new = jax.random.categorical(k_o, log_pi_h) if sample else jnp.argmax(log_pi_h)
+        option = jnp.where(terminate, new, prev).astype(jnp.int32)
+        return mean[option], Carry(option)
+
+    return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
