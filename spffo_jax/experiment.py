@@ -61,6 +61,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episode-length", type=int, default=None, help="default: the dataset's horizon")
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
+    p.add_argument("--physics-constraints", dest="physics", action="store_true", default=None,
+                   help="Table 1's torque and foot-box limits in the M-step (default: on for the biped)")
+    p.add_argument("--no-physics-constraints", dest="physics", action="store_false")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -129,9 +132,17 @@ def main(argv=None) -> int:
     if ds.meta.get("task") not in (None, args.task):
         return _fail(f"{data} holds demos of {ds.meta['task']!r}, not {args.task!r}")
     card = json.loads(card_path.read_text()) if card_path.exists() else {}
+    physics = args.task == "biped" if args.physics is None else args.physics
+    if physics and args.task != "biped":
+        return _fail("--physics-constraints are Table 1's limits of the biped; other tasks have none")
+    task_constraints = ()
+    if physics:
+        from envs import biped_constraints
+
+        task_constraints = biped_constraints.table1_constraints()
     try:
         cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
-                           eval_every=args.eval_every,
+                           eval_every=args.eval_every, task_constraints=task_constraints,
                            min_usage=None if args.no_usage_constraint else args.min_usage)
     except ValueError as e:
         return _fail(str(e))

@@ -48,6 +48,16 @@ def test_evaluations_between_chunks_and_figures(run):
     assert all(len(r["deterministic_return_per_seed"]) == 2 for r in rows)
     for name in ("eval.png", "curves.png", "options.png", "model.msgpack", "metrics.jsonl"):
         assert (run / name).stat().st_size > 0
+    # The biped fits with Table 1's constraints by default; their multipliers and violation
+    # rates are logged every epoch.
+    metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert len(metrics) == 2 * 20
+    for row in metrics:
+        for name in ("torque", "foot_box"):
+            assert np.all(np.asarray(row[f"multiplier/{name}"]) >= 0)
+            assert 0 <= np.min(row[f"violation/{name}"]) <= np.max(row[f"violation/{name}"]) <= 1
+    config = json.loads((run / "config.json").read_text())
+    assert config["config"]["task_constraints"] == ["torque", "foot_box"]
 
 
 def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
