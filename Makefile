@@ -6,6 +6,8 @@ OPTIONS ?= 4
 EPOCHS ?= $(if $(filter synthetic,$(TASK)),300,3000)
 OUT ?= runs
 BENCH_ARGS ?=
+METHOD ?= spffo
+METHODS ?= spffo
 
 .PHONY: install test train sweep table bench bench-envs demos clean
 
@@ -35,8 +37,8 @@ ifeq ($(TASK),synthetic)
 	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) --seeds 0 \
 	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
 else
-	$(PY) -m spffo_jax.experiment --task $(TASK) --data $(DATA) --options $(OPTIONS) --seeds 0 \
-	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
+	$(PY) -m spffo_jax.experiment --task $(TASK) --method $(METHOD) --data $(DATA) --options $(OPTIONS) --seeds 0 \
+	  --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/$(METHOD)/$$(date +%Y%m%d-%H%M%S)
 endif
 
 sweep: $(DATA)
@@ -44,8 +46,10 @@ ifeq ($(TASK),synthetic)
 	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) \
 	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
 else
-	$(PY) -m spffo_jax.experiment --task $(TASK) --data $(DATA) --options $(OPTIONS) \
-	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/spffo/sweep-$(SEEDS)seeds --resume
+	for m in $$(echo $(METHODS) | tr ',' ' '); do \
+	  $(PY) -m spffo_jax.experiment --task $(TASK) --method $$m --data $(DATA) --options $(OPTIONS) \
+	    --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(OUT)/$(TASK)/$$m/sweep-$(SEEDS)seeds \
+	    $$( [ $$m = spffo ] && echo --resume ) || exit 1; done
 endif
 
 # results/table2.{md,csv} from every runs/<task>/<method>/*/summary.json

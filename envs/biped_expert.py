@@ -28,16 +28,19 @@ Design, per 20 ms control step:
 Measured with the defaults (`experiments/biped_walk.py --episodes 64 --seconds 20
 --backend mjx`: MJX env envs.biped.Biped on CPU, reset noise +-0.01 on joints and
 velocities, command speeds U[0.4, 0.6], 1000 control steps = 20 s per episode):
-  seed 0: fall-free 64/64 (1.00); mean forward speed 0.449 m/s vs mean command 0.504 m/s
-          (per-episode distance/time over command: 0.89 on average; this includes the
-          2 s command ramp from standing); Table 1 ranges all held on 96.7% of steps.
-  seed 1: fall-free 64/64; speed/command 0.89; Table 1 on 96.5% of steps.
-  MuJoCo C mirror (--backend c, 16 episodes x 20 s): 16/16, 0.89, Table 1 95.5%.
-Every Table 1 miss is a touchdown impact with f_z > 400 N (peaks up to ~580 N for one
-or two 20 ms steps per touchdown); torques (PD-clipped), tangential forces and foot
-positions (z in [-0.653, -0.608]) always stay in range. Targets: fall-free >= 95% met,
-speed within 20% met, Table 1 >= 99% not met (f_z impacts).
-Trade-off found while tuning: landing deeper (swing_end -0.01) gives 98.2% Table 1 but
+  seed 0: fall-free 64/64 (1.00); mean forward speed 0.444 m/s vs mean command 0.504 m/s
+          (per-episode distance/time over command: 0.88 on average; this includes the
+          2 s command ramp from standing); Table 1 ranges all held on 99.97% of steps
+          (per-joint torque limits, |f_xy| <= 100 N, 0 <= f_z <= 400 N, the foot box).
+  seed 1: fall-free 64/64; speed/command 0.88; Table 1 on 99.97% of steps; f_z max 410 N.
+The few misses are touchdowns a little above 400 N. What removed the earlier impacts (f_z up
+to ~580 N, 96.7% of steps): comp_ramp 1.0, the stance leg's extra compression blended in over
+the whole stance instead of its first 30%, so the landing leg takes the weight gradually;
+k_x 0.25 (from 0.3) keeps all 64 episodes upright with it (comp_ramp 1.0 alone: 62/64).
+A zero-speed touchdown (swing_power 2) also cuts impacts but falls often. Targets: fall-free
+>= 95%, speed within 20% and Table 1 >= 99% all met in MJX.
+Earlier settings (comp_ramp 0.3, k_x 0.3): 96.7% Table 1, MuJoCo C mirror 95.5%.
+Trade-offs found earlier: landing deeper (swing_end -0.01) gives 98.2% Table 1 but
 97% fall-free; -0.005 with a fixed landing height (ground_track 0) gives 100% fall-free,
 0.94 speed ratio and 92.3% Table 1.
 """
@@ -63,7 +66,7 @@ class ExpertParams(NamedTuple):
   step_time: float = 0.3  # one single-support phase, s
   stance_z: float = -0.63  # swing start/end height of the sole relative to the hip
   stance_comp: float = 0.025  # stance target this much lower: offsets the PD sag under load
-  comp_ramp: float = 0.3  # fraction of stance over which stance_comp is blended in
+  comp_ramp: float = 1.0  # fraction of stance over which stance_comp is blended in
   swing_apex: float = -0.597  # highest swing target (Table 1: z <= -0.59)
   swing_power: float = 1.0  # 2: zero vertical foot speed at lift-off and touchdown
   swing_warp: float = 1.0
@@ -71,7 +74,7 @@ class ExpertParams(NamedTuple):
   ground_track: float = 1.0  # 1: land at the measured stance-sole height (_swing_z_ground)
   swing_x_frac: float = 1.0
   swing_end: float = -0.0085  # swing ends this much below the floor height (ensures touchdown)
-  k_x: float = 0.3
+  k_x: float = 0.25
   k_y: float = 0.15
   width: float = 0.0  # extra lateral foot offset from the hip, m
   k_pitch: float = 3.0

@@ -28,7 +28,7 @@ import mujoco  # noqa: E402
 from envs import biped as B  # noqa: E402
 from envs import biped_expert as E  # noqa: E402
 
-T1 = dict(tau=60.0, fz=(0.0, 400.0), fxy=100.0, x=0.3, y=0.15, z=(-0.67, -0.59))
+T1 = dict(tau=B.TORQUE_LIMIT, fz=(0.0, 400.0), fxy=100.0, x=0.3, y=0.15, z=(-0.67, -0.59))  # tau per joint
 
 
 def table1_ok(torque, force, foot_pos):
