@@ -26,18 +26,24 @@ transition.
 from __future__ import annotations
 
 import dataclasses
-import time
-from typing import Any, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optax
 
 from spffo_jax import inference
+from spffo_jax.baselines import _fit
+from spffo_jax.baselines._fit import BaselineResult
 from spffo_jax.data import DemoBatch, Demonstrations
-from spffo_jax.models import LOG_STD_MAX, LOG_STD_MIN, MLP, ChainPotentials, Normalizer, gaussian_log_prob
+from spffo_jax.models import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    MLP,
+    ChainPotentials,
+    Normalizer,
+    gaussian_log_prob,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,17 +96,7 @@ def joint_chain(log_pi_h, log_beta, log_cont, log_emit_o) -> ChainPotentials:
     return ChainPotentials(log_init, log_trans, jnp.concatenate([log_emit_o, log_emit_o], axis=-1))
 
 
-class PFFOResult(NamedTuple):
-    cfg: Config
-    seeds: tuple[int, ...]
-    params: Any  # leading seed axis
-    normalizer: Normalizer
-    act_dim: int
-    best_heldout: np.ndarray  # [S] held-out log-likelihood per valid step
-    best_epoch: np.ndarray
-    epochs_run: int
-    wall_time_s: float
-    test_indices: np.ndarray
+PFFOResult = BaselineResult
 
 
 def _model(cfg: Config, act_dim: int) -> OptionsWithTermination:
@@ -145,11 +141,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = _model(cfg, ds.act_dim)
-    opt = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
     smoother = jax.vmap(_smoother(cfg))
-    n_train = len(train_idx)
-    bs = min(cfg.batch_size, n_train)
-    steps_per_epoch = max(n_train // bs, 1)
 
     def loss(params, b):
         chain = chains(cfg, params, normalizer, b)
@@ -162,56 +154,10 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
         return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
 
-    def epoch(carry, _):
-        params, opt_state, key = carry
-        key, sub = jax.random.split(key)
-        order = jax.random.permutation(sub, n_train)[: steps_per_epoch * bs].reshape(steps_per_epoch, bs)
-
-        def step(c, idx):
-            p, o = c
-            value, grad = jax.value_and_grad(loss)(p, jax.tree.map(lambda x: x[idx], train))
-            updates, o = opt.update(grad, o, p)
-            return (optax.apply_updates(p, updates), o), value
-
-        (params, opt_state), values = jax.lax.scan(step, (params, opt_state), order)
-        return (params, opt_state, key), values.mean()
-
-    @jax.jit
-    def chunk(carry):
-        carry, losses = jax.vmap(lambda c: jax.lax.scan(epoch, c, None, length=cfg.eval_every))(carry)
-        return carry, losses, jax.vmap(heldout)(carry[0])
-
-    def init(key):
-        params = model.init(key, jnp.zeros((1, ds.obs_dim)))
-        return params, opt.init(params), key
-
-    carry = jax.vmap(init)(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
-    best_params, best_ll = carry[0], np.full(len(seeds), -np.inf)
-    best_epoch, stale = np.zeros(len(seeds), int), np.zeros(len(seeds), int)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.max_epochs, desc="PFFO EM", unit="epoch", dynamic_ncols=True)
-    t0, e, last_eval = time.time(), 0, {}
-    while e < cfg.max_epochs and not (cfg.patience is not None and np.all(stale >= cfg.patience)):
-        carry, losses, ll = chunk(carry)
-        e += cfg.eval_every
-        ll = np.asarray(ll)
-        better = ll > best_ll
-        best_params = jax.tree.map(lambda new, old: jnp.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-                                   carry[0], best_params)
-        best_ll, best_epoch = np.where(better, ll, best_ll), np.where(better, e, best_epoch)
-        stale = np.where(better, 0, stale + cfg.eval_every)
-        done = e >= cfg.max_epochs or (cfg.patience is not None and np.all(stale >= cfg.patience))
-        if evaluate is not None and (done or e % (evaluate_every or cfg.eval_every) < cfg.eval_every):
-            last_eval = evaluate(e, carry[0])
-        if bar is not None:
-            bar.update(cfg.eval_every)
-            bar.set_postfix({"loss": float(np.mean(losses)), "heldout_ll": float(ll.mean()), **last_eval})
-    if bar is not None:
-        bar.close()
-    return PFFOResult(cfg, seeds, best_params, normalizer, ds.act_dim, best_ll, best_epoch, e, time.time() - t0, test_idx)
+    params, best_ll, best_epoch, epochs, wall = _fit.run(
+        cfg, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss, heldout,
+        evaluate, evaluate_every, progress, desc="PFFO EM")
+    return PFFOResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
 
 
 def segment(result: PFFOResult, ds: Demonstrations, index: int = 0) -> jax.Array:
