@@ -540,6 +540,31 @@ def segment(result: FitResult, ds: Demonstrations, index: int = 0) -> Int[Array,
 
 class PolicyCarry(NamedTuple):
     option: Int[Array, ""]  # o_{t-1}; K (the start symbol) before the first step
+    log_belief: Float[Array, "K1"]  # log P(o_{t-1} | s_{0:t-1}) under pi_H; one-hot on K at the start
+
+
+def initial_carry(num_options: int) -> PolicyCarry:
+    """The carry before the first step: o_{-1} = K, the start symbol, with certainty."""
+    return PolicyCarry(jnp.asarray(num_options, jnp.int32),
+                       jnp.full(num_options + 1, -jnp.inf).at[num_options].set(0.0))
+
+
+def choose_option(log_trans: Float[Array, "K1 K"], carry: PolicyCarry, key: Array, sample: bool):
+    """o_t for acting, and the next carry, from the option chain's transitions at s_t.
+
+    log_trans[o', o] = log P(o_t = o | s_t, o_{t-1} = o'), row K the start symbol.
+    sample=True draws o_t from the row of the option actually taken. sample=False takes the
+    most likely option, argmax_o P(o_t = o | s_{0:t}): the option chain filtered forward
+    (b_t = b_{t-1} P_t, no action evidence: the policy's own actions carry none). Greedy
+    chaining, argmax of the row of the previous argmax, is not that: with stay-biased
+    transitions it never leaves its first option unless one state alone makes a switch more
+    likely than staying (on the biped it fell within 60 steps, the filter walked; see
+    results/biped.md).
+    """
+    log_b = jax.nn.logsumexp(carry.log_belief[:, None] + log_trans, axis=0)
+    log_b = log_b - jax.nn.logsumexp(log_b)
+    option = jax.random.categorical(key, log_trans[carry.option]) if sample else jnp.argmax(log_b)
+    return option.astype(jnp.int32), PolicyCarry(option.astype(jnp.int32), jnp.append(log_b, -jnp.inf))
 
 
 def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, sample_action: bool = False):
@@ -547,23 +572,22 @@ def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, s
 
     Returns (params, init_carry(), policy_fn) with
         policy_fn(params, carry, obs[ds], key) -> (action[da], carry):
-    o_t ~ pi_H(. | s_t, o_{t-1}) (argmax when sample_option=False), then the mean of
-    pi_L(. | s_t, o_t) (a sample when sample_action=True).
+    o_t ~ pi_H(. | s_t, o_{t-1}) (with sample_option=False, the most likely option under the
+    filtered option chain: choose_option), then the mean of pi_L(. | s_t, o_t) (a sample when
+    sample_action=True).
     """
     cfg, params, normalizer = result.cfg, result.member(index), result.normalizer
 
     def init_carry() -> PolicyCarry:
-        return PolicyCarry(jnp.asarray(cfg.num_options, jnp.int32))
+        return initial_carry(cfg.num_options)
 
     def policy_fn(params, carry: PolicyCarry, obs, key):
         option_key, action_key = jax.random.split(key)
         log_pi_h, mean, log_std = heads(cfg, result.act_dim, params, normalizer, obs)
-        logits = log_pi_h[carry.option]
-        option = jax.random.categorical(option_key, logits) if sample_option else jnp.argmax(logits)
+        option, carry = choose_option(log_pi_h, carry, option_key, sample_option)
         action = mean[option]
         if sample_action:
             action = action + jnp.exp(log_std[option]) * jax.random.normal(action_key, action.shape)
-        return action, PolicyCarry(option.astype(jnp.int32))
+        return action, carry
 
     return params, init_carry, policy_fn
-

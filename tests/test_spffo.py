@@ -176,6 +176,43 @@ def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg):
     assert np.all(np.isfinite(np.asarray(acts)))
 
 
+def test_most_likely_option_is_the_filtered_marginal_of_the_option_chain():
+    # Brute force: P(o_t | s_{0:t}) by enumerating every option sequence o_0..o_t of a K=3 chain
+    # with step-dependent transitions (row K: the start), against choose_option's filter.
+    import itertools
+
+    k, steps = 3, 5
+    logits = jax.random.normal(jax.random.PRNGKey(4), (steps, k + 1, k)) + 2.0 * jnp.eye(k + 1, k)
+    log_trans = jax.nn.log_softmax(logits, axis=-1)
+    carry = spffo.initial_carry(k)
+    for t in range(steps):
+        option, carry = spffo.choose_option(log_trans[t], carry, jax.random.PRNGKey(t), sample=False)
+        marginal = np.zeros(k)
+        for seq in itertools.product(range(k), repeat=t + 1):
+            prev = [k, *seq[:-1]]
+            marginal[seq[-1]] += np.exp(sum(float(log_trans[i, prev[i], seq[i]]) for i in range(t + 1)))
+        np.testing.assert_allclose(np.exp(np.asarray(carry.log_belief[:k])), marginal, rtol=1e-5, atol=1e-6)
+        assert int(option) == int(np.argmax(marginal)) and float(carry.log_belief[k]) == -np.inf
+
+
+def test_most_likely_option_leaves_a_sticky_option_where_greedy_chaining_does_not():
+    # Stay 0.6, else the next option: greedy chaining (argmax of its own row) never moves; the
+    # filtered chain's mass drifts forward and its most likely option follows the cycle.
+    k = 3
+    stay = jnp.log(0.6 * jnp.eye(k) + 0.4 * jnp.roll(jnp.eye(k), 1, axis=1))
+    log_trans = jnp.concatenate([stay, jnp.log(jnp.eye(k)[:1])], axis=0)
+    carry, greedy, chosen = spffo.initial_carry(k), 0, []
+    for t in range(12):
+        option, carry = spffo.choose_option(log_trans, carry, jax.random.PRNGKey(t), sample=False)
+        chosen.append(int(option))
+        greedy = int(jnp.argmax(log_trans[greedy if t else k]))
+    assert greedy == 0 and len(set(chosen)) == k
+    # sampling draws from the row of the option actually taken
+    draws = [int(spffo.choose_option(log_trans, spffo.PolicyCarry(jnp.asarray(1), carry.log_belief),
+                                     jax.random.PRNGKey(i), sample=True)[0]) for i in range(200)]
+    assert set(draws) == {1, 2} and 0.5 < draws.count(1) / 200 < 0.7
+
+
 # --------------------------------------------------------------------------- recovery
 
 

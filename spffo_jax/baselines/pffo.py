@@ -32,7 +32,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from spffo_jax import inference
+from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
 from spffo_jax.baselines._fit import BaselineResult
 from spffo_jax.data import DemoBatch, Demonstrations
@@ -160,27 +160,26 @@ def segment(result: PFFOResult, ds: Demonstrations, index: int = 0) -> jax.Array
     return jnp.where(z >= 0, z % result.cfg.num_options, -1)
 
 
-class Carry(NamedTuple):
-    option: jax.Array  # o_{t-1}; -1 before the first step
+def option_transitions(log_pi_h, log_beta, log_cont):
+    """log P(o_t | s_t, o_{t-1}) [K+1, K] with b_t summed out; row K: the first step (b_0 = 1)."""
+    k = log_pi_h.shape[-1]
+    stay = jnp.where(jnp.eye(k, dtype=bool), log_cont[:, None], -jnp.inf)
+    rows = jnp.logaddexp(stay, log_beta[:, None] + log_pi_h[None, :])
+    return jnp.concatenate([rows, log_pi_h[None]], axis=0)
 
 
 def make_policy(result: PFFOResult, sample: bool = True):
-    """(params of seed 0, init_carry, policy_fn): b_t ~ pi_B (or b_t = [beta > 1/2]),
-    o_t ~ pi_H (or argmax) when b_t = 1, then the mean action of pi_L(. | s_t, o_t)."""
+    """(params of seed 0, init_carry, policy_fn): o_t ~ P(o_t | s_t, o_{t-1}) (b_t ~ pi_B, then
+    o_t ~ pi_H if b_t = 1), or with sample=False the most likely option under the filtered
+    chain (spffo.choose_option, as SPFFO), then the mean action of pi_L(. | s_t, o_t)."""
     model = _model(result.cfg, result.act_dim)
 
     def init_carry():
-        return Carry(jnp.asarray(-1, jnp.int32))
+        return spffo.initial_carry(result.cfg.num_options)
 
     def policy_fn(params, carry, obs, key):
-        k_b, k_o = jax.random.split(key)
-        log_pi_h, log_beta, _, mean, _ = model.apply(params, result.normalizer(obs))
-        prev = jnp.maximum(carry.option, 0)
-        beta = jnp.exp(log_beta[prev])
-        terminate = (jax.random.uniform(k_b) < beta) if sample else beta > 0.5
-        terminate = terminate | (carry.option < 0)
-        new = jax.random.categorical(k_o, log_pi_h) if sample else jnp.argmax(log_pi_h)
-        option = jnp.where(terminate, new, prev).astype(jnp.int32)
-        return mean[option], Carry(option)
+        log_pi_h, log_beta, log_cont, mean, _ = model.apply(params, result.normalizer(obs))
+        option, carry = spffo.choose_option(option_transitions(log_pi_h, log_beta, log_cont), carry, key, sample)
+        return mean[option], carry
 
     return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
