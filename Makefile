@@ -12,7 +12,7 @@ METHODS ?= spffo
 ARGS ?=
 # Run directories of K other than 4 get a suffix: runs/<task>/spffo-k8/...
 KSUF = $(if $(filter 4,$(OPTIONS)),,-k$(OPTIONS))
-ALL_METHODS ?= spffo,spffo_plain,bc,pffo,hips,iswbc,dvl
+ALL_METHODS ?= spffo,spffo_plain,bc,pffo,hips,iswbc,dvl,option_gail
 ABLATION_K ?= 1 2 8
 SWEEP_SEEDS ?= 5
 
@@ -54,7 +54,7 @@ ifeq ($(TASK),synthetic)
 	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
 else
 	for m in $$(echo $(METHODS) | tr ',' ' '); do \
-	  case $$m in spffo*|pffo) suf=$(KSUF);; *) suf=;; esac; d=$(RUNS)/$(TASK)/$$m$$suf/sweep-$(SEEDS)seeds; \
+	  case $$m in spffo*|pffo|option_gail) suf=$(KSUF);; *) suf=;; esac; d=$(RUNS)/$(TASK)/$$m$$suf/sweep-$(SEEDS)seeds; \
 	  if [ -f $$d/summary.json ]; then echo "$$d: done, skipped"; continue; fi; \
 	  $(PY) -m spffo_jax.experiment --task $(TASK) --method $$m --data $(DATA) --options $(OPTIONS) \
 	    --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $$d \

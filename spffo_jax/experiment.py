@@ -41,7 +41,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # --method -> the name Table 2 uses. spffo_plain is the ablation without Lagrangian constraints
 # (plain EM: no option-usage and no physics constraints); other K than 4 are named "SPFFO K=2".
 METHODS = {"spffo": "SPFFO", "spffo_plain": "SPFFO (plain EM)", "bc": "BC", "pffo": "PFFO", "hips": "HIPS",
-           "iswbc": "ISW-BC", "dvl": "DVL"}
+           "iswbc": "ISW-BC", "dvl": "DVL", "option_gail": "Option-GAIL"}
 SPFFO_METHODS = ("spffo", "spffo_plain")
 
 
@@ -52,11 +52,12 @@ class Baseline(NamedTuple):
     supplementary: bool  # fit takes supplementary (imperfect) demonstrations
     stochastic: bool  # make_policy(result, sample=True) samples the option
     segments: bool  # segment(result, ds, seed) labels steps, scored against the hidden mode
+    online: bool = False  # fit interacts with the env (epochs are its training iterations)
 
 
 BASELINES = {"bc": Baseline(False, False, False, False), "pffo": Baseline(True, False, True, True),
              "hips": Baseline(False, False, False, True), "iswbc": Baseline(False, True, False, False),
-             "dvl": Baseline(False, True, False, False)}
+             "dvl": Baseline(False, True, False, False), "option_gail": Baseline(True, False, True, True, online=True)}
 DEFAULT_OPTIONS = 4
 
 
@@ -93,6 +94,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episode-length", type=int, default=None, help="default: the dataset's horizon")
     p.add_argument("--gait-episodes", type=int, default=None,
                    help="biped: episodes per seed of the final gait report (default 16 on CPU, 64 on GPU; 0: skip)")
+    p.add_argument("--baseline-config", default=None, metavar="JSON",
+                   help='overrides of a baseline\'s Config fields, e.g. \'{"num_envs": 64}\' for Option-GAIL')
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
     p.add_argument("--physics-constraints", dest="physics", action="store_true", default=None,
@@ -102,6 +105,40 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     return args
+
+
+def baseline_config(args):
+    """The baseline's Config from the CLI: the shared fields, --options where it has options, and
+    --baseline-config's JSON overrides. Raises ValueError naming what is wrong."""
+    import dataclasses
+    import importlib
+
+    module = importlib.import_module(f"spffo_jax.baselines.{args.method}")
+    common = {"max_epochs": args.max_epochs, "patience": args.patience, "eval_every": args.eval_every}
+    if BASELINES[args.method].options:
+        common["num_options"] = args.options
+    if args.baseline_config:
+        try:
+            extra = json.loads(args.baseline_config)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--baseline-config is not JSON: {e}") from None
+        fields = sorted(f.name for f in dataclasses.fields(module.Config))
+        if not isinstance(extra, dict):
+            raise ValueError("--baseline-config must be a JSON object of Config fields")
+        if set(extra) - set(fields):
+            raise ValueError(f"--baseline-config: {', '.join(sorted(set(extra) - set(fields)))} not a field of "
+                             f"{METHODS[args.method]}'s Config ({', '.join(fields)})")
+        common.update(extra)
+    try:
+        return module.Config(**common)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{METHODS[args.method]} config: {e}") from None
+
+
+def _jsonable(cfg) -> dict:
+    import dataclasses
+
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()}
 
 
 def _fail(msg: str) -> int:
@@ -224,6 +261,13 @@ def main(argv=None) -> int:
     if args.eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
         return _fail("--eval-every-epochs and --eval-episodes must be positive")
     label = method_name(args.method, args.options)
+    if args.method in BASELINES:
+        try:
+            base_cfg = baseline_config(args)
+        except ValueError as e:
+            return _fail(str(e))
+    elif args.baseline_config:
+        return _fail("--baseline-config is for the baselines; SPFFO takes its own flags")
     run_dir = args.method + (f"-k{args.options}" if _other_k(args.method, args.options) else "")
     out = Path(args.out or REPO_ROOT / "runs" / args.task / run_dir / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     resumed_epoch = 0
@@ -245,7 +289,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_json(), "seeds": args.seeds, "task": args.task,
                                                  "data": str(data), "eval_episodes": episodes, "horizon": horizon,
-                                                 "meta": ds.meta}, indent=2))
+                                                 "meta": ds.meta,
+                                                 "baseline_config": _jsonable(base_cfg) if args.method in BASELINES else None},
+                                                indent=2))
 
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     if args.method in SPFFO_METHODS:
@@ -264,11 +310,9 @@ def main(argv=None) -> int:
         from spffo_jax.models import Normalizer
 
         spec, module = BASELINES[args.method], importlib.import_module(f"spffo_jax.baselines.{args.method}")
-        common = {"max_epochs": args.max_epochs, "patience": args.patience, "eval_every": args.eval_every}
-        if spec.options:
-            common["num_options"] = args.options
-        base_cfg = module.Config(**common)
         fit_kwargs = {"supplementary": supplementary} if spec.supplementary else {}
+        if spec.online:
+            fit_kwargs["env"] = env
         if spec.supplementary:  # these fit their normaliser on the union of both datasets
             from spffo_jax.baselines import iswbc
 

@@ -79,6 +79,14 @@ def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
     assert experiment.main(["--task", "biped", "--method", "iswbc", "--data", str(biped_demos), "--supplementary",
                             str(tmp_path / "none_supp.npz"), "--out", str(tmp_path / "d")]) == 2
     assert "make_supplementary" in capsys.readouterr().err
+    for bad, says in (('{"num_env": 4}', "num_env not a field"), ("[4]", "JSON object"), ("{num_envs", "not JSON"),
+                      ('{"num_envs": 0}', "num_envs")):
+        assert experiment.main(["--task", "biped", "--method", "option_gail", "--data", str(biped_demos),
+                                "--baseline-config", bad, "--out", str(tmp_path / "e")]) == 2
+        assert says in capsys.readouterr().err
+    assert experiment.main(["--task", "biped", "--data", str(biped_demos), "--baseline-config", "{}",
+                            "--out", str(tmp_path / "f")]) == 2
+    assert "for the baselines" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
@@ -110,6 +118,22 @@ def test_baselines_run_through_the_same_pipeline(biped_demos, tmp_path, method, 
     if method == "spffo_plain":  # the ablation: no Lagrangian constraints at all, even on the biped
         cfg = json.loads((out / "config.json").read_text())["config"]
         assert cfg["task_constraints"] == [] and cfg["min_usage"] is None
+
+
+def test_option_gail_runs_online_through_the_same_pipeline(biped_demos, tmp_path):
+    # Online: --max-epochs counts training iterations in the env; a tiny sampler keeps it cheap.
+    out = tmp_path / "og"
+    assert experiment.main(["--task", "biped", "--method", "option_gail", "--options", "2", "--data", str(biped_demos),
+                            "--max-epochs", "2", "--eval-every", "1", "--eval-every-epochs", "1", "--eval-episodes", "2",
+                            "--episode-length", "20", "--seeds", "0", "--out", str(out), "--no-progress",
+                            "--gait-episodes", "0", "--baseline-config",
+                            '{"num_envs": 2, "rollout_length": 8, "batch_size": 8, "pretrain_epochs": 2}']) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "Option-GAIL K=2" and s["epochs_run"] == 2
+    cfg = json.loads((out / "config.json").read_text())["baseline_config"]
+    assert cfg["num_envs"] == 2 and cfg["rollout_length"] == 8 and cfg["num_options"] == 2
+    assert 0 <= s["option_accuracy"]["mean"] <= 1 and np.isfinite(s["return_stochastic"]["mean"])
+    assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [1, 2]
 
 
 def test_method_names_and_the_plain_ablation_refuses_constraints(biped_demos, tmp_path, capsys):

@@ -1,0 +1,729 @@
+"""Option-GAIL: adversarial option-aware hierarchical imitation, online in the MJX env.
+
+Jing, Huang, Sun, Ji, Kong, Gan, Zhu, "Adversarial option-aware hierarchical imitation
+learning", ICML 2021; reference code github.com/id9502/Option-GAIL (cited by file below).
+
+The policy has SPFFO's option structure (models.OptionPolicy): pi_H(o_t | s_t, o_{t-1}) over
+K+1 previous options (index K the start symbol o_{-1}) and a Gaussian pi_L(a_t | s_t, o_t)
+per option. It starts from option-aware BC (the reference's H-BC pretraining): SPFFO's own EM
+fit (spffo.fit) for `pretrain_epochs` epochs. Each training iteration, one compiled program:
+
+  1. rollout    num_envs x rollout_length steps (lax.scan over time, vmap over envs, the env
+                reset inside the scan when an episode ends): o_t ~ pi_H(. | s_t, o_{t-1}),
+                a_t ~ pi_L(. | s_t, o_t), o_{t-1} = K after a reset.
+  2. E-step     Viterbi option labels of the demonstrations under the current policy
+                (inference.viterbi), giving expert tuples (s, a, o_{t-1}, o_t).
+  3. reward     r = -log sigmoid(d(s, a, o_{t-1}, o_t)), d the discriminator's logit of
+                "policy sample", i.e. r = -log(1 - D) with D = P(expert | s, a, o_{t-1}, o_t):
+                the reference's form (model/option_gail.py, original_gail_reward), taken from
+                the discriminator before this iteration's update, as there.
+  4. discriminator  binary cross-entropy, policy tuples labelled 1 and expert tuples 0
+                (model/option_gail.py, step_original_gan): `disc_passes` = 10 passes over the
+                samples in minibatches of 64 policy + 64 expert tuples, 3 Adam steps on each.
+  5. option-PPO both levels (model/option_ppo.py, OptionPPO): a critic V(s, o) [K]; the high
+                level's value v_H(s_t, o_{t-1}) = sum_o pi_H(o | s_t, o_{t-1}) V(s_t, o), the low
+                level's v_L = V(s_t, o_t); GAE (gamma 0.99, lambda 0.95) of each; one clipped
+                surrogate (eps 0.2) per level,
+                    L_H = -E[min(rho_H A_H, clip(rho_H) A_H)] + 0.5 L_V(v_H) - 0.01 H(pi_H(. | s, o_{t-1}))
+                    L_L = -E[min(rho_L A_L, clip(rho_L) A_L)] + 0.5 L_V(v_L)
+                with rho_H = pi_H(o_t | s_t, o_{t-1}) / pi_H_old and rho_L = pi_L(a_t | s_t, o_t) / pi_L_old,
+                advantages normalised per minibatch, log-ratios capped at 15, clipped value
+                losses against discounted returns; 10 epochs of minibatches of 64.
+  6. normaliser the running observation mean / variance takes in the rollout's states.
+
+The reference trains the two levels with two surrogates, each on its own advantage, and
+so does this module: a single surrogate on the joint ratio rho_H rho_L with one advantage
+would be a different estimator from the reference's.
+
+Hyper-parameters and where the reference sets them:
+  samples per iteration 4096          default_config.py n_sample (here num_envs x rollout_length)
+  iterations 4000                     option_gail_learn.py --n_epoch
+  K = 4 options                       default_config.py dim_c
+  policy, option, critic (64, 64)     hidden_policy, hidden_option, hidden_critic
+  PPO lr 3e-4 (both levels, critic)   optimizer_lr_policy / _option / _critic
+  minibatch 64 (PPO, discriminator)   mini_batch_size
+  gamma 0.99, GAE lambda 0.95         gamma, gae_tau
+  clip 0.2, value coefficient 0.5     clip_eps; model/option_ppo.py
+  option entropy 1e-2, action 0       lambda_entropy_option, lambda_entropy_policy
+  PPO epochs 10, Adam eps 1e-5, weight decay 1e-3, no gradient clipping, fresh Adam state
+      at every update                 model/option_ppo.py (_step_elem builds its optimisers)
+  discriminator (256, 256), 10 passes, 3 steps per minibatch, Adam lr 1e-3, weight
+      decay 1e-3                      hidden_discriminator; option_gail_learn.py train_d(n_step=10);
+                                      model/option_gail.py (its Adam gets no lr: torch's default 1e-3;
+                                      default_config's optimizer_lr_discriminator = 3e-4 is not used)
+  observation clip +-5                the StateFilter that utils/agent.py imports (running mean /
+                                      variance, clamp (-5, 5); read from a copy of the class, as
+                                      the repository's utils/state_filter.py is not in our index)
+
+Where this module departs from the reference, and why:
+  * networks: SPFFO's OptionPolicy (tanh MLPs; a log-std head per option, clipped to
+    [-5, 2]; a stay bias on o_t = o_{t-1}; no clamp on the mean) rather than their ReLU MLPs
+    with a free log-std per option clamped to (-20, 0) and the mean to +-10, so that H-BC is
+    SPFFO's own fit and the policy is SPFFO's function class. The critic is one tanh MLP
+    with K outputs (the reference's OptionCritic file is not in our index). The
+    discriminator is one tanh MLP on [s, a, onehot(o_{t-1}), onehot(o_t)] (the issue's
+    form) rather than (K+1) K separate ReLU MLPs, one per (o_{t-1}, o_t).
+  * pretraining: the reference's Option-GAIL runs default to use_pretrain=False and its
+    pretraining loss (pre_train.py, policy_loss_option_v3) is not the likelihood; ours is
+    SPFFO's EM on the training demos (the issue's H-BC init); pretrain_epochs=0 gives the
+    reference's random initialisation.
+  * sampling: vectorised envs step in lock step for rollout_length steps, so the last step
+    of a segment bootstraps with v_H of the next state (for both levels: o_T is not drawn
+    yet), instead of whole episodes from worker processes. An episode end (termination or
+    the time limit, `episode_length`, default the demonstrations' horizon; the reference:
+    the env's 1000) has value 0, as in the reference. Each env draws one reset state per
+    iteration, reused if it ends two episodes within that iteration.
+  * o_t is drawn from pi_H itself; the reference draws it from
+    gumbel_softmax(log pi_H, hard=False) probabilities, a noisier draw.
+  * the observation statistics start from the demonstrations' (count = their valid steps,
+    so the pretrained policy sees the inputs it was fitted on) and take in each
+    iteration's states once, after the update; the reference starts them empty and updates
+    them at every visited state. The minimum std is 1e-3 (models.Normalizer's) instead of
+    adding 1e-8.
+  * one Adam step per PPO minibatch on L_H + L_L (the two levels' parameters are disjoint;
+    the critic gets both value losses in one step) instead of two optimisers stepping in
+    turn; expert minibatches for the discriminator are drawn with replacement.
+
+Use: `fit(ds, cfg, seeds, env=envs.make(task), evaluate=..., evaluate_every=..., progress=...)`.
+The expert tuples come from the training split (ds.split_indices(test_fraction, split_seed),
+SPFFO's); the held-out split gives the reported log-likelihood. The fitted params of each
+seed are {"policy", "critic", "disc", "obs_rms"} (leading seed axis): the final ones, as
+GAIL has no held-out criterion to select by. The policy normalises observations with its
+own running statistics `obs_rms`, so `make_policy` needs only a result's cfg and act_dim.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, Int
+
+from spffo_jax import inference, spffo
+from spffo_jax.baselines import _fit
+from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
+
+OBS_CLIP = 5.0  # the reference StateFilter's clamp
+MIN_STD = 1e-3  # models.Normalizer's
+MAX_LOG_RATIO = 15.0  # model/option_ppo.py: (logp - old).clamp_max(15)
+_HALF_LOG_2PIE = 0.5 * (1.0 + float(np.log(2.0 * np.pi)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(_fit.TrainConfig):
+    """Option-GAIL settings (defaults: the reference's, see the module docstring).
+
+    Shared fields mean: max_epochs = training iterations (the reference's epochs),
+    eval_every = iterations per compiled chunk, hidden_sizes = pi_H, pi_L and the critic,
+    learning_rate = PPO's (and H-BC's), batch_size = PPO and discriminator minibatch (and
+    H-BC's trajectory batch); grad_clip, test_fraction, split_seed are H-BC's (SPFFO's).
+    patience is accepted and unused: GAIL has no held-out measure to stop on, and the
+    final parameters are returned.
+    """
+
+    max_epochs: int = 4000
+    num_options: int = 4
+    num_envs: int = 32
+    rollout_length: int = 128  # 32 x 128 = 4096 samples per iteration
+    episode_length: int | None = None  # None: the demonstrations' horizon
+    pretrain_epochs: int = 200  # H-BC (SPFFO EM) epochs; 0: random init (ours, see docstring)
+    stay_bias: float = 2.0  # OptionPolicy's persistence prior, as SPFFO
+    disc_hidden_sizes: tuple[int, ...] = (256, 256)
+    disc_learning_rate: float = 1e-3
+    disc_passes: int = 10
+    disc_steps_per_batch: int = 3
+    weight_decay: float = 1e-3  # L2 in the gradient (torch Adam), PPO and discriminator
+    ppo_epochs: int = 10
+    clip_eps: float = 0.2
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    value_coef: float = 0.5
+    option_entropy: float = 1e-2
+    action_entropy: float = 0.0
+    adam_eps: float = 1e-5
+
+    def __post_init__(self):
+        checks = {
+            "num_options": self.num_options >= 1,
+            "num_envs": self.num_envs >= 1,
+            "rollout_length": self.rollout_length >= 1,
+            "batch_size": 1 <= self.batch_size <= self.num_envs * self.rollout_length,
+            "episode_length": self.episode_length is None or self.episode_length >= 1,
+            "pretrain_epochs": self.pretrain_epochs >= 0,
+            "max_epochs": self.max_epochs >= 1,
+            "eval_every": self.eval_every >= 1,
+            "disc_passes": self.disc_passes >= 1,
+            "disc_steps_per_batch": self.disc_steps_per_batch >= 1,
+            "ppo_epochs": self.ppo_epochs >= 1,
+            "gamma": 0.0 <= self.gamma <= 1.0,
+            "gae_lambda": 0.0 <= self.gae_lambda <= 1.0,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"option_gail.Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+
+    @property
+    def num_samples(self) -> int:
+        return self.num_envs * self.rollout_length
+
+
+def _spffo_config(cfg: Config, max_epochs: int = 1) -> spffo.Config:
+    """The SPFFO config whose model is this policy and whose fit is the H-BC pretraining."""
+    return spffo.Config(num_options=cfg.num_options, hidden_sizes=tuple(cfg.hidden_sizes),
+                        learning_rate=cfg.learning_rate, batch_size=cfg.batch_size, max_epochs=max_epochs,
+                        grad_clip=cfg.grad_clip, patience=None, eval_every=min(10, max_epochs),
+                        test_fraction=cfg.test_fraction, split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
+
+
+# --------------------------------------------------------------------------- observation statistics
+
+
+class RunningStats(NamedTuple):
+    """Running observation statistics; calling it normalises: clip((s - mean) / std, -5, 5).
+
+    A drop-in for models.Normalizer wherever one is called (spffo.potentials).
+    """
+
+    mean: Float[Array, "ds"]
+    var: Float[Array, "ds"]
+    count: Float[Array, ""]
+
+    @classmethod
+    def from_normalizer(cls, normalizer: Normalizer, count) -> RunningStats:
+        return cls(normalizer.mean, normalizer.std**2, jnp.asarray(count, jnp.float32))
+
+    def update(self, obs: Float[Array, "n ds"]) -> RunningStats:
+        """Merge the batch's moments (Chan et al.'s parallel update): exact for any split."""
+        n = jnp.asarray(obs.shape[0], jnp.float32)
+        b_mean, b_var = jnp.mean(obs, 0), jnp.var(obs, 0)
+        total = self.count + n
+        delta = b_mean - self.mean
+        mean = self.mean + delta * n / total
+        var = (self.var * self.count + b_var * n + delta**2 * self.count * n / total) / total
+        return RunningStats(mean, var, total)
+
+    def __call__(self, obs: Array) -> Array:
+        std = jnp.maximum(jnp.sqrt(self.var), MIN_STD)
+        return jnp.clip((obs - self.mean) / std, -OBS_CLIP, OBS_CLIP)
+
+
+# --------------------------------------------------------------------------- networks
+
+
+class Networks(NamedTuple):
+    policy: Any  # models.OptionPolicy: (log_pi_h[..., K+1, K], mean, log_std[..., K, da])
+    critic: MLP  # V(s, .) [..., K]
+    disc: MLP  # logit of "policy sample" [..., 1]
+    num_options: int
+
+
+def networks(cfg: Config, act_dim: int) -> Networks:
+    return Networks(spffo.make_model(_spffo_config(cfg), act_dim), MLP(tuple(cfg.hidden_sizes), cfg.num_options),
+                    MLP(tuple(cfg.disc_hidden_sizes), 1), cfg.num_options)
+
+
+def disc_input(obs_n, act, prev, option, num_options: int) -> Array:
+    """[..., ds + da + (K+1) + K]: normalised state, action, onehot(o_{t-1}), onehot(o_t)."""
+    return jnp.concatenate([obs_n, act, jax.nn.one_hot(prev, num_options + 1), jax.nn.one_hot(option, num_options)],
+                           axis=-1)
+
+
+def gail_reward(nets: Networks, disc_params, x: Array) -> Array:
+    """r = -log sigmoid(d) = -log(1 - D(x)), D = P(expert | x): the reference's reward [...]."""
+    return -jax.nn.log_sigmoid(nets.disc.apply(disc_params, x)[..., 0])
+
+
+def expert_probability(nets: Networks, disc_params, x: Array) -> Array:
+    """D(x) = P(expert | s, a, o_{t-1}, o_t) = sigmoid(-d) [...]."""
+    return jax.nn.sigmoid(-nets.disc.apply(disc_params, x)[..., 0])
+
+
+def _row(table: Array, index: Array) -> Array:
+    """table[..., index, :] per batch element: [..., n, m] and int [...] -> [..., m]."""
+    return jnp.take_along_axis(table, index[..., None, None], axis=-2)[..., 0, :]
+
+
+def _entry(vector: Array, index: Array) -> Array:
+    """vector[..., index] per batch element: [..., n] and int [...] -> [...]."""
+    return jnp.take_along_axis(vector, index[..., None], axis=-1)[..., 0]
+
+
+# --------------------------------------------------------------------------- E-step on the demonstrations
+
+
+def expert_labels(cfg: Config, policy_params, obs_rms: RunningStats, expert: DemoBatch) -> Int[Array, "N T"]:
+    """Viterbi option path of each demonstration under the current policy; -1 on padding."""
+    chain = spffo.potentials(_spffo_config(cfg), policy_params, obs_rms, expert)
+    return jax.vmap(inference.viterbi)(chain.log_init, chain.log_trans, chain.log_emit, expert.mask)
+
+
+def previous_options(labels: Int[Array, "N T"], num_options: int) -> Int[Array, "N T"]:
+    """o_{t-1} of every step: the start symbol K at t = 0, then the labels shifted by one."""
+    start = jnp.full(labels.shape[:1] + (1,), num_options, labels.dtype)
+    return jnp.concatenate([start, labels[:, :-1]], axis=1)
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+class Transition(NamedTuple):
+    """One step of every env (a leading [T, E] after the scan)."""
+
+    obs: Array  # raw s_t [ds], for the running statistics
+    obs_n: Array  # normalised s_t, what the networks saw
+    prev: Array  # o_{t-1} (K after a reset)
+    option: Array  # o_t
+    action: Array  # a_t [da], the sampled (unclipped) action
+    log_p_hi: Array  # log pi_H(o_t | s_t, o_{t-1}) at sampling time
+    log_p_lo: Array  # log pi_L(a_t | s_t, o_t) at sampling time
+    done: Array  # the episode ended at this step (termination or time limit)
+    env_reward: Array  # the task's reward, for reporting only
+    episode_return: Array  # the finished episode's task return where done, else 0
+
+
+class EnvCarry(NamedTuple):
+    """Per-env state between steps and iterations (leading [E])."""
+
+    env_state: Any  # brax State
+    prev: Array  # o_{t-1}
+    steps: Array  # steps into the current episode
+    ret: Array  # task return so far
+
+
+def _act(nets: Networks, policy_params, obs_n, prev, key):
+    """(o_t, a_t, log pi_H(o_t | .), log pi_L(a_t | .)) for one env."""
+    k_o, k_a = jax.random.split(key)
+    log_pi_h, mean, log_std = nets.policy.apply(policy_params, obs_n)
+    logits = log_pi_h[prev]
+    option = jax.random.categorical(k_o, logits)
+    mu, ls = mean[option], log_std[option]
+    action = mu + jnp.exp(ls) * jax.random.normal(k_a, mu.shape)
+    return option, action, logits[option], gaussian_log_prob(action, mu, ls)
+
+
+def _where(flag, new, old):
+    """Per-env select over a pytree whose leaves lead with the env axis."""
+    return jax.tree.map(lambda n, o: jnp.where(flag.reshape(flag.shape + (1,) * (n.ndim - 1)), n, o), new, old)
+
+
+def rollout(env, nets: Networks, cfg: Config, episode_length: int, policy_params, obs_rms: RunningStats,
+            carry: EnvCarry, key) -> tuple[EnvCarry, Transition]:
+    """rollout_length steps of num_envs envs; an env whose episode ends restarts inside the scan."""
+    k_reset, k_steps = jax.random.split(key)
+    fresh = jax.vmap(env.reset)(jax.random.split(k_reset, cfg.num_envs))
+    act = jax.vmap(lambda o, p, k: _act(nets, policy_params, o, p, k))
+
+    def _step(c: EnvCarry, step_key):
+        obs_n = obs_rms(c.env_state.obs)
+        option, action, lp_hi, lp_lo = act(obs_n, c.prev, jax.random.split(step_key, cfg.num_envs))
+        nxt = jax.vmap(env.step)(c.env_state, action)
+        steps, ret = c.steps + 1, c.ret + nxt.reward
+        done = (nxt.done > 0) | (steps >= episode_length)
+        out = Transition(c.env_state.obs, obs_n, c.prev, option, action, lp_hi, lp_lo, done, nxt.reward,
+                         jnp.where(done, ret, 0.0))
+        new = EnvCarry(_where(done, fresh, nxt), jnp.where(done, nets.num_options, option).astype(jnp.int32),
+                       jnp.where(done, 0, steps), jnp.where(done, 0.0, ret))
+        return new, out
+
+    return jax.lax.scan(_step, carry, jax.random.split(k_steps, cfg.rollout_length))
+
+
+# --------------------------------------------------------------------------- advantages
+
+
+def gae(reward, done, v_hi, v_lo, bootstrap, gamma: float, lam: float):
+    """GAE of both levels and the discounted returns, [T, E] each; an episode end has value 0.
+
+    bootstrap [E] is v_H at the state after the last step (the value of both levels there).
+    """
+    cont = 1.0 - done.astype(reward.dtype)
+    next_hi = jnp.concatenate([v_hi[1:], bootstrap[None]])
+    next_lo = jnp.concatenate([v_lo[1:], bootstrap[None]])
+    delta_hi = reward + gamma * cont * next_hi - v_hi
+    delta_lo = reward + gamma * cont * next_lo - v_lo
+
+    def _step(carry, xs):
+        adv_hi, adv_lo, ret = carry
+        d_hi, d_lo, r, c = xs
+        adv_hi = d_hi + gamma * lam * c * adv_hi
+        adv_lo = d_lo + gamma * lam * c * adv_lo
+        ret = r + gamma * c * ret
+        return (adv_hi, adv_lo, ret), (adv_hi, adv_lo, ret)
+
+    zero = jnp.zeros_like(bootstrap)
+    _, out = jax.lax.scan(_step, (zero, zero, bootstrap), (delta_hi, delta_lo, reward, cont), reverse=True)
+    return out
+
+
+# --------------------------------------------------------------------------- discriminator update
+
+
+def _adam(lr: float, weight_decay: float, eps: float = 1e-8) -> optax.GradientTransformation:
+    """torch's Adam(weight_decay=wd): the L2 term enters the gradient before the moments."""
+    return optax.chain(optax.add_decayed_weights(weight_decay), optax.adam(lr, eps=eps))
+
+
+def disc_update(cfg: Config, nets: Networks, opt, disc_params, opt_state, policy_x: Array, expert_x: Array, key):
+    """`disc_passes` passes over policy_x [n, F] in minibatches, each joined by as many expert
+    tuples drawn from expert_x [M, F]; `disc_steps_per_batch` Adam steps per minibatch.
+    Returns (params, opt_state, mean loss)."""
+    bs = cfg.batch_size
+    num_batches = policy_x.shape[0] // bs
+    labels = jnp.concatenate([jnp.ones(bs), jnp.zeros(bs)])  # policy 1, expert 0 (the reference's)
+
+    def loss_fn(p, x):
+        return jnp.mean(optax.sigmoid_binary_cross_entropy(nets.disc.apply(p, x)[:, 0], labels))
+
+    def _minibatch(c, idx):
+        x = jnp.concatenate([policy_x[idx[0]], expert_x[idx[1]]])
+
+        def _adam_step(c, _):
+            p, o = c
+            loss, grad = jax.value_and_grad(loss_fn)(p, x)
+            updates, o = opt.update(grad, o, p)
+            return (optax.apply_updates(p, updates), o), loss
+
+        c, losses = jax.lax.scan(_adam_step, c, None, length=cfg.disc_steps_per_batch)
+        return c, losses.mean()
+
+    def _pass(c, pass_key):
+        k_perm, k_exp = jax.random.split(pass_key)
+        order = jax.random.permutation(k_perm, policy_x.shape[0])[: num_batches * bs].reshape(num_batches, bs)
+        experts = jax.random.randint(k_exp, (num_batches, bs), 0, expert_x.shape[0])
+        return jax.lax.scan(_minibatch, c, jnp.stack([order, experts], axis=1))
+
+    (disc_params, opt_state), losses = jax.lax.scan(_pass, (disc_params, opt_state),
+                                                    jax.random.split(key, cfg.disc_passes))
+    return disc_params, opt_state, losses.mean()
+
+
+# --------------------------------------------------------------------------- option-PPO update
+
+
+class PPOBatch(NamedTuple):
+    """Flattened samples [n, ...] with what the update holds fixed."""
+
+    obs_n: Array
+    prev: Array
+    option: Array
+    action: Array
+    log_p_hi: Array
+    log_p_lo: Array
+    pi_h: Array  # pi_H(. | s_t, o_{t-1}) [K] at sampling time, weights of v_H
+    v_hi: Array
+    v_lo: Array
+    adv_hi: Array
+    adv_lo: Array
+    returns: Array
+
+
+def ppo_batch(cfg: Config, nets: Networks, params, traj: Transition, envs: EnvCarry, reward) -> PPOBatch:
+    """Values, advantages and returns of a rollout [T, E] under the pre-update params, flattened.
+
+    v_H(s_t, o_{t-1}) = sum_o pi_H(o | s_t, o_{t-1}) V(s_t, o) and v_L = V(s_t, o_t); after the
+    last step, v_H of the carried state (its o_{t-1}) bootstraps both levels.
+    """
+    policy = lambda obs_n: nets.policy.apply(params["policy"], obs_n)[0]
+    pi_h = jnp.exp(_row(policy(traj.obs_n), traj.prev))  # [T, E, K]
+    v = nets.critic.apply(params["critic"], traj.obs_n)
+    v_hi, v_lo = jnp.sum(v * pi_h, -1), _entry(v, traj.option)
+    last_obs_n = params["obs_rms"](envs.env_state.obs)
+    last_pi_h = jnp.exp(_row(policy(last_obs_n), envs.prev))
+    bootstrap = jnp.sum(nets.critic.apply(params["critic"], last_obs_n) * last_pi_h, -1)
+    adv_hi, adv_lo, returns = gae(reward, traj.done, v_hi, v_lo, bootstrap, cfg.gamma, cfg.gae_lambda)
+    fields = (traj.obs_n, traj.prev, traj.option, traj.action, traj.log_p_hi, traj.log_p_lo, pi_h, v_hi, v_lo,
+              adv_hi, adv_lo, returns)
+    return PPOBatch(*(x.reshape((-1,) + x.shape[2:]) for x in fields))
+
+
+def _surrogate(log_p, log_p_old, adv, clip_eps):
+    """The clipped PPO objective (negated), advantages normalised over the minibatch."""
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ratio = jnp.exp(jnp.minimum(log_p - log_p_old, MAX_LOG_RATIO))
+    return -jnp.mean(jnp.minimum(adv * ratio, adv * jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)))
+
+
+def _value_loss(v, v_old, returns, clip_eps):
+    v_clip = v_old + jnp.clip(v - v_old, -clip_eps, clip_eps)
+    return jnp.mean(jnp.maximum((v - returns) ** 2, (v_clip - returns) ** 2))
+
+
+def ppo_loss(cfg: Config, nets: Networks, params, b: PPOBatch):
+    """L_H + L_L of one minibatch (module docstring) and its parts."""
+    log_pi_h, mean, log_std = nets.policy.apply(params["policy"], b.obs_n)
+    rows = _row(log_pi_h, b.prev)  # log pi_H(. | s, o_{t-1}) [B, K]
+    log_p_hi = _entry(rows, b.option)
+    option_entropy = -jnp.sum(jnp.exp(rows) * rows, -1)
+    mu, ls = _row(mean, b.option), _row(log_std, b.option)
+    log_p_lo = gaussian_log_prob(b.action, mu, ls)
+    action_entropy = jnp.sum(ls + _HALF_LOG_2PIE, -1)
+    v = nets.critic.apply(params["critic"], b.obs_n)  # V(s, .) [B, K]
+    v_hi, v_lo = jnp.sum(v * b.pi_h, -1), _entry(v, b.option)
+    high = (_surrogate(log_p_hi, b.log_p_hi, b.adv_hi, cfg.clip_eps)
+            + cfg.value_coef * _value_loss(v_hi, b.v_hi, b.returns, cfg.clip_eps)
+            - cfg.option_entropy * option_entropy.mean())
+    low = (_surrogate(log_p_lo, b.log_p_lo, b.adv_lo, cfg.clip_eps)
+           + cfg.value_coef * _value_loss(v_lo, b.v_lo, b.returns, cfg.clip_eps)
+           - cfg.action_entropy * action_entropy.mean())
+    return high + low, {"ppo_high": high, "ppo_low": low, "option_entropy": option_entropy.mean(),
+                        "action_log_std": ls.mean()}
+
+
+def ppo_update(cfg: Config, nets: Networks, params, batch: PPOBatch, key):
+    """`ppo_epochs` epochs of minibatches; a fresh Adam each update, as the reference's.
+    params: {"policy", "critic"}. Returns (params, mean metrics)."""
+    opt = _adam(cfg.learning_rate, cfg.weight_decay, cfg.adam_eps)
+    n = batch.obs_n.shape[0]
+    num_batches = n // cfg.batch_size
+
+    def _minibatch(c, idx):
+        p, o = c
+        grad, aux = jax.grad(lambda q: ppo_loss(cfg, nets, q, jax.tree.map(lambda x: x[idx], batch)), has_aux=True)(p)
+        updates, o = opt.update(grad, o, p)
+        return (optax.apply_updates(p, updates), o), aux
+
+    def _epoch(c, epoch_key):
+        order = jax.random.permutation(epoch_key, n)[: num_batches * cfg.batch_size]
+        return jax.lax.scan(_minibatch, c, order.reshape(num_batches, cfg.batch_size))
+
+    (params, _), aux = jax.lax.scan(_epoch, (params, opt.init(params)), jax.random.split(key, cfg.ppo_epochs))
+    return params, jax.tree.map(jnp.mean, aux)
+
+
+# --------------------------------------------------------------------------- one training iteration
+
+
+class TrainState(NamedTuple):
+    params: dict  # {"policy", "critic", "disc", "obs_rms"}
+    disc_opt: Any  # the discriminator's Adam persists across iterations (the reference's)
+    envs: EnvCarry
+    rng: Array
+
+
+def _strong(tree):
+    """Drop weak types, so the state a reset makes and the one a step makes compile once."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype), tree)
+
+
+def init_state(cfg: Config, env, nets: Networks, policy_params, obs_rms: RunningStats, obs_dim: int, act_dim: int,
+               key) -> TrainState:
+    """A fresh state for one seed around (pretrained) policy params."""
+    k_critic, k_disc, k_env, rng = jax.random.split(key, 4)
+    dummy = jnp.zeros((1, obs_dim))
+    disc_params = nets.disc.init(k_disc, jnp.zeros((1, obs_dim + act_dim + 2 * cfg.num_options + 1)))
+    params = {"policy": policy_params, "critic": nets.critic.init(k_critic, dummy), "disc": disc_params,
+              "obs_rms": obs_rms}
+    env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+    envs = EnvCarry(env_state, jnp.full((cfg.num_envs,), cfg.num_options, jnp.int32),
+                    jnp.zeros((cfg.num_envs,), jnp.int32), jnp.zeros((cfg.num_envs,), jnp.float32))
+    opt = _adam(cfg.disc_learning_rate, cfg.weight_decay)
+    return _strong(TrainState(params, opt.init(disc_params), envs, rng))
+
+
+def make_iteration(cfg: Config, env, expert: DemoBatch, episode_length: int) -> Callable:
+    """`iteration(state, _) -> (state, metrics)` for one seed: rollout, E-step, discriminator,
+    option-PPO, statistics (the module docstring's steps 1-6). Un-jitted, for lax.scan."""
+    act_dim = expert.act.shape[-1]
+    nets = networks(cfg, act_dim)
+    k = cfg.num_options
+    valid = np.flatnonzero(np.asarray(expert.mask).reshape(-1))  # expert tuples: valid steps only
+    disc_opt = _adam(cfg.disc_learning_rate, cfg.weight_decay)
+
+    def flat(x):
+        return x.reshape((-1,) + x.shape[2:])
+
+    def iteration(state: TrainState, _):
+        rng, k_roll, k_disc, k_ppo = jax.random.split(state.rng, 4)
+        p = state.params
+        rms = p["obs_rms"]
+        envs, traj = rollout(env, nets, cfg, episode_length, p["policy"], rms, state.envs, k_roll)
+
+        labels = expert_labels(cfg, p["policy"], rms, expert)
+        expert_x = flat(disc_input(rms(expert.obs), expert.act, previous_options(labels, k), labels, k))[valid]
+        policy_x = flat(disc_input(traj.obs_n, traj.action, traj.prev, traj.option, k))
+        reward = gail_reward(nets, p["disc"], policy_x).reshape(traj.done.shape)
+        disc_params, disc_opt_state, disc_loss = disc_update(cfg, nets, disc_opt, p["disc"], state.disc_opt,
+                                                             policy_x, expert_x, k_disc)
+
+        batch = ppo_batch(cfg, nets, p, traj, envs, reward)
+        ac, ppo_metrics = ppo_update(cfg, nets, {"policy": p["policy"], "critic": p["critic"]}, batch, k_ppo)
+
+        params = {**ac, "disc": disc_params, "obs_rms": rms.update(flat(traj.obs))}
+        episodes = jnp.sum(traj.done)
+        metrics = {
+            "disc_loss": disc_loss,
+            "d_expert": jnp.mean(expert_probability(nets, disc_params, expert_x)),
+            "d_policy": jnp.mean(expert_probability(nets, disc_params, policy_x)),
+            "gail_reward": jnp.mean(reward),
+            "env_reward": jnp.mean(traj.env_reward),
+            "env_return": jnp.where(episodes > 0, jnp.sum(traj.episode_return) / jnp.maximum(episodes, 1), jnp.nan),
+            "episodes": episodes.astype(jnp.float32),
+            **ppo_metrics,
+        }
+        return TrainState(params, disc_opt_state, envs, rng), metrics
+
+    return iteration
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+class OptionGAILResult(NamedTuple):
+    """BaselineResult's fields (same order) plus the per-iteration training history."""
+
+    cfg: Any
+    seeds: tuple[int, ...]
+    params: Any  # {"policy", "critic", "disc", "obs_rms"}, leading seed axis: the final parameters
+    normalizer: Normalizer  # the training demos' statistics (where obs_rms started)
+    act_dim: int
+    best_heldout: np.ndarray  # [S] held-out log-likelihood per valid step of the final policy
+    best_epoch: np.ndarray  # [S] the final iteration (no selection)
+    epochs_run: int
+    wall_time_s: float
+    test_indices: np.ndarray
+    history: dict  # name -> float array [iterations, S]
+
+
+def check_env(ds: Demonstrations, env) -> None:
+    """ValueError naming the problem if `env` cannot be imitated from `ds`."""
+    if env is None:
+        raise ValueError("Option-GAIL learns online: pass the task's env (envs.make(task)) as env=")
+    sizes = {"observation": (ds.obs_dim, env.observation_size), "action": (ds.act_dim, env.action_size)}
+    for name, (mine, theirs) in sizes.items():
+        if mine != theirs:
+            raise ValueError(f"the demonstrations' {name} size is {mine} but the env's {name}_size is {theirs}; "
+                             f"both must come from the same task")
+
+
+def initial_policy(cfg: Config, ds: Demonstrations, seeds: Sequence[int] = (0,), progress: bool = False):
+    """(policy params [S, ...], Normalizer of the training demos): H-BC by SPFFO's fit on the
+    training split, or (pretrain_epochs = 0) the init of OptionPolicy with PRNGKey(seed)."""
+    if cfg.pretrain_epochs > 0:
+        fitted = spffo.fit(ds, _spffo_config(cfg, cfg.pretrain_epochs), seeds=seeds, progress=progress)
+        return fitted.params, fitted.normalizer
+    model = spffo.make_model(_spffo_config(cfg), ds.act_dim)
+    params = jax.vmap(lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))))(
+        jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+    return params, Normalizer.fit(train.obs, train.mask)
+
+
+def _demo_batch(ds: Demonstrations) -> DemoBatch:
+    """Demos as float32 JAX arrays, padded steps zeroed (no nan reaches a product)."""
+    m = ds.mask[..., None]
+    return DemoBatch(jnp.asarray(np.where(m, ds.obs, 0), jnp.float32),
+                     jnp.asarray(np.where(m, ds.act, 0), jnp.float32), jnp.asarray(ds.mask))
+
+
+def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), env=None, evaluate=None,
+        evaluate_every: int | None = None, progress: bool = False,
+        callback: Callable[[int, dict], None] | None = None) -> OptionGAILResult:
+    """H-BC, then Option-GAIL in `env` for every seed at once (seeds vmapped, one program).
+
+    `env`: a Brax-API env (envs.make(task)) whose observation and action sizes are the
+    demonstrations'. `eval_every` iterations run per compiled chunk; between chunks,
+    `evaluate(iteration, params)` (params with the leading seed axis, every `evaluate_every`
+    iterations and after the last) returns floats for the progress bar, and
+    `callback(iteration, summary)` receives the chunk's last metrics averaged over seeds.
+    """
+    check_env(ds, env)
+    seeds = tuple(int(s) for s in seeds)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct, got {seeds}")
+    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
+    train = ds.subset(train_idx)
+    t0 = time.time()
+    policy_params, normalizer = initial_policy(cfg, ds, seeds, progress)
+    obs_rms = RunningStats.from_normalizer(normalizer, int(train.mask.sum()))
+    expert = _demo_batch(train)
+    episode_length = cfg.episode_length or ds.horizon
+    nets = networks(cfg, ds.act_dim)
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 1) for s in seeds])
+    # Jitted: an eager MJX reset runs op by op (tens of seconds on a CPU).
+    state = jax.jit(jax.vmap(lambda p, key: init_state(cfg, env, nets, p, obs_rms, ds.obs_dim, ds.act_dim, key)))(
+        policy_params, keys)
+    iteration = make_iteration(cfg, env, expert, episode_length)
+    chunks: dict[int, Callable] = {}
+
+    def run_chunk(s, n):
+        if n not in chunks:
+            chunks[n] = jax.jit(jax.vmap(lambda c: jax.lax.scan(iteration, c, None, length=n)))
+        return chunks[n](s)
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=cfg.max_epochs, desc="Option-GAIL", unit="iter", dynamic_ncols=True)
+    history: dict[str, list] = {}
+    done, last_eval = 0, {}
+    while done < cfg.max_epochs:
+        n = min(cfg.eval_every, cfg.max_epochs - done)
+        state, metrics = run_chunk(state, n)
+        done += n
+        metrics = jax.device_get(metrics)  # name -> [S, n]
+        for name, value in metrics.items():
+            history.setdefault(name, []).append(np.asarray(value).T)
+        summary = {name: float(np.nanmean(value[:, -1])) if np.any(np.isfinite(value[:, -1])) else float("nan")
+                   for name, value in metrics.items()}
+        if evaluate is not None and (done >= cfg.max_epochs or done % (evaluate_every or cfg.eval_every) < n):
+            last_eval = evaluate(done, state.params)
+        summary.update(last_eval)
+        if bar is not None:
+            bar.update(n)
+            bar.set_postfix({k: summary[k] for k in ("disc_loss", "d_policy", "env_return", *last_eval)})
+        if callback is not None:
+            callback(done, summary)
+    if bar is not None:
+        bar.close()
+    heldout = np.asarray(_heldout(cfg, state.params, _demo_batch(ds.subset(test_idx))))
+    return OptionGAILResult(cfg, seeds, state.params, normalizer, ds.act_dim, heldout,
+                            np.full(len(seeds), done), done, time.time() - t0, test_idx,
+                            {name: np.concatenate(v) for name, v in history.items()})
+
+
+def _heldout(cfg: Config, params, test: DemoBatch) -> Array:
+    """[S] log p(a | s) per valid step of the held-out demos (SPFFO's marginal likelihood)."""
+    def per_seed(p):
+        ll = spffo.marginal_log_likelihood(_spffo_config(cfg), p["policy"], p["obs_rms"], test)
+        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+
+    return jax.jit(jax.vmap(per_seed))(params)
+
+
+# --------------------------------------------------------------------------- using a fit
+
+
+def segment(result: OptionGAILResult, ds: Demonstrations, index: int = 0) -> Int[Array, "N T"]:
+    """The Viterbi option path of every trajectory under seed `index`'s policy; -1 on padding."""
+    params = jax.tree.map(lambda x: x[index], result.params)
+    return _segment_jit(result.cfg, params["policy"], params["obs_rms"], _demo_batch(ds))
+
+
+_segment_jit = jax.jit(expert_labels, static_argnums=0)
+
+
+def make_policy(result, sample: bool = True):
+    """(params of seed 0, init_carry, policy_fn) with policy_fn(params, carry, obs, key) -> (action, carry):
+    o_t ~ pi_H(. | s_t, o_{t-1}) (with sample=False the most likely option of the filtered chain,
+    spffo.choose_option, as SPFFO), then the mean of pi_L(. | s_t, o_t),
+    on observations normalised by params["obs_rms"]. Needs only result.cfg and result.act_dim."""
+    nets = networks(result.cfg, result.act_dim)
+    k = result.cfg.num_options
+
+    def init_carry():
+        return spffo.initial_carry(k)
+
+    def policy_fn(params, carry, obs, key):
+        log_pi_h, mean, _ = nets.policy.apply(params["policy"], params["obs_rms"](obs))
+        option, carry = spffo.choose_option(log_pi_h, carry, key, sample)
+        return mean[option], carry
+
+    return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
