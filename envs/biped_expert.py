@@ -27,22 +27,23 @@ Design, per 20 ms control step:
 
 Measured with the defaults (`experiments/biped_walk.py --episodes 64 --seconds 20
 --backend mjx`: MJX env envs.biped.Biped on CPU, reset noise +-0.01 on joints and
-velocities, command speeds U[0.4, 0.6], 1000 control steps = 20 s per episode):
-  seed 0: fall-free 64/64 (1.00); mean forward speed 0.444 m/s vs mean command 0.504 m/s
-          (per-episode distance/time over command: 0.88 on average; this includes the
-          2 s command ramp from standing); Table 1 ranges all held on 99.97% of steps
-          (per-joint torque limits, |f_xy| <= 100 N, 0 <= f_z <= 400 N, the foot box).
-  seed 1: fall-free 64/64; speed/command 0.88; Table 1 on 99.97% of steps; f_z max 410 N.
-The few misses are touchdowns a little above 400 N. What removed the earlier impacts (f_z up
-to ~580 N, 96.7% of steps): comp_ramp 1.0, the stance leg's extra compression blended in over
-the whole stance instead of its first 30%, so the landing leg takes the weight gradually;
-k_x 0.25 (from 0.3) keeps all 64 episodes upright with it (comp_ramp 1.0 alone: 62/64).
-A zero-speed touchdown (swing_power 2) also cuts impacts but falls often. Targets: fall-free
->= 95%, speed within 20% and Table 1 >= 99% all met in MJX.
-Earlier settings (comp_ramp 0.3, k_x 0.3): 96.7% Table 1, MuJoCo C mirror 95.5%.
-Trade-offs found earlier: landing deeper (swing_end -0.01) gives 98.2% Table 1 but
-97% fall-free; -0.005 with a fixed landing height (ground_track 0) gives 100% fall-free,
-0.94 speed ratio and 92.3% Table 1.
+velocities, command speeds U[0.3, 0.5], 1000 control steps = 20 s per episode):
+  seed 0: fall-free 64/64; mean forward speed 0.353 m/s vs mean command 0.404 m/s (0.87 of
+          the command on average, the 2 s ramp from standing included); Table 1 ranges all
+          held on 99.98% of steps (per-joint torque limits, |f_xy| <= 100 N, 0 <= f_z <= 400 N,
+          the foot box); the few misses are touchdowns up to 456 N.
+  seed 1: fall-free 64/64; speed/command 0.87; Table 1 on 99.97% of steps.
+Robust to action noise, which is what imitation needs (a learner's errors are such noise):
+executing action + N(0, 0.1^2) per step (`biped_walk.py --action-noise 0.1`), 20 s episodes,
+the defaults keep 79% of 24 episodes upright, where the session-1 gains (k_pitch 3, k_roll 1,
+k_roll_d 0.1, 0.5 m/s) kept 0% (38% at noise 0.05). Found by a grid over the gains under that noise: roll
+stiffness and damping (3, 0.3) mattered most, then a slower command (0.4) and k_pitch 5;
+swing_power 1.25 (a softer touchdown) brings f_z back under 400 N, which the stiffer roll
+loop had pushed to 97% of steps; swing_power 2 holds f_z on 100% of steps but keeps only
+16% upright under the noise. With these gains, BC on DART demos (make_demos --biped-noise
+0.05) walks: 16/16 episodes fall-free at 0.99 of the expert's speed (results/biped.md).
+Earlier defaults (k_roll 1, k_roll_d 0.1, k_pitch 3, swing_power 1, 0.5 m/s) walked 64/64
+noise-free with Table 1 on 99.97% of steps, but no imitated policy stayed up beyond 2 s.
 """
 
 from __future__ import annotations
@@ -62,13 +63,13 @@ DT = 0.02
 
 
 class ExpertParams(NamedTuple):
-  command_speed: float = 0.5
+  command_speed: float = 0.4
   step_time: float = 0.3  # one single-support phase, s
   stance_z: float = -0.63  # swing start/end height of the sole relative to the hip
   stance_comp: float = 0.025  # stance target this much lower: offsets the PD sag under load
   comp_ramp: float = 1.0  # fraction of stance over which stance_comp is blended in
   swing_apex: float = -0.597  # highest swing target (Table 1: z <= -0.59)
-  swing_power: float = 1.0  # 2: zero vertical foot speed at lift-off and touchdown
+  swing_power: float = 1.25  # 2: zero vertical foot speed at lift-off and touchdown
   swing_warp: float = 1.0
   unload: float = 0.0  # 1: blend the stance sag offset out over comp_ramp after lift-off
   ground_track: float = 1.0  # 1: land at the measured stance-sole height (_swing_z_ground)
@@ -77,10 +78,10 @@ class ExpertParams(NamedTuple):
   k_x: float = 0.25
   k_y: float = 0.15
   width: float = 0.0  # extra lateral foot offset from the hip, m
-  k_pitch: float = 3.0
+  k_pitch: float = 5.0
   k_pitch_d: float = 0.3
-  k_roll: float = 1.0
-  k_roll_d: float = 0.1
+  k_roll: float = 3.0
+  k_roll_d: float = 0.3
   ramp_time: float = 2.0
   vel_filter: float = 0.3  # low-pass weight per step on the measured velocity
   pitch_ref: float = 0.0

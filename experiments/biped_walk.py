@@ -1,6 +1,6 @@
 """Run the model-based biped walking expert and measure it (Table 1 ranges, falls, speed).
 
-    python experiments/biped_walk.py --episodes 64 --seconds 20 [--command 0.5]
+    python experiments/biped_walk.py --episodes 64 --seconds 20 [--command 0.4]
         [--backend mjx|c] [--out results/] [--no-video]
 
 Command speeds are drawn from U[command - 0.1, command + 0.1] per episode; the env's
@@ -131,7 +131,7 @@ def run_c(params_list, seconds, seed=0):
 
 
 # ----------------------------------------------------------------------------- MJX
-def run_mjx(params_list, seconds, seed=0):
+def run_mjx(params_list, seconds, seed=0, action_noise=0.0):
   n = int(round(seconds / 0.02))
   env = B.Biped(episode_length=n + 1)
   params = jax.tree_util.tree_map(lambda *x: jnp.asarray(np.array(x), jnp.float32), *params_list)
@@ -140,9 +140,11 @@ def run_mjx(params_list, seconds, seed=0):
   def episode(p, key):
     state = env.reset(key)
 
-    def body(c, _):
+    def body(c, step_key):
       state, carry, dead = c
       a, carry2 = E.policy_fn(p, carry, state.obs, None)
+      if action_noise > 0:  # robustness probe: perturb the executed action, as a learner's errors do
+        a = jnp.clip(a + action_noise * jax.random.normal(step_key, a.shape), -1.0, 1.0)
       ns = env.step(state, a)
       fallen = (ns.done > 0) & (ns.info['truncation'] == 0)
       # freeze after a fall
@@ -156,8 +158,8 @@ def run_mjx(params_list, seconds, seed=0):
                  x=ns.pipeline_state.qpos[0], alive=alive)
       return (ns, carry2, dead2), rec
 
-    (_, _, dead), rec = jax.lax.scan(body, (state, E.init_carry(), jnp.array(False)), None,
-                                     length=n)
+    (_, _, dead), rec = jax.lax.scan(body, (state, E.init_carry(), jnp.array(False)),
+                                     jax.random.split(jax.random.fold_in(key, 7), n))
     return dead, rec
 
   dead, rec = jax.jit(jax.vmap(episode))(params, keys)
@@ -224,12 +226,14 @@ def main():
   ap = argparse.ArgumentParser()
   ap.add_argument('--episodes', type=int, default=8)
   ap.add_argument('--seconds', type=float, default=20.0)
-  ap.add_argument('--command', type=float, default=0.5)
+  ap.add_argument('--command', type=float, default=E.ExpertParams().command_speed)
   ap.add_argument('--spread', type=float, default=0.1)
   ap.add_argument('--backend', choices=('mjx', 'c'), default='mjx')
   ap.add_argument('--out', default='results')
   ap.add_argument('--no-video', action='store_true')
   ap.add_argument('--seed', type=int, default=0)
+  ap.add_argument('--action-noise', type=float, default=0.0,
+                  help='MJX only: execute action + N(0, sigma^2) per step (robustness to imitation errors)')
   ap.add_argument('--params', default='{}', help='JSON overrides of ExpertParams fields')
   args = ap.parse_args()
   rng = np.random.default_rng(args.seed + 1)
@@ -237,9 +241,15 @@ def main():
   overrides = json.loads(args.params)
   params_list = [E.ExpertParams(command_speed=float(c), **overrides) for c in cmds]
   t0 = time.time()
-  recs = (run_c if args.backend == 'c' else run_mjx)(params_list, args.seconds, args.seed)
+  if args.action_noise and args.backend != 'mjx':
+    ap.error('--action-noise needs --backend mjx')
+  if args.backend == 'c':
+    recs = run_c(params_list, args.seconds, args.seed)
+  else:
+    recs = run_mjx(params_list, args.seconds, args.seed, args.action_noise)
   summary = summarize(recs, cmds, args.seconds)
   summary['backend'] = args.backend
+  summary['action_noise'] = args.action_noise
   summary['params_overrides'] = overrides
   summary['wall_s'] = round(time.time() - t0, 1)
   os.makedirs(args.out, exist_ok=True)

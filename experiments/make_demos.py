@@ -141,8 +141,9 @@ def make_task(task: str, opts) -> dict:
     for markov in (False, True):
         seed = opts.seed + (1000 if markov else 0)
         if task == "biped":
-            traj = biped_trajectories(opts.num, opts.horizon, seed, markov)
+            traj = biped_trajectories(opts.num, opts.horizon, seed, markov, opts.biped_noise)
             card["expert"] = "envs/biped_expert.py (model-based gait-clock controller, default ExpertParams)"
+            card["dart_noise"] = opts.biped_noise
         else:
             traj = ppo_trajectories(task, opts.num, opts.horizon, seed, markov, opts.experts)
             card["expert"] = f"data/experts/{task}.msgpack (Brax PPO; card data/experts/{task}.json), deterministic"
@@ -180,6 +181,8 @@ def main(argv=None) -> int:
     p.add_argument("--num", type=int, default=25, help="trajectories per dataset (default 25: 20 train, 5 held out)")
     p.add_argument("--horizon", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--biped-noise", type=float, default=0.05,
+                   help="DART noise on the biped's executed actions (labels stay the expert's); 0: clean demos")
     p.add_argument("--out", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--experts", default=str(REPO_ROOT / "data" / "experts"))
     p.add_argument("--bc-epochs", type=int, default=1500, help="epochs of the hidden-variable BC check (0: skip)")

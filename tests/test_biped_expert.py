@@ -77,11 +77,12 @@ def test_policy_jits_and_clock_advances():
 
 
 def test_short_walk_does_not_fall_mujoco_c():
-  recs = W.run_c([E.ExpertParams(command_speed=0.5)], seconds=3.0, seed=0)
+  params = E.ExpertParams()
+  recs = W.run_c([params], seconds=3.0, seed=0)
   r = recs[0]
   assert not r['fell'] and r['steps'] == 150
   assert np.min(r['height']) > 0.6
   # it moves forward and steps: both feet take turns carrying the weight
-  assert r['distance'] > 0.5 * 0.5 * 1.5
+  assert r['distance'] > 0.5 * params.command_speed * 1.5  # half of 1.5 s at the command speed (after a 2 s ramp)
   fz = r['contact_force'][..., 2]
   assert (fz[:, 0] < 1.0).mean() > 0.2 and (fz[:, 1] < 1.0).mean() > 0.2
