@@ -189,6 +189,8 @@ def main(argv=None) -> int:
     opts = p.parse_args(argv)
     if opts.num < 2 or opts.horizon < 2:
         p.error("--num and --horizon must be at least 2")
+    if not 0.0 <= opts.biped_noise < 1.0:
+        p.error(f"--biped-noise {opts.biped_noise}: a std in [0, 1) of the normalised action")
     tasks = opts.tasks or ["biped"] + [t for t in envs.NAMES if (Path(opts.experts) / f"{t}.msgpack").exists()]
     missing = [t for t in tasks if t != "biped" and not (Path(opts.experts) / f"{t}.msgpack").exists()]
     if missing:

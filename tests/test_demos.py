@@ -78,6 +78,10 @@ def test_make_demos_rejects_a_task_without_expert(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         make_demos.main(["--tasks", "ant", "--experts", str(tmp_path), "--out", str(tmp_path)])
     assert exc.value.code == 2 and "no expert" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        make_demos.main(["--tasks", "biped", "--biped-noise", "-0.1", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "--biped-noise" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
 
 
 SHIPPED = sorted((REPO / "data" / "demos").glob("*.npz"))
