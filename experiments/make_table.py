@@ -70,7 +70,9 @@ def write_biped(found: dict, path: Path) -> bool:
     rows.sort(key=lambda r: (order.get(r[0].split(" K=")[0], len(METHODS)), r[0]))
     g0 = rows[0][1]["gait"]
     lines = ["# Biped: the imitated policy walking in MJX (issue 8)", "",
-             f"Deterministic policy of each seed, {g0['episodes_per_seed']} episodes x {g0['seconds']:.0f} s per seed, "
+             f"Deterministic policy of each seed (the most likely option's mean action; rows marked 'marginal action': "
+             "the mean action averaged over the same option belief), "
+             f"{g0['episodes_per_seed']} episodes x {g0['seconds']:.0f} s per seed, "
              "mean ± std over seeds; written by `experiments/make_table.py` from the runs' `summary.json` (`gait`). "
              "Targets: fall-free >= 0.95, speed ratio within 0.8-1.2 of the expert's, Table 1 ranges on >= 99% of "
              f"steps. The expert's speed is the demos' mean forward pelvis velocity ({g0['expert_speed']:.3f} m/s); "
@@ -78,11 +80,15 @@ def write_biped(found: dict, path: Path) -> bool:
              "| method | seeds | fall-free | steps alive (of " + f"{g0['seconds'] / 0.02:.0f}" + ") | speed / expert | "
              "Table 1 within | option accuracy | return | run |", "|---|---|---|---|---|---|---|---|---|"]
     for method, s, where in rows:
-        g = s["gait"]
-        lines.append(f"| {method} | {len(s['return_deterministic']['per_seed'])} | {_cell(g['fall_free_fraction'], 2)} | "
-                     f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
-                     f"{_cell(g['table1_within_fraction'], 3)} | {_cell(s.get('option_accuracy'), 2)} | "
-                     f"{_cell(s['return_deterministic'])} | `{where}` |")
+        # SPFFO runs also report the option-marginal action (experiment.SPFFO_VARIANTS), a row of its own.
+        for variant, name in (("deterministic", method), ("marginal", f"{method}, marginal action")):
+            g = s.get("gait" if variant == "deterministic" else f"gait_{variant}")
+            if g is None:
+                continue
+            lines.append(f"| {name} | {len(s['return_deterministic']['per_seed'])} | {_cell(g['fall_free_fraction'], 2)} | "
+                         f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
+                         f"{_cell(g['table1_within_fraction'], 3)} | {_cell(s.get('option_accuracy'), 2)} | "
+                         f"{_cell(s.get(f'return_{variant}'))} | `{where}` |")
     path.write_text("\n".join(lines) + "\n")
     return True
 

@@ -11,9 +11,10 @@ mean±std over seeds, normalised score, option recovery, held-out log-likelihood
 device) and eval.png (evaluation return over training against the expert and random
 policies). The progress bar shows the live loss, held-out likelihood and last return.
 
-Evaluation: the policy samples o_t ~ pi_H(. | s_t, o_{t-1}) or takes its argmax
-("deterministic") and acts with the mean of pi_L(. | s_t, o_t), clipped to the range of
-the demonstrated actions (the PPO experts act in [-1, 1]). Normalised score =
+Evaluation: the policy samples o_t ~ pi_H(. | s_t, o_{t-1}) ("stochastic") or takes the most
+likely option ("deterministic") and acts with the mean of pi_L(. | s_t, o_t); SPFFO also
+reports "marginal", the mean action averaged over the option belief. Actions are clipped to
+the range of the demonstrated actions (the PPO experts act in [-1, 1]). Normalised score =
 (R - R_random) / (R_expert - R_random) with both references from the dataset card.
 """
 
@@ -22,7 +23,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -76,6 +76,12 @@ def default_eval_episodes() -> int:
     return 8 if jax.default_backend() == "cpu" else 256
 
 
+def default_eval_every_epochs() -> int:
+    """Sparse learning curves on a CPU, where one biped evaluation of the three SPFFO variants
+    costs about 30 s (so `make train TASK=biped` stays within 15 minutes); dense on a GPU."""
+    return 500 if jax.default_backend() == "cpu" else 100
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", required=True, help="a registry name (envs.NAMES)")
@@ -89,7 +95,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-epochs", type=int, default=1000)
     p.add_argument("--patience", type=int, default=300)
     p.add_argument("--eval-every", type=int, default=10, help="epochs per compiled chunk (held-out likelihood)")
-    p.add_argument("--eval-every-epochs", type=int, default=100, help="epochs between env evaluations")
+    p.add_argument("--eval-every-epochs", type=int, default=None,
+                   help="epochs between env evaluations (default 500 on CPU, 100 on GPU)")
     p.add_argument("--eval-episodes", type=int, default=None, help="episodes per seed (default 8 on CPU, 256 on GPU)")
     p.add_argument("--episode-length", type=int, default=None, help="default: the dataset's horizon")
     p.add_argument("--gait-episodes", type=int, default=None,
@@ -98,6 +105,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='overrides of a baseline\'s Config fields, e.g. \'{"num_envs": 64}\' for Option-GAIL')
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
+    p.add_argument("--head-smoothing", type=float, default=0.0,
+                   help="SPFFO: weight eps/K of every step on every pi_L head in the M-step (Config.head_smoothing)")
     p.add_argument("--physics-constraints", dest="physics", action="store_true", default=None,
                    help="Table 1's torque and foot-box limits in the M-step (default: on for the biped)")
     p.add_argument("--no-physics-constraints", dest="physics", action="store_false")
@@ -187,11 +196,13 @@ def over_seeds(values) -> dict:
     return {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
 
 
-def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, episodes: int, steps: int) -> dict:
-    """The biped's issue-8 numbers for the deterministic policy of every seed (one program):
+def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, episodes: int, steps: int,
+                variant: str = "deterministic") -> dict:
+    """The biped's issue-8 numbers for one evaluation variant of every seed (one program):
     fall-free fraction, forward speed against the expert's, Table 1 fraction; fig4_biped_walk.png
-    (gait plots of seed 0's first episode). The expert's speed is the mean forward pelvis velocity
-    (obs[4], pelvis frame) over the demos' valid steps."""
+    (fig4_biped_walk_<variant>.png for other variants than the deterministic one: gait plots of
+    seed 0's first episode). The expert's speed is the mean forward pelvis velocity (obs[4],
+    pelvis frame) over the demos' valid steps."""
     from envs import biped_gait
 
     init_carry, policy_fn = policy
@@ -200,19 +211,26 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
                             episodes, steps, batched_params=True)
     per_seed = [biped_gait.summarize(jax.tree.map(lambda x, i=i: x[i], rec), expert_speed)
                 for i in range(rec["alive"].shape[0])]
-    biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(out / "fig4_biped_walk.png"),
-                    title=f"{label} on the biped: seed 0, episode 0 (deterministic policy, MJX)",
+    figure = "fig4_biped_walk.png" if variant == "deterministic" else f"fig4_biped_walk_{variant}.png"
+    biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(out / figure),
+                    title=f"{label} on the biped: seed 0, episode 0 ({variant} policy, MJX)",
                     reference_speed=expert_speed)
     keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "mean_steps_alive", "mean_speed")
     report = {k: over_seeds([r[k] for r in per_seed]) for k in keys}
-    report.update(expert_speed=expert_speed, episodes_per_seed=episodes, seconds=steps * biped_gait.DT)
+    report.update(expert_speed=expert_speed, episodes_per_seed=episodes, seconds=steps * biped_gait.DT, variant=variant)
     return report
+
+
+# SPFFO's evaluation variants: the most likely option's mean action, the option-marginal mean
+# action under the same belief, and a sampled option (spffo.make_policy).
+SPFFO_VARIANTS = {"deterministic": dict(sample_option=False), "marginal": dict(sample_option=False, marginal=True),
+                  "stochastic": dict(sample_option=True)}
 
 
 def spffo_policies(result_like) -> dict:
     out = {}
-    for name, sample in (("deterministic", False), ("stochastic", True)):
-        _, init_carry, policy = spffo.make_policy(result_like, 0, sample_option=sample)
+    for name, kwargs in SPFFO_VARIANTS.items():
+        _, init_carry, policy = spffo.make_policy(result_like, 0, **kwargs)
         out[name] = (init_carry, policy)
     return out
 
@@ -255,9 +273,12 @@ def main(argv=None) -> int:
     try:
         cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
                            eval_every=args.eval_every, task_constraints=task_constraints,
-                           min_usage=None if args.no_usage_constraint else args.min_usage)
+                           min_usage=None if args.no_usage_constraint else args.min_usage,
+                           head_smoothing=args.head_smoothing)
     except ValueError as e:
         return _fail(str(e))
+    if args.eval_every_epochs is None:
+        args.eval_every_epochs = default_eval_every_epochs()
     if args.eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
         return _fail("--eval-every-epochs and --eval-episodes must be positive")
     label = method_name(args.method, args.options)
@@ -288,7 +309,8 @@ def main(argv=None) -> int:
                      f"{env.observation_size}/{env.action_size}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps({"config": cfg.to_json(), "seeds": args.seeds, "task": args.task,
-                                                 "data": str(data), "eval_episodes": episodes, "horizon": horizon,
+                                                 "data": str(data), "eval_episodes": episodes, "eval_every_epochs": args.eval_every_epochs,
+                                                 "horizon": horizon,
                                                  "meta": ds.meta,
                                                  "baseline_config": _jsonable(base_cfg) if args.method in BASELINES else None},
                                                 indent=2))
@@ -378,8 +400,11 @@ def main(argv=None) -> int:
             score = (per_seed - random_r) / (expert_r - random_r)
             summary[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
     if args.task == "biped" and (args.gait_episodes is None or args.gait_episodes > 0):
-        summary["gait"] = gait_report(env, policies["deterministic"], result.params, ds, out, label,
-                                      args.gait_episodes or (16 if jax.default_backend() == "cpu" else 64), horizon)
+        gait_episodes = args.gait_episodes or (16 if jax.default_backend() == "cpu" else 64)
+        summary["gait"] = gait_report(env, policies["deterministic"], result.params, ds, out, label, gait_episodes, horizon)
+        if "marginal" in policies:
+            summary["gait_marginal"] = gait_report(env, policies["marginal"], result.params, ds, out, label,
+                                                   gait_episodes, horizon, variant="marginal")
     summary.update(task=args.task, method=label, expert_return=expert_r, random_return=random_r,
                    wall_time_s=time.time() - start, device=jax.devices()[0].device_kind,
                    eval_horizon=horizon)
@@ -411,7 +436,7 @@ def plot_eval(rows, expert_r, random_r, path, task, method="SPFFO"):
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     epochs = [r["epoch"] for r in rows]
-    for name, style in (("deterministic", "-"), ("stochastic", "--")):
+    for name, style in (("deterministic", "-"), ("marginal", "-."), ("stochastic", "--")):
         vals = np.array([r[f"{name}_return_per_seed"] for r in rows if f"{name}_return_per_seed" in r])
         if vals.size:
             ax.plot(epochs, vals.mean(1), style, label=f"{method} ({name})")

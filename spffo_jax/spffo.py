@@ -54,6 +54,11 @@ class Config:
     min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
     usage_step_size: float = 5.0  # dual step size of the usage constraint
     stay_bias: float = 2.0  # prior logit of o_t = o_{t-1} in pi_H (models.OptionPolicy)
+    # Weight eps / K of every valid step on every pi_L head in the M-step, (1 - eps) gamma on top
+    # (expected_log_likelihood). 0 is plain EM. With eps > 0 each head also learns a passable
+    # action away from its own option's states, where a closed-loop policy that switches a
+    # step early or late asks it to act.
+    head_smoothing: float = 0.0
     # E-step by associative scan (True) or sequential scan (False); None picks by backend:
     # parallel on accelerators, where it is ~8x faster (results/bench_inference_gpu.md), and
     # sequential on CPU, where the parallel one's O(K^3) work makes it slower.
@@ -72,6 +77,7 @@ class Config:
             "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
             "patience": self.patience is None or self.patience >= 1,
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
+            "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -134,11 +140,21 @@ def e_step(cfg: Config, chain: ChainPotentials, mask: Array) -> inference.Poster
     return jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, mask)
 
 
-def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior) -> Float[Array, ""]:
-    """Q(theta) summed over the batch, the posteriors held fixed (padding has zero mass)."""
+def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior,
+                            head_smoothing: float = 0.0) -> Float[Array, ""]:
+    """Q(theta) summed over the batch, the posteriors held fixed (padding has zero mass).
+
+    head_smoothing eps weighs the pi_L term with (1 - eps) gamma_t(o) + eps / K on valid steps
+    (Config.head_smoothing); eps = 0 is EM's Q.
+    """
     gamma, xi = jnp.exp(post.log_gamma), jnp.exp(post.log_xi)
+    if head_smoothing:
+        valid = jnp.sum(gamma, axis=-1, keepdims=True)  # 1 on valid steps, 0 on padding
+        gamma_l = (1.0 - head_smoothing) * gamma + head_smoothing * valid / gamma.shape[-1]
+    else:
+        gamma_l = gamma
     return (
-        jnp.sum(gamma * chain.log_emit)
+        jnp.sum(gamma_l * chain.log_emit)
         + jnp.sum(xi * chain.log_trans)
         + jnp.sum(gamma[:, 0] * chain.log_init)
     )
@@ -203,7 +219,7 @@ def _train_step_fn(cfg: Config):
     def loss_fn(params, state: TrainState, batch: Batch):
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
-        q = expected_log_likelihood(chain, post) / num_valid
+        q = expected_log_likelihood(chain, post, cfg.head_smoothing) / num_valid
         values = cons.evaluate(constraint_fns, inputs)
         loss = -q + cons.penalty(values, state.duals)
         usage = jnp.sum(jnp.exp(post.log_gamma), axis=(0, 1)) / num_valid
@@ -567,7 +583,8 @@ def choose_option(log_trans: Float[Array, "K1 K"], carry: PolicyCarry, key: Arra
     return option.astype(jnp.int32), PolicyCarry(option.astype(jnp.int32), jnp.append(log_b, -jnp.inf))
 
 
-def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, sample_action: bool = False):
+def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, sample_action: bool = False,
+                marginal: bool = False):
     """A hierarchical policy for jitted, vmapped rollouts.
 
     Returns (params, init_carry(), policy_fn) with
@@ -575,7 +592,16 @@ def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, s
     o_t ~ pi_H(. | s_t, o_{t-1}) (with sample_option=False, the most likely option under the
     filtered option chain: choose_option), then the mean of pi_L(. | s_t, o_t) (a sample when
     sample_action=True).
+
+    marginal=True (with sample_option=False) acts with the mean of the option-marginal action
+    distribution, sum_o P(o_t = o | s_{0:t}) mean_o(s_t), the belief of choose_option: the
+    same model, read without committing to one option. Each pi_L head is fitted only where
+    the posterior gives it weight, so near a switch, where the belief is split, the argmax
+    head acts on states it has little data for; the marginal blends the two there (on the
+    biped it walked where the argmax fell: results/biped.md).
     """
+    if marginal and sample_option:
+        raise ValueError("marginal=True averages over the option belief; it needs sample_option=False")
     cfg, params, normalizer = result.cfg, result.member(index), result.normalizer
 
     def init_carry() -> PolicyCarry:
@@ -585,7 +611,11 @@ def make_policy(result: FitResult, index: int = 0, sample_option: bool = True, s
         option_key, action_key = jax.random.split(key)
         log_pi_h, mean, log_std = heads(cfg, result.act_dim, params, normalizer, obs)
         option, carry = choose_option(log_pi_h, carry, option_key, sample_option)
-        action = mean[option]
+        if marginal:
+            belief = jnp.exp(carry.log_belief[: cfg.num_options])
+            action = belief @ mean
+        else:
+            action = mean[option]
         if sample_action:
             action = action + jnp.exp(log_std[option]) * jax.random.normal(action_key, action.shape)
         return action, carry

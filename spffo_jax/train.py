@@ -19,6 +19,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax import spffo
@@ -168,6 +169,39 @@ def save_model(result: spffo.FitResult, path: str) -> None:
     with open(tmp, "wb") as f:
         f.write(blob)
     os.replace(tmp, path)
+
+
+def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
+    """The fitted model of a run directory (config.json and model.msgpack, as written by this
+    CLI or by spffo_jax.experiment): every seed's best parameters and the normaliser, for
+    make_policy, posterior, segment and log_likelihood. History and timings are not restored;
+    test_indices are the split the run held out (recomputed from its config and data)."""
+    import dataclasses
+
+    from flax import serialization
+
+    from spffo_jax.models import Normalizer
+
+    with open(os.path.join(run_dir, "config.json")) as f:
+        saved = json.load(f)
+    fields = {f.name for f in dataclasses.fields(spffo.Config)}
+    raw = {k: v for k, v in saved["config"].items() if k in fields and k != "task_constraints"}
+    raw["hidden_sizes"] = tuple(raw["hidden_sizes"])
+    cfg = spffo.Config(**raw)  # the constraints shaped the fit; using it needs none
+    with open(os.path.join(run_dir, "model.msgpack"), "rb") as f:
+        blob = serialization.msgpack_restore(f.read())
+    params = jax.tree.map(jnp.asarray, blob["params"])
+    normalizer = Normalizer(*(jnp.asarray(blob["normalizer"][k]) for k in Normalizer._fields))
+    low = params["params"]["low"]
+    last = sorted(low, key=lambda name: int(name.split("_")[-1]))[-1]
+    act_dim = low[last]["kernel"].shape[-1] // (2 * cfg.num_options)
+    seeds = tuple(saved.get("seeds", [cfg.seed]))
+    test_indices = np.array([], int)
+    if os.path.exists(saved.get("data", "")):
+        test_indices = Demonstrations.load(saved["data"]).split_indices(cfg.test_fraction, cfg.split_seed)[1]
+    zeros = np.zeros(len(seeds))
+    return spffo.FitResult(cfg, seeds, params, normalizer, int(normalizer.mean.shape[-1]), int(act_dim), {},
+                           zeros.astype(int), zeros, 0, 0, 0.0, test_indices)
 
 
 def main(argv=None) -> int:

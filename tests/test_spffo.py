@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from spffo_jax import constraints as cons
-from spffo_jax import spffo, synthetic
+from spffo_jax import inference, spffo, synthetic
 from spffo_jax.metrics import option_recovery
 
 
@@ -38,6 +38,30 @@ def test_fisher_identity_grad_of_log_likelihood_equals_grad_of_q(small_ds, small
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3, atol=2e-4)
     # And Q is not the likelihood: the identity is about gradients, not values.
     assert abs(float(log_lik(state.params)) - float(q(state.params))) > 1.0
+
+
+def test_head_smoothing_spreads_the_low_level_weights_over_options_on_valid_steps_only():
+    # A hand-made chain of 2 trajectories (the second padded after 2 steps), K = 3.
+    k, steps = 3, 4
+    key = jax.random.PRNGKey(7)
+    log_emit = jax.random.normal(key, (2, steps, k))
+    log_trans = jax.nn.log_softmax(jax.random.normal(jax.random.PRNGKey(8), (2, steps, k, k)), -1)
+    log_init = jax.nn.log_softmax(jnp.zeros((2, k)), -1)
+    chain = spffo.ChainPotentials(log_init, log_trans, log_emit)
+    mask = jnp.array([[True] * 4, [True, True, False, False]])
+    post = jax.vmap(inference.forward_backward)(log_init, log_trans, log_emit, mask)
+    gamma = np.exp(np.asarray(post.log_gamma))
+    rest = float(spffo.expected_log_likelihood(chain, post) - np.sum(gamma * np.asarray(log_emit)))
+    emit = np.asarray(log_emit)
+    for eps in (0.0, 0.3, 1.0):
+        w = (1 - eps) * gamma + eps / k * np.asarray(mask)[..., None]
+        np.testing.assert_allclose(float(spffo.expected_log_likelihood(chain, post, eps)),
+                                   np.sum(w * emit) + rest, rtol=1e-5)
+    # eps = 1: every head gets the same weight, 1/K per valid step; padding gets none.
+    np.testing.assert_allclose(float(spffo.expected_log_likelihood(chain, post, 1.0)) - rest,
+                               emit[np.asarray(mask)].sum() / k, rtol=1e-5)
+    with pytest.raises(ValueError, match="head_smoothing"):
+        spffo.Config(head_smoothing=1.5)
 
 
 def test_train_step_ignores_padded_steps(small_ds, small_cfg):
@@ -174,6 +198,28 @@ def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg):
     assert acts.shape == (8, 25, 2) and opts.shape == (8, 25)
     assert np.all((np.asarray(opts) >= 0) & (np.asarray(opts) < small_cfg.num_options))
     assert np.all(np.isfinite(np.asarray(acts)))
+
+
+def test_marginal_policy_acts_with_the_belief_weighted_mean_of_the_option_heads(small_ds, small_cfg):
+    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+    params, init_carry, marginal = spffo.make_policy(result, sample_option=False, marginal=True)
+    _, _, argmax = spffo.make_policy(result, sample_option=False)
+    obs = jax.random.normal(jax.random.PRNGKey(3), (6, small_ds.obs_dim))
+    carry_m, carry_a = init_carry(), init_carry()
+    for t in range(obs.shape[0]):
+        key = jax.random.PRNGKey(t)
+        a_m, carry_m = marginal(params, carry_m, obs[t], key)
+        a_a, carry_a = argmax(params, carry_a, obs[t], key)
+        # the same belief and option; by hand: sum_o b_t(o) mean_o(s_t) against the argmax head
+        np.testing.assert_array_equal(np.asarray(carry_m.log_belief), np.asarray(carry_a.log_belief))
+        _, mean, _ = spffo.heads(result.cfg, small_ds.act_dim, params, result.normalizer, obs[t])
+        belief = np.exp(np.asarray(carry_m.log_belief[: small_cfg.num_options], np.float64))
+        np.testing.assert_allclose(np.asarray(a_m), belief @ np.asarray(mean, np.float64), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a_a), np.asarray(mean)[int(carry_a.option)], rtol=1e-6)
+        assert int(carry_m.option) == int(np.argmax(belief))
+    assert belief.max() < 0.999 and not np.allclose(np.asarray(a_m), np.asarray(a_a))  # a split belief blends heads
+    with pytest.raises(ValueError, match="sample_option=False"):
+        spffo.make_policy(result, sample_option=True, marginal=True)
 
 
 def test_most_likely_option_is_the_filtered_marginal_of_the_option_chain():

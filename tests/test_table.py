@@ -70,10 +70,15 @@ def test_biped_report_lists_gait_numbers_side_by_side(tmp_path):
         _summary(runs, "biped", method, [10.0, 20.0], method.replace(" ", "_"))
         path = runs / "biped" / method.lower() / method.replace(" ", "_") / "summary.json"
         s = json.loads(path.read_text())
-        path.write_text(json.dumps({**s, "gait": gait}))
+        extra = {"gait": gait}
+        if method == "SPFFO":  # the option-marginal variant gets a row of its own, with its own return
+            extra.update(gait_marginal={**gait, "fall_free_fraction": {"mean": 0.9, "std": 0.05}},
+                         return_marginal={"mean": 30.0, "std": 1.0, "per_seed": [29.0, 31.0]})
+        path.write_text(json.dumps({**s, **extra}))
     _summary(runs, "ant", "SPFFO", [1.0], "x")  # not the biped: not in the report
     assert make_table.main(["--runs", str(runs), "--out", str(tmp_path / "out")]) == 0
     md = (tmp_path / "out" / "biped.md").read_text().splitlines()
     rows = [line for line in md if line.startswith("| ") and "---" not in line][1:]
-    assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| SPFFO (plain EM)", "| BC"]
+    assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| SPFFO, marginal action", "| SPFFO (plain EM)", "| BC"]
     assert "| 2 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
+    assert "| 2 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]

@@ -77,6 +77,23 @@ def test_outputs_and_summary(data_file, tmp_path):
     row = json.loads(open(os.path.join(out, "metrics.jsonl")).readline())
     for key in ("loss", "q", "log_likelihood", "usage", "multiplier/option_usage", "heldout_ll"):
         assert key in row, key
+    # load_model gives back the fitted model: its held-out likelihood is the one the run reported.
+    from spffo_jax import spffo, train
+    from spffo_jax.data import Demonstrations
+
+    model = train.load_model(out)
+    test = Demonstrations.load(data_file).subset(model.test_indices)
+    ll = float(np.sum(spffo.log_likelihood(model, test, 0)) / test.mask.sum())
+    np.testing.assert_allclose(ll, summary["heldout_log_likelihood_per_step"]["mean"], rtol=1e-4)
+    assert model.seeds == (4,) and model.cfg.num_options == 3 and model.act_dim == 2
+    # experiments/option_diagnostics.py reads the same model; acting with the posterior's own
+    # option is, by definition, each head's error on its own steps.
+    from experiments import option_diagnostics
+
+    (diag,) = [option_diagnostics.diagnose(model, test, 0)]
+    assert 0.0 <= diag["filter_agreement"] <= 1.0 and diag["seed"] == 4
+    np.testing.assert_allclose(diag["mse_smoothed_option"], diag["mse_on_option"], rtol=1e-9)
+    assert option_diagnostics.main(["--run", str(tmp_path / "nothing")]) == 2
     # A second run into the same directory without --resume is refused.
     again = run(["--data", data_file, "--seeds", "4", "--max-epochs", "10", "--out", out] + COMMON)
     assert again.returncode == 2 and "--resume" in again.stderr
