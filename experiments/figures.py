@@ -139,12 +139,13 @@ def fig3(found: dict, path: Path) -> bool:
     return True
 
 
-def write_all(found: dict, out: Path) -> list[str]:
-    """Every figure that the runs in `found` (make_table.collect) allow; returns what was written."""
+def write_all(found: dict, out: Path, curves: bool = True) -> list[str]:
+    """Every figure that the runs in `found` (make_table.collect) allow; returns what was written.
+    curves=False leaves fig2_curves.png alone."""
     import matplotlib
 
     matplotlib.use("Agg")
-    tasks = fig2(found, out / "fig2_curves.png")
+    tasks = fig2(found, out / "fig2_curves.png") if curves else []
     wrote = [f"fig2_curves.png ({', '.join(tasks)})"] if tasks else []
     if fig3(found, out / "fig3_biped_curves.png"):
         wrote.append("fig3_biped_curves.png")

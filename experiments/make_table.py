@@ -4,7 +4,9 @@
 
 Also writes results/biped.md (the biped runs' gait reports side by side) and the figures of
 experiments/figures.py. Reads every runs/<task>/<method>/**/summary.json written by `spffo_jax.experiment`. For each
-(method, task) the run with the most seeds counts (the latest among equals). Cells are
+(method, task) the run with the most seeds counts (the latest among equals). The cells are
+merged into results/table2_cells.json, which keeps those whose run is not on this machine
+(a run found now replaces a stored cell unless the stored one has more seeds). Cells are
 mean ± std over seeds of the episode return of the deterministic-option policy; a method
 not run on a task is empty; the best mean per column is bold where two or more methods ran. Two more tables follow in the
 markdown: normalised score and option-recovery accuracy against the hidden mode.
@@ -93,6 +95,37 @@ def write_biped(found: dict, path: Path) -> bool:
     return True
 
 
+# The cells of every table, kept across machines: runs/ is not committed, so a table rebuilt on a
+# fresh checkout would otherwise lose every cell whose run lives elsewhere.
+CELLS_FILE = "table2_cells.json"
+CELL_METRICS = {"return": "return_deterministic", "normalized_score": "normalized_score_deterministic",
+                "option_accuracy": "option_accuracy"}
+
+
+def cells_from_runs(found: dict) -> dict:
+    """{"method|task": cell} from collect()'s summaries; a cell holds the three tables' statistics
+    ({"mean", "std"} or None), the number of seeds, episodes per seed, device and run directory."""
+    out = {}
+    for (method, task), (s, where) in found.items():
+        r = s["return_deterministic"]
+        cell = {"method": method, "task": task, "seeds": len(r["per_seed"]), "episodes": r.get("episodes_per_seed"),
+                "device": s.get("device", "?"), "run": where}
+        for name, key in CELL_METRICS.items():
+            stat = s.get(key)
+            cell[name] = None if stat is None else {"mean": float(stat["mean"]), "std": float(stat["std"])}
+        out[f"{method}|{task}"] = cell
+    return out
+
+
+def merge_cells(stored: dict, new: dict) -> dict:
+    """A run found now replaces the stored cell unless that one has more seeds (collect's rule)."""
+    merged = dict(stored)
+    for key, cell in new.items():
+        if key not in merged or cell["seeds"] >= merged[key]["seeds"]:
+            merged[key] = cell
+    return merged
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", default="runs")
@@ -101,15 +134,23 @@ def main(argv=None) -> int:
     found = collect(Path(opts.runs))
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    ret_rows, ret_lines = _grid(found, lambda s: s["return_deterministic"], lambda st: f"{st['mean']:.1f} ± {st['std']:.1f}")
-    _, score_lines = _grid(found, lambda s: s.get("normalized_score_deterministic"), lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
-    _, acc_lines = _grid(found, lambda s: s.get("option_accuracy"), lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
-    sources = [f"- {m} on {t}: `{where}` ({len(s['return_deterministic']['per_seed'])} seeds, "
-               f"{s['return_deterministic']['episodes_per_seed']} episodes each, {s.get('device', '?')})"
-               for (m, t), (s, where) in sorted(found.items())]
+    store = out / CELLS_FILE
+    stored = json.loads(store.read_text()) if store.exists() else {}
+    cells = merge_cells(stored, cells_from_runs(found))
+    store.write_text(json.dumps(dict(sorted(cells.items())), indent=1) + "\n")
+    by_key = {(c["method"], c["task"]): (c, c["run"]) for c in cells.values()}
+    ret_rows, ret_lines = _grid(by_key, lambda c: c["return"], lambda st: f"{st['mean']:.1f} ± {st['std']:.1f}")
+    _, score_lines = _grid(by_key, lambda c: c["normalized_score"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    _, acc_lines = _grid(by_key, lambda c: c["option_accuracy"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    kept = sorted(k for k, (c, run) in by_key.items() if k not in found or found[k][1] != run)
+    sources = [f"- {m} on {t}: `{c['run']}` ({c['seeds']} seeds, {c['episodes']} episodes each, {c['device']})"
+               + (" (kept from an earlier `make table`: the run is not under --runs here)" if (m, t) in kept else "")
+               for (m, t), (c, _) in sorted(by_key.items())]
     md = ["# Table 2: episode return (mean ± std over seeds)", "",
           "Deterministic option choice, mean low-level action, in the MJX env; written by "
-          "`experiments/make_table.py` from the runs listed at the end. Empty: not run yet.", "", *ret_lines, "",
+          "`experiments/make_table.py` from the runs listed at the end (their cells are kept in "
+          f"`{CELLS_FILE}`, so a cell survives on a machine that lacks its run). Empty: not run yet.", "",
+          *ret_lines, "",
           "## Normalised score (R - R_random) / (R_expert - R_random)", "", *score_lines, "",
           "## Option recovery: accuracy against the hidden mode (held-out demos)", "", *acc_lines, "",
           "## Runs", "", *(sources or ["- none yet"])]
@@ -123,7 +164,11 @@ def main(argv=None) -> int:
         print(f"biped gait report -> {out / 'biped.md'}")
     from figures import write_all  # here: figures imports this module's names
 
-    wrote = write_all(found, out)
+    # Curves come from the runs themselves: where cells were kept without their run, the figure
+    # of Table 2's curves would lose their panels, so the existing one stays.
+    wrote = write_all(found, out, curves=not kept)
+    if kept:
+        print(f"fig2_curves.png left as it was: {len(kept)} cells have no run under {opts.runs}")
     print(f"figures -> {out}: " + (", ".join(wrote) if wrote else "none (no runs with curves)"))
     print(f"{len(found)} (method, task) cells -> {out / 'table2.md'}, {out / 'table2.csv'}")
     return 0

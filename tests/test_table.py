@@ -82,3 +82,25 @@ def test_biped_report_lists_gait_numbers_side_by_side(tmp_path):
     assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| SPFFO, marginal action", "| SPFFO (plain EM)", "| BC"]
     assert "| 2 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
     assert "| 2 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]
+
+
+def test_cells_survive_a_machine_without_their_runs(tmp_path):
+    out = tmp_path / "out"
+    first, second = tmp_path / "runs1", tmp_path / "runs2"
+    _summary(first, "ant", "SPFFO", [100.0, 200.0], "a")
+    assert make_table.main(["--runs", str(first), "--out", str(out)]) == 0
+    # A fresh checkout: the ant run is gone, a biped run and a 1-seed ant rerun are here.
+    _summary(second, "biped", "BC", [10.0, 20.0], "b")
+    _summary(second, "ant", "SPFFO", [5.0], "c")
+    assert make_table.main(["--runs", str(second), "--out", str(out)]) == 0
+    md = (out / "table2.md").read_text()
+    assert "| SPFFO |  |  |  |  |  |  | 150.0 ± 50.0 |  |  |" in md  # the 2-seed cell stays
+    assert "| BC |  |  |  |  | 15.0 ± 5.0 |  |  |  |  |" in md
+    kept = [line for line in md.splitlines() if line.startswith("- SPFFO on ant")]
+    assert len(kept) == 1 and "kept from an earlier" in kept[0] and "(2 seeds" in kept[0]
+    cells = json.loads((out / make_table.CELLS_FILE).read_text())
+    assert set(cells) == {"SPFFO|ant", "BC|biped"} and cells["SPFFO|ant"]["option_accuracy"]["mean"] == 0.5
+    # More seeds replace a stored cell.
+    _summary(second, "ant", "SPFFO", [1.0, 2.0, 3.0], "d")
+    assert make_table.main(["--runs", str(second), "--out", str(out)]) == 0
+    assert "| SPFFO |  |  |  |  |  |  | 2.0 ± 0.8 |  |  |" in (out / "table2.md").read_text()
