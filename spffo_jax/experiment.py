@@ -59,6 +59,11 @@ BASELINES = {"bc": Baseline(False, False, False, False), "pffo": Baseline(True, 
              "hips": Baseline(False, False, False, True), "iswbc": Baseline(False, True, False, False),
              "dvl": Baseline(False, True, False, False), "option_gail": Baseline(True, False, True, True, online=True)}
 DEFAULT_OPTIONS = 4
+# On the biped a pi_L head acting one step off its option makes the robot fall: with plain EM its
+# error there is larger than the zero action's (experiments/option_diagnostics.py), and the
+# filtered option is off on about 1% of steps, at the switches. eps = 0.5 cut that error about
+# 5x and two of three seeds walked (results/biped.md).
+BIPED_HEAD_SMOOTHING = 0.5
 
 
 def _other_k(method: str, options: int) -> bool:
@@ -105,8 +110,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='overrides of a baseline\'s Config fields, e.g. \'{"num_envs": 64}\' for Option-GAIL')
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
-    p.add_argument("--head-smoothing", type=float, default=0.0,
-                   help="SPFFO: weight eps/K of every step on every pi_L head in the M-step (Config.head_smoothing)")
+    p.add_argument("--head-smoothing", type=float, default=None,
+                   help="SPFFO: weight eps/K of every step on every pi_L head in the M-step (Config.head_smoothing; "
+                        f"default {BIPED_HEAD_SMOOTHING} on the biped, 0 elsewhere)")
     p.add_argument("--physics-constraints", dest="physics", action="store_true", default=None,
                    help="Table 1's torque and foot-box limits in the M-step (default: on for the biped)")
     p.add_argument("--no-physics-constraints", dest="physics", action="store_false")
@@ -259,6 +265,8 @@ def main(argv=None) -> int:
             return _fail(f"{e} ({METHODS[args.method]} needs imperfect demos: make them with "
                          f"`python experiments/make_supplementary.py --tasks {args.task}`)")
     physics = args.task == "biped" if args.physics is None else args.physics
+    if args.head_smoothing is None:
+        args.head_smoothing = BIPED_HEAD_SMOOTHING if args.task == "biped" else 0.0
     if args.method == "spffo_plain":
         if args.physics:
             return _fail("--method spffo_plain is SPFFO without Lagrangian constraints: drop --physics-constraints")

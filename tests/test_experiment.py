@@ -36,7 +36,7 @@ def run(biped_demos, tmp_path_factory):
 
 def test_summary_has_returns_scores_and_recovery(run):
     s = json.loads((run / "summary.json").read_text())
-    for name in ("deterministic", "stochastic"):
+    for name in ("deterministic", "marginal", "stochastic"):
         r = s[f"return_{name}"]
         assert len(r["per_seed"]) == 2 and np.all(np.isfinite(r["per_seed"])) and r["episodes_per_seed"] == 2
         expected = (np.mean(r["per_seed"]) - (-100.0)) / (30.0 - (-100.0))
@@ -49,6 +49,9 @@ def test_summary_has_returns_scores_and_recovery(run):
         assert len(gait[key]["per_seed"]) == 2 and all(0 <= v <= 1 for v in gait[key]["per_seed"])
     assert all(0 < v <= 20 for v in gait["mean_steps_alive"]["per_seed"]) and np.isfinite(gait["expert_speed"])
     assert (run / "fig4_biped_walk.png").stat().st_size > 0
+    # the option-marginal variant gets a gait report (and figure) of its own
+    assert s["gait_marginal"]["variant"] == "marginal" and len(s["gait_marginal"]["fall_free_fraction"]["per_seed"]) == 2
+    assert (run / "fig4_biped_walk_marginal.png").stat().st_size > 0
 
 
 def test_evaluations_between_chunks_and_figures(run):
@@ -67,6 +70,7 @@ def test_evaluations_between_chunks_and_figures(run):
             assert 0 <= np.min(row[f"violation/{name}"]) <= np.max(row[f"violation/{name}"]) <= 1
     config = json.loads((run / "config.json").read_text())
     assert config["config"]["task_constraints"] == ["torque", "foot_box"]
+    assert config["config"]["head_smoothing"] == experiment.BIPED_HEAD_SMOOTHING == 0.5  # the biped's default
 
 
 def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
