@@ -213,8 +213,12 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
 
     init_carry, policy_fn = policy
     expert_speed = float(np.asarray(ds.obs[..., 4], np.float32)[ds.mask].mean())
-    rec = biped_gait.record(env, clipped(policy_fn, ds), init_carry, params, jax.random.PRNGKey(777),
-                            episodes, steps, batched_params=True)
+    # One seed per program: all seeds in one (5 x 64 episodes) hung on the 2-core CPU, every
+    # thread idle, while the one-seed programs run; the episodes' keys are the same either way.
+    num_seeds = jax.tree.leaves(params)[0].shape[0]
+    per_seed_recs = [biped_gait.record(env, clipped(policy_fn, ds), init_carry, jax.tree.map(lambda x, i=i: x[i], params),
+                                       jax.random.PRNGKey(777), episodes, steps) for i in range(num_seeds)]
+    rec = jax.tree.map(lambda *xs: np.stack(xs), *per_seed_recs)
     per_seed = [biped_gait.summarize(jax.tree.map(lambda x, i=i: x[i], rec), expert_speed)
                 for i in range(rec["alive"].shape[0])]
     figure = "fig4_biped_walk.png" if variant == "deterministic" else f"fig4_biped_walk_{variant}.png"
