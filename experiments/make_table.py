@@ -74,12 +74,12 @@ def write_biped(found: dict, path: Path) -> bool:
     lines = ["# Biped: the imitated policy walking in MJX (issue 8)", "",
              f"Deterministic policy of each seed (the most likely option's mean action; rows marked 'marginal action': "
              "the mean action averaged over the same option belief), "
-             f"{g0['episodes_per_seed']} episodes x {g0['seconds']:.0f} s per seed, "
+             f"episodes of {g0['seconds']:.0f} s, "
              "mean ± std over seeds; written by `experiments/make_table.py` from the runs' `summary.json` (`gait`). "
              "Targets: fall-free >= 0.95, speed ratio within 0.8-1.2 of the expert's, Table 1 ranges on >= 99% of "
              f"steps. The expert's speed is the demos' mean forward pelvis velocity ({g0['expert_speed']:.3f} m/s); "
              "the expert itself: 64/64 episodes fall-free, Table 1 on 99.97% of steps (`experiments/biped_walk.py`).", "",
-             "| method | seeds | fall-free | steps alive (of " + f"{g0['seconds'] / 0.02:.0f}" + ") | speed / expert | "
+             "| method | seeds x episodes | fall-free | steps alive (of " + f"{g0['seconds'] / 0.02:.0f}" + ") | speed / expert | "
              "Table 1 within | option accuracy | return | run |", "|---|---|---|---|---|---|---|---|---|"]
     for method, s, where in rows:
         # SPFFO runs also report the option-marginal action (experiment.SPFFO_VARIANTS), a row of its own.
@@ -87,7 +87,8 @@ def write_biped(found: dict, path: Path) -> bool:
             g = s.get("gait" if variant == "deterministic" else f"gait_{variant}")
             if g is None:
                 continue
-            lines.append(f"| {name} | {len(s['return_deterministic']['per_seed'])} | {_cell(g['fall_free_fraction'], 2)} | "
+            lines.append(f"| {name} | {len(s['return_deterministic']['per_seed'])} x {g['episodes_per_seed']} | "
+                         f"{_cell(g['fall_free_fraction'], 2)} | "
                          f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
                          f"{_cell(g['table1_within_fraction'], 3)} | {_cell(s.get('option_accuracy'), 2)} | "
                          f"{_cell(s.get(f'return_{variant}'))} | `{where}` |")

@@ -80,8 +80,8 @@ def test_biped_report_lists_gait_numbers_side_by_side(tmp_path):
     md = (tmp_path / "out" / "biped.md").read_text().splitlines()
     rows = [line for line in md if line.startswith("| ") and "---" not in line][1:]
     assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| SPFFO, marginal action", "| SPFFO (plain EM)", "| BC"]
-    assert "| 2 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
-    assert "| 2 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]
+    assert "| 2 x 64 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
+    assert "| 2 x 64 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]
 
 
 def test_cells_survive_a_machine_without_their_runs(tmp_path):
