@@ -204,7 +204,7 @@ def over_seeds(values) -> dict:
 
 def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, episodes: int, steps: int,
                 variant: str = "deterministic") -> dict:
-    """The biped's issue-8 numbers for one evaluation variant of every seed (one program):
+    """The biped's issue-8 numbers for one evaluation variant of every seed (one program per seed):
     fall-free fraction, forward speed against the expert's, Table 1 fraction; fig4_biped_walk.png
     (fig4_biped_walk_<variant>.png for other variants than the deterministic one: gait plots of
     seed 0's first episode). The expert's speed is the mean forward pelvis velocity (obs[4],
@@ -216,13 +216,11 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
     # One seed per program: all seeds in one (5 x 64 episodes) hung on the 2-core CPU, every
     # thread idle, while the one-seed programs run; the episodes' keys are the same either way.
     num_seeds = jax.tree.leaves(params)[0].shape[0]
-    per_seed_recs = [biped_gait.record(env, clipped(policy_fn, ds), init_carry, jax.tree.map(lambda x, i=i: x[i], params),
-                                       jax.random.PRNGKey(777), episodes, steps) for i in range(num_seeds)]
-    rec = jax.tree.map(lambda *xs: np.stack(xs), *per_seed_recs)
-    per_seed = [biped_gait.summarize(jax.tree.map(lambda x, i=i: x[i], rec), expert_speed)
-                for i in range(rec["alive"].shape[0])]
+    recs = [biped_gait.record(env, clipped(policy_fn, ds), init_carry, jax.tree.map(lambda x, i=i: x[i], params),
+                              jax.random.PRNGKey(777), episodes, steps) for i in range(num_seeds)]
+    per_seed = [biped_gait.summarize(rec, expert_speed) for rec in recs]
     figure = "fig4_biped_walk.png" if variant == "deterministic" else f"fig4_biped_walk_{variant}.png"
-    biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(out / figure),
+    biped_gait.plot(recs[0], str(out / figure),
                     title=f"{label} on the biped: seed 0, episode 0 ({variant} policy, MJX)",
                     reference_speed=expert_speed)
     keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "mean_steps_alive", "mean_speed")
