@@ -38,10 +38,10 @@ def table1_ok(torque, force, foot_pos):
     return ok
 
 
-def record(env: B.Biped, policy_fn: Callable, init_carry: Callable | None, params: Any, key: jax.Array,
-           episodes: int, steps: int, batched_params: bool = False) -> dict[str, np.ndarray]:
-    """Roll `episodes` episodes of `steps` control steps; numpy arrays with leading [E, steps]
-    ([S, E, steps] with `batched_params`: params with a leading seed axis, one program).
+def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None, episodes: int, steps: int,
+                  batched_params: bool = False) -> Callable[[Any, jax.Array], dict[str, np.ndarray]]:
+    """`recorder(params, key)`: `record` as one jitted program, compiled on the first call and
+    reused for every params of the same shapes (one per training seed, say).
 
     Keys: torque [10], contact_force [2, 3], foot_pos [2, 3], v_x, height, sole_z [2], x,
     alive (bool: the step happened before any fall), option (int, -1 without options).
@@ -68,10 +68,22 @@ def record(env: B.Biped, policy_fn: Callable, init_carry: Callable | None, param
         _, rec = jax.lax.scan(body, (state, carry, jnp.array(False)), jax.random.split(policy_key, steps))
         return rec
 
-    keys = jax.random.split(key, episodes)
     per_params = jax.vmap(episode, in_axes=(None, 0))
-    run = jax.vmap(per_params, in_axes=(0, None)) if batched_params else per_params
-    return jax.tree.map(np.asarray, jax.jit(run)(params, keys))
+    run = jax.jit(jax.vmap(per_params, in_axes=(0, None)) if batched_params else per_params)
+
+    def recorder(params, key):
+        return jax.tree.map(np.asarray, run(params, jax.random.split(key, episodes)))
+
+    return recorder
+
+
+def record(env: B.Biped, policy_fn: Callable, init_carry: Callable | None, params: Any, key: jax.Array,
+           episodes: int, steps: int, batched_params: bool = False) -> dict[str, np.ndarray]:
+    """Roll `episodes` episodes of `steps` control steps; numpy arrays with leading [E, steps]
+    ([S, E, steps] with `batched_params`: params with a leading seed axis, one program).
+    Keys as in `make_recorder`; build a recorder instead to record several params without
+    compiling again."""
+    return make_recorder(env, policy_fn, init_carry, episodes, steps, batched_params)(params, key)
 
 
 def summarize(rec: dict[str, np.ndarray], reference_speed) -> dict:

@@ -108,6 +108,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="biped: episodes per seed of the final gait report (default 16 on CPU, 64 on GPU; 0: skip)")
     p.add_argument("--baseline-config", default=None, metavar="JSON",
                    help='overrides of a baseline\'s Config fields, e.g. \'{"num_envs": 64}\' for Option-GAIL')
+    p.add_argument("--hidden", type=int, nargs="+", default=None, metavar="H",
+                   help="SPFFO's MLP hidden sizes (default (64, 64)); baselines take theirs in --baseline-config")
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
     p.add_argument("--head-smoothing", type=float, default=None,
@@ -216,8 +218,8 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
     # One seed per program: all seeds in one (5 x 64 episodes) hung on the 2-core CPU, every
     # thread idle, while the one-seed programs run; the episodes' keys are the same either way.
     num_seeds = jax.tree.leaves(params)[0].shape[0]
-    recs = [biped_gait.record(env, clipped(policy_fn, ds), init_carry, jax.tree.map(lambda x, i=i: x[i], params),
-                              jax.random.PRNGKey(777), episodes, steps) for i in range(num_seeds)]
+    recorder = biped_gait.make_recorder(env, clipped(policy_fn, ds), init_carry, episodes, steps)  # compiled once
+    recs = [recorder(jax.tree.map(lambda x, i=i: x[i], params), jax.random.PRNGKey(777)) for i in range(num_seeds)]
     per_seed = [biped_gait.summarize(rec, expert_speed) for rec in recs]
     figure = "fig4_biped_walk.png" if variant == "deterministic" else f"fig4_biped_walk_{variant}.png"
     biped_gait.plot(recs[0], str(out / figure),
@@ -284,7 +286,8 @@ def main(argv=None) -> int:
         cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
                            eval_every=args.eval_every, task_constraints=task_constraints,
                            min_usage=None if args.no_usage_constraint else args.min_usage,
-                           head_smoothing=args.head_smoothing)
+                           head_smoothing=args.head_smoothing,
+                           **({"hidden_sizes": tuple(args.hidden)} if args.hidden else {}))
     except ValueError as e:
         return _fail(str(e))
     if args.eval_every_epochs is None:
@@ -299,6 +302,9 @@ def main(argv=None) -> int:
             return _fail(str(e))
     elif args.baseline_config:
         return _fail("--baseline-config is for the baselines; SPFFO takes its own flags")
+    if args.hidden and args.method in BASELINES:
+        return _fail(f"--hidden is SPFFO's; give {METHODS[args.method]} hidden sizes with --baseline-config "
+                     "'{\"hidden_sizes\": [...]}'")
     run_dir = args.method + (f"-k{args.options}" if _other_k(args.method, args.options) else "")
     out = Path(args.out or REPO_ROOT / "runs" / args.task / run_dir / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     resumed_epoch = 0

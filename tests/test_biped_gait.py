@@ -57,3 +57,19 @@ def test_record_a_standing_policy_in_mjx(tmp_path):
     assert s["fall_free_fraction"] == 1.0 and abs(s["mean_speed"]) < 0.2  # standing, not walking
     biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(tmp_path / "g.png"))
     assert (tmp_path / "g.png").stat().st_size > 0
+
+
+def test_a_recorder_compiles_once_for_params_of_the_same_shapes():
+    env = biped.Biped(episode_length=11)
+    traces = []
+
+    def lean(params, carry, obs, key):
+        traces.append(1)  # runs only while jax traces the program
+        return jnp.zeros(10) + params, carry
+
+    recorder = biped_gait.make_recorder(env, lean, None, episodes=2, steps=3)
+    a = recorder(jnp.zeros((), jnp.float32), jax.random.PRNGKey(0))
+    first = len(traces)  # lax.scan may trace its body more than once
+    b = recorder(jnp.asarray(0.5, jnp.float32), jax.random.PRNGKey(0))
+    assert first >= 1 and len(traces) == first
+    assert a["torque"].shape == (2, 3, 10) and not np.allclose(a["torque"], b["torque"])  # params do reach it
