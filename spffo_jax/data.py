@@ -168,6 +168,31 @@ class Demonstrations:
             meta=dict(self.meta),
         )
 
+    def windows(self, length: int) -> "Demonstrations":
+        """Every trajectory cut into consecutive pieces of ``length`` steps, each a trajectory of
+        its own (the last piece of each padded with mask False); pieces without a valid step are
+        dropped. More, shorter trajectories give more batches of Table 3's size per epoch; each
+        piece starts its option chain afresh. Shapes [N', length, ...], N' <= N * ceil(T / length).
+        """
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or length < 1:
+            raise DataError(f"windows: length must be a positive integer, got {length!r}")
+        n, t = self.num_trajectories, self.horizon
+        pieces = -(-t // length)
+        pad = pieces * length - t
+
+        def cut(x, fill):
+            if x is None:
+                return None
+            widths = [(0, 0), (0, pad)] + [(0, 0)] * (x.ndim - 2)
+            x = np.pad(x, widths, constant_values=fill)
+            return x.reshape((n * pieces, length) + x.shape[2:])
+
+        mask = cut(self.mask, False)
+        keep = mask.any(axis=1)
+        out = {k: cut(getattr(self, k), False if k == "mask" else 0) for k in _FILE_FIELDS}
+        return Demonstrations(**{k: None if v is None else v[keep] for k, v in out.items()},
+                              meta={**self.meta, "windows": {"length": int(length), "parent_num_trajectories": n}})
+
     def split_indices(self, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """Sorted (train, test) trajectory indices of a random disjoint split, deterministic given seed.
 

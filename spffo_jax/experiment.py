@@ -110,6 +110,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help='overrides of a baseline\'s Config fields, e.g. \'{"num_envs": 64}\' for Option-GAIL')
     p.add_argument("--hidden", type=int, nargs="+", default=None, metavar="H",
                    help="SPFFO's MLP hidden sizes (default (64, 64)); baselines take theirs in --baseline-config")
+    p.add_argument("--train-window", type=int, default=None, metavar="STEPS",
+                   help="train on the demos cut into pieces of STEPS steps (more batches per epoch); default whole")
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
     p.add_argument("--head-smoothing", type=float, default=None,
@@ -286,7 +288,7 @@ def main(argv=None) -> int:
         cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
                            eval_every=args.eval_every, task_constraints=task_constraints,
                            min_usage=None if args.no_usage_constraint else args.min_usage,
-                           head_smoothing=args.head_smoothing,
+                           head_smoothing=args.head_smoothing, train_window=args.train_window,
                            **({"hidden_sizes": tuple(args.hidden)} if args.hidden else {}))
     except ValueError as e:
         return _fail(str(e))

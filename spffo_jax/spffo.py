@@ -59,6 +59,11 @@ class Config:
     # action away from its own option's states, where a closed-loop policy that switches a
     # step early or late asks it to act.
     head_smoothing: float = 0.0
+    # Train on the training trajectories cut into pieces of this many steps (Demonstrations.windows),
+    # each starting its chain afresh; None trains on whole trajectories. With few long demos (the
+    # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
+    # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
+    train_window: int | None = None
     # E-step by associative scan (True) or sequential scan (False); None picks by backend:
     # parallel on accelerators, where it is ~8x faster (results/bench_inference_gpu.md), and
     # sequential on CPU, where the parallel one's O(K^3) work makes it slower.
@@ -78,6 +83,7 @@ class Config:
             "patience": self.patience is None or self.patience >= 1,
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
+            "train_window": self.train_window is None or self.train_window >= 1,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -357,10 +363,11 @@ def fit(
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train = make_batch(ds, train_idx)
+    train_ds = ds.subset(train_idx)
+    pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
+    train = make_batch(pieces, np.arange(pieces.num_trajectories))
     test = make_batch(ds, test_idx)
     num_seeds = len(seeds)
-    train_ds = ds.subset(train_idx)
     states = _stack([init_state(cfg, train_ds, jax.random.PRNGKey(s)) for s in seeds])
     normalizer = jax.tree.map(lambda x: x[0], states.normalizer)
     heldout = _heldout_fn(cfg, test)
@@ -396,7 +403,8 @@ def fit(
 
     def run_chunk(state, num_epochs):
         if num_epochs not in chunks:
-            chunks[num_epochs] = jax.jit(jax.vmap(make_train_chunk(cfg, len(train_idx), num_epochs), in_axes=(0, None)))
+            chunks[num_epochs] = jax.jit(jax.vmap(make_train_chunk(cfg, pieces.num_trajectories, num_epochs),
+                                                  in_axes=(0, None)))
         return chunks[num_epochs](state, train)
 
     checkpoint_every = checkpoint_every or cfg.eval_every

@@ -40,3 +40,13 @@ def test_bc_learns_and_matches_spffo_k1(markov_ds):
     test = markov_ds.subset(res.test_indices)
     act, _ = policy(params, (), jnp.asarray(test.obs[0, 0], jnp.float32), jax.random.PRNGKey(0))
     assert act.shape == (markov_ds.act_dim,) and np.all(np.isfinite(np.asarray(act)))
+
+
+def test_bc_train_window_trains_on_pieces(markov_ds):
+    cfg = bc.Config(hidden_sizes=(16,), max_epochs=6, eval_every=2, patience=None, batch_size=8)
+    whole = bc.fit(markov_ds, cfg, seeds=[0])
+    same = bc.fit(markov_ds, bc.Config(**{**cfg.__dict__, "train_window": markov_ds.horizon}), seeds=[0])
+    short = bc.fit(markov_ds, bc.Config(**{**cfg.__dict__, "train_window": 10}), seeds=[0])
+    first = [np.asarray(jax.tree.leaves(r.params)[0]) for r in (whole, same, short)]
+    np.testing.assert_array_equal(first[0], first[1])  # pieces as long as the horizon: the same fit
+    assert not np.allclose(first[0], first[2])  # five times the batches per epoch

@@ -371,3 +371,29 @@ def test_split_keeps_both_parts_non_empty():
 def test_split_impossible(n, fraction, msg):
     with pytest.raises(DataError, match=msg):
         ided(n).split(fraction, seed=0)
+
+
+# ---------------------------------------------------------------------- windows
+
+
+def test_windows_cut_each_trajectory_into_consecutive_pieces_and_drop_empty_ones():
+    d = make()  # lengths 5, 3, 1 of horizon 5
+    w = d.windows(2)
+    # pieces: traj 0 -> [0:2], [2:4], [4:5]+pad; traj 1 -> [0:2], [2:3]+pad; traj 2 -> [0:1]+pad (its
+    # other two pieces hold no valid step and are dropped)
+    assert w.num_trajectories == 6 and w.horizon == 2
+    np.testing.assert_array_equal(w.lengths, [2, 2, 1, 2, 1, 1])
+    starts = [(0, 0), (0, 2), (0, 4), (1, 0), (1, 2), (2, 0)]
+    for i, (n, t) in enumerate(starts):
+        k = w.lengths[i]
+        for name in ("obs", "act", "mode", "reward"):
+            np.testing.assert_array_equal(getattr(w, name)[i, :k], getattr(d, name)[n, t:t + k], err_msg=name)
+    assert w.validate() is not None and w.meta["windows"] == {"length": 2, "parent_num_trajectories": 3}
+    assert int(w.mask.sum()) == int(d.mask.sum())  # every valid step once
+    assert_same(d.windows(5), Demonstrations(**{**raw(), "meta": {**d.meta, "windows": {"length": 5, "parent_num_trajectories": 3}}}))
+
+
+@pytest.mark.parametrize("length", [0, -1, 2.5, True])
+def test_windows_rejects_a_bad_length(length):
+    with pytest.raises(DataError, match="windows: length"):
+        make().windows(length)

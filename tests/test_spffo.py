@@ -290,3 +290,19 @@ def test_spffo_beats_markov_bc_on_held_out_likelihood(recovery_data, recovery_fi
     # The reported held-out score is the per-step log-likelihood of the held-out trajectories.
     ll = np.asarray(spffo.log_likelihood(recovery_fit, test))
     np.testing.assert_allclose(ll.sum() / test.lengths.sum(), recovery_fit.best_heldout[0], rtol=1e-4)
+
+
+def test_train_window_trains_on_pieces_of_the_trajectories(small_ds, small_cfg):
+    import dataclasses
+
+    whole = spffo.fit(small_ds, small_cfg, seeds=(0,), progress=False)
+    # pieces as long as the horizon are the trajectories themselves: the same fit
+    same = spffo.fit(small_ds, dataclasses.replace(small_cfg, train_window=small_ds.horizon), seeds=(0,), progress=False)
+    for a, b in zip(jax.tree.leaves(whole.params), jax.tree.leaves(same.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    short = spffo.fit(small_ds, dataclasses.replace(small_cfg, train_window=5), seeds=(0,), progress=False)
+    assert not np.allclose(np.asarray(jax.tree.leaves(short.params)[0]), np.asarray(jax.tree.leaves(whole.params)[0]))
+    # held-out scores are of whole trajectories either way
+    assert short.best_heldout.shape == whole.best_heldout.shape == (1,)
+    with pytest.raises(ValueError, match="train_window"):
+        spffo.Config(train_window=0)

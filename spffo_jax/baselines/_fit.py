@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from spffo_jax.data import DemoBatch
+from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import Normalizer
 
 
@@ -36,6 +36,7 @@ class TrainConfig:
     eval_every: int = 10
     test_fraction: float = 0.2
     split_seed: int = 0
+    train_window: int | None = None  # as SPFFO's Config: train on pieces of this many steps
 
 
 class BaselineResult(NamedTuple):
@@ -59,6 +60,11 @@ def run(cfg, seeds: Sequence[int], train: DemoBatch, init: Callable, loss: Calla
     `evaluate(epoch, params)` runs every `evaluate_every` epochs and after the last chunk.
     """
     opt = optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
+    if cfg.train_window is not None:
+        if type(train) is not DemoBatch:
+            raise ValueError(f"train_window: {desc} trains on {type(train).__name__}, not demonstrations")
+        whole = Demonstrations(*(np.asarray(x) for x in train))
+        train = whole.windows(cfg.train_window).to_jax()
     n_train = train.obs.shape[0]
     bs = min(cfg.batch_size, n_train)
     steps_per_epoch = max(n_train // bs, 1)
