@@ -22,6 +22,7 @@ import numpy as np
 from envs import biped as B
 
 DT = 0.02
+FILMSTRIP_FRAMES = 9  # stick figures atop the gait plots
 # Table 1: torque per joint, contact force normal [0, 400] N and tangential |f| <= 100 N,
 # foot position relative to the hip |x| <= 0.3, |y| <= 0.15, z in [-0.67, -0.59] m.
 T1 = dict(tau=B.TORQUE_LIMIT, fz=(0.0, 400.0), fxy=100.0, x=0.3, y=0.15, z=(-0.67, -0.59))
@@ -44,7 +45,8 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
     reused for every params of the same shapes (one per training seed, say).
 
     Keys: torque [10], contact_force [2, 3], foot_pos [2, 3], v_x, height, sole_z [2], x,
-    alive (bool: the step happened before any fall), option (int, -1 without options).
+    qpos [17] (for envs/biped_render), alive (bool: the step happened before any fall),
+    option (int, -1 without options).
     """
 
     def episode(p, k):
@@ -62,6 +64,7 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
             rec = dict(torque=ns.info["torque"], contact_force=ns.info["contact_force"],
                        foot_pos=ns.info["foot_pos"], v_x=ns.metrics["v_x"], height=ns.pipeline_state.qpos[2],
                        sole_z=ns.pipeline_state.site_xpos[env.ids.sole_sites][:, 2], x=ns.pipeline_state.qpos[0],
+                       qpos=ns.pipeline_state.qpos,
                        alive=~dead, option=jnp.asarray(option, jnp.int32))
             return (ns, carry2, dead | fallen), rec
 
@@ -105,8 +108,10 @@ def summarize(rec: dict[str, np.ndarray], reference_speed) -> dict:
 
 
 def plot(rec: dict[str, np.ndarray], path: str, episode: int = 0, title: str = "", reference_speed=None) -> None:
-    """Gait plots of one episode: base height, forward speed, foot heights, contact forces,
-    torques against their limits and, where the policy has options, the option over time."""
+    """Gait plots of one episode: a filmstrip of the walk (where `rec` has qpos: side-view
+    stick figures, envs/biped_render, every 0.5 s of the first 4 s alive), base height,
+    forward speed, foot heights, contact forces, torques against their limits and, where the
+    policy has options, the option over time."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,8 +122,16 @@ def plot(rec: dict[str, np.ndarray], path: str, episode: int = 0, title: str = "
     has_options = bool(n) and int(r["option"].max()) >= 0
     t = np.arange(n) * DT
     rows = 6 if has_options else 5
-    fig, ax = plt.subplots(rows, 1, figsize=(11, 2.3 * rows + 0.6), sharex=True, squeeze=False)
-    ax = ax[:, 0]
+    strip = FILMSTRIP_FRAMES if "qpos" in r and n else 0
+    fig = plt.figure(figsize=(11, 2.3 * rows + 0.6 + 1.6 * bool(strip)))
+    grid = fig.add_gridspec(rows + bool(strip), max(strip, 1), height_ratios=[0.75] * bool(strip) + [1] * rows)
+    if strip:
+        from envs import biped_render
+
+        frames = np.linspace(0, min(n - 1, int(4.0 / DT)), strip).round().astype(int)
+        biped_render.draw_filmstrip([fig.add_subplot(grid[0, i]) for i in range(strip)], r["qpos"], frames, DT)
+    ax = [fig.add_subplot(grid[bool(strip), :])]
+    ax += [fig.add_subplot(grid[bool(strip) + i, :], sharex=ax[0]) for i in range(1, rows)]
     ax[0].plot(t, r["height"])
     ax[0].axhline(0.45, color="r", ls="--", lw=0.8, label="fall height")
     ax[0].set_ylabel("base height, m")

@@ -9,7 +9,8 @@ most seeds, then the latest) and writes, under OUT:
                           dashed lines at the expert's and a random policy's return
   fig3_biped_curves.png   the biped: return (every method), held-out log-likelihood per step and
                           the Table 1 constraint violation rates (SPFFO, from metrics.jsonl)
-  fig4_biped_walk.png     a copy of the SPFFO biped run's gait plots (spffo_jax.experiment)
+  fig4_biped_walk.png     a copy of the SPFFO biped run's filmstrip and gait plots (spffo_jax.experiment)
+  biped_walk.gif          a copy of its animation of seed 0's first episode (stick figures)
   fig_options_<task>.png  a copy of the SPFFO run's options.png (Viterbi options against the
                           hidden mode on held-out demos), for every task with an SPFFO run
 Only measured data is drawn: a task without runs gets no panel; nothing is interpolated.
@@ -149,9 +150,10 @@ def write_all(found: dict, out: Path, curves: bool = True) -> list[str]:
     wrote = [f"fig2_curves.png ({', '.join(tasks)})"] if tasks else []
     if fig3(found, out / "fig3_biped_curves.png"):
         wrote.append("fig3_biped_curves.png")
-    if ("SPFFO", "biped") in found and (Path(found[("SPFFO", "biped")][1]) / "fig4_biped_walk.png").exists():
-        shutil.copyfile(Path(found[("SPFFO", "biped")][1]) / "fig4_biped_walk.png", out / "fig4_biped_walk.png")
-        wrote.append("fig4_biped_walk.png")
+    for name in ("fig4_biped_walk.png", "biped_walk.gif"):
+        if ("SPFFO", "biped") in found and (Path(found[("SPFFO", "biped")][1]) / name).exists():
+            shutil.copyfile(Path(found[("SPFFO", "biped")][1]) / name, out / name)
+            wrote.append(name)
     for (method, task), (_, where) in sorted(found.items()):
         src = Path(where) / "options.png"
         if method == "SPFFO" and src.exists():

@@ -210,8 +210,9 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
                 variant: str = "deterministic") -> dict:
     """The biped's issue-8 numbers for one evaluation variant of every seed (one program per seed):
     fall-free fraction, forward speed against the expert's, Table 1 fraction; fig4_biped_walk.png
-    (fig4_biped_walk_<variant>.png for other variants than the deterministic one: gait plots of
-    seed 0's first episode). The expert's speed is the mean forward pelvis velocity (obs[4],
+    (fig4_biped_walk_<variant>.png for other variants than the deterministic one: filmstrip and
+    gait plots of seed 0's first episode) and, for the deterministic one, biped_walk.gif (its
+    first 8 s). The expert's speed is the mean forward pelvis velocity (obs[4],
     pelvis frame) over the demos' valid steps."""
     from envs import biped_gait
 
@@ -227,6 +228,11 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
     biped_gait.plot(recs[0], str(out / figure),
                     title=f"{label} on the biped: seed 0, episode 0 ({variant} policy, MJX)",
                     reference_speed=expert_speed)
+    if variant == "deterministic":  # the walk as an animation (stick figures: no GL needed)
+        from envs import biped_render
+
+        alive = int(recs[0]["alive"][0].sum())
+        biped_render.save_gif(recs[0]["qpos"][0, :alive], str(out / "biped_walk.gif"), title=label)
     keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "mean_steps_alive", "mean_speed")
     report = {k: over_seeds([r[k] for r in per_seed]) for k in keys}
     report.update(expert_speed=expert_speed, episodes_per_seed=episodes, seconds=steps * biped_gait.DT, variant=variant)

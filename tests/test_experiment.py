@@ -49,6 +49,7 @@ def test_summary_has_returns_scores_and_recovery(run):
         assert len(gait[key]["per_seed"]) == 2 and all(0 <= v <= 1 for v in gait[key]["per_seed"])
     assert all(0 < v <= 20 for v in gait["mean_steps_alive"]["per_seed"]) and np.isfinite(gait["expert_speed"])
     assert (run / "fig4_biped_walk.png").stat().st_size > 0
+    assert (run / "biped_walk.gif").read_bytes()[:3] == b"GIF"
     # the option-marginal variant gets a gait report (and figure) of its own
     assert s["gait_marginal"]["variant"] == "marginal" and len(s["gait_marginal"]["fall_free_fraction"]["per_seed"]) == 2
     assert (run / "fig4_biped_walk_marginal.png").stat().st_size > 0
