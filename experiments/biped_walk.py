@@ -1,7 +1,7 @@
 """Run the model-based biped walking expert and measure it (Table 1 ranges, falls, speed).
 
     python experiments/biped_walk.py --episodes 64 --seconds 20 [--command 0.4]
-        [--backend mjx|c] [--out results/] [--no-video]
+        [--backend mjx|c] [--out results/]
 
 Command speeds are drawn from U[command - 0.1, command + 0.1] per episode; the env's
 reset noise (+-0.01 on joints and velocities) randomises the initial state. The last
@@ -230,7 +230,6 @@ def main():
   ap.add_argument('--spread', type=float, default=0.1)
   ap.add_argument('--backend', choices=('mjx', 'c'), default='mjx')
   ap.add_argument('--out', default='results')
-  ap.add_argument('--no-video', action='store_true')
   ap.add_argument('--seed', type=int, default=0)
   ap.add_argument('--action-noise', type=float, default=0.0,
                   help='MJX only: execute action + N(0, sigma^2) per step (robustness to imitation errors)')
