@@ -64,12 +64,23 @@ DEFAULT_OPTIONS = 4
 # filtered option is off on about 1% of steps, at the switches. eps = 0.5 cut that error about
 # 5x and two of three seeds walked (results/biped.md).
 BIPED_HEAD_SMOOTHING = 0.5
+# The biped's 20 training demos of 1000 steps fill one batch of 64 trajectories, so an epoch was
+# one Adam step and 3000 epochs left every method under-fitted (held-out likelihood and return
+# still rising). Pieces of 100 steps give 3 batches per epoch for the same work per epoch.
+BIPED_TRAIN_WINDOW = 100
 
 
 def _other_k(method: str, options: int) -> bool:
     """The method has options and runs with K other than the default (named and filed apart)."""
     has_options = method in SPFFO_METHODS or (method in BASELINES and BASELINES[method].options)
     return has_options and options != DEFAULT_OPTIONS
+
+
+def windowed(method: str) -> bool:
+    """The method trains on batches of demonstration trajectories, which --train-window cuts
+    (not ISW-BC and DVL, whose batches join two datasets, nor the online Option-GAIL)."""
+    spec = BASELINES.get(method)
+    return spec is None or not (spec.supplementary or spec.online)
 
 
 def method_name(method: str, options: int) -> str:
@@ -111,7 +122,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--hidden", type=int, nargs="+", default=None, metavar="H",
                    help="SPFFO's MLP hidden sizes (default (64, 64)); baselines take theirs in --baseline-config")
     p.add_argument("--train-window", type=int, default=None, metavar="STEPS",
-                   help="train on the demos cut into pieces of STEPS steps (more batches per epoch); default whole")
+                   help="train on the demos cut into pieces of STEPS steps (more batches per epoch): SPFFO and the "
+                        f"baselines that train on demonstration batches (BC, PFFO, HIPS); default {BIPED_TRAIN_WINDOW} "
+                        "on the biped, whole trajectories (0) elsewhere")
     p.add_argument("--min-usage", type=float, default=0.05)
     p.add_argument("--no-usage-constraint", action="store_true")
     p.add_argument("--head-smoothing", type=float, default=None,
@@ -136,6 +149,8 @@ def baseline_config(args):
     common = {"max_epochs": args.max_epochs, "patience": args.patience, "eval_every": args.eval_every}
     if BASELINES[args.method].options:
         common["num_options"] = args.options
+    if args.train_window and windowed(args.method):
+        common["train_window"] = args.train_window
     if args.baseline_config:
         try:
             extra = json.loads(args.baseline_config)
@@ -279,6 +294,12 @@ def main(argv=None) -> int:
     physics = args.task == "biped" if args.physics is None else args.physics
     if args.head_smoothing is None:
         args.head_smoothing = BIPED_HEAD_SMOOTHING if args.task == "biped" else 0.0
+    if args.train_window is None:
+        args.train_window = BIPED_TRAIN_WINDOW if args.task == "biped" and windowed(args.method) else 0
+    if args.train_window < 0:
+        return _fail(f"--train-window must be a number of steps >= 1, or 0 for whole trajectories; got {args.train_window}")
+    if args.train_window and not windowed(args.method):
+        return _fail(f"--train-window: {METHODS[args.method]} does not train on batches of demonstrations")
     if args.method == "spffo_plain":
         if args.physics:
             return _fail("--method spffo_plain is SPFFO without Lagrangian constraints: drop --physics-constraints")
@@ -294,7 +315,7 @@ def main(argv=None) -> int:
         cfg = spffo.Config(num_options=args.options, max_epochs=args.max_epochs, patience=args.patience,
                            eval_every=args.eval_every, task_constraints=task_constraints,
                            min_usage=None if args.no_usage_constraint else args.min_usage,
-                           head_smoothing=args.head_smoothing, train_window=args.train_window,
+                           head_smoothing=args.head_smoothing, train_window=args.train_window or None,
                            **({"hidden_sizes": tuple(args.hidden)} if args.hidden else {}))
     except ValueError as e:
         return _fail(str(e))

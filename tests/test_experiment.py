@@ -72,6 +72,7 @@ def test_evaluations_between_chunks_and_figures(run):
     config = json.loads((run / "config.json").read_text())
     assert config["config"]["task_constraints"] == ["torque", "foot_box"]
     assert config["config"]["head_smoothing"] == experiment.BIPED_HEAD_SMOOTHING == 0.5  # the biped's default
+    assert config["config"]["train_window"] == experiment.BIPED_TRAIN_WINDOW == 100  # likewise
 
 
 def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
@@ -92,6 +93,12 @@ def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
     assert experiment.main(["--task", "biped", "--data", str(biped_demos), "--baseline-config", "{}",
                             "--out", str(tmp_path / "f")]) == 2
     assert "for the baselines" in capsys.readouterr().err
+    assert experiment.main(["--task", "biped", "--data", str(biped_demos), "--train-window", "-1",
+                            "--out", str(tmp_path / "g")]) == 2
+    assert "--train-window must be" in capsys.readouterr().err
+    assert experiment.main(["--task", "biped", "--method", "dvl", "--data", str(biped_demos), "--train-window", "50",
+                            "--out", str(tmp_path / "h")]) == 2
+    assert "DVL does not train on batches of demonstrations" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
@@ -120,9 +127,12 @@ def test_baselines_run_through_the_same_pipeline(biped_demos, tmp_path, method, 
     else:  # HIPS's segment codes are scored as options; it has no stochastic variant
         assert 0 <= s["option_accuracy"]["mean"] <= 1 and ("return_stochastic" in s) == (method != "hips")
     assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [10, 20]
+    config = json.loads((out / "config.json").read_text())
     if method == "spffo_plain":  # the ablation: no Lagrangian constraints at all, even on the biped
-        cfg = json.loads((out / "config.json").read_text())["config"]
-        assert cfg["task_constraints"] == [] and cfg["min_usage"] is None
+        cfg = config["config"]
+        assert cfg["task_constraints"] == [] and cfg["min_usage"] is None and cfg["train_window"] == 100
+    else:  # the biped's training pieces where the batches are demonstrations; whole ones for the unions
+        assert config["baseline_config"]["train_window"] == (None if method in ("iswbc", "dvl") else 100)
 
 
 def test_option_gail_runs_online_through_the_same_pipeline(biped_demos, tmp_path):
