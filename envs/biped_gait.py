@@ -44,7 +44,8 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
     """`recorder(params, key)`: `record` as one jitted program, compiled on the first call and
     reused for every params of the same shapes (one per training seed, say).
 
-    Keys: torque [10], contact_force [2, 3], foot_pos [2, 3], v_x, height, sole_z [2], x,
+    Keys: torque [10] (applied, clipped to the limits), torque_demand [10] (the PD torque the
+    action asks for at the step's first substep, before clipping), contact_force [2, 3], foot_pos [2, 3], v_x, height, sole_z [2], x,
     qpos [17] (for envs/biped_render), alive (bool: the step happened before any fall),
     option (int, -1 without options).
     """
@@ -57,11 +58,16 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
         def body(c, step_key):
             state, carry, dead = c
             action, carry2 = policy_fn(p, carry, state.obs, step_key)
+            ps = state.pipeline_state
+            if env.action_mode == "joint":  # what the PD law asks for before the actuator clips it
+                demand = B.KP * (B.action_to_target(action) - ps.qpos[7:]) - B.KD * ps.qvel[6:]
+            else:
+                demand = jnp.clip(action, -1.0, 1.0) * B.TORQUE_LIMIT
             ns = env.step(state, action)
             fallen = (ns.done > 0) & (ns.info["truncation"] == 0)
             ns = jax.tree.map(lambda new, old: jnp.where(dead, old, new), ns, state)
             option = getattr(carry2, "option", jnp.asarray(-1))
-            rec = dict(torque=ns.info["torque"], contact_force=ns.info["contact_force"],
+            rec = dict(torque=ns.info["torque"], torque_demand=demand, contact_force=ns.info["contact_force"],
                        foot_pos=ns.info["foot_pos"], v_x=ns.metrics["v_x"], height=ns.pipeline_state.qpos[2],
                        sole_z=ns.pipeline_state.site_xpos[env.ids.sole_sites][:, 2], x=ns.pipeline_state.qpos[0],
                        qpos=ns.pipeline_state.qpos,
@@ -99,11 +105,15 @@ def summarize(rec: dict[str, np.ndarray], reference_speed) -> dict:
     speeds = distance / np.maximum(steps * DT, 1e-9)
     ok = table1_ok(rec["torque"], rec["contact_force"], rec["foot_pos"])[alive]
     fz = rec["contact_force"][..., 2][alive]
+    # The actuator clips torques to Table 1's limits, so the applied ones are within them by
+    # construction; what the policy asks for is the honest test of the torque limits.
+    demand_ok = np.all(np.abs(rec["torque_demand"]) <= T1["tau"] + 1e-6, axis=-1)[alive] if "torque_demand" in rec else ok[:0]
     return dict(episodes=int(len(steps)), seconds=float(alive.shape[1] * DT),
                 fall_free_fraction=float(np.mean(steps == alive.shape[1])),
                 mean_steps_alive=float(steps.mean()), mean_speed=float(speeds.mean()),
                 mean_speed_ratio=float(np.mean(speeds / np.asarray(reference_speed))),
                 table1_within_fraction=float(ok.mean()) if ok.size else 0.0,
+                torque_demand_within_fraction=float(demand_ok.mean()) if demand_ok.size else float("nan"),
                 table1_fz_max=float(fz.max()) if fz.size else 0.0)
 
 

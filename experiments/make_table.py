@@ -78,9 +78,13 @@ def write_biped(found: dict, path: Path) -> bool:
              "mean ± std over seeds; written by `experiments/make_table.py` from the runs' `summary.json` (`gait`). "
              "Targets: fall-free >= 0.95, speed ratio within 0.8-1.2 of the expert's, Table 1 ranges on >= 99% of "
              f"steps. The expert's speed is the demos' mean forward pelvis velocity ({g0['expert_speed']:.3f} m/s); "
-             "the expert itself: 64/64 episodes fall-free, Table 1 on 99.97% of steps (`experiments/biped_walk.py`).", "",
+             "the expert itself: 64/64 episodes fall-free, Table 1 on 99.97% of steps (`experiments/biped_walk.py`). "
+             "'Table 1 within': applied torques (which the actuator clips to the limits), contact forces and foot "
+             "positions all within range on a step; 'torque asked within': the PD torque the action asks for, before "
+             "the clip, within the limits (empty for runs recorded before it was measured).", "",
              "| method | seeds x episodes | fall-free | steps alive (of " + f"{g0['seconds'] / 0.02:.0f}" + ") | speed / expert | "
-             "Table 1 within | option accuracy | return | run |", "|---|---|---|---|---|---|---|---|---|"]
+             "Table 1 within | torque asked within | option accuracy | return | run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for method, s, where in rows:
         # SPFFO runs also report the option-marginal action (experiment.SPFFO_VARIANTS), a row of its own.
         for variant, name in (("deterministic", method), ("marginal", f"{method}, marginal action")):
@@ -90,7 +94,8 @@ def write_biped(found: dict, path: Path) -> bool:
             lines.append(f"| {name} | {len(s['return_deterministic']['per_seed'])} x {g['episodes_per_seed']} | "
                          f"{_cell(g['fall_free_fraction'], 2)} | "
                          f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
-                         f"{_cell(g['table1_within_fraction'], 3)} | {_cell(s.get('option_accuracy'), 2)} | "
+                         f"{_cell(g['table1_within_fraction'], 3)} | {_cell(g.get('torque_demand_within_fraction'), 3)} | "
+                         f"{_cell(s.get('option_accuracy'), 2)} | "
                          f"{_cell(s.get(f'return_{variant}'))} | `{where}` |")
     path.write_text("\n".join(lines) + "\n")
     return True

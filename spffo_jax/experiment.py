@@ -248,7 +248,8 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
 
         alive = int(recs[0]["alive"][0].sum())
         biped_render.save_gif(recs[0]["qpos"][0, :alive], str(out / "biped_walk.gif"), title=label)
-    keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "mean_steps_alive", "mean_speed")
+    keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "torque_demand_within_fraction",
+            "mean_steps_alive", "mean_speed")
     report = {k: over_seeds([r[k] for r in per_seed]) for k in keys}
     report.update(expert_speed=expert_speed, episodes_per_seed=episodes, seconds=steps * biped_gait.DT, variant=variant)
     return report

@@ -9,7 +9,8 @@ from envs import biped, biped_gait
 
 
 def _rec(episodes=2, steps=5):
-    rec = {"torque": np.zeros((episodes, steps, 10)), "contact_force": np.zeros((episodes, steps, 2, 3)),
+    rec = {"torque": np.zeros((episodes, steps, 10)), "torque_demand": np.zeros((episodes, steps, 10)),
+           "contact_force": np.zeros((episodes, steps, 2, 3)),
            "foot_pos": np.tile(np.array([0.0, 0.0, -0.63]), (episodes, steps, 2, 1)),
            "v_x": np.zeros((episodes, steps)), "height": np.full((episodes, steps), 0.68),
            "sole_z": np.zeros((episodes, steps, 2)), "x": np.tile(np.arange(steps) * 0.01, (episodes, 1)),
@@ -41,6 +42,18 @@ def test_summary_counts_falls_speed_and_only_alive_steps():
     assert s["mean_speed"] == pytest.approx((0.04 / 0.1 + 0.02 / 0.06) / 2)
     assert s["mean_speed_ratio"] == pytest.approx(s["mean_speed"] / 0.25)
     assert s["table1_within_fraction"] == 1.0
+    assert s["torque_demand_within_fraction"] == 1.0
+
+
+def test_torque_demand_beyond_a_limit_counts_on_alive_steps_only():
+    rec = _rec()
+    rec["alive"][1, 3:] = False
+    rec["torque_demand"][0, 2, 4] = -28.5  # left ankle limit 28 N*m: asked beyond it
+    rec["torque_demand"][0, 3, 2] = 59.0  # hip pitch 60: fine
+    rec["torque_demand"][1, 4, 0] = 100.0  # after the fall
+    s = biped_gait.summarize(rec, reference_speed=0.25)
+    assert s["torque_demand_within_fraction"] == pytest.approx(1 - 1 / 8)  # 5 + 3 alive steps
+    assert s["table1_within_fraction"] == 1.0  # the applied (clipped) torques are within
 
 
 def test_record_a_standing_policy_in_mjx(tmp_path):
@@ -52,7 +65,7 @@ def test_record_a_standing_policy_in_mjx(tmp_path):
     rec = biped_gait.record(env, stand, None, jnp.zeros(2), jax.random.PRNGKey(0), episodes=2, steps=6,
                             batched_params=True)
     assert rec["alive"].shape == (2, 2, 6) and rec["torque"].shape == (2, 2, 6, 10) and rec["alive"].all()
-    assert (rec["option"] == -1).all()
+    assert (rec["option"] == -1).all() and rec["torque_demand"].shape == (2, 2, 6, 10)
     s = biped_gait.summarize(jax.tree.map(lambda x: x[0], rec), 0.5)
     assert s["fall_free_fraction"] == 1.0 and abs(s["mean_speed"]) < 0.2  # standing, not walking
     biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(tmp_path / "g.png"))

@@ -65,6 +65,7 @@ def test_biped_report_lists_gait_numbers_side_by_side(tmp_path):
     runs = tmp_path / "runs"
     gait = {"fall_free_fraction": {"mean": 0.25, "std": 0.1}, "mean_steps_alive": {"mean": 300.0, "std": 5.0},
             "mean_speed_ratio": {"mean": 0.5, "std": 0.0}, "table1_within_fraction": {"mean": 0.97, "std": 0.01},
+            "torque_demand_within_fraction": {"mean": 0.8, "std": 0.02},
             "expert_speed": 0.44, "episodes_per_seed": 64, "seconds": 20.0}
     for method in ("BC", "SPFFO", "SPFFO (plain EM)"):
         _summary(runs, "biped", method, [10.0, 20.0], method.replace(" ", "_"))
@@ -80,8 +81,8 @@ def test_biped_report_lists_gait_numbers_side_by_side(tmp_path):
     md = (tmp_path / "out" / "biped.md").read_text().splitlines()
     rows = [line for line in md if line.startswith("| ") and "---" not in line][1:]
     assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| SPFFO, marginal action", "| SPFFO (plain EM)", "| BC"]
-    assert "| 2 x 64 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
-    assert "| 2 x 64 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]
+    assert "| 2 x 64 | 0.25 ± 0.10 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.800 ± 0.020 | 0.50 ± 0.00 | 15.0 ± 5.0 |" in rows[0]
+    assert "| 2 x 64 | 0.90 ± 0.05 | 300 ± 5 | 0.50 ± 0.00 | 0.970 ± 0.010 | 0.800 ± 0.020 | 0.50 ± 0.00 | 30.0 ± 1.0 |" in rows[1]
 
 
 def test_cells_survive_a_machine_without_their_runs(tmp_path):
