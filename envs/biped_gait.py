@@ -45,9 +45,9 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
     reused for every params of the same shapes (one per training seed, say).
 
     Keys: torque [10] (applied, clipped to the limits), torque_demand [10] (the PD torque the
-    action asks for at the step's first substep, before clipping), contact_force [2, 3], foot_pos [2, 3], v_x, height, sole_z [2], x,
-    qpos [17] (for envs/biped_render), alive (bool: the step happened before any fall),
-    option (int, -1 without options).
+    action asks for at the step's first substep, before clipping), contact_force [2, 3],
+    foot_pos [2, 3], v_x, height, sole_z [2], x, qpos [17] (for envs/biped_render), alive
+    (bool: the step happened before any fall), option (int, -1 without options).
     """
 
     def episode(p, k):
