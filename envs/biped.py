@@ -102,13 +102,18 @@ OBS_LAYOUT = {
 OBS_SIZE = 40
 
 
+def pd_demand(q_target: jax.Array, q: jax.Array, qdot: jax.Array) -> jax.Array:
+  """The PD law's torque before the actuator clips it, N*m: KP (q_target - q) - KD qdot.
+  All args [..., 10] in JOINTS order (rad, rad/s)."""
+  return KP * (q_target - q) - KD * qdot
+
+
 def pd_torque(q_target: jax.Array, q: jax.Array, qdot: jax.Array) -> jax.Array:
   """Clipped PD torque, N*m. All args [..., 10] in JOINTS order (rad, rad/s).
 
   tau = clip(KP (q_target - q) - KD qdot, -TORQUE_LIMIT, TORQUE_LIMIT).
   """
-  tau = KP * (q_target - q) - KD * qdot
-  return jnp.clip(tau, -TORQUE_LIMIT, TORQUE_LIMIT)
+  return jnp.clip(pd_demand(q_target, q, qdot), -TORQUE_LIMIT, TORQUE_LIMIT)
 
 
 def action_to_target(action: jax.Array) -> jax.Array:

@@ -50,7 +50,7 @@ def target_pose(act):
 def implied_torque(obs, act):
     """[..., 10] PD torque of action `act` at state `obs` (before clipping)."""
     q, qd = _joint_state(obs)
-    return biped.KP * (target_pose(act) - q) - biped.KD * qd
+    return biped.pd_demand(target_pose(act), q, qd)
 
 
 def target_feet(act):

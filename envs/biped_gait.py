@@ -60,7 +60,7 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
             action, carry2 = policy_fn(p, carry, state.obs, step_key)
             ps = state.pipeline_state
             if env.action_mode == "joint":  # what the PD law asks for before the actuator clips it
-                demand = B.KP * (B.action_to_target(action) - ps.qpos[7:]) - B.KD * ps.qvel[6:]
+                demand = B.pd_demand(B.action_to_target(action), ps.qpos[7:], ps.qvel[6:])
             else:
                 demand = jnp.clip(action, -1.0, 1.0) * B.TORQUE_LIMIT
             ns = env.step(state, action)
