@@ -150,10 +150,12 @@ def write_all(found: dict, out: Path, curves: bool = True) -> list[str]:
     wrote = [f"fig2_curves.png ({', '.join(tasks)})"] if tasks else []
     if fig3(found, out / "fig3_biped_curves.png"):
         wrote.append("fig3_biped_curves.png")
-    for name in ("fig4_biped_walk.png", "biped_walk.gif"):
-        if ("SPFFO", "biped") in found and (Path(found[("SPFFO", "biped")][1]) / name).exists():
-            shutil.copyfile(Path(found[("SPFFO", "biped")][1]) / name, out / name)
-            wrote.append(name)
+    if ("SPFFO", "biped") in found:
+        run = Path(found[("SPFFO", "biped")][1])
+        for name in ("fig4_biped_walk.png", "biped_walk.gif"):
+            if (run / name).exists():
+                shutil.copyfile(run / name, out / name)
+                wrote.append(name)
     for (method, task), (_, where) in sorted(found.items()):
         src = Path(where) / "options.png"
         if method == "SPFFO" and src.exists():
