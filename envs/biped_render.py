@@ -1,7 +1,7 @@
 """Pictures of a biped episode from its recorded generalised positions (qpos [T, 17]): a
 filmstrip of side-view stick figures and an animated GIF of the walk.
 
-    points = skeleton(qpos)                 # [T, 6, 2, 3] segment end points, world frame
+    points = skeleton(qpos)                 # [T, 7, 2, 3] segment end points, world frame
     draw_filmstrip(axes, qpos, frames)      # one stick figure per axis
     save_gif(qpos, "walk.gif", seconds=8)
 
