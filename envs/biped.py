@@ -9,6 +9,7 @@ inertia; it also keeps the explicit PD law stable at 4 ms) and passive damping 0
 
 For model-based controllers: JOINTS, NOMINAL_POSE, `joint_state(data)`,
 `foot_pos_rel_hip(data, env.ids)`, `foot_contact_force(env.sys, data, env.ids)`,
+`state_from_obs(obs)`,
 `pd_torque`, `action_to_target`/`target_to_action`, and `env.mj_model` for MuJoCo C.
 
 Joint order (JOINTS, also actuator order and action order), per leg left then right:
@@ -144,6 +145,27 @@ def heading_rot(quat: jax.Array) -> jax.Array:
   return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def state_from_obs(obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """(qpos [17], qvel [16]) of the state an observation [40] was taken at, up to x, y, yaw.
+
+  The observation holds the pelvis height, its gravity direction (roll and pitch), its
+  velocities in the pelvis frame and the joint state; the pelvis is put at x = y = 0 with
+  zero yaw. Contact with the flat, uniform floor does not depend on those three, and the
+  heading-frame quantities (foot_pos_rel_hip, foot_contact_force) are the same as at the
+  original state.
+  """
+  g = obs[1:4]  # -R^T e_z = -(third row of R); for R = Ry(pitch) Rx(roll): (sin p, -cos p sin r, -cos p cos r)
+  pitch = jnp.arcsin(jnp.clip(g[0], -1.0, 1.0))
+  roll = jnp.arctan2(-g[1], -g[2])
+  cr, sr = jnp.cos(roll / 2), jnp.sin(roll / 2)
+  cp, sp = jnp.cos(pitch / 2), jnp.sin(pitch / 2)
+  quat = jnp.stack([cp * cr, cp * sr, sp * cr, -sp * sr])  # q_y(pitch) * q_x(roll), (w, x, y, z)
+  lin_world = quat_to_rot(quat) @ obs[4:7]
+  qpos = jnp.concatenate([jnp.zeros(2, obs.dtype), obs[0:1], quat, obs[10:20]])
+  qvel = jnp.concatenate([lin_world, obs[7:10], obs[20:30]])
+  return qpos, qvel
+
+
 class BipedIds:
   """Static MuJoCo ids for the helpers below (numpy ints, safe to close over)."""
 
@@ -272,8 +294,10 @@ class Biped(PipelineEnv):
     obs = self._get_obs(data, zero_act)
     return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
-  def _physics(self, data: Any, action: jax.Array):
-    """n_frames substeps; PD torque recomputed from the current q, qdot at each one.
+  def physics(self, data: Any, action: jax.Array):
+    """One control step of `action` (clipped) from mjx data: n_frames substeps, the PD torque
+    recomputed from the current q, qdot at each one (step calls this; so do the Table 1
+    contact constraints, at demonstration states).
 
     Returns (data, last substep torque [10], mean mechanical power sum_j |tau qdot| in W).
     """
@@ -299,7 +323,7 @@ class Biped(PipelineEnv):
   def step(self, state: State, action: jax.Array) -> State:
     action = jnp.clip(action, -1.0, 1.0)
     data0 = state.pipeline_state
-    data, tau, power = self._physics(data0, action)
+    data, tau, power = self.physics(data0, action)
 
     quat = data.qpos[3:7]
     rot = quat_to_rot(quat)

@@ -11,10 +11,22 @@ pi_L for every option, weighted by the posterior gamma), differentiable in the p
   foot box    the target sole position relative to the hip, leg_fk(q*) per leg (the pose the
               PD loop drives towards); c = E[distance outside Table 1's box, m] - tol, one
               entry per axis (x, y, z).
+  contact     the force of the floor on each foot after the control step, as the env reports it
+              (info['contact_force'], the last 4 ms substep), simulated from the demonstration
+              state (`biped.state_from_obs`) under the predicted action with `Biped.physics`;
+              c = E[excess over 400 N normal, over 100 N per tangential axis, / limit] - tol,
+              entries (normal, tangential x, tangential y) summed over both feet. The normal
+              force is >= 0 by MuJoCo's friction cone, so its lower bound needs no multiplier.
 
-The contact-force limits of Table 1 are not constrained here: they need the contact solve
-of a simulated step (mjx.step) at every demonstration state and option, which we leave to a
-later version; `experiments/biped_walk.py` measures them on rollouts.
+The contact solve is a `lax.while_loop`, which reverse mode cannot differentiate, and a
+simulated step costs far more than the networks. So the force is linearised once, before
+training, about the demonstrated action a_d at every training state (`contact_linearisation`,
+the constraint's `precompute`): f(a) ~ f(a_d) + J (a - a_d), J = df/da by forward mode
+(`jax.jacfwd`, 10 tangents through the five substeps). MuJoCo's soft contacts make f smooth
+in a while the contact set and cone faces stay the same, and the predicted actions stay near
+the demonstrated ones; `test_biped_constraints` checks the linear model against fresh
+simulations. The force is that of the control step rather than the first substep's, whose
+torque jump puts 7% of the demonstrations' own steps above 400 N (0.8% after the step).
 E[.] is over valid steps and options with weights gamma; tol = 1e-3 leaves room for float
 noise and for demonstrations that themselves touch a limit. Multipliers start at
 lambda_phys = 0.01 (the issue's value) and move by projected dual ascent like every
@@ -23,6 +35,8 @@ logged every epoch in metrics.jsonl.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +49,8 @@ FOOT_BOX_LOW = np.array([-0.3, -0.15, -0.67])
 FOOT_BOX_HIGH = np.array([0.3, 0.15, -0.59])
 LAMBDA_PHYS = 0.01
 TOL = 1e-3
+NORMAL_FORCE_MAX = 400.0  # N
+TANGENTIAL_FORCE_MAX = 100.0  # N, each axis of the heading frame
 
 
 def _joint_state(obs):
@@ -80,8 +96,89 @@ def foot_box_excess(inputs: ConstraintInputs):
     return _expect(inputs, out.sum(-2)) - TOL
 
 
-def table1_constraints(step_size: float = 1.0) -> tuple[Constraint, ...]:
-    return (
+@functools.lru_cache(maxsize=1)
+def _contact_model():
+    """Jitted (force(obs [n, 40], act [n, 10]) -> [n, 2, 3], same with the jacobian [n, 2, 3, 10])."""
+    env = biped.Biped()
+
+    def force(obs, act):
+        data = env.pipeline_init(*biped.state_from_obs(obs))
+        data, _, _ = env.physics(data, act)
+        return biped.foot_contact_force(env.sys, data, env.ids)
+
+    def with_jacobian(obs, act):
+        return force(obs, act), jax.jacfwd(lambda a: force(obs, a))(act)
+
+    return jax.jit(jax.vmap(force)), jax.jit(jax.vmap(with_jacobian))
+
+
+def _chunk() -> int:
+    # XLA's multi-threaded CPU runtime stalled (0% CPU, never returned) on 64 states of the
+    # Jacobian; 8 run at the same speed per state. Accelerators take big chunks.
+    return 8 if jax.default_backend() == "cpu" else 1024
+
+
+def _chunked(fn, obs, act, desc=None):
+    """fn(obs, act) over [n, ...] inputs in chunks (the last one padded), outputs concatenated."""
+    n, size = obs.shape[0], _chunk()
+    pad = -n % size
+    obs, act = (jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in (obs, act))
+    starts = range(0, n + pad, size)
+    if desc is not None and len(starts) > 16:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, desc=desc, unit="chunk", dynamic_ncols=True, leave=False)
+    parts = [fn(obs[i:i + size], act[i:i + size]) for i in starts]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *parts)
+
+
+def contact_force(obs, act):
+    """[n, 2, 3] floor force on each foot (heading frame, N) after one control step of act [n, 10] from obs [n, 40]."""
+    force, _ = _contact_model()
+    return _chunked(force, jnp.asarray(obs, jnp.float32), jnp.clip(jnp.asarray(act, jnp.float32), -1.0, 1.0))
+
+
+def contact_linearisation(obs, act, mask) -> dict:
+    """The contact force and its Jacobian in the action at every valid step of demonstrations.
+
+    obs [N, T, 40], act [N, T, 10], mask [N, T]. Returns {"force" [N, T, 2, 3] under the
+    demonstrated action (clipped to [-1, 1] as the env does), "jacobian" [N, T, 2, 3, 10] its
+    d/da there, "action" [N, T, 10] that action}; zero on padded steps, which are not simulated.
+    """
+    obs, act, mask = jnp.asarray(obs, jnp.float32), jnp.clip(jnp.asarray(act, jnp.float32), -1.0, 1.0), np.asarray(mask)
+    lead, flat = mask.shape, mask.reshape(-1)
+    valid = np.nonzero(flat)[0]
+    _, with_jacobian = _contact_model()
+    f, jac = _chunked(with_jacobian, obs.reshape(-1, obs.shape[-1])[valid], act.reshape(-1, act.shape[-1])[valid],
+                      desc="contact Jacobians")
+    force = jnp.zeros((flat.size, 2, 3)).at[valid].set(f)
+    jacobian = jnp.zeros((flat.size, 2, 3, act.shape[-1])).at[valid].set(jac)
+    return {"force": force.reshape(lead + (2, 3)), "jacobian": jacobian.reshape(lead + jacobian.shape[1:]),
+            "action": jnp.where(mask[..., None], act, 0.0)}
+
+
+def linearised_contact_force(inputs: ConstraintInputs):
+    """[B, T, K, 2, 3] contact force under every option's predicted action, by the precomputed linear model."""
+    lin = inputs.features["contact"]
+    delta = jnp.clip(inputs.act_mean, -1.0, 1.0) - lin["action"][:, :, None, :]
+    return lin["force"][:, :, None] + jnp.einsum("btfij,btkj->btkfi", lin["jacobian"], delta)
+
+
+def contact_excess(inputs: ConstraintInputs):
+    f = linearised_contact_force(inputs)
+    normal = jax.nn.relu(f[..., 2] - NORMAL_FORCE_MAX) / NORMAL_FORCE_MAX
+    tangential = jax.nn.relu(jnp.abs(f[..., :2]) - TANGENTIAL_FORCE_MAX) / TANGENTIAL_FORCE_MAX
+    per_foot = jnp.concatenate([normal[..., None], tangential], axis=-1)  # [B, T, K, 2, 3]
+    return _expect(inputs, per_foot.sum(-2)) - TOL
+
+
+def table1_constraints(step_size: float = 1.0, contact: bool = True) -> tuple[Constraint, ...]:
+    """Torque and foot box; with `contact`, the contact forces too (a linearisation before training)."""
+    out = (
         Constraint("torque", torque_excess, step_size=step_size, init_multiplier=LAMBDA_PHYS),
         Constraint("foot_box", foot_box_excess, step_size=step_size, init_multiplier=LAMBDA_PHYS),
     )
+    if contact:
+        out += (Constraint("contact", contact_excess, step_size=step_size, init_multiplier=LAMBDA_PHYS,
+                           precompute=contact_linearisation),)
+    return out

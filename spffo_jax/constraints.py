@@ -18,7 +18,7 @@ outputs: those carry the gradient to theta.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,8 @@ class ConstraintInputs(NamedTuple):
     log_pi_h: Float[Array, "B T K+1 K"]  # differentiable in theta
     act_mean: Float[Array, "B T K da"]  # differentiable in theta
     act_log_std: Float[Array, "B T K da"]
+    # constraint name -> what its `precompute` made of these trajectories, arrays [B, T, ...]
+    features: dict | None = None
 
 
 class Constraint(NamedTuple):
@@ -44,6 +46,9 @@ class Constraint(NamedTuple):
 
     `needs_posterior_grad`: the constraint is a function of the posterior itself, so the
     train step differentiates gamma through the E-step (about twice the cost of a step).
+    `precompute(obs [N, T, ds], act [N, T, da], mask [N, T])`: per-step arrays [N, T, ...] that
+    depend on the data only (e.g. a linearised simulator), made once before training and handed
+    to `fn` as `inputs.features[name]` for the trajectories of each batch.
     """
 
     name: str
@@ -52,6 +57,7 @@ class Constraint(NamedTuple):
     step_size: float = 0.1
     init_multiplier: float = 0.0
     needs_posterior_grad: bool = False
+    precompute: Callable[[Array, Array, Array], Any] | None = None
 
 
 def option_usage(inputs: ConstraintInputs) -> Float[Array, "K"]:

@@ -32,7 +32,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int
 
 from spffo_jax import checkpoint, constraints as cons, inference
-from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.data import Demonstrations
 from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, chain_potentials
 
 
@@ -95,8 +95,13 @@ class Config:
         return out
 
 
-# Trajectories as the learner sees them (never the hidden mode): obs [B,T,ds], act [B,T,da], mask [B,T].
-Batch = DemoBatch
+class Batch(NamedTuple):
+    """Trajectories as the learner sees them (never the hidden mode), and what constraints precomputed of them."""
+
+    obs: Float[Array, "B T ds"]
+    act: Float[Array, "B T da"]
+    mask: Array  # [B, T] bool
+    features: dict | None = None  # constraint name -> pytree of [B, T, ...] (Constraint.precompute)
 
 
 class TrainState(NamedTuple):
@@ -187,7 +192,8 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
         post = jax.tree.map(jax.lax.stop_gradient, live)
     else:
         post = live = e_step(cfg, chain, batch.mask)
-    inputs = cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(live.log_gamma), log_pi_h, mean, log_std)
+    inputs = cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(live.log_gamma), log_pi_h, mean, log_std,
+                                   batch.features)
     return chain, post, inputs
 
 
@@ -200,17 +206,26 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array) -> TrainState:
     model = make_model(cfg, ds.act_dim)
     init_key, rng = jax.random.split(key)
     params = model.init(init_key, jnp.zeros((1, ds.obs_dim), jnp.float32))
-    batch = make_batch(ds, np.arange(min(ds.num_trajectories, 2)))
+    # Shapes only: one step of two trajectories is enough to size the multipliers.
+    batch = jax.tree.map(lambda x: x[:, :1], make_batch(ds, np.arange(min(ds.num_trajectories, 2))))
+    batch = with_features(batch, constraint_set(cfg))
     inputs = jax.eval_shape(lambda p: _e_and_constraint_inputs(cfg, p, normalizer, batch)[2], params)
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
     return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32))
 
 
-def make_batch(ds: Demonstrations, indices) -> Batch:
-    """Trajectories `indices` of `ds` as float32 JAX arrays."""
+def make_batch(ds: Demonstrations, indices, constraints: Sequence[cons.Constraint] = ()) -> Batch:
+    """Trajectories `indices` of `ds` as float32 JAX arrays, with the features `constraints` precompute."""
     idx = np.asarray(indices)
-    return Batch(*(jnp.asarray(x[idx], dtype) for x, dtype in ((ds.obs, jnp.float32), (ds.act, jnp.float32), (ds.mask, bool))))
+    obs, act, mask = (jnp.asarray(x[idx], dtype) for x, dtype in ((ds.obs, jnp.float32), (ds.act, jnp.float32), (ds.mask, bool)))
+    return with_features(Batch(obs, act, mask), constraints)
+
+
+def with_features(batch: Batch, constraints: Sequence[cons.Constraint]) -> Batch:
+    """`batch` with `features` set to what `constraints` precompute of it (an empty dict if none does)."""
+    features = {c.name: c.precompute(batch.obs, batch.act, batch.mask) for c in constraints if c.precompute is not None}
+    return batch._replace(features=features)
 
 
 def make_train_step(cfg: Config) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
@@ -223,6 +238,10 @@ def _train_step_fn(cfg: Config):
     constraint_fns = constraint_set(cfg)
 
     def loss_fn(params, state: TrainState, batch: Batch):
+        missing = [c.name for c in constraint_fns if c.precompute is not None and c.name not in (batch.features or {})]
+        if missing:
+            raise ValueError(f"constraints {missing} precompute features the batch lacks: build it with "
+                             "spffo.make_batch(ds, indices, spffo.constraint_set(cfg))")
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
         q = expected_log_likelihood(chain, post, cfg.head_smoothing) / num_valid
@@ -365,7 +384,7 @@ def fit(
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    train = make_batch(pieces, np.arange(pieces.num_trajectories))
+    train = make_batch(pieces, np.arange(pieces.num_trajectories), constraint_set(cfg))
     test = make_batch(ds, test_idx)
     num_seeds = len(seeds)
     states = _stack([init_state(cfg, train_ds, jax.random.PRNGKey(s)) for s in seeds])

@@ -228,3 +228,25 @@ def test_done_on_forced_fall(env, fns, keys):
   out = step(fallen, zero)
   np.testing.assert_array_equal(np.asarray(out.done), [1.0, 1.0])
   np.testing.assert_array_equal(np.asarray(out.info['truncation']), [0.0, 0.0])
+
+
+def test_state_from_obs_inverts_the_observation(env):
+  """obs -> (qpos, qvel) -> obs is the identity; the state differs from the original only in
+  x, y and yaw, which the observation does not see."""
+  rng = np.random.default_rng(3)
+  for _ in range(5):
+    yaw, pitch, roll = rng.uniform(-0.6, 0.6, 3)
+    quat = np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+    for axis, angle in ((2, pitch), (1, roll)):  # q_z(yaw) q_y(pitch) q_x(roll)
+      q = np.zeros(4); q[0], q[axis] = np.cos(angle / 2), np.sin(angle / 2)
+      w1, v1, w2, v2 = quat[0], quat[1:], q[0], q[1:]
+      quat = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    qpos = np.concatenate([rng.normal(size=2), [0.65], quat, rng.normal(0, 0.3, 10)]).astype(np.float32)
+    qvel = rng.normal(0, 0.5, 16).astype(np.float32)
+    data = types.SimpleNamespace(qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
+    obs = env._get_obs(data, jnp.zeros(10))
+    rec_qpos, rec_qvel = B.state_from_obs(obs)
+    again = env._get_obs(types.SimpleNamespace(qpos=rec_qpos, qvel=rec_qvel), jnp.zeros(10))
+    np.testing.assert_allclose(np.asarray(again), np.asarray(obs), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rec_qpos[:2]), 0.0)
+    np.testing.assert_allclose(np.asarray(B.heading_rot(rec_qpos[3:7])), np.eye(3), atol=1e-6)  # zero yaw

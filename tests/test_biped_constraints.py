@@ -1,5 +1,7 @@
 """Table 1 constraints of the biped for the SPFFO M-step."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 from envs import biped
 from envs import biped_constraints as bc
 from spffo_jax.constraints import ConstraintInputs
+from spffo_jax.data import Demonstrations
 
 
 def _obs(q=None, qd=None):
@@ -66,5 +69,51 @@ def test_padded_steps_and_options_without_mass_do_not_count():
 
 def test_constraints_build_with_the_issue_multiplier():
     cons = bc.table1_constraints()
-    assert [c.name for c in cons] == ["torque", "foot_box"]
+    assert [c.name for c in cons] == ["torque", "foot_box", "contact"]
     assert all(c.init_multiplier == pytest.approx(0.01) and not c.equality for c in cons)
+    assert cons[2].precompute is bc.contact_linearisation
+    assert [c.name for c in bc.table1_constraints(contact=False)] == ["torque", "foot_box"]
+
+
+@pytest.fixture(scope="module")
+def demo_states():
+    """16 demonstration steps of two trajectories (single and double support), with their linearisation."""
+    ds = Demonstrations.load(os.path.join(os.path.dirname(__file__), "..", "data", "demos", "biped.npz"))
+    obs = ds.obs[:2, 200:208].astype(np.float32)
+    act = ds.act[:2, 200:208].astype(np.float32)
+    mask = np.ones((2, 8), bool)
+    mask[1, 6:] = False  # two padded steps
+    return obs, act, mask, bc.contact_linearisation(obs, act, mask)
+
+
+def test_contact_linearisation_is_the_simulated_force_and_tracks_fresh_solves(demo_states):
+    obs, act, mask, lin = demo_states
+    assert lin["force"].shape == (2, 8, 2, 3) and lin["jacobian"].shape == (2, 8, 2, 3, 10)
+    assert np.all(np.asarray(lin["force"])[~mask] == 0) and np.all(np.asarray(lin["jacobian"])[~mask] == 0)
+    o, a = obs[mask], act[mask]
+    f0 = np.asarray(lin["force"])[mask]
+    np.testing.assert_allclose(f0, np.asarray(bc.contact_force(o, a)), atol=1e-3)
+    assert f0[..., 2].sum(-1).min() > 100  # the feet carry the robot (25 kg): a real contact state
+    # A nearby action: the linear model is much closer to a fresh simulation than f0 is.
+    delta = np.random.default_rng(0).normal(0, 0.03, a.shape).astype(np.float32)
+    fresh = np.asarray(bc.contact_force(o, a + delta))
+    linear = f0 + np.einsum("nfij,nj->nfi", np.asarray(lin["jacobian"])[mask], delta)
+    assert np.abs(linear - fresh).mean() < 0.6 * np.abs(f0 - fresh).mean()
+
+
+def test_contact_excess_counts_force_over_the_limits_and_its_gradient_lowers_it(demo_states):
+    obs, act, mask, lin = demo_states
+    jac = np.asarray(lin["jacobian"])
+    # Synthetic linear model: 450 N on the left foot at the demonstrated action, real Jacobians.
+    force = np.zeros((2, 8, 2, 3), np.float32)
+    force[..., 0, 2] = 450.0
+    features = {"contact": {"force": jnp.asarray(force), "jacobian": jnp.asarray(jac), "action": jnp.asarray(act)}}
+    K = 2
+    act_mean = jnp.broadcast_to(jnp.asarray(act)[:, :, None], (2, 8, K, 10))
+    inputs = _inputs(act_mean, obs=jnp.asarray(obs))._replace(mask=jnp.asarray(mask), features=features)
+    c = np.asarray(bc.contact_excess(inputs))
+    np.testing.assert_allclose(c, [50.0 / 400.0 - bc.TOL, -bc.TOL, -bc.TOL], atol=1e-6)
+    grad = jax.grad(lambda m: bc.contact_excess(inputs._replace(act_mean=m))[0])(act_mean)
+    assert np.all(np.asarray(grad)[~mask] == 0)
+    step = act_mean - 1e-3 * grad / jnp.max(jnp.abs(grad))
+    assert float(bc.contact_excess(inputs._replace(act_mean=step))[0]) < c[0]

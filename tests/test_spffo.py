@@ -137,6 +137,30 @@ def test_dual_ascent_enforces_a_task_constraint(small_ds):
     assert float(m_free["q"][-100:].mean()) > float(m_held["q"][-100:].mean())  # and it costs likelihood
 
 
+def test_precomputed_features_travel_with_their_trajectories(small_ds, small_cfg):
+    """Constraint.precompute runs once on the training data; every shuffled batch hands the
+    constraint the features of its own trajectories (here 3 * obs, compared with the batch's obs)."""
+    calls = []
+
+    def precompute(obs, act, mask):
+        calls.append(obs.shape)
+        return {"scaled": 3.0 * obs}
+
+    def misaligned(inputs: cons.ConstraintInputs):
+        return jnp.max(jnp.abs(inputs.features["aligned"]["scaled"] - 3.0 * inputs.obs)) - 1.0
+
+    task = cons.Constraint("aligned", misaligned, precompute=precompute)
+    cfg = spffo.Config(**{**small_cfg.__dict__, "task_constraints": (task,)})
+    data = spffo.make_batch(small_ds, np.arange(12), spffo.constraint_set(cfg))
+    assert calls[-1] == small_ds.obs[:12].shape
+    state = spffo.init_state(cfg, small_ds, jax.random.PRNGKey(0))
+    _, metrics = jax.jit(spffo.make_train_chunk(cfg, 12, 4))(state, data)
+    np.testing.assert_allclose(np.asarray(metrics["constraint/aligned"]), -1.0, atol=1e-5)
+    # A batch without them is refused with the way to build one.
+    with pytest.raises(ValueError, match="make_batch"):
+        jax.jit(spffo.make_train_chunk(cfg, 12, 1))(state, spffo.make_batch(small_ds, np.arange(12)))
+
+
 def test_dual_ascent_projection():
     c_ineq = cons.Constraint("a", lambda x: x, step_size=0.5)
     c_eq = cons.Constraint("b", lambda x: x, equality=True, step_size=0.5)
