@@ -37,6 +37,10 @@ logged every epoch in metrics.jsonl.
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -98,7 +102,7 @@ def foot_box_excess(inputs: ConstraintInputs):
 
 @functools.lru_cache(maxsize=1)
 def _contact_model():
-    """Jitted (force(obs [n, 40], act [n, 10]) -> [n, 2, 3], same with the jacobian [n, 2, 3, 10])."""
+    """{"force": jitted force(obs [n, 40], act [n, 10]) -> [n, 2, 3], "jacobian": the same and d/da [n, 2, 3, 10]}."""
     env = biped.Biped()
 
     def force(obs, act):
@@ -109,33 +113,45 @@ def _contact_model():
     def with_jacobian(obs, act):
         return force(obs, act), jax.jacfwd(lambda a: force(obs, a))(act)
 
-    return jax.jit(jax.vmap(force)), jax.jit(jax.vmap(with_jacobian))
+    return {"force": jax.jit(jax.vmap(force)), "jacobian": jax.jit(jax.vmap(with_jacobian))}
 
 
-def _chunk() -> int:
-    # XLA's multi-threaded CPU runtime stalled (0% CPU, never returned) on 64 states of the
-    # Jacobian; 8 run at the same speed per state. Accelerators take big chunks.
-    return 8 if jax.default_backend() == "cpu" else 1024
-
-
-def _chunked(fn, obs, act, desc=None):
-    """fn(obs, act) over [n, ...] inputs in chunks (the last one padded), outputs concatenated."""
-    n, size = obs.shape[0], _chunk()
+def _solve_here(which: str, obs: np.ndarray, act: np.ndarray):
+    """_contact_model()[which] over [n, ...] numpy inputs in chunks (the last padded), each
+    finished before the next starts; outputs concatenated as numpy arrays."""
+    fn = _contact_model()[which]
+    n, size = obs.shape[0], 64 if jax.default_backend() == "cpu" else 1024
     pad = -n % size
-    obs, act = (jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in (obs, act))
-    starts = range(0, n + pad, size)
-    if desc is not None and len(starts) > 16:
-        from tqdm.auto import tqdm
+    obs, act = (np.concatenate([x, np.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in (obs, act))
+    parts = [jax.device_get(fn(obs[i:i + size], act[i:i + size])) for i in range(0, n + pad, size)]
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
-        starts = tqdm(starts, desc=desc, unit="chunk", dynamic_ncols=True, leave=False)
-    parts = [fn(obs[i:i + size], act[i:i + size]) for i in starts]
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *parts)
+
+def _solve(which: str, obs: np.ndarray, act: np.ndarray):
+    """_solve_here, on the CPU backend in a child process held to one core.
+
+    On the 2-core CPU machines XLA's CPU runtime (jax 0.10.2) stalled for good (0% CPU, every
+    worker thread waiting) within a few calls of this vmapped simulation, at random, also with
+    the threads pinned after start-up; under `taskset -c 0` from the start the same calls ran
+    through. So the CPU solves run in `python -m envs.biped_constraints` started on one core.
+    """
+    if jax.default_backend() != "cpu" or not hasattr(os, "sched_setaffinity"):
+        return _solve_here(which, obs, act)
+    core = min(os.sched_getaffinity(0))
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    with tempfile.TemporaryDirectory() as tmp:
+        np.savez(os.path.join(tmp, "in.npz"), obs=obs, act=act)
+        subprocess.run([sys.executable, "-m", "envs.biped_constraints", which, tmp], check=True, cwd=root, env=env,
+                       preexec_fn=lambda: os.sched_setaffinity(0, {core}), stdout=subprocess.DEVNULL)
+        with np.load(os.path.join(tmp, "out.npz")) as out:
+            parts = tuple(out[f"out{i}"] for i in range(len(out.files)))
+    return parts if which == "jacobian" else parts[0]
 
 
 def contact_force(obs, act):
     """[n, 2, 3] floor force on each foot (heading frame, N) after one control step of act [n, 10] from obs [n, 40]."""
-    force, _ = _contact_model()
-    return _chunked(force, jnp.asarray(obs, jnp.float32), jnp.clip(jnp.asarray(act, jnp.float32), -1.0, 1.0))
+    return _solve("force", np.asarray(obs, np.float32), np.clip(np.asarray(act, np.float32), -1.0, 1.0))
 
 
 def contact_linearisation(obs, act, mask) -> dict:
@@ -145,16 +161,16 @@ def contact_linearisation(obs, act, mask) -> dict:
     demonstrated action (clipped to [-1, 1] as the env does), "jacobian" [N, T, 2, 3, 10] its
     d/da there, "action" [N, T, 10] that action}; zero on padded steps, which are not simulated.
     """
-    obs, act, mask = jnp.asarray(obs, jnp.float32), jnp.clip(jnp.asarray(act, jnp.float32), -1.0, 1.0), np.asarray(mask)
+    obs, act, mask = np.asarray(obs, np.float32), np.clip(np.asarray(act, np.float32), -1.0, 1.0), np.asarray(mask)
     lead, flat = mask.shape, mask.reshape(-1)
     valid = np.nonzero(flat)[0]
-    _, with_jacobian = _contact_model()
-    f, jac = _chunked(with_jacobian, obs.reshape(-1, obs.shape[-1])[valid], act.reshape(-1, act.shape[-1])[valid],
-                      desc="contact Jacobians")
-    force = jnp.zeros((flat.size, 2, 3)).at[valid].set(f)
-    jacobian = jnp.zeros((flat.size, 2, 3, act.shape[-1])).at[valid].set(jac)
-    return {"force": force.reshape(lead + (2, 3)), "jacobian": jacobian.reshape(lead + jacobian.shape[1:]),
-            "action": jnp.where(mask[..., None], act, 0.0)}
+    f, jac = _solve("jacobian", obs.reshape(-1, obs.shape[-1])[valid], act.reshape(-1, act.shape[-1])[valid])
+    force = np.zeros((flat.size, 2, 3), np.float32)
+    jacobian = np.zeros((flat.size, 2, 3, act.shape[-1]), np.float32)
+    force[valid], jacobian[valid] = f, jac
+    return {"force": jnp.asarray(force.reshape(lead + (2, 3))),
+            "jacobian": jnp.asarray(jacobian.reshape(lead + jacobian.shape[1:])),
+            "action": jnp.asarray(np.where(mask[..., None], act, 0.0))}
 
 
 def linearised_contact_force(inputs: ConstraintInputs):
@@ -182,3 +198,11 @@ def table1_constraints(step_size: float = 1.0, contact: bool = True) -> tuple[Co
         out += (Constraint("contact", contact_excess, step_size=step_size, init_multiplier=LAMBDA_PHYS,
                            precompute=contact_linearisation),)
     return out
+
+
+if __name__ == "__main__":  # the CPU worker of _solve: python -m envs.biped_constraints WHICH DIR
+    _which, _dir = sys.argv[1], sys.argv[2]
+    with np.load(os.path.join(_dir, "in.npz")) as _inp:
+        _out = _solve_here(_which, _inp["obs"], _inp["act"])
+    _out = _out if isinstance(_out, tuple) else (_out,)
+    np.savez(os.path.join(_dir, "out.npz"), **{f"out{i}": x for i, x in enumerate(_out)})

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from spffo_jax import spffo
 from spffo_jax import train as train_cli
 from spffo_jax.data import DataError, Demonstrations
+from spffo_jax.models import Normalizer
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # --method -> the name Table 2 uses. spffo_plain is the ablation without Lagrangian constraints
@@ -366,7 +367,8 @@ def main(argv=None) -> int:
         # make_policy needs the fit's config, normaliser and sizes before the fit exists; params
         # are an argument of the policy, so a result without them serves (the same normaliser:
         # fit computes it from the same training split).
-        normalizer = spffo.init_state(cfg, ds.subset(train_idx), jax.random.PRNGKey(0)).normalizer
+        train_split = ds.subset(train_idx)
+        normalizer = Normalizer.fit(train_split.obs, train_split.mask)
         shell = spffo.FitResult(cfg=cfg, seeds=(0,), params=None, normalizer=normalizer, obs_dim=ds.obs_dim,
                                 act_dim=ds.act_dim, history={}, best_epoch=np.zeros(1), best_heldout=np.zeros(1),
                                 epochs_run=0, resumed_from=0, wall_time_s=0.0, test_indices=test_idx)
@@ -375,7 +377,6 @@ def main(argv=None) -> int:
         import importlib
 
         from spffo_jax.baselines._fit import BaselineResult
-        from spffo_jax.models import Normalizer
 
         spec, module = BASELINES[args.method], importlib.import_module(f"spffo_jax.baselines.{args.method}")
         fit_kwargs = {"supplementary": supplementary} if spec.supplementary else {}

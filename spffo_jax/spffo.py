@@ -200,15 +200,20 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
 # --------------------------------------------------------------------------- the train step
 
 
-def init_state(cfg: Config, ds: Demonstrations, key: Array) -> TrainState:
-    """A fresh train state; `ds` supplies the observation normaliser and the shapes."""
+def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch | None = None) -> TrainState:
+    """A fresh train state; `ds` supplies the observation normaliser and the shapes.
+
+    `shape_batch`: a small batch of `ds` with its constraint features, to size the multipliers
+    (default: one step of two trajectories, with features precomputed for it).
+    """
     normalizer = Normalizer.fit(ds.obs, ds.mask)
     model = make_model(cfg, ds.act_dim)
     init_key, rng = jax.random.split(key)
     params = model.init(init_key, jnp.zeros((1, ds.obs_dim), jnp.float32))
-    # Shapes only: one step of two trajectories is enough to size the multipliers.
-    batch = jax.tree.map(lambda x: x[:, :1], make_batch(ds, np.arange(min(ds.num_trajectories, 2))))
-    batch = with_features(batch, constraint_set(cfg))
+    batch = shape_batch
+    if batch is None:
+        batch = jax.tree.map(lambda x: x[:, :1], make_batch(ds, np.arange(min(ds.num_trajectories, 2))))
+        batch = with_features(batch, constraint_set(cfg))
     inputs = jax.eval_shape(lambda p: _e_and_constraint_inputs(cfg, p, normalizer, batch)[2], params)
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
@@ -387,7 +392,8 @@ def fit(
     train = make_batch(pieces, np.arange(pieces.num_trajectories), constraint_set(cfg))
     test = make_batch(ds, test_idx)
     num_seeds = len(seeds)
-    states = _stack([init_state(cfg, train_ds, jax.random.PRNGKey(s)) for s in seeds])
+    shape_batch = jax.tree.map(lambda x: x[:2, :1], train)
+    states = _stack([init_state(cfg, train_ds, jax.random.PRNGKey(s), shape_batch) for s in seeds])
     normalizer = jax.tree.map(lambda x: x[0], states.normalizer)
     heldout = _heldout_fn(cfg, test)
 

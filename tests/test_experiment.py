@@ -66,11 +66,11 @@ def test_evaluations_between_chunks_and_figures(run):
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert len(metrics) == 2 * 20
     for row in metrics:
-        for name in ("torque", "foot_box"):
+        for name in ("torque", "foot_box", "contact"):
             assert np.all(np.asarray(row[f"multiplier/{name}"]) >= 0)
             assert 0 <= np.min(row[f"violation/{name}"]) <= np.max(row[f"violation/{name}"]) <= 1
     config = json.loads((run / "config.json").read_text())
-    assert config["config"]["task_constraints"] == ["torque", "foot_box"]
+    assert config["config"]["task_constraints"] == ["torque", "foot_box", "contact"]
     assert config["config"]["head_smoothing"] == experiment.BIPED_HEAD_SMOOTHING == 0.5  # the biped's default
     assert config["config"]["train_window"] == experiment.BIPED_TRAIN_WINDOW == 100  # likewise
 
