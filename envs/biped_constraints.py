@@ -142,8 +142,10 @@ def _solve(which: str, obs: np.ndarray, act: np.ndarray):
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
     with tempfile.TemporaryDirectory() as tmp:
         np.savez(os.path.join(tmp, "in.npz"), obs=obs, act=act)
-        subprocess.run([sys.executable, "-m", "envs.biped_constraints", which, tmp], check=True, cwd=root, env=env,
-                       preexec_fn=lambda: os.sched_setaffinity(0, {core}), stdout=subprocess.DEVNULL)
+        # The child pins itself before importing jax (a preexec_fn would fork this threaded process).
+        start = (f"import os, runpy; os.sched_setaffinity(0, {{{core}}}); "
+                 "runpy.run_module('envs.biped_constraints', run_name='__main__')")
+        subprocess.run([sys.executable, "-c", start, which, tmp], check=True, cwd=root, env=env, stdout=subprocess.DEVNULL)
         with np.load(os.path.join(tmp, "out.npz")) as out:
             parts = tuple(out[f"out{i}"] for i in range(len(out.files)))
     return parts if which == "jacobian" else parts[0]
@@ -201,7 +203,7 @@ def table1_constraints(step_size: float = 1.0, contact: bool = True) -> tuple[Co
 
 
 if __name__ == "__main__":  # the CPU worker of _solve: python -m envs.biped_constraints WHICH DIR
-    _which, _dir = sys.argv[1], sys.argv[2]
+    _which, _dir = sys.argv[-2], sys.argv[-1]
     with np.load(os.path.join(_dir, "in.npz")) as _inp:
         _out = _solve_here(_which, _inp["obs"], _inp["act"])
     _out = _out if isinstance(_out, tuple) else (_out,)
