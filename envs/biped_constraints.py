@@ -133,7 +133,8 @@ def _solve(which: str, obs: np.ndarray, act: np.ndarray):
     On the 2-core CPU machines XLA's CPU runtime (jax 0.10.2) stalled for good (0% CPU, every
     worker thread waiting) within a few calls of this vmapped simulation, at random, also with
     the threads pinned after start-up; under `taskset -c 0` from the start the same calls ran
-    through. So the CPU solves run in `python -m envs.biped_constraints` started on one core.
+    through. So the CPU solves run in a child Python that pins itself to one core before it
+    imports jax, then runs this module's `__main__` (the arrays go through npz files).
     """
     if jax.default_backend() != "cpu" or not hasattr(os, "sched_setaffinity"):
         return _solve_here(which, obs, act)
@@ -202,7 +203,7 @@ def table1_constraints(step_size: float = 1.0, contact: bool = True) -> tuple[Co
     return out
 
 
-if __name__ == "__main__":  # the CPU worker of _solve: python -m envs.biped_constraints WHICH DIR
+if __name__ == "__main__":  # the CPU worker of _solve (args WHICH DIR); also runs as python -m envs.biped_constraints
     _which, _dir = sys.argv[-2], sys.argv[-1]
     with np.load(os.path.join(_dir, "in.npz")) as _inp:
         _out = _solve_here(_which, _inp["obs"], _inp["act"])
