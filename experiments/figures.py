@@ -2,13 +2,16 @@
 
 Drawn by experiments/make_table.py (`make table`) after the tables.
 
-Reads the same runs as experiments/make_table.py (`collect`: per (method, task) the run with the
-most seeds, then the latest) and writes, under OUT:
+Draws from make_table's cells (per (method, task) the run with the most seeds, then the
+latest; a cell stores its run's return curve, so it survives a machine without the run) and from
+the runs here (the SPFFO biped run's metrics.jsonl and pictures), and writes, under OUT:
   fig2_curves.png         one panel per task that has runs: deterministic-policy return against
                           EM/training epoch, mean over seeds with a band of +-1 std, per method;
                           dashed lines at the expert's and a random policy's return
   fig3_biped_curves.png   the biped: return (every method), held-out log-likelihood per step and
-                          the Table 1 constraint violation rates (SPFFO, from metrics.jsonl)
+                          the Table 1 constraint violation rates (SPFFO, from metrics.jsonl);
+                          fig3_biped_curves_here.png instead, from the runs here only, where a
+                          kept biped cell has no stored curve (cells written before curves were)
   fig4_biped_walk.png     a copy of the SPFFO biped run's filmstrip and gait plots (spffo_jax.experiment)
   biped_walk.gif          a copy of its animation of seed 0's first episode (stick figures)
   fig_options_<task>.png  a copy of the SPFFO run's options.png (Viterbi options against the
@@ -26,22 +29,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from make_table import METHODS, TASKS
+from make_table import METHODS, TASKS, load_eval  # noqa: F401 (load_eval: figures' reader of eval.jsonl)
 
 COLORS = {m: f"C{i}" for i, m in enumerate(METHODS)}
-
-
-def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """(epochs [E], deterministic returns [E, S]) from run/eval.jsonl, or None."""
-    path = run / "eval.jsonl"
-    if not path.exists():
-        return None
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    rows = [r for r in rows if "deterministic_return_per_seed" in r]
-    if not rows:
-        return None
-    return (np.array([r["epoch"] for r in rows]),
-            np.array([r["deterministic_return_per_seed"] for r in rows], dtype=float))
 
 
 def load_metrics(run: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -68,40 +58,44 @@ def _band(ax, epochs, returns, method):
         ax.fill_between(epochs, mean - std, mean + std, color=COLORS.get(method), alpha=0.2, linewidth=0)
 
 
-def _references(ax, summary):
+def _references(ax, cell):
     for key, style, name in (("expert_return", "k--", "expert"), ("random_return", "k:", "random")):
-        if summary.get(key) is not None:
-            ax.axhline(summary[key], color="k", linestyle=style[1:], linewidth=0.8, label=name)
+        if cell.get(key) is not None:
+            ax.axhline(cell[key], color="k", linestyle=style[1:], linewidth=0.8, label=name)
 
 
-def _return_panel(ax, found: dict, task: str) -> None:
-    """Every method's evaluation curve on `task`, with the expert and random references."""
+def _curve(cell) -> tuple[np.ndarray, np.ndarray] | None:
+    c = cell.get("curve")
+    return None if c is None else (np.asarray(c["epochs"]), np.asarray(c["per_seed"], dtype=float))
+
+
+def _return_panel(ax, cells: dict, task: str) -> None:
+    """Every method's evaluation curve on `task` (cells' stored curves), with the expert and
+    random references."""
     ref = None
     for method in METHODS:
-        if (method, task) not in found:
-            continue
-        summary, where = found[(method, task)]
-        curve = load_eval(Path(where))
+        cell = cells.get(f"{method}|{task}")
+        curve = None if cell is None else _curve(cell)
         if curve is not None:
             _band(ax, *curve, method)
-            ref = ref or summary
+            ref = ref or cell
     if ref is not None:
         _references(ax, ref)
     if ax.lines:
         ax.legend(fontsize=7)
 
 
-def fig2(found: dict, path: Path) -> list[str]:
+def fig2(cells: dict, path: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
-    tasks = [t for t in TASKS if any(k[1] == t and load_eval(Path(w)) is not None for k, (_, w) in found.items())]
+    tasks = [t for t in TASKS if any(c["task"] == t and _curve(c) is not None for c in cells.values())]
     if not tasks:
         return []
     cols = min(3, len(tasks))
     rows = -(-len(tasks) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
-        _return_panel(ax, found, task)
+        _return_panel(ax, cells, task)
         ax.set(title=task, xlabel="epoch", ylabel="return (deterministic)")
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
@@ -112,17 +106,18 @@ def fig2(found: dict, path: Path) -> list[str]:
     return tasks
 
 
-def fig3(found: dict, path: Path) -> bool:
+def fig3(cells: dict, spffo_run: Path | None, path: Path, title: str = "Biped: training curves") -> bool:
+    """Return curves of the biped cells; likelihood and violation rates from the SPFFO run's metrics.jsonl."""
     import matplotlib.pyplot as plt
 
-    runs = {m: found[(m, "biped")] for m in METHODS if (m, "biped") in found}
-    if not runs:
+    biped = {k: c for k, c in cells.items() if c["task"] == "biped"}
+    if not biped:
         return False
     fig, (ax_r, ax_l, ax_v) = plt.subplots(1, 3, figsize=(14, 3.6))
-    _return_panel(ax_r, found, "biped")
+    _return_panel(ax_r, biped, "biped")
     ax_r.set(title="return (deterministic policy)", xlabel="epoch")
-    if "SPFFO" in runs:
-        metrics = load_metrics(Path(runs["SPFFO"][1]))
+    if spffo_run is not None:
+        metrics = load_metrics(spffo_run)
         for key, label in (("log_likelihood", "train (expected complete-data)"), ("heldout_ll", "held-out")):
             if key in metrics:
                 ax_l.plot(*metrics[key], label=label)
@@ -133,28 +128,42 @@ def fig3(found: dict, path: Path) -> bool:
     for ax in (ax_l, ax_v):
         if ax.lines:
             ax.legend(fontsize=7)
-    fig.suptitle("Biped: training curves")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
 
 
-def write_all(found: dict, out: Path, curves: bool = True) -> list[str]:
-    """Every figure that the runs in `found` (make_table.collect) allow; returns what was written.
-    curves=False leaves fig2_curves.png alone."""
+def write_all(found: dict, out: Path, cells: dict, kept=()) -> list[str]:
+    """Every figure that the cells (make_table.cells_from_runs merged with the stored ones) and the
+    runs here in `found` (make_table.collect) allow; returns what was written. `kept` names the
+    (method, task) cells whose run is not here: where one of them has no stored curve, redrawing
+    would drop its line, so fig2 stays as it was, and the biped runs found here are drawn into
+    fig3_biped_curves_here.png instead of fig3_biped_curves.png."""
     import matplotlib
 
     matplotlib.use("Agg")
-    tasks = fig2(found, out / "fig2_curves.png") if curves else []
-    wrote = [f"fig2_curves.png ({', '.join(tasks)})"] if tasks else []
-    if fig3(found, out / "fig3_biped_curves.png"):
-        wrote.append("fig3_biped_curves.png")
-    if ("SPFFO", "biped") in found:
-        run = Path(found[("SPFFO", "biped")][1])
+    blind = {k for k in kept if "curve" not in cells[f"{k[0]}|{k[1]}"]}
+    wrote = []
+    if blind:
+        print(f"fig2_curves.png left as it was: {len(blind)} kept cells have no stored curve")
+    elif tasks := fig2(cells, out / "fig2_curves.png"):
+        wrote.append(f"fig2_curves.png ({', '.join(tasks)})")
+    spffo_run = Path(found[("SPFFO", "biped")][1]) if ("SPFFO", "biped") in found else None
+    if not any(t == "biped" for _, t in blind) and ("SPFFO", "biped") not in kept:
+        if fig3(cells, spffo_run, out / "fig3_biped_curves.png"):
+            wrote.append("fig3_biped_curves.png")
+    else:
+        here = {k: c for k, c in cells.items() if (c["method"], c["task"]) in found}
+        methods = ", ".join(c["method"] for c in here.values() if c["task"] == "biped")
+        if methods and fig3(here, spffo_run, out / "fig3_biped_curves_here.png",
+                            title=f"Biped: training curves of the runs on this machine ({methods})"):
+            wrote.append("fig3_biped_curves_here.png (fig3_biped_curves.png left: kept biped cells have no stored curve)")
+    if spffo_run is not None:
         for name in ("fig4_biped_walk.png", "biped_walk.gif"):
-            if (run / name).exists():
-                shutil.copyfile(run / name, out / name)
+            if (spffo_run / name).exists():
+                shutil.copyfile(spffo_run / name, out / name)
                 wrote.append(name)
     for (method, task), (_, where) in sorted(found.items()):
         src = Path(where) / "options.png"

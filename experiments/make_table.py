@@ -20,6 +20,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # figures.py, beside this file
 
 TASKS = ("humanoid", "pusher", "walker2d", "swimmer", "biped", "humanoidstandup", "ant", "hopper", "halfcheetah")
@@ -38,6 +40,19 @@ def collect(runs: Path) -> dict:
         if key not in best or rank >= best[key][0]:
             best[key] = (rank, s, str(path.parent))
     return {k: (s, where) for k, (_, s, where) in best.items()}
+
+
+def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(epochs [E], deterministic returns [E, S]) from run/eval.jsonl, or None."""
+    path = run / "eval.jsonl"
+    if not path.exists():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "deterministic_return_per_seed" in r]
+    if not rows:
+        return None
+    return (np.array([r["epoch"] for r in rows]),
+            np.array([r["deterministic_return_per_seed"] for r in rows], dtype=float))
 
 
 def _cell(stat, digits: int = 1):
@@ -63,9 +78,12 @@ def _grid(found, get, fmt):
     return rows, lines
 
 
-def write_biped(found: dict, path: Path) -> bool:
-    """results/biped.md: issue 8's numbers side by side for every method with a biped gait report."""
-    rows = [(m, s, where) for (m, task), (s, where) in found.items() if task == "biped" and "gait" in s]
+def write_biped(cells: dict, path: Path, kept=()) -> bool:
+    """results/biped.md: issue 8's numbers side by side for every biped cell (cells_from_runs,
+    merged with the stored ones) that has a gait report; `kept` names the (method, task) cells
+    whose run is not on this machine."""
+    rows = [(c["method"], c, c["run"] + ("` (kept)" if (c["method"], "biped") in kept else "`"))
+            for c in cells.values() if c["task"] == "biped" and c.get("gait")]
     if not rows:
         return False
     order = {m: i for i, m in enumerate(METHODS)}
@@ -91,12 +109,12 @@ def write_biped(found: dict, path: Path) -> bool:
             g = s.get("gait" if variant == "deterministic" else f"gait_{variant}")
             if g is None:
                 continue
-            lines.append(f"| {name} | {len(s['return_deterministic']['per_seed'])} x {g['episodes_per_seed']} | "
+            lines.append(f"| {name} | {s['seeds']} x {g['episodes_per_seed']} | "
                          f"{_cell(g['fall_free_fraction'], 2)} | "
                          f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
                          f"{_cell(g['table1_within_fraction'], 3)} | {_cell(g.get('torque_demand_within_fraction'), 3)} | "
                          f"{_cell(s.get('option_accuracy'), 2)} | "
-                         f"{_cell(s.get(f'return_{variant}'))} | `{where}` |")
+                         f"{_cell(s.get('return' if variant == 'deterministic' else f'return_{variant}'))} | `{where} |")
     path.write_text("\n".join(lines) + "\n")
     return True
 
@@ -119,6 +137,13 @@ def cells_from_runs(found: dict) -> dict:
         for name, key in CELL_METRICS.items():
             stat = s.get(key)
             cell[name] = None if stat is None else {"mean": float(stat["mean"]), "std": float(stat["std"])}
+        # What biped.md and the curve figures need, so that they too survive without the run.
+        for key in ("gait", "gait_marginal", "return_marginal", "expert_return", "random_return"):
+            if key in s:
+                cell[key] = s[key]
+        curve = load_eval(Path(where))
+        if curve is not None:
+            cell["curve"] = {"epochs": curve[0].tolist(), "per_seed": curve[1].tolist()}
         out[f"{method}|{task}"] = cell
     return out
 
@@ -166,15 +191,11 @@ def main(argv=None) -> int:
         w.writerow(["method", *TASKS])
         for r in ret_rows:
             w.writerow([r[0], *(_cell(c) for c in r[1:])])
-    if write_biped(found, out / "biped.md"):
+    if write_biped(cells, out / "biped.md", kept):
         print(f"biped gait report -> {out / 'biped.md'}")
     from figures import write_all  # here: figures imports this module's names
 
-    # Curves come from the runs themselves: where cells were kept without their run, the figure
-    # of Table 2's curves would lose their panels, so the existing one stays.
-    wrote = write_all(found, out, curves=not kept)
-    if kept:
-        print(f"fig2_curves.png left as it was: {len(kept)} cells have no run under {opts.runs}")
+    wrote = write_all(found, out, cells, set(kept))
     print(f"figures -> {out}: " + (", ".join(wrote) if wrote else "none (no runs with curves)"))
     print(f"{len(found)} (method, task) cells -> {out / 'table2.md'}, {out / 'table2.csv'}")
     return 0

@@ -54,7 +54,8 @@ def test_figures_draw_measured_curves_only(tmp_path):
     assert set(series) == {"loss"} and series["loss"][1].tolist() == [1.5, 2.5]  # mean over seeds
     out = tmp_path / "out"
     assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
-    assert figures.fig2(make_table.collect(runs), out / "again.png") == ["biped", "ant"]  # Table 2 order, no hopper
+    cells = make_table.cells_from_runs(make_table.collect(runs))
+    assert figures.fig2(cells, out / "again.png") == ["biped", "ant"]  # Table 2 order, no hopper
     assert (out / "fig2_curves.png").stat().st_size > 1000
     assert (out / "fig3_biped_curves.png").exists()
     assert (out / "fig_options_ant.png").read_bytes() == b"png"
@@ -105,3 +106,48 @@ def test_cells_survive_a_machine_without_their_runs(tmp_path):
     _summary(second, "ant", "SPFFO", [1.0, 2.0, 3.0], "d")
     assert make_table.main(["--runs", str(second), "--out", str(out)]) == 0
     assert "| SPFFO |  |  |  |  |  |  | 2.0 ± 0.8 |  |  |" in (out / "table2.md").read_text()
+
+
+def _biped_run(root, method, name, fall_free, curve=True):
+    _summary(root, "biped", method, [10.0, 20.0], name)
+    d = root / "biped" / method.lower() / name
+    s = json.loads((d / "summary.json").read_text())
+    gait = {"fall_free_fraction": {"mean": fall_free, "std": 0.0}, "mean_steps_alive": {"mean": 1000.0, "std": 0.0},
+            "mean_speed_ratio": {"mean": 1.0, "std": 0.0}, "table1_within_fraction": {"mean": 1.0, "std": 0.0},
+            "torque_demand_within_fraction": None, "expert_speed": 0.44, "episodes_per_seed": 64, "seconds": 20.0}
+    (d / "summary.json").write_text(json.dumps({**s, "gait": gait}))
+    if curve:
+        (d / "eval.jsonl").write_text(json.dumps({"epoch": 500, "deterministic_return_per_seed": [9.0, 11.0]}) + "\n")
+
+
+def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path):
+    out = tmp_path / "out"
+    first, second, third = tmp_path / "runs1", tmp_path / "runs2", tmp_path / "runs3"
+    _biped_run(first, "BC", "a", 0.5)
+    _biped_run(first, "SPFFO", "b", 0.25)
+    assert make_table.main(["--runs", str(first), "--out", str(out)]) == 0
+    cells = json.loads((out / make_table.CELLS_FILE).read_text())
+    assert cells["BC|biped"]["curve"] == {"epochs": [500], "per_seed": [[9.0, 11.0]]}
+    assert cells["BC|biped"]["gait"]["fall_free_fraction"]["mean"] == 0.5
+    # A fresh checkout with only a new SPFFO run: BC's row and its curve stay, marked as kept.
+    _biped_run(second, "SPFFO", "c", 1.0)
+    (out / "fig3_biped_curves.png").unlink()
+    assert make_table.main(["--runs", str(second), "--out", str(out)]) == 0
+    rows = [r for r in (out / "biped.md").read_text().splitlines() if r.startswith("| ") and "---" not in r][1:]
+    assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| BC"]
+    assert "| 2 x 64 | 1.00 ± 0.00 |" in rows[0] and rows[0].endswith("/biped/spffo/c` |")
+    assert "| 2 x 64 | 0.50 ± 0.00 |" in rows[1] and rows[1].endswith("/biped/bc/a` (kept) |")
+    assert (out / "fig3_biped_curves.png").exists()  # BC's stored curve lets fig3 be redrawn whole
+    assert not (out / "fig3_biped_curves_here.png").exists()
+    # A kept cell without a stored curve (written before cells stored curves): fig3 stays as it
+    # was, and the runs here are drawn into a figure of their own.
+    stored = json.loads((out / make_table.CELLS_FILE).read_text())
+    del stored["BC|biped"]["curve"]
+    (out / make_table.CELLS_FILE).write_text(json.dumps(stored))
+    (out / "fig3_biped_curves.png").write_bytes(b"old")
+    (out / "fig2_curves.png").write_bytes(b"old")
+    _biped_run(third, "SPFFO", "d", 1.0)
+    assert make_table.main(["--runs", str(third), "--out", str(out)]) == 0
+    assert (out / "fig3_biped_curves.png").read_bytes() == b"old"
+    assert (out / "fig2_curves.png").read_bytes() == b"old"
+    assert (out / "fig3_biped_curves_here.png").stat().st_size > 1000
