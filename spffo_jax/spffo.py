@@ -19,6 +19,7 @@ likelihood, tracks early stopping, reports progress and writes checkpoints and m
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -28,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import serialization
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, Float, Int
 
@@ -356,6 +358,40 @@ def _heldout_fn(cfg: Config, test: Batch):
     return jax.jit(jax.vmap(per_step, in_axes=(0, None)))
 
 
+def _is_dict_of_arrays(tree) -> bool:
+    if isinstance(tree, dict):
+        return all(isinstance(k, str) and _is_dict_of_arrays(v) for k, v in tree.items())
+    return isinstance(tree, (np.ndarray, jax.Array))
+
+
+def _train_batch(pieces: Demonstrations, constraints: Sequence[cons.Constraint], out_dir) -> Batch:
+    """make_batch of every piece. With `out_dir`, what the constraints precompute is kept in
+    out_dir/features-<digest>.msgpack and read back for the same trajectories and constraints
+    (a resume), not computed again: the biped's contact solves take minutes on a CPU. The
+    digest covers the batch's arrays and each precompute function's name; features that are
+    not nested dicts of arrays are computed every time."""
+    pre = [c for c in constraints if c.precompute is not None]
+    batch = make_batch(pieces, np.arange(pieces.num_trajectories))
+    if not pre or out_dir is None:
+        return with_features(batch, constraints)
+    digest = hashlib.sha256()
+    for x in (batch.obs, batch.act, batch.mask):
+        digest.update(np.ascontiguousarray(np.asarray(x)).tobytes())
+    for c in pre:
+        digest.update(f"{c.name}={getattr(c.precompute, '__module__', '')}.{getattr(c.precompute, '__qualname__', '')};".encode())
+    path = os.path.join(out_dir, f"features-{digest.hexdigest()[:16]}.msgpack")
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            return batch._replace(features=jax.tree.map(jnp.asarray, serialization.msgpack_restore(f.read())))
+    batch = with_features(batch, constraints)
+    if _is_dict_of_arrays(batch.features):
+        os.makedirs(out_dir, exist_ok=True)
+        with open(path + ".tmp", "wb") as f:  # then renamed: a kill mid-write leaves no half file
+            f.write(serialization.msgpack_serialize(jax.device_get(batch.features)))
+        os.replace(path + ".tmp", path)
+    return batch
+
+
 def fit(
     ds: Demonstrations,
     cfg: Config,
@@ -389,7 +425,7 @@ def fit(
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    train = make_batch(pieces, np.arange(pieces.num_trajectories), constraint_set(cfg))
+    train = _train_batch(pieces, constraint_set(cfg), out_dir)
     test = make_batch(ds, test_idx)
     num_seeds = len(seeds)
     shape_batch = jax.tree.map(lambda x: x[:2, :1], train)

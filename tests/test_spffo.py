@@ -1,5 +1,8 @@
 """Specifications of the SPFFO learner: EM identities, constraints, recovery, seeds, masks."""
 
+import dataclasses
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -159,6 +162,34 @@ def test_precomputed_features_travel_with_their_trajectories(small_ds, small_cfg
     # A batch without them is refused with the way to build one.
     with pytest.raises(ValueError, match="make_batch"):
         jax.jit(spffo.make_train_chunk(cfg, 12, 1))(state, spffo.make_batch(small_ds, np.arange(12)))
+
+
+def test_precomputed_features_are_kept_for_a_resume(small_ds, small_cfg, tmp_path):
+    """fit keeps what a constraint precomputes beside its checkpoints: a resume reads it back
+    instead of computing it again; other trajectories get their own."""
+    calls = []
+
+    def precompute(obs, act, mask):
+        calls.append(obs.shape)
+        return {"scaled": {"obs": 3.0 * obs}}
+
+    def misaligned(inputs: cons.ConstraintInputs):
+        return jnp.max(jnp.abs(inputs.features["aligned"]["scaled"]["obs"] - 3.0 * inputs.obs)) - 1.0
+
+    task = cons.Constraint("aligned", misaligned, precompute=precompute)
+    cfg = spffo.Config(**{**small_cfg.__dict__, "task_constraints": (task,)})
+    run = tmp_path / "run"
+    spffo.fit(small_ds, cfg, out_dir=run, progress=False)
+    assert len(calls) == 1 and len(list(run.glob("features-*.msgpack"))) == 1
+    longer = spffo.Config(**{**cfg.__dict__, "max_epochs": cfg.max_epochs + cfg.eval_every})
+    spffo.fit(small_ds, longer, out_dir=run, resume=True, progress=False)
+    assert len(calls) == 1  # read back
+    last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["epoch"] == longer.max_epochs and abs(last["constraint/aligned"] + 1.0) < 1e-5  # the right features
+    shifted = dataclasses.replace(small_ds, obs=small_ds.obs + 1.0)
+    batch = spffo._train_batch(shifted, spffo.constraint_set(cfg), run)
+    assert len(calls) == 2 and len(list(run.glob("features-*.msgpack"))) == 2
+    np.testing.assert_allclose(np.asarray(batch.features["aligned"]["scaled"]["obs"]), 3.0 * np.asarray(batch.obs))
 
 
 def test_dual_ascent_projection():
