@@ -82,8 +82,8 @@ class CSim:
     action = np.clip(action, -1, 1)
     qt = B.NOMINAL_POSE + B.ACTION_SCALE * action
     for _ in range(5):
-      tau = np.clip(B.KP * (qt - d.qpos[7:]) - B.KD * d.qvel[6:], -B.TORQUE_LIMIT,
-                    B.TORQUE_LIMIT)
+      # the env's PD law; pd_demand is plain arithmetic, so numpy in gives numpy out (no jax dispatch per substep)
+      tau = np.clip(B.pd_demand(qt, d.qpos[7:], d.qvel[6:]), -B.TORQUE_LIMIT, B.TORQUE_LIMIT)
       d.ctrl[:] = tau
       mujoco.mj_forward(m, d)  # contact forces of the state that is integrated
       force = self.contact_force()
