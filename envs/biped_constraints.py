@@ -102,7 +102,7 @@ def foot_box_excess(inputs: ConstraintInputs):
 
 @functools.lru_cache(maxsize=1)
 def _contact_model():
-    """{"force": jitted force(obs [n, 40], act [n, 10]) -> [n, 2, 3], "jacobian": the same and d/da [n, 2, 3, 10]}."""
+    """{"force": jitted (obs [n, 40], act [n, 10]) -> (force [n, 2, 3],), "jacobian": (the force, d/da [n, 2, 3, 10])}."""
     env = biped.Biped()
 
     def force(obs, act):
@@ -113,12 +113,12 @@ def _contact_model():
     def with_jacobian(obs, act):
         return force(obs, act), jax.jacfwd(lambda a: force(obs, a))(act)
 
-    return {"force": jax.jit(jax.vmap(force)), "jacobian": jax.jit(jax.vmap(with_jacobian))}
+    return {"force": jax.jit(jax.vmap(lambda obs, act: (force(obs, act),))), "jacobian": jax.jit(jax.vmap(with_jacobian))}
 
 
 def _solve_here(which: str, obs: np.ndarray, act: np.ndarray):
     """_contact_model()[which] over [n, ...] numpy inputs in chunks (the last padded), each
-    finished before the next starts; outputs concatenated as numpy arrays."""
+    finished before the next starts; its tuple of outputs concatenated as numpy arrays."""
     fn = _contact_model()[which]
     n, size = obs.shape[0], 64 if jax.default_backend() == "cpu" else 1024
     pad = -n % size
@@ -148,13 +148,12 @@ def _solve(which: str, obs: np.ndarray, act: np.ndarray):
                  "runpy.run_module('envs.biped_constraints', run_name='__main__')")
         subprocess.run([sys.executable, "-c", start, which, tmp], check=True, cwd=root, env=env, stdout=subprocess.DEVNULL)
         with np.load(os.path.join(tmp, "out.npz")) as out:
-            parts = tuple(out[f"out{i}"] for i in range(len(out.files)))
-    return parts if which == "jacobian" else parts[0]
+            return tuple(out[f"out{i}"] for i in range(len(out.files)))
 
 
 def contact_force(obs, act):
     """[n, 2, 3] floor force on each foot (heading frame, N) after one control step of act [n, 10] from obs [n, 40]."""
-    return _solve("force", np.asarray(obs, np.float32), np.clip(np.asarray(act, np.float32), -1.0, 1.0))
+    return _solve("force", np.asarray(obs, np.float32), np.clip(np.asarray(act, np.float32), -1.0, 1.0))[0]
 
 
 def contact_linearisation(obs, act, mask) -> dict:
@@ -207,5 +206,4 @@ if __name__ == "__main__":  # the CPU worker of _solve (args WHICH DIR); also ru
     _which, _dir = sys.argv[-2], sys.argv[-1]
     with np.load(os.path.join(_dir, "in.npz")) as _inp:
         _out = _solve_here(_which, _inp["obs"], _inp["act"])
-    _out = _out if isinstance(_out, tuple) else (_out,)
     np.savez(os.path.join(_dir, "out.npz"), **{f"out{i}": x for i, x in enumerate(_out)})
