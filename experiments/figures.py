@@ -8,10 +8,9 @@ the runs here (the SPFFO biped run's metrics.jsonl and pictures), and writes, un
   fig2_curves.png         one panel per task that has runs: deterministic-policy return against
                           EM/training epoch, mean over seeds with a band of +-1 std, per method;
                           dashed lines at the expert's and a random policy's return
-  fig3_biped_curves.png   the biped: return (every method), held-out log-likelihood per step and
-                          the Table 1 constraint violation rates (SPFFO, from metrics.jsonl);
-                          fig3_biped_curves_here.png instead, from the runs here only, where a
-                          kept biped cell has no stored curve (cells written before curves were)
+  fig3_biped_curves.png   the biped: return (every method with a curve), held-out log-likelihood
+                          per step and the Table 1 constraint violation rates (SPFFO, from its
+                          run's metrics.jsonl; left as it was where that cell's run is elsewhere)
   fig4_biped_walk.png     a copy of the SPFFO biped run's filmstrip and gait plots (spffo_jax.experiment)
   biped_walk.gif          a copy of its animation of seed 0's first episode (stick figures)
   fig_options_<task>.png  a copy of the SPFFO run's options.png (Viterbi options against the
@@ -138,9 +137,10 @@ def fig3(cells: dict, spffo_run: Path | None, path: Path, title: str = "Biped: t
 def write_all(found: dict, out: Path, cells: dict, kept=()) -> list[str]:
     """Every figure that the cells (make_table.cells_from_runs merged with the stored ones) and the
     runs here in `found` (make_table.collect) allow; returns what was written. `kept` names the
-    (method, task) cells whose run is not here: where one of them has no stored curve, redrawing
-    would drop its line, so fig2 stays as it was, and the biped runs found here are drawn into
-    fig3_biped_curves_here.png instead of fig3_biped_curves.png."""
+    (method, task) cells whose run is not here. Where one of them has no stored curve (cells
+    written before cells stored curves), redrawing fig2 would drop its line, so fig2 stays as it
+    was. fig3 is redrawn unless the SPFFO biped cell is kept (its likelihood and violation panels
+    need the run), naming the biped methods whose curve is missing."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,15 +151,11 @@ def write_all(found: dict, out: Path, cells: dict, kept=()) -> list[str]:
     elif tasks := fig2(cells, out / "fig2_curves.png"):
         wrote.append(f"fig2_curves.png ({', '.join(tasks)})")
     spffo_run = Path(found[("SPFFO", "biped")][1]) if ("SPFFO", "biped") in found else None
-    if not any(t == "biped" for _, t in blind) and ("SPFFO", "biped") not in kept:
-        if fig3(cells, spffo_run, out / "fig3_biped_curves.png"):
-            wrote.append("fig3_biped_curves.png")
-    else:
-        here = {k: c for k, c in cells.items() if (c["method"], c["task"]) in found}
-        methods = ", ".join(c["method"] for c in here.values() if c["task"] == "biped")
-        if methods and fig3(here, spffo_run, out / "fig3_biped_curves_here.png",
-                            title=f"Biped: training curves of the runs on this machine ({methods})"):
-            wrote.append("fig3_biped_curves_here.png (fig3_biped_curves.png left: kept biped cells have no stored curve)")
+    if ("SPFFO", "biped") not in kept:
+        missing = sorted(m for m, t in blind if t == "biped")
+        note = f" (no stored return curve: {', '.join(missing)})" if missing else ""
+        if fig3(cells, spffo_run, out / "fig3_biped_curves.png", title="Biped: training curves" + note):
+            wrote.append("fig3_biped_curves.png" + note)
     if spffo_run is not None:
         for name in ("fig4_biped_walk.png", "biped_walk.gif"):
             if (spffo_run / name).exists():

@@ -120,7 +120,7 @@ def _biped_run(root, method, name, fall_free, curve=True):
         (d / "eval.jsonl").write_text(json.dumps({"epoch": 500, "deterministic_return_per_seed": [9.0, 11.0]}) + "\n")
 
 
-def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path):
+def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path, capsys):
     out = tmp_path / "out"
     first, second, third = tmp_path / "runs1", tmp_path / "runs2", tmp_path / "runs3"
     _biped_run(first, "BC", "a", 0.5)
@@ -131,23 +131,23 @@ def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path):
     assert cells["BC|biped"]["gait"]["fall_free_fraction"]["mean"] == 0.5
     # A fresh checkout with only a new SPFFO run: BC's row and its curve stay, marked as kept.
     _biped_run(second, "SPFFO", "c", 1.0)
-    (out / "fig3_biped_curves.png").unlink()
+    (out / "fig2_curves.png").unlink()
     assert make_table.main(["--runs", str(second), "--out", str(out)]) == 0
     rows = [r for r in (out / "biped.md").read_text().splitlines() if r.startswith("| ") and "---" not in r][1:]
     assert [r.split(" | ")[0] for r in rows] == ["| SPFFO", "| BC"]
     assert "| 2 x 64 | 1.00 ± 0.00 |" in rows[0] and rows[0].endswith("/biped/spffo/c` |")
     assert "| 2 x 64 | 0.50 ± 0.00 |" in rows[1] and rows[1].endswith("/biped/bc/a` (kept) |")
-    assert (out / "fig3_biped_curves.png").exists()  # BC's stored curve lets fig3 be redrawn whole
-    assert not (out / "fig3_biped_curves_here.png").exists()
-    # A kept cell without a stored curve (written before cells stored curves): fig3 stays as it
-    # was, and the runs here are drawn into a figure of their own.
+    assert (out / "fig2_curves.png").stat().st_size > 1000  # BC's stored curve lets fig2 be redrawn whole
+    # A kept cell without a stored curve (written before cells stored curves): fig2 stays as it
+    # was; fig3 is redrawn from the SPFFO run here and names the method it cannot draw.
     stored = json.loads((out / make_table.CELLS_FILE).read_text())
     del stored["BC|biped"]["curve"]
     (out / make_table.CELLS_FILE).write_text(json.dumps(stored))
     (out / "fig3_biped_curves.png").write_bytes(b"old")
     (out / "fig2_curves.png").write_bytes(b"old")
     _biped_run(third, "SPFFO", "d", 1.0)
+    capsys.readouterr()
     assert make_table.main(["--runs", str(third), "--out", str(out)]) == 0
-    assert (out / "fig3_biped_curves.png").read_bytes() == b"old"
     assert (out / "fig2_curves.png").read_bytes() == b"old"
-    assert (out / "fig3_biped_curves_here.png").stat().st_size > 1000
+    assert (out / "fig3_biped_curves.png").stat().st_size > 1000
+    assert "fig3_biped_curves.png (no stored return curve: BC)" in capsys.readouterr().out
