@@ -156,6 +156,8 @@ def write_all(found: dict, out: Path, cells: dict, kept=()) -> list[str]:
         note = f" (no stored return curve: {', '.join(missing)})" if missing else ""
         if fig3(cells, spffo_run, out / "fig3_biped_curves.png", title="Biped: training curves" + note):
             wrote.append("fig3_biped_curves.png" + note)
+    else:
+        print("fig3_biped_curves.png left as it was: the SPFFO biped run is not here")
     if spffo_run is not None:
         for name in ("fig4_biped_walk.png", "biped_walk.gif"):
             if (spffo_run / name).exists():
