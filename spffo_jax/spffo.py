@@ -407,8 +407,9 @@ def fit(
 ) -> FitResult:
     """Fit SPFFO on `ds` for every seed at once (one compiled program; seeds are a vmap axis).
 
-    With `out_dir`, writes `metrics.jsonl` (one line per seed and epoch) and orbax
-    checkpoints every `checkpoint_every` epochs (default: every chunk); `resume=True`
+    With `out_dir`, writes `metrics.jsonl` (one line per seed and epoch), orbax checkpoints
+    every `checkpoint_every` epochs (default: every chunk) and what the constraints precompute
+    (`features-<digest>.msgpack`, read back on a resume); `resume=True`
     continues from the last checkpoint and reaches the same final parameters as an
     uninterrupted run. `callback(epoch, metrics)` is called on the host after each chunk.
     `evaluate(epoch, params)` (params with the leading seed axis) runs every `evaluate_every`
