@@ -82,7 +82,7 @@ def write_biped(cells: dict, path: Path, kept=()) -> bool:
     """results/biped.md: issue 8's numbers side by side for every biped cell (cells_from_runs,
     merged with the stored ones) that has a gait report; `kept` names the (method, task) cells
     whose run is not on this machine."""
-    rows = [(c["method"], c, c["run"] + ("` (kept)" if (c["method"], "biped") in kept else "`"))
+    rows = [(c["method"], c, f"`{c['run']}`" + (" (kept)" if (c["method"], "biped") in kept else ""))
             for c in cells.values() if c["task"] == "biped" and c.get("gait")]
     if not rows:
         return False
@@ -114,7 +114,7 @@ def write_biped(cells: dict, path: Path, kept=()) -> bool:
                          f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
                          f"{_cell(g['table1_within_fraction'], 3)} | {_cell(g.get('torque_demand_within_fraction'), 3)} | "
                          f"{_cell(s.get('option_accuracy'), 2)} | "
-                         f"{_cell(s.get('return' if variant == 'deterministic' else f'return_{variant}'))} | `{where} |")
+                         f"{_cell(s.get('return' if variant == 'deterministic' else f'return_{variant}'))} | {where} |")
     path.write_text("\n".join(lines) + "\n")
     return True
 
