@@ -16,7 +16,7 @@ ALL_METHODS ?= spffo,spffo_plain,bc,pffo,hips,iswbc,dvl,option_gail
 ABLATION_K ?= 1 2 8
 SWEEP_SEEDS ?= 5
 
-.PHONY: install test train sweep sweep-all table bench bench-envs demos clean
+.PHONY: install test test-all train sweep sweep-all table bench bench-envs demos clean
 
 install:
 	test -x $(PY) || python3 -m venv .venv
@@ -24,6 +24,9 @@ install:
 	$(PY) -m pip install -q -e ".[test]"
 
 test:
+	$(PY) -m pytest tests -m "not slow"
+
+test-all:
 	$(PY) -m pytest tests
 
 # train writes a new timestamped run directory each time; sweep keeps one directory per
