@@ -1,6 +1,6 @@
 """Demonstration datasets: one container, one file format, one validator.
 
-A dataset holds N padded trajectories of horizon T (DESIGN.md section 4):
+A dataset holds N padded trajectories of horizon T:
 
     obs     [N, T, obs_dim]  float (or integer, for tabular problems)
     act     [N, T, act_dim]  float (or integer, for tabular problems)
@@ -159,14 +159,8 @@ class Demonstrations:
         bad = np.flatnonzero((idx < -n) | (idx >= n))
         if bad.size:
             raise DataError(f"subset: indices[{bad[0]}] = {idx[bad[0]]} is out of range for {n} trajectories")
-        return Demonstrations(
-            obs=self.obs[idx],
-            act=self.act[idx],
-            mask=self.mask[idx],
-            mode=None if self.mode is None else self.mode[idx],
-            reward=None if self.reward is None else self.reward[idx],
-            meta=dict(self.meta),
-        )
+        fields = {k: getattr(self, k) for k in _FILE_FIELDS}
+        return Demonstrations(**{k: None if x is None else x[idx] for k, x in fields.items()}, meta=dict(self.meta))
 
     def windows(self, length: int) -> "Demonstrations":
         """Every trajectory cut into consecutive pieces of ``length`` steps, each a trajectory of
@@ -216,41 +210,23 @@ class Demonstrations:
         parts = []
         for part, idx in (("train", train_idx), ("test", test_idx)):
             sub = self.subset(idx)
-            sub.meta["split"] = {
-                "part": part,
-                "test_fraction": float(test_fraction),
-                "seed": int(seed),
-                "parent_num_trajectories": n,
-            }
+            sub.meta["split"] = {"part": part, "test_fraction": float(test_fraction), "seed": int(seed),
+                                 "parent_num_trajectories": n}
             parts.append(sub)
         return parts[0], parts[1]
 
     # --------------------------------------------------------------------------- io
     def save(self, path: str | os.PathLike, compress: bool = False) -> None:
-        """Validate, then write one .npz at exactly ``path``, atomically (zip-deflated if ``compress``).
-
-        The file is written to a temporary name in the same directory and renamed over
-        ``path`` only once complete, so an error never leaves a half-written file (nor
-        clobbers an existing one). Parent directories are created.
-        """
+        """Validate, then write one .npz at exactly ``path`` (zip-deflated if ``compress``), with
+        ``atomic_write``: an error never leaves a half-written file nor clobbers an old one."""
         self.validate()
         meta_json = json.dumps(self.meta, allow_nan=False, sort_keys=True)
-        path = os.fspath(path)
-        parent = os.path.dirname(os.path.abspath(path))
-        os.makedirs(parent, exist_ok=True)
-        # Same directory so the rename is atomic; open(..., "xb") rather than mkstemp so the
-        # file gets the usual umask permissions, not mkstemp's 0600.
-        tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
+
+        def write(tmp):
             with open(tmp, "xb") as f:
                 (np.savez_compressed if compress else np.savez)(f, meta_json=np.array(meta_json), **self.arrays())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+
+        atomic_write(path, write)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Demonstrations":
@@ -258,14 +234,16 @@ class Demonstrations:
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise DataError(f"{path}: no such file")
+        with open(path, "rb") as f:
+            magic = f.read(4)
+        if magic != b"PK\x03\x04":  # every .npz is a zip; np.load would try anything else as a pickle
+            raise DataError(f"{path}: not a spffo-jax dataset ({_FORMATS})")
         try:
-            npz = np.load(path, allow_pickle=False)
-            if not isinstance(npz, np.lib.npyio.NpzFile):
-                raise ValueError("it holds a single .npy array, not an .npz archive")
-            with npz:
+            with np.load(path, allow_pickle=False) as npz:
                 contents = {k: npz[k] for k in npz.files}
-        except Exception as e:  # zipfile/pickle/format errors all mean "not our file"
-            raise DataError(f"{path}: cannot read as a .npz dataset ({type(e).__name__}: {e})") from None
+        except Exception as e:  # a damaged archive, or an object array (numpy's advice: unpickle it)
+            what = "holds an object array" if "pickle" in str(e) else f"is damaged ({type(e).__name__}: {e})"
+            raise DataError(f"{path}: {what}; not a spffo-jax dataset ({_FORMATS})") from None
         for key in _REQUIRED_FILE_KEYS:
             if key not in contents:
                 raise DataError(f"{path}: missing field '{key}' (file has {sorted(contents)})")
@@ -277,16 +255,13 @@ class Demonstrations:
         except json.JSONDecodeError as e:
             raise DataError(f"{path}: meta_json is not valid JSON ({e})") from None
         try:
-            return cls.create(
-                obs=contents["obs"],
-                act=contents["act"],
-                mask=contents["mask"],
-                mode=contents.get("mode"),
-                reward=contents.get("reward"),
-                meta=meta,
-            )
+            return cls.create(obs=contents["obs"], act=contents["act"], mask=contents["mask"],
+                              mode=contents.get("mode"), reward=contents.get("reward"), meta=meta)
         except DataError as e:
             raise DataError(f"{path}: {e}") from None
+
+
+_FORMATS = "a .npz with obs, act, mask and meta_json"
 
 
 def load_or_exit(path: str | os.PathLike) -> Demonstrations:
@@ -296,6 +271,26 @@ def load_or_exit(path: str | os.PathLike) -> Demonstrations:
     except DataError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """``write(tmp)`` to a new file beside ``path``, synced, then renamed over ``path``: an error
+    never leaves a half-written file (nor clobbers an existing one). Parents are created."""
+    path = os.fspath(path)
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    # Same directory so the rename is atomic; a fresh name rather than mkstemp so the file gets
+    # the usual umask permissions, not mkstemp's 0600.
+    tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as f:  # the data on disk before the rename makes it visible
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 # ------------------------------------------------------------------------ helpers
@@ -328,10 +323,11 @@ def _check_array(name: str, x, ndim: int) -> None:
         raise DataError(f"{name} must be {ndim}-D {layout}, got shape {x.shape}")
 
 
-def _check_finite(name: str, x: np.ndarray, mask: np.ndarray) -> None:
+def _check_finite(name: str, x: np.ndarray, mask: np.ndarray | None = None) -> None:
+    """First non-finite value of ``x`` on a valid step ([N, T] mask; None: every entry)."""
     if not np.issubdtype(x.dtype, np.floating):
         return  # integers are always finite
-    valid = mask if x.ndim == 2 else mask[:, :, None]
+    valid = True if mask is None else mask if x.ndim == 2 else mask[:, :, None]
     i = _first(~np.isfinite(x) & valid)
     if i is not None:
         raise DataError(f"{name}{_fmt(i)} is {x[i]} on a valid step; values must be finite")

@@ -2,6 +2,7 @@
 
 import json
 import os
+import pickle
 
 import numpy as np
 import pytest
@@ -256,11 +257,54 @@ def test_load_json_that_is_not_an_object(tmp_path):
         Demonstrations.load(path)
 
 
-def test_load_not_an_npz(tmp_path):
+NOT_OURS = "not a spffo-jax dataset (a .npz with obs, act, mask and meta_json)"
+
+
+@pytest.mark.parametrize("kind", ["csv", "pickle", "npy", "empty"])
+def test_load_a_file_that_is_not_an_npz_names_the_formats_and_never_pickles(tmp_path, kind):
+    """numpy would answer a non-zip file by trying it as a pickle and advise loading it
+    unsafely; the user should hear only that this is not our format, and which are."""
     path = tmp_path / "d.npz"
-    path.write_text("obs,act\n1,2\n")
-    with pytest.raises(DataError, match="cannot read"):
+    if kind == "csv":
+        path.write_text("obs,act\n1,2\n")
+    elif kind == "pickle":
+        path.write_bytes(pickle.dumps({"obs": [1.0]}))
+    elif kind == "npy":
+        with open(path, "wb") as f:
+            np.save(f, np.zeros(3))
+    else:
+        path.write_bytes(b"")
+    with pytest.raises(DataError) as err:
         Demonstrations.load(path)
+    assert str(err.value) == f"{path}: {NOT_OURS}"
+    assert "pickle" not in str(err.value)
+
+
+def test_load_a_system_text_file(tmp_path):
+    path = "/etc/passwd" if os.path.isfile("/etc/passwd") else tmp_path / "passwd"
+    if not os.path.isfile(path):
+        path.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    with pytest.raises(DataError) as err:
+        Demonstrations.load(path)
+    assert str(err.value) == f"{path}: {NOT_OURS}"
+
+
+def test_load_an_npz_with_an_object_array_says_so_without_pickle_advice(tmp_path):
+    path = tmp_path / "d.npz"
+    arrays = _file_arrays()
+    arrays["obs"] = np.array([{"a": 1}], dtype=object)
+    np.savez(path, **arrays)  # savez itself pickles object arrays
+    with pytest.raises(DataError) as err:
+        Demonstrations.load(path)
+    assert str(err.value) == f"{path}: holds an object array; {NOT_OURS}"
+
+
+def test_load_a_damaged_npz(tmp_path):
+    path = tmp_path / "d.npz"
+    path.write_bytes(b"PK\x03\x04 truncated archive")
+    with pytest.raises(DataError, match=r"d\.npz: is damaged \(BadZipFile: .*\); not a spffo-jax dataset") as err:
+        Demonstrations.load(path)
+    assert "pickle" not in str(err.value)
 
 
 def test_load_validates_and_prefixes_the_path(tmp_path):
