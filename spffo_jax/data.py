@@ -24,7 +24,9 @@ Validation policy
   problem found, e.g. ``obs[2, 17, 0] is nan``.
 
 File format: a single ``.npz`` (``numpy.savez``, no pickles) with one array per field
-that is not None, plus ``meta_json``, the metadata as a JSON string.
+that is not None, plus ``meta_json``, the metadata as a JSON string. Minari datasets and
+D4RL-style HDF5 files are read and written by ``spffo_jax.datasets`` (an optional extra);
+``datasets.load_any`` takes any of the three from one ``--data`` string.
 """
 
 from __future__ import annotations
@@ -260,15 +262,37 @@ class Demonstrations:
         except DataError as e:
             raise DataError(f"{path}: {e}") from None
 
+    # Other formats (optional extras) live in spffo_jax.datasets, documented there.
+    @classmethod
+    def from_minari(cls, dataset, mode_key: str | None = None) -> "Demonstrations":
+        return _datasets().from_minari(dataset, mode_key)
 
-_FORMATS = "a .npz with obs, act, mask and meta_json"
+    @classmethod
+    def from_hdf5(cls, path: str | os.PathLike, mode_key: str | None = None) -> "Demonstrations":
+        return _datasets().from_hdf5(path, mode_key)
+
+    def to_minari(self, dataset_id: str, mode_key: str = "mode", **create_kwargs):  # -> minari.MinariDataset
+        return _datasets().to_minari(self, dataset_id, mode_key, **create_kwargs)
+
+    def to_hdf5(self, path: str | os.PathLike, mode_key: str = "mode") -> None:
+        _datasets().to_hdf5(self, path, mode_key)
 
 
-def load_or_exit(path: str | os.PathLike) -> Demonstrations:
-    """``Demonstrations.load`` for CLIs: on DataError print the message and exit with code 2."""
+_FORMATS = "a .npz with obs, act, mask and meta_json; load_any also reads 'minari:<id>' and D4RL-style .hdf5/.h5"
+
+
+def _datasets():
+    from spffo_jax import datasets  # lazy: it imports this module, and needs the optional extras
+
+    return datasets
+
+
+def load_or_exit(spec: str | os.PathLike) -> Demonstrations:
+    """``datasets.load_any`` (a .npz, ``minari:<id>`` or .hdf5) for CLIs: on DataError, or a
+    missing optional package, print the message and exit with code 2."""
     try:
-        return Demonstrations.load(path)
-    except DataError as e:
+        return _datasets().load_any(spec)
+    except (DataError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
 

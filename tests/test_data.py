@@ -257,7 +257,8 @@ def test_load_json_that_is_not_an_object(tmp_path):
         Demonstrations.load(path)
 
 
-NOT_OURS = "not a spffo-jax dataset (a .npz with obs, act, mask and meta_json)"
+NOT_OURS = ("not a spffo-jax dataset (a .npz with obs, act, mask and meta_json; "
+            "load_any also reads 'minari:<id>' and D4RL-style .hdf5/.h5)")
 
 
 @pytest.mark.parametrize("kind", ["csv", "pickle", "npy", "empty"])
