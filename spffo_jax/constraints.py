@@ -83,13 +83,25 @@ class DualState(NamedTuple):
     multipliers: tuple[Array, ...]
 
 
-def init_duals(constraints: Sequence[Constraint], inputs: ConstraintInputs) -> DualState:
-    shapes = [jax.eval_shape(c.fn, inputs).shape for c in constraints]
+def _per_constraint(constraints: Sequence[Constraint], inputs) -> tuple[ConstraintInputs, ...]:
+    """One ConstraintInputs per constraint: `inputs` itself if it is a single one (shared)."""
+    if isinstance(inputs, ConstraintInputs):
+        return (inputs,) * len(constraints)
+    if len(inputs) != len(constraints):
+        raise ValueError(f"{len(inputs)} constraint inputs for {len(constraints)} constraints")
+    return tuple(inputs)
+
+
+def init_duals(constraints: Sequence[Constraint], inputs) -> DualState:
+    """Multipliers at each constraint's `init_multiplier`, shaped like its value on `inputs`
+    (one ConstraintInputs for all, or one per constraint)."""
+    shapes = [jax.eval_shape(c.fn, x).shape for c, x in zip(constraints, _per_constraint(constraints, inputs))]
     return DualState(tuple(jnp.full(s, c.init_multiplier, jnp.float32) for c, s in zip(constraints, shapes)))
 
 
-def evaluate(constraints: Sequence[Constraint], inputs: ConstraintInputs) -> tuple[Array, ...]:
-    return tuple(jnp.asarray(c.fn(inputs), jnp.float32) for c in constraints)
+def evaluate(constraints: Sequence[Constraint], inputs) -> tuple[Array, ...]:
+    """c_j of every constraint on `inputs` (one ConstraintInputs for all, or one per constraint)."""
+    return tuple(jnp.asarray(c.fn(x), jnp.float32) for c, x in zip(constraints, _per_constraint(constraints, inputs)))
 
 
 def penalty(values: Sequence[Array], duals: DualState) -> Array:

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import constraints as cons
+from spffo_jax import features, constraints as cons
 from spffo_jax import inference, spffo, synthetic
 from spffo_jax.metrics import option_recovery
 
@@ -187,7 +187,7 @@ def test_precomputed_features_are_kept_for_a_resume(small_ds, small_cfg, tmp_pat
     last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
     assert last["epoch"] == longer.max_epochs and abs(last["constraint/aligned"] + 1.0) < 1e-5  # the right features
     shifted = dataclasses.replace(small_ds, obs=small_ds.obs + 1.0)
-    batch = spffo._train_batch(shifted, spffo.constraint_set(cfg), run)
+    batch = features.train_batch(shifted, spffo.constraint_set(cfg), run)
     assert len(calls) == 2 and len(list(run.glob("features-*.msgpack"))) == 2
     np.testing.assert_allclose(np.asarray(batch.features["aligned"]["scaled"]["obs"]), 3.0 * np.asarray(batch.obs))
 
@@ -213,7 +213,7 @@ def test_usage_constraint_prevents_collapse():
     for eps in (None, 0.2):
         cfg = spffo.Config(num_options=3, hidden_sizes=(16,), batch_size=16, max_epochs=600, eval_every=600,
                            patience=None, min_usage=eps, usage_step_size=5.0, learning_rate=3e-3)
-        states = spffo._stack([spffo.init_state(cfg, ds, jax.random.PRNGKey(s)) for s in (0, 1)])
+        states = jax.tree.map(lambda *xs: jnp.stack(xs), *[spffo.init_state(cfg, ds, jax.random.PRNGKey(s)) for s in (0, 1)])
         chunk = jax.jit(jax.vmap(spffo.make_train_chunk(cfg, 16, 600), in_axes=(0, None)))
         _, m = chunk(states, data)
         usage[eps] = np.asarray(m["usage"])[:, -200:].mean(1)  # [seed, K]

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines._fit import BaselineResult
+from spffo_jax.result import FitResult
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import (
     LOG_STD_MAX,
@@ -47,21 +47,17 @@ class GaussianPolicy(nn.Module):
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
-BCResult = BaselineResult  # the fields every baseline's fit returns
-
-
 def log_likelihood(model: GaussianPolicy, params, normalizer: Normalizer, batch: DemoBatch) -> jax.Array:
     """Sum of log pi(a_t | s_t) over the valid steps of the batch."""
     mean, log_std = model.apply(params, normalizer(batch.obs))
     return jnp.sum(jnp.where(batch.mask, gaussian_log_prob(batch.act, mean, log_std), 0.0))
 
 
-def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
-        evaluate_every: int | None = None, progress: bool = False) -> BCResult:
-    """Fit BC for every seed at once (seeds vmapped), early stopping on held-out likelihood.
+def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), **run) -> FitResult:
+    """Fit BC for every seed (and restart) at once, early stopping on held-out likelihood.
 
-    `evaluate(epoch, params)` as in `spffo.fit`: between compiled chunks, every
-    `evaluate_every` epochs and after the last chunk.
+    `run`: the host loop's options (out_dir, resume, evaluate, evaluate_every, progress,
+    callback; loop.run).
     """
     seeds = tuple(int(s) for s in seeds)
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
@@ -69,19 +65,17 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
 
-    def loss(params, b):
+    def loss(params, b, key):
         return -log_likelihood(model, params, normalizer, b) / jnp.maximum(jnp.sum(b.mask), 1)
 
     def heldout(params):
         return log_likelihood(model, params, normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
 
-    params, best_ll, best_epoch, epochs, wall = _fit.run(
-        cfg, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss, heldout,
-        evaluate, evaluate_every, progress, desc="BC")
-    return BCResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
+    return _fit.fit("bc", cfg, ds, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss,
+                    heldout, normalizer, test_idx, desc="BC", **run)
 
 
-def make_policy(result: BCResult):
+def make_policy(result: FitResult):
     """(params of seed 0, init_carry, policy_fn) with policy_fn(params, carry, obs, key) -> (mean action, carry)."""
     model = GaussianPolicy(result.act_dim, tuple(result.cfg.hidden_sizes))
 
@@ -89,4 +83,4 @@ def make_policy(result: BCResult):
         mean, _ = model.apply(params, result.normalizer(obs))
         return mean, carry
 
-    return jax.tree.map(lambda x: x[0], result.params), None, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), None, policy_fn

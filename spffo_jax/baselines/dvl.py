@@ -42,8 +42,8 @@ Ours: (1) the official code replaces the chi^2 Q loss by its LS-IQ-style stabili
 regressing expert Q to a fixed Q_max = 200 (reward gap 2 over 1 - gamma) and the mixture's Q
 to -2 + gamma V(s'); we keep the paper's dual above, whose optimum is that bounded-reward
 regression. (2) The official code evaluates Q in the V and policy losses with a
-Polyak-averaged copy (tau = 0.005); the shared loop (_fit.run: one Adam over one pytree,
-trajectory batches, held-out early stopping) has no place for one, so the online networks
+Polyak-averaged copy (tau = 0.005); the shared Adam learner (baselines/_fit.py: one Adam over
+one pytree, trajectory batches, held-out early stopping) has no place for one, so the online networks
 are used under stop-gradient, which keeps which loss trains which network. (3) Networks are
 tanh MLPs of (64, 64) and the policy is BC's Gaussian (theirs: 256 x 256 and a tanh-mean
 Gaussian), observations normalised with the union's statistics.
@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines._fit import BaselineResult
+from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
 from spffo_jax.baselines.iswbc import UnionBatch, masked_mean, union_batch
 from spffo_jax.data import Demonstrations
@@ -168,7 +168,7 @@ def recoil_losses(cfg: Config, critics: Critics, model: GaussianPolicy, normaliz
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         supplementary: Demonstrations | None = None, evaluate=None, evaluate_every: int | None = None,
-        progress: bool = False) -> BaselineResult:
+        progress: bool = False, **run) -> FitResult:
     """Fit ReCOIL for every seed at once (seeds vmapped), early stopping on the expert
     demos' held-out log-likelihood per step (BC's measure and split).
 
@@ -190,19 +190,18 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         k_pi, k_c = jax.random.split(key)
         return {"pi": model.init(k_pi, jnp.zeros((1, ds.obs_dim))), **critics.init(k_c, ds.obs_dim, ds.act_dim)}
 
-    def loss(params, b):
+    def loss(params, b, key):
         parts = recoil_losses(cfg, critics, model, normalizer, params, b)
         return parts["q"] + parts["v"] + parts["pi"]
 
     def heldout(params):
         return log_likelihood(model, params["pi"], normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
 
-    params, best_ll, best_epoch, epochs, wall = _fit.run(
-        cfg, seeds, train, init, loss, heldout, evaluate, evaluate_every, progress, desc="ReCOIL")
-    return BaselineResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
+    return _fit.fit("dvl", cfg, ds, seeds, train, init, loss, heldout, normalizer, test_idx, desc="ReCOIL",
+                    evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 
-def advantage(result: BaselineResult, obs, act) -> np.ndarray:
+def advantage(result: FitResult, obs, act) -> np.ndarray:
     """min(Q1, Q2)(s, a) - V(s) for obs [..., ds], act [..., da]: float [S, ...] (one row per seed)."""
     critics = Critics(result.cfg.critic_hidden_sizes)
     obs_n = result.normalizer(jnp.asarray(obs, jnp.float32))
@@ -215,7 +214,7 @@ def advantage(result: BaselineResult, obs, act) -> np.ndarray:
     return np.asarray(jax.vmap(one)(result.params))
 
 
-def make_policy(result: BaselineResult):
+def make_policy(result: FitResult):
     """(params of seed 0, init_carry, policy_fn) with policy_fn(params, carry, obs, key) -> (mean action, carry).
 
     `params` is the whole fitted pytree ({"pi", "q1", "q2", "v"}), as `evaluate` receives it.
@@ -226,4 +225,4 @@ def make_policy(result: BaselineResult):
         mean, _ = model.apply(params["pi"], result.normalizer(obs))
         return mean, carry
 
-    return jax.tree.map(lambda x: x[0], result.params), None, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), None, policy_fn

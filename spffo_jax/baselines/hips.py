@@ -17,8 +17,8 @@ The paper's four learned components, and what this module does with each:
    updated by REINFORCE on the discounted returns of its decisions (gamma = 0.99, their code)
    against a learned baseline v_phi(s_i) fitted with a smooth-L1 loss (their code; their
    baseline is per candidate, ours per state so that the estimator stays unbiased), and
-   pi_theta by maximum likelihood on the sampled segmentation. `_fit.run` gives the loss no
-   random key, so the key is hashed from the batch, which `_fit.run` reshuffles every epoch.
+   pi_theta by maximum likelihood on the sampled segmentation, each step drawing its samples
+   with the step's own key from the host loop.
    Option `detector_gradient="exact"` (ours) maximises the same objective, undiscounted,
    J = E_{tau ~ d_xi}[sum_k r_k], with its exact gradient instead of a sampled one: the
    reward is additive over segments and a segment depends only on its two ends, so J is a
@@ -38,7 +38,8 @@ The paper's four learned components, and what this module does with each:
        ||s_g - s_hat_g||^2 + ||sg[z_e] - e||^2 + beta ||z_e - sg[e]||^2,   beta = 0.25 (theirs).
 
    The codebook is learned by that codebook term, not by an exponential moving average: an
-   EMA update needs state outside the optimiser, which `_fit.run` does not carry.
+   EMA update needs state outside the optimiser, which the shared Adam learner
+   (baselines/_fit.py) does not carry.
 3. Low-level policy pi_theta(a | s, g): a Gaussian MLP as `bc.GaussianPolicy` on (s, g - s).
    Changed from the paper: g is the segment's subgoal state passed through the VQ-VAE
    (encode, quantise, decode; no gradient into the VQ-VAE), in training as at test time,
@@ -65,7 +66,7 @@ Adapted for continuous control:
   detector can produce.
 * One training program. The paper trains in stages (detector and policy; then the VQ-VAE on
   the detector's segments; then the prior on the VQ-VAE's codes). Here all are trained
-  together, by Adam under `_fit.run` like every baseline, with stop-gradients between the
+  together, by Adam under the shared host loop like every baseline, with stop-gradients between the
   stages: the VQ-VAE and the prior see the detector's current segments (sampled, or in
   exact mode every candidate weighted by its probability under d_xi), and no gradient flows
   from a later stage into an earlier one.
@@ -103,7 +104,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines._fit import BaselineResult
+from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
@@ -393,14 +394,6 @@ def _smooth_l1(x):
     return jnp.where(ax < 1.0, 0.5 * x**2, ax - 0.5)
 
 
-def _batch_key(b: DemoBatch) -> jax.Array:
-    """A key that differs between batches: `_fit.run` gives the loss none, and reshuffles the
-    trajectories into new batches every epoch, so an order-dependent hash of the batch serves."""
-    bits = jax.lax.bitcast_convert_type(b.obs.astype(jnp.float32), jnp.uint32)
-    weights = (jnp.arange(bits.size, dtype=jnp.uint32) * jnp.uint32(2654435761) + jnp.uint32(1)).reshape(bits.shape)
-    return jax.random.fold_in(jax.random.PRNGKey(0), jnp.sum(bits * weights, dtype=jnp.uint32))
-
-
 def _inputs(normalizer: Normalizer, b: DemoBatch):
     """Normalised observations and actions [B, T, .], zero on padding: padding may hold NaN
     (data.py), and every candidate segment touches padded steps before it is masked."""
@@ -408,15 +401,19 @@ def _inputs(normalizer: Normalizer, b: DemoBatch):
     return jnp.where(valid, normalizer(b.obs), 0.0), jnp.where(valid, b.act, 0.0)
 
 
-def training_loss(cfg: Config, model: HIPSNets, params, normalizer: Normalizer, b: DemoBatch) -> jax.Array:
+def training_loss(cfg: Config, model: HIPSNets, params, normalizer: Normalizer, b: DemoBatch,
+                  key: jax.Array | None = None) -> jax.Array:
     """Loss of a batch [B, T]: -(policy and detector objective) per valid step, plus the VQ-VAE,
-    prior and (reinforce only) baseline losses per segment."""
+    prior and (reinforce only) baseline losses per segment. `key` draws the sampled
+    segmentations of the reinforce estimator (one per trajectory)."""
     ns, act = _inputs(normalizer, b)
     b = b._replace(act=act)
     if cfg.detector_gradient == "exact":
         terms = jax.vmap(lambda o, a, m: _exact_terms(cfg, model, params, o, a, m))(ns, b.act, b.mask)
     else:
-        keys = jax.random.split(_batch_key(b), b.obs.shape[0])
+        if key is None:
+            raise ValueError("detector_gradient='reinforce' samples segmentations: training_loss needs a key")
+        keys = jax.random.split(key, b.obs.shape[0])
         terms = jax.vmap(lambda o, a, m, k: _reinforce_terms(cfg, model, params, o, a, m, k))(ns, b.act, b.mask, keys)
     objective, vq, prior_ll, pairs, value_loss = (jnp.sum(x) for x in terms)
     steps = jnp.maximum(jnp.sum(b.mask), 1)
@@ -440,11 +437,10 @@ def heldout_log_likelihood(cfg: Config, model: HIPSNets, params, normalizer: Nor
 
 
 # ------------------------------------------------------------------------------------- fit
-HIPSResult = BaselineResult
 
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
-        evaluate_every: int | None = None, progress: bool = False) -> HIPSResult:
+        evaluate_every: int | None = None, progress: bool = False, **run) -> FitResult:
     """Fit HIPS for every seed at once (seeds vmapped), early stopping on the held-out score.
 
     `evaluate(epoch, params)` as in `bc.fit`.
@@ -459,14 +455,12 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         zeros = jnp.zeros((1, ds.obs_dim))
         return model.init(key, zeros, zeros)
 
-    params, best_ll, best_epoch, epochs, wall = _fit.run(
-        cfg, seeds, train, init, lambda p, b: training_loss(cfg, model, p, normalizer, b),
-        lambda p: heldout_log_likelihood(cfg, model, p, normalizer, test),
-        evaluate, evaluate_every, progress, desc="HIPS")
-    return HIPSResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
+    return _fit.fit("hips", cfg, ds, seeds, train, init, lambda p, b, key: training_loss(cfg, model, p, normalizer, b, key),
+                    lambda p: heldout_log_likelihood(cfg, model, p, normalizer, test), normalizer, test_idx,
+                    desc="HIPS", evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 
-def _result_model(result: HIPSResult) -> HIPSNets:
+def _result_model(result: FitResult) -> HIPSNets:
     return _model(result.cfg, int(result.normalizer.mean.shape[-1]), result.act_dim)
 
 
@@ -476,19 +470,19 @@ def _greedy_all(cfg: Config, model: HIPSNets, params, normalizer: Normalizer, ba
     return jax.vmap(lambda o, a, m: _greedy(cfg, model, params, o, a, m))(ns, act, batch.mask)
 
 
-def _greedy_batch(result: HIPSResult, ds: Demonstrations, seed_index: int):
+def _greedy_batch(result: FitResult, ds: Demonstrations, seed_index: int):
     params = jax.tree.map(lambda x: x[seed_index], result.params)
     return _greedy_all(result.cfg, _result_model(result), params, result.normalizer, ds.to_jax())
 
 
-def segment(result: HIPSResult, ds: Demonstrations, seed_index: int = 0) -> jax.Array:
+def segment(result: FitResult, ds: Demonstrations, seed_index: int = 0) -> jax.Array:
     """Per-step code labels [N, T] (int32): the VQ code of each step's segment, (s_start, s_subgoal)
     of the detector's greedy segmentation; -1 on padding. Score with `metrics.option_recovery`."""
     _, code, _, _ = _greedy_batch(result, ds, seed_index)
     return jnp.where(jnp.asarray(ds.mask), code, -1).astype(jnp.int32)
 
 
-def boundaries(result: HIPSResult, ds: Demonstrations, seed_index: int = 0) -> jax.Array:
+def boundaries(result: FitResult, ds: Demonstrations, seed_index: int = 0) -> jax.Array:
     """bool [N, T]: a detected segment starts at step t (t = 0 included when L > 1; segments
     start at t < L-1 only, so False at t >= L-1 and on padding)."""
     path, _, _, _ = _greedy_batch(result, ds, seed_index)
@@ -502,7 +496,7 @@ class Carry(NamedTuple):
     code: jax.Array  # int32: its code
 
 
-def make_policy(result: HIPSResult):
+def make_policy(result: FitResult):
     """(params of seed 0, init_carry, policy_fn(params, carry, obs[ds], key) -> (mean action, carry)).
 
     At a replanning step (first step, subgoal reached within `reach_tolerance`, or
@@ -526,5 +520,5 @@ def make_policy(result: HIPSResult):
         steps = jnp.where(replan, 0, carry.steps) + 1
         return mean, Carry(subgoal, steps.astype(jnp.int32), jnp.where(replan, code, carry.code))
 
-    return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
 

@@ -30,14 +30,13 @@ run scripts) rather than the paper's text:
 Ours, for parity with the other baselines: BC's Gaussian policy (bc.GaussianPolicy) and
 tanh MLPs of (64, 64) for the discriminator (theirs: ReLU 256 x 256 and a tanh-Gaussian),
 observations normalised with statistics of the union's training trajectories (theirs: of
-D_S), and the shared loop (_fit.run: trajectory batches, one Adam, held-out early
-stopping on the expert demos' held-out log-likelihood, as BC).
+D_S), and the shared host loop (trajectory batches, one Adam, held-out early stopping on
+the expert demos' held-out log-likelihood, as BC).
 
 Both datasets are fed as one trajectory batch: the expert's training trajectories and the
 supplementary ones, padded to one horizon, with a per-trajectory `expert` flag
 (`union_batch`), so each step's random minibatch of the union carries its expert part, and
-the loss draws the interpolation noise from a key derived from the minibatch's trajectory
-ids (a fresh random draw by _fit.run at every step).
+the loss draws the interpolation noise with the step's own key.
 """
 
 from __future__ import annotations
@@ -51,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines._fit import BaselineResult
+from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
@@ -74,7 +73,7 @@ class UnionBatch(NamedTuple):
     obs [N, T, ds], act [N, T, da], mask [N, T] (valid steps first), expert [N] bool (the
     trajectory is an expert demonstration), terminal [N] bool (it ended before its own
     horizon, i.e. in a terminal state, not at a time limit), ids [N] int32 (0..N-1).
-    A pytree whose leaves all lead with N, so _fit.run's minibatch indexing applies.
+    A pytree whose leaves all lead with N, so the host loop's minibatch indexing applies.
     """
 
     obs: jax.Array
@@ -131,15 +130,6 @@ def union_batch(ds: Demonstrations, supplementary: Demonstrations, test_fraction
                        jnp.asarray(terminal), jnp.arange(len(expert), dtype=jnp.int32))
     normalizer = Normalizer.fit(obs, mask)
     return train, ds.subset(test_idx).to_jax(), normalizer, test_idx
-
-
-def batch_key(ids: jax.Array, salt: int) -> jax.Array:
-    """A PRNG key from a minibatch's trajectory ids in their (random) order.
-
-    _fit.run gives the loss no key; its minibatches are fresh random permutations, so
-    their id sequence is a random draw that changes every step (and differs per seed).
-    """
-    return jax.lax.fori_loop(0, ids.shape[0], lambda i, k: jax.random.fold_in(k, ids[i]), jax.random.PRNGKey(salt))
 
 
 def masked_mean(x: jax.Array, m: jax.Array) -> jax.Array:
@@ -202,7 +192,7 @@ def _pairs(obs_n, act):
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         supplementary: Demonstrations | None = None, evaluate=None, evaluate_every: int | None = None,
-        progress: bool = False) -> BaselineResult:
+        progress: bool = False, **run) -> FitResult:
     """Fit ISW-BC for every seed at once (seeds vmapped), early stopping on the expert
     demos' held-out log-likelihood per step (BC's measure and split).
 
@@ -221,7 +211,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         return {"pi": model.init(k_pi, jnp.zeros((1, ds.obs_dim))),
                 "disc": disc.net.init(k_d, jnp.zeros((1, ds.obs_dim + ds.act_dim)))}
 
-    def loss(params, b: UnionBatch):
+    def loss(params, b: UnionBatch, key):
         obs_n = normalizer(b.obs)
         x = _pairs(obs_n, b.act)  # [B, T, ds + da]
         m = b.mask
@@ -230,7 +220,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         # eq. 5 as a minimisation: expert pairs labelled 1, union pairs (experts included) 0
         disc_loss = masked_mean(jax.nn.softplus(-logit), m_e) + masked_mean(jax.nn.softplus(logit), m)
 
-        gp = gradient_penalty(disc, params["disc"], x, m, m_e, batch_key(b.ids, 0), eps) if cfg.grad_penalty else 0.0
+        gp = gradient_penalty(disc, params["disc"], x, m, m_e, key, eps) if cfg.grad_penalty else 0.0
 
         # eq. 6: the weights are targets of the policy, not trained through it
         w = jax.lax.stop_gradient(weights_from_logit(logit, eps))
@@ -242,12 +232,11 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     def heldout(params):
         return log_likelihood(model, params["pi"], normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
 
-    params, best_ll, best_epoch, epochs, wall = _fit.run(
-        cfg, seeds, train, init, loss, heldout, evaluate, evaluate_every, progress, desc="ISW-BC")
-    return BaselineResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
+    return _fit.fit("iswbc", cfg, ds, seeds, train, init, loss, heldout, normalizer, test_idx, desc="ISW-BC",
+                    evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 
-def importance_weights(result: BaselineResult, demos: Demonstrations | DemoBatch) -> np.ndarray:
+def importance_weights(result: FitResult, demos: Demonstrations | DemoBatch) -> np.ndarray:
     """w(s_t, a_t) of every step, float [S, N, T] (one row per seed; padded steps 0)."""
     batch = demos.to_jax() if isinstance(demos, Demonstrations) else demos
     disc = Discriminator(MLP(tuple(result.cfg.disc_hidden_sizes), 1))
@@ -256,7 +245,7 @@ def importance_weights(result: BaselineResult, demos: Demonstrations | DemoBatch
     return np.asarray(jnp.where(batch.mask, weights_from_logit(logit, result.cfg.weight_eps), 0.0))
 
 
-def make_policy(result: BaselineResult):
+def make_policy(result: FitResult):
     """(params of seed 0, init_carry, policy_fn) with policy_fn(params, carry, obs, key) -> (mean action, carry).
 
     `params` is the whole fitted pytree ({"pi", "disc"}), as `evaluate` receives it.
@@ -267,4 +256,4 @@ def make_policy(result: BaselineResult):
         mean, _ = model.apply(params["pi"], result.normalizer(obs))
         return mean, carry
 
-    return jax.tree.map(lambda x: x[0], result.params), None, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), None, policy_fn

@@ -105,8 +105,9 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int
 
-from spffo_jax import inference, spffo
+from spffo_jax import inference, loop, spffo
 from spffo_jax.baselines import _fit
+from spffo_jax.result import FitResult, from_loop
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
 
@@ -504,7 +505,6 @@ class TrainState(NamedTuple):
     params: dict  # {"policy", "critic", "disc", "obs_rms"}
     disc_opt: Any  # the discriminator's Adam persists across iterations (the reference's)
     envs: EnvCarry
-    rng: Array
 
 
 def _strong(tree):
@@ -515,7 +515,7 @@ def _strong(tree):
 def init_state(cfg: Config, env, nets: Networks, policy_params, obs_rms: RunningStats, obs_dim: int, act_dim: int,
                key) -> TrainState:
     """A fresh state for one seed around (pretrained) policy params."""
-    k_critic, k_disc, k_env, rng = jax.random.split(key, 4)
+    k_critic, k_disc, k_env = jax.random.split(key, 3)
     dummy = jnp.zeros((1, obs_dim))
     disc_params = nets.disc.init(k_disc, jnp.zeros((1, obs_dim + act_dim + 2 * cfg.num_options + 1)))
     params = {"policy": policy_params, "critic": nets.critic.init(k_critic, dummy), "disc": disc_params,
@@ -524,11 +524,11 @@ def init_state(cfg: Config, env, nets: Networks, policy_params, obs_rms: Running
     envs = EnvCarry(env_state, jnp.full((cfg.num_envs,), cfg.num_options, jnp.int32),
                     jnp.zeros((cfg.num_envs,), jnp.int32), jnp.zeros((cfg.num_envs,), jnp.float32))
     opt = _adam(cfg.disc_learning_rate, cfg.weight_decay)
-    return _strong(TrainState(params, opt.init(disc_params), envs, rng))
+    return _strong(TrainState(params, opt.init(disc_params), envs))
 
 
 def make_iteration(cfg: Config, env, expert: DemoBatch, episode_length: int) -> Callable:
-    """`iteration(state, _) -> (state, metrics)` for one seed: rollout, E-step, discriminator,
+    """`iteration(state, key) -> (state, metrics)` for one seed: rollout, E-step, discriminator,
     option-PPO, statistics (the module docstring's steps 1-6). Un-jitted, for lax.scan."""
     act_dim = expert.act.shape[-1]
     nets = networks(cfg, act_dim)
@@ -539,8 +539,8 @@ def make_iteration(cfg: Config, env, expert: DemoBatch, episode_length: int) -> 
     def flat(x):
         return x.reshape((-1,) + x.shape[2:])
 
-    def iteration(state: TrainState, _):
-        rng, k_roll, k_disc, k_ppo = jax.random.split(state.rng, 4)
+    def iteration(state: TrainState, key):
+        k_roll, k_disc, k_ppo = jax.random.split(key, 3)
         p = state.params
         rms = p["obs_rms"]
         envs, traj = rollout(env, nets, cfg, episode_length, p["policy"], rms, state.envs, k_roll)
@@ -567,28 +567,12 @@ def make_iteration(cfg: Config, env, expert: DemoBatch, episode_length: int) -> 
             "episodes": episodes.astype(jnp.float32),
             **ppo_metrics,
         }
-        return TrainState(params, disc_opt_state, envs, rng), metrics
+        return TrainState(params, disc_opt_state, envs), metrics
 
     return iteration
 
 
 # --------------------------------------------------------------------------- fitting
-
-
-class OptionGAILResult(NamedTuple):
-    """BaselineResult's fields (same order) plus the per-iteration training history."""
-
-    cfg: Any
-    seeds: tuple[int, ...]
-    params: Any  # {"policy", "critic", "disc", "obs_rms"}, leading seed axis: the final parameters
-    normalizer: Normalizer  # the training demos' statistics (where obs_rms started)
-    act_dim: int
-    best_heldout: np.ndarray  # [S] held-out log-likelihood per valid step of the final policy
-    best_epoch: np.ndarray  # [S] the final iteration (no selection)
-    epochs_run: int
-    wall_time_s: float
-    test_indices: np.ndarray
-    history: dict  # name -> float array [iterations, S]
 
 
 def check_env(ds: Demonstrations, env) -> None:
@@ -624,84 +608,58 @@ def _demo_batch(ds: Demonstrations) -> DemoBatch:
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), env=None, evaluate=None,
         evaluate_every: int | None = None, progress: bool = False,
-        callback: Callable[[int, dict], None] | None = None) -> OptionGAILResult:
+        callback: Callable[[int, dict], None] | None = None, **run) -> FitResult:
     """H-BC, then Option-GAIL in `env` for every seed at once (seeds vmapped, one program).
 
     `env`: a Brax-API env (envs.make(task)) whose observation and action sizes are the
-    demonstrations'. `eval_every` iterations run per compiled chunk; between chunks,
+    demonstrations'. An epoch of the host loop is one iteration (loop.run with no data
+    batches); `eval_every` iterations run per compiled chunk; between chunks,
     `evaluate(iteration, params)` (params with the leading seed axis, every `evaluate_every`
     iterations and after the last) returns floats for the progress bar, and
-    `callback(iteration, summary)` receives the chunk's last metrics averaged over seeds.
+    `callback(iteration, summary)` receives the chunk's last metrics averaged over seeds. The
+    result holds the final parameters (no selection on held-out data: the adversarial
+    objective is not the likelihood); `history` has every metric per iteration and seed.
     """
     check_env(ds, env)
     seeds = tuple(int(s) for s in seeds)
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {seeds}")
+    if cfg.restarts != 1:
+        raise ValueError(f"Option-GAIL starts each seed from its H-BC fit, so restarts must be 1, got {cfg.restarts}")
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train = ds.subset(train_idx)
     t0 = time.time()
     policy_params, normalizer = initial_policy(cfg, ds, seeds, progress)
     obs_rms = RunningStats.from_normalizer(normalizer, int(train.mask.sum()))
     expert = _demo_batch(train)
+    test = _demo_batch(ds.subset(test_idx))
     episode_length = cfg.episode_length or ds.horizon
     nets = networks(cfg, ds.act_dim)
-    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 1) for s in seeds])
-    # Jitted: an eager MJX reset runs op by op (tens of seconds on a CPU).
-    state = jax.jit(jax.vmap(lambda p, key: init_state(cfg, env, nets, p, obs_rms, ds.obs_dim, ds.act_dim, key)))(
-        policy_params, keys)
     iteration = make_iteration(cfg, env, expert, episode_length)
-    chunks: dict[int, Callable] = {}
-
-    def run_chunk(s, n):
-        if n not in chunks:
-            chunks[n] = jax.jit(jax.vmap(lambda c: jax.lax.scan(iteration, c, None, length=n)))
-        return chunks[n](s)
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=cfg.max_epochs, desc="Option-GAIL", unit="iter", dynamic_ncols=True)
-    history: dict[str, list] = {}
-    done, last_eval = 0, {}
-    while done < cfg.max_epochs:
-        n = min(cfg.eval_every, cfg.max_epochs - done)
-        state, metrics = run_chunk(state, n)
-        done += n
-        metrics = jax.device_get(metrics)  # name -> [S, n]
-        for name, value in metrics.items():
-            history.setdefault(name, []).append(np.asarray(value).T)
-        summary = {name: float(np.nanmean(value[:, -1])) if np.any(np.isfinite(value[:, -1])) else float("nan")
-                   for name, value in metrics.items()}
-        if evaluate is not None and (done >= cfg.max_epochs or done % (evaluate_every or cfg.eval_every) < n):
-            last_eval = evaluate(done, state.params)
-        summary.update(last_eval)
-        if bar is not None:
-            bar.update(n)
-            bar.set_postfix({k: summary[k] for k in ("disc_loss", "d_policy", "env_return", *last_eval)})
-        if callback is not None:
-            callback(done, summary)
-    if bar is not None:
-        bar.close()
-    heldout = np.asarray(_heldout(cfg, state.params, _demo_batch(ds.subset(test_idx))))
-    return OptionGAILResult(cfg, seeds, state.params, normalizer, ds.act_dim, heldout,
-                            np.full(len(seeds), done), done, time.time() - t0, test_idx,
-                            {name: np.concatenate(v) for name, v in history.items()})
+    learner = loop.Learner(
+        init=lambda key, policy: init_state(cfg, env, nets, policy, obs_rms, ds.obs_dim, ds.act_dim, key),
+        step=lambda state, _batch, key: iteration(state, key),
+        score=lambda state: _heldout_one(cfg, state.params, test),
+        params=lambda state: state.params)
+    out = loop.run(learner, None, loop.LoopConfig.of(cfg, batch_size=None, patience=None, select_best=False), seeds,
+                   progress=progress, desc="Option-GAIL", evaluate=evaluate, evaluate_every=evaluate_every,
+                   callback=callback, init_inputs=policy_params, show=("disc_loss", "d_policy", "env_return"), **run)
+    result = from_loop(out, method="option_gail", cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim,
+                       act_dim=ds.act_dim, test_indices=test_idx)
+    return result._replace(wall_time_s=time.time() - t0)  # the H-BC pretraining included
 
 
-def _heldout(cfg: Config, params, test: DemoBatch) -> Array:
-    """[S] log p(a | s) per valid step of the held-out demos (SPFFO's marginal likelihood)."""
-    def per_seed(p):
-        ll = spffo.marginal_log_likelihood(_spffo_config(cfg), p["policy"], p["obs_rms"], test)
-        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
-
-    return jax.jit(jax.vmap(per_seed))(params)
+def _heldout_one(cfg: Config, params, test: DemoBatch) -> Array:
+    """log p(a | s) per valid step of the held-out demos under one seed's policy (SPFFO's
+    marginal likelihood, the measure every method reports)."""
+    ll = spffo.marginal_log_likelihood(_spffo_config(cfg), params["policy"], params["obs_rms"], test)
+    return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
 
 
 # --------------------------------------------------------------------------- using a fit
 
 
-def segment(result: OptionGAILResult, ds: Demonstrations, index: int = 0) -> Int[Array, "N T"]:
+def segment(result: FitResult, ds: Demonstrations, index: int = 0) -> Int[Array, "N T"]:
     """The Viterbi option path of every trajectory under seed `index`'s policy; -1 on padding."""
     params = jax.tree.map(lambda x: x[index], result.params)
     return _segment_jit(result.cfg, params["policy"], params["obs_rms"], _demo_batch(ds))
@@ -726,4 +684,4 @@ def make_policy(result, sample: bool = True):
         option, carry = spffo.choose_option(log_pi_h, carry, key, sample)
         return mean[option], carry
 
-    return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn

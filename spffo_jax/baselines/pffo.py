@@ -34,7 +34,7 @@ import jax.numpy as jnp
 
 from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines._fit import BaselineResult
+from spffo_jax.result import FitResult
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.models import (
     LOG_STD_MAX,
@@ -87,7 +87,6 @@ def joint_chain(log_pi_h, log_beta, log_cont, log_emit_o) -> ChainPotentials:
     return ChainPotentials(log_init, log_trans, jnp.concatenate([log_emit_o, log_emit_o], axis=-1))
 
 
-PFFOResult = BaselineResult
 
 
 def _model(cfg: Config, act_dim: int) -> OptionsWithTermination:
@@ -125,7 +124,7 @@ def option_marginals(post: inference.Posterior, num_options: int) -> jax.Array:
 
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
-        evaluate_every: int | None = None, progress: bool = False) -> PFFOResult:
+        evaluate_every: int | None = None, progress: bool = False, **run) -> FitResult:
     """EM for every seed at once (seeds vmapped), early stopping on held-out likelihood."""
     seeds = tuple(int(s) for s in seeds)
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
@@ -134,7 +133,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     model = _model(cfg, ds.act_dim)
     smoother = jax.vmap(_smoother(cfg))
 
-    def loss(params, b):
+    def loss(params, b, key):
         chain = chains(cfg, params, normalizer, b)
         post = smoother(*jax.tree.map(jax.lax.stop_gradient, chain), b.mask)  # E-step, no gradient
         q = jax.vmap(expected_log_likelihood)(chain, post)
@@ -145,13 +144,12 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
         return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
 
-    params, best_ll, best_epoch, epochs, wall = _fit.run(
-        cfg, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss, heldout,
-        evaluate, evaluate_every, progress, desc="PFFO EM")
-    return PFFOResult(cfg, seeds, params, normalizer, ds.act_dim, best_ll, best_epoch, epochs, wall, test_idx)
+    return _fit.fit("pffo", cfg, ds, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss,
+                    heldout, normalizer, test_idx, desc="PFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
+                    progress=progress, **run)
 
 
-def segment(result: PFFOResult, ds: Demonstrations, index: int = 0) -> jax.Array:
+def segment(result: FitResult, ds: Demonstrations, index: int = 0) -> jax.Array:
     """Most probable option path [N, T] (Viterbi over (o, b), then o); -1 on padding."""
     params = jax.tree.map(lambda x: x[index], result.params)
     batch = ds.to_jax()
@@ -168,7 +166,7 @@ def option_transitions(log_pi_h, log_beta, log_cont):
     return jnp.concatenate([rows, log_pi_h[None]], axis=0)
 
 
-def make_policy(result: PFFOResult, sample: bool = True):
+def make_policy(result: FitResult, sample: bool = True):
     """(params of seed 0, init_carry, policy_fn): o_t ~ P(o_t | s_t, o_{t-1}) (b_t ~ pi_B, then
     o_t ~ pi_H if b_t = 1), or with sample=False the most likely option under the filtered
     chain (spffo.choose_option, as SPFFO), then the mean action of pi_L(. | s_t, o_t)."""
@@ -182,4 +180,4 @@ def make_policy(result: PFFOResult, sample: bool = True):
         option, carry = spffo.choose_option(option_transitions(log_pi_h, log_beta, log_cont), carry, key, sample)
         return mean[option], carry
 
-    return jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn
+    return None if result.params is None else jax.tree.map(lambda x: x[0], result.params), init_carry, policy_fn

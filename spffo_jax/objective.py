@@ -1,0 +1,311 @@
+"""SPFFO's objective and its one train step: E-step, Lagrangian M-step, dual ascent (docs/design.md).
+
+One train step (`make_train_step`) on a batch of trajectories:
+  E-step   the network heads give the option chain of each trajectory; forward-backward
+           under stop_gradient gives gamma_t(o) = p(o_t | tau) and xi_t(o', o).
+  M-step   one Adam step (gradient clipping 1.0) on the Lagrangian
+               L(theta, lambda) = -Q(theta) / n + sum_j lambda_j c_j(theta),
+               Q = sum_t sum_o gamma_t(o) log pi_L(a_t | s_t, o)
+                 + sum_{t>=1} sum_{o',o} xi_t(o', o) log pi_H(o | s_t, o')
+                 + sum_o gamma_0(o) log pi_H(o | s_0, start),
+           n the number of valid steps in the batch.
+  dual     lambda_j <- max(0, lambda_j + eta_j c_j)   (constraints.py).
+`learner(cfg, ...)` packs the step for the host loop (loop.py), which runs epochs of it under
+`lax.scan` with seeds and restarts as one vmap axis; `spffo.fit` composes the two.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, Int
+
+from spffo_jax import constraints as cons, inference, loop
+from spffo_jax.data import Demonstrations
+from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, chain_potentials
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """SPFFO settings; the defaults follow the paper's Table 3 where it gives a value."""
+
+    num_options: int = 4
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    learning_rate: float = 3e-4  # Table 3
+    batch_size: int = 64  # Table 3
+    max_epochs: int = 3000  # Table 3
+    grad_clip: float = 1.0  # Table 3
+    patience: int | None = 300  # epochs without a held-out improvement; None never stops early
+    seed: int = 0
+    eval_every: int = 10  # epochs per compiled chunk; held-out evaluation and early stopping between chunks
+    # Independent initialisations per seed, trained side by side (one vmap axis with the seeds);
+    # each seed keeps the one with the best held-out log-likelihood (loop.py).
+    restarts: int = 1
+    test_fraction: float = 0.2  # held-out trajectories for early stopping and reporting
+    split_seed: int = 0  # the split is shared by all training seeds, so they are comparable
+    min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
+    usage_step_size: float = 5.0  # dual step size of the usage constraint
+    stay_bias: float = 2.0  # prior logit of o_t = o_{t-1} in pi_H (models.OptionPolicy)
+    # Weight eps / K of every valid step on every pi_L head in the M-step, (1 - eps) gamma on top
+    # (expected_log_likelihood). 0 is plain EM. With eps > 0 each head also learns a passable
+    # action away from its own option's states, where a closed-loop policy that switches a
+    # step early or late asks it to act.
+    head_smoothing: float = 0.0
+    # Train on the training trajectories cut into pieces of this many steps (Demonstrations.windows),
+    # each starting its chain afresh; None trains on whole trajectories. With few long demos (the
+    # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
+    # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
+    train_window: int | None = None
+    # E-step by associative scan (True) or sequential scan (False); None picks by backend:
+    # parallel on accelerators, where it is ~8x faster (results/bench_inference_gpu.md), and
+    # sequential on CPU, where the parallel one's O(K^3) work makes it slower.
+    parallel_inference: bool | None = None
+    task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
+
+    def __post_init__(self):
+        checks = {
+            "num_options": self.num_options >= 1,
+            "learning_rate": self.learning_rate > 0,
+            "batch_size": self.batch_size >= 1,
+            "max_epochs": self.max_epochs >= 1,
+            "grad_clip": self.grad_clip > 0,
+            "eval_every": self.eval_every >= 1,
+            "restarts": self.restarts >= 1,
+            "test_fraction": 0.0 < self.test_fraction < 1.0,
+            "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
+            "patience": self.patience is None or self.patience >= 1,
+            "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
+            "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
+            "train_window": self.train_window is None or self.train_window >= 1,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+
+    def to_json(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["task_constraints"] = [c.name for c in self.task_constraints]
+        return out
+
+
+class Batch(NamedTuple):
+    """Trajectories as the learner sees them (never the hidden mode), and what constraints precomputed of them."""
+
+    obs: Float[Array, "B T ds"]
+    act: Float[Array, "B T da"]
+    mask: Array  # [B, T] bool
+    features: dict | None = None  # constraint name -> pytree of [B, T, ...] (Constraint.precompute)
+
+
+class TrainState(NamedTuple):
+    params: Any
+    opt_state: Any
+    duals: cons.DualState
+    normalizer: Normalizer
+    rng: Array
+    step: Int[Array, ""]
+
+
+# --------------------------------------------------------------------------- model pieces
+
+
+def make_model(cfg: Config, act_dim: int) -> OptionPolicy:
+    return OptionPolicy(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.stay_bias)
+
+
+def _optimizer(cfg: Config) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adam(cfg.learning_rate))
+
+
+def constraint_set(cfg: Config) -> tuple[cons.Constraint, ...]:
+    usage = () if cfg.min_usage is None else (cons.min_option_usage(cfg.min_usage, cfg.usage_step_size),)
+    return usage + tuple(cfg.task_constraints)
+
+
+def heads(cfg: Config, act_dim: int, params, normalizer: Normalizer, obs: Array):
+    """Network heads on raw observations: (log_pi_h[..., K+1, K], mean and log_std [..., K, da])."""
+    return make_model(cfg, act_dim).apply(params, normalizer(obs))
+
+
+def potentials(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> ChainPotentials:
+    """The option chain of every trajectory of the batch: fields with a leading batch axis."""
+    log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
+    return jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
+
+
+def _smoother(cfg: Config):
+    parallel = cfg.parallel_inference if cfg.parallel_inference is not None else jax.default_backend() != "cpu"
+    return inference.forward_backward_parallel if parallel else inference.forward_backward
+
+
+def e_step(cfg: Config, chain: ChainPotentials, mask: Array) -> inference.Posterior:
+    """Posteriors over options of a batch, with no gradient to the parameters."""
+    chain = jax.tree.map(jax.lax.stop_gradient, chain)
+    return jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, mask)
+
+
+def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior,
+                            head_smoothing: float = 0.0) -> Float[Array, ""]:
+    """Q(theta) summed over the batch, the posteriors held fixed (padding has zero mass).
+
+    head_smoothing eps weighs the pi_L term with (1 - eps) gamma_t(o) + eps / K on valid steps
+    (Config.head_smoothing); eps = 0 is EM's Q.
+    """
+    gamma, xi = jnp.exp(post.log_gamma), jnp.exp(post.log_xi)
+    if head_smoothing:
+        valid = jnp.sum(gamma, axis=-1, keepdims=True)  # 1 on valid steps, 0 on padding
+        gamma_l = (1.0 - head_smoothing) * gamma + head_smoothing * valid / gamma.shape[-1]
+    else:
+        gamma_l = gamma
+    return (
+        jnp.sum(gamma_l * chain.log_emit)
+        + jnp.sum(xi * chain.log_trans)
+        + jnp.sum(gamma[:, 0] * chain.log_init)
+    )
+
+
+def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, "B"]:
+    """log p(a_{0:L-1} | s) of each trajectory: the quantity EM ascends."""
+    chain = potentials(cfg, params, normalizer, batch)
+    return jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+
+
+def _e_and_constraint_inputs(cfg, params, normalizer, batch):
+    """The network heads once, the chain, its posterior, and what each constraint sees.
+
+    The posterior that weights Q is held fixed (EM). A constraint on the posterior itself
+    (option usage, `needs_posterior_grad`) needs its gradient through forward-backward; then one
+    differentiable pass serves both, Q getting its stop-gradient copy, rather than running the
+    E-step twice. Only such constraints see the live posterior: the others (the biped's
+    physics limits) see the fixed one, so adding the usage constraint does not change how
+    they are differentiated. Returns (chain, fixed posterior, inputs per constraint).
+    """
+    log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
+    chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
+    constraints = constraint_set(cfg)
+    if any(c.needs_posterior_grad for c in constraints):
+        live = jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+        post = jax.tree.map(jax.lax.stop_gradient, live)
+    else:
+        post = live = e_step(cfg, chain, batch.mask)
+
+    def inputs(posterior):
+        return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(posterior.log_gamma), log_pi_h, mean,
+                                     log_std, batch.features)
+
+    fixed, differentiable = inputs(post), inputs(live)
+    return chain, post, tuple(differentiable if c.needs_posterior_grad else fixed for c in constraints)
+
+
+# --------------------------------------------------------------------------- the train step
+
+
+def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch | None = None,
+               normalizer: Normalizer | None = None) -> TrainState:
+    """A fresh train state; `ds` supplies the observation normaliser (unless given) and the shapes.
+
+    `shape_batch`: a small batch of `ds` with its constraint features, to size the multipliers
+    (default: one step of two trajectories, with features precomputed for it).
+    """
+    normalizer = Normalizer.fit(ds.obs, ds.mask) if normalizer is None else normalizer
+    model = make_model(cfg, ds.act_dim)
+    init_key, rng = jax.random.split(key)
+    params = model.init(init_key, jnp.zeros((1, ds.obs_dim), jnp.float32))
+    batch = shape_batch
+    if batch is None:
+        batch = jax.tree.map(lambda x: x[:, :1], make_batch(ds, np.arange(min(ds.num_trajectories, 2))))
+        batch = with_features(batch, constraint_set(cfg))
+    inputs = jax.eval_shape(lambda p: _e_and_constraint_inputs(cfg, p, normalizer, batch)[2], params)
+    duals = cons.init_duals(constraint_set(cfg), inputs)
+    opt_state = _optimizer(cfg).init(params)
+    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32))
+
+
+def make_batch(ds: Demonstrations, indices, constraints: Sequence[cons.Constraint] = ()) -> Batch:
+    """Trajectories `indices` of `ds` as float32 JAX arrays, with the features `constraints` precompute."""
+    idx = np.asarray(indices)
+    obs, act, mask = (jnp.asarray(x[idx], dtype) for x, dtype in ((ds.obs, jnp.float32), (ds.act, jnp.float32), (ds.mask, bool)))
+    return with_features(Batch(obs, act, mask), constraints)
+
+
+def with_features(batch: Batch, constraints: Sequence[cons.Constraint]) -> Batch:
+    """`batch` with `features` set to what `constraints` precompute of it (an empty dict if none does)."""
+    features = {c.name: c.precompute(batch.obs, batch.act, batch.mask) for c in constraints if c.precompute is not None}
+    return batch._replace(features=features)
+
+
+def make_train_step(cfg: Config) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
+    """`train_step(state, batch) -> (state, metrics)`: E-step, M-step update, dual ascent; jitted."""
+    return jax.jit(_train_step_fn(cfg))
+
+
+def _train_step_fn(cfg: Config):
+    optimizer = _optimizer(cfg)
+    constraint_fns = constraint_set(cfg)
+
+    def loss_fn(params, state: TrainState, batch: Batch):
+        missing = [c.name for c in constraint_fns if c.precompute is not None and c.name not in (batch.features or {})]
+        if missing:
+            raise ValueError(f"constraints {missing} precompute features the batch lacks: build it with "
+                             "spffo.make_batch(ds, indices, spffo.constraint_set(cfg))")
+        chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
+        num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
+        q = expected_log_likelihood(chain, post, cfg.head_smoothing) / num_valid
+        values = cons.evaluate(constraint_fns, inputs)
+        loss = -q + cons.penalty(values, state.duals)
+        usage = jnp.sum(jnp.exp(post.log_gamma), axis=(0, 1)) / num_valid
+        aux = {"q": q, "log_likelihood": jnp.sum(post.log_likelihood) / num_valid, "usage": usage}
+        return loss, (values, aux)
+
+    def train_step(state: TrainState, batch: Batch):
+        (loss, (values, aux)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state, batch)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        duals = cons.dual_ascent(constraint_fns, values, state.duals)
+        metrics = dict(aux, loss=loss, grad_norm=optax.tree_utils.tree_norm(grads))
+        for c, value, lam, bad in zip(constraint_fns, values, duals.multipliers, cons.violation(constraint_fns, values)):
+            metrics[f"constraint/{c.name}"] = value
+            metrics[f"multiplier/{c.name}"] = lam
+            metrics[f"violation/{c.name}"] = bad
+        return state._replace(params=params, opt_state=opt_state, duals=duals, step=state.step + 1), metrics
+
+    return train_step
+
+
+def make_train_chunk(cfg: Config, num_train: int, num_epochs: int):
+    """`chunk(state, data) -> (state, metrics[num_epochs])`: epochs of shuffled batches under scan,
+    the permutations drawn from `state.rng`: one member of what `loop.run` compiles.
+
+    Un-jitted and un-vmapped. Each epoch drops the remainder of a random permutation, so every
+    step has a full batch.
+    """
+    chunk = loop.make_chunk(learner(cfg), num_train, cfg.batch_size, num_epochs)
+
+    def run(state: TrainState, data: Batch):
+        (state, rng), metrics = chunk((state, state.rng), data)
+        return state._replace(rng=rng), metrics
+
+    return run
+
+
+def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Batch | None = None,
+            test: Batch | None = None, normalizer: Normalizer | None = None) -> loop.Learner:
+    """SPFFO for the host loop: init from `train_ds` (shapes, and the normaliser unless given;
+    `shape_batch` sizes the multipliers), the train step, and the held-out log-likelihood per
+    valid step of `test`. A learner for `make_train_chunk` alone needs none of them."""
+    step = _train_step_fn(cfg)
+
+    def init(key):
+        return init_state(cfg, train_ds, key, shape_batch, normalizer)
+
+    def score(state: TrainState):
+        ll = marginal_log_likelihood(cfg, state.params, state.normalizer, test)
+        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+
+    return loop.Learner(init=init, step=lambda state, batch, key: step(state, batch), score=score,
+                        params=lambda state: state.params)
