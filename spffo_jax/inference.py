@@ -1,13 +1,12 @@
 """Exact inference over the option chain of SPFFO: forward-backward and Viterbi.
 
-The model (DESIGN.md section 2, the SPFFO E-step): options o_t in {0..K-1}, no termination
-variables, so the latent chain is a plain HMM whose transition matrix varies with time
-through the state s_t:
+The model (the SPFFO E-step): options o_t in {0..K-1}, no termination variables, so the latent
+chain is a plain HMM whose transition matrix varies with time through the state s_t:
 
     p(a_{0:L-1}, o_{0:L-1} | s) = pi_H(o_0 | s_0, start) prod_{t>=1} pi_H(o_t | s_t, o_{t-1})
                                   prod_t pi_L(a_t | s_t, o_t).
 
-Every function here takes the chain's log-potentials for ONE trajectory (vmap over a batch):
+Every function takes the chain's log-potentials for ONE trajectory (vmap over a batch):
 
     log_init[K]      log pi_H(o_0 = k | s_0, start)
     log_trans[T,K,K] log pi_H(o_t = j | s_t, o_{t-1} = i) at [t, i, j]; row t = 0 is ignored
@@ -15,15 +14,17 @@ Every function here takes the chain's log-potentials for ONE trajectory (vmap ov
     mask[T]          True on valid steps; valid steps first, padding after
 
 Padded steps are identity steps of the chain, so they change nothing on the valid ones.
-All recursions normalise per step (filtered messages, not joint probabilities), so they stay
-finite over tens of thousands of steps in float32; the log-likelihood is the sum of the
-per-step log-normalisers. Log space throughout: transitions may hold -inf (structural
-zeros, as in PFFO's (option, termination) chain).
+Transitions may hold -inf (structural zeros, as in PFFO's (option, termination) chain). Every
+recursion normalises per step, so it stays finite over tens of thousands of steps in float32.
+Three E-steps share the `Posterior` contract; `choose_smoother` picks one for a backend:
+forward_backward (sequential, scaled probability space: the default), forward_backward_log
+(sequential, log space: the reference) and forward_backward_parallel (associative scan).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import math
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,8 +32,11 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 __all__ = [
+    "PARALLEL_MAX_OPTIONS",
     "Posterior",
+    "choose_smoother",
     "forward_backward",
+    "forward_backward_log",
     "forward_backward_parallel",
     "forward_filter",
     "log_likelihood",
@@ -57,20 +61,60 @@ class Posterior(NamedTuple):
 
 # --------------------------------------------------------------------------- numerics
 
+_UNROLL_MAX_OPTIONS = 8  # up to this K, products are unrolled elementwise terms; above, dots
+
 
 def _lse(x: Array, axis=-1) -> Array:
     return jax.nn.logsumexp(x, axis=axis)
 
 
 def _normalize(log_x: Array, axis=-1) -> tuple[Array, Array]:
-    """Return (log_x - logsumexp(log_x), logsumexp(log_x)) over `axis`.
-
-    A vector that is all -inf (an impossible observation) is returned unchanged rather than
-    turned into NaN; its normaliser is -inf, which makes the log-likelihood -inf.
-    """
+    """(log_x - logsumexp(log_x), logsumexp(log_x)) over `axis`; an all -inf vector (an
+    impossible observation) stays as it is, with normaliser -inf, instead of becoming NaN."""
     log_z = _lse(log_x, axis=axis)
     safe = jnp.where(jnp.isfinite(log_z), log_z, 0.0)
     return log_x - jnp.expand_dims(safe, axis), log_z
+
+
+@jax.custom_jvp
+def _log0(x: Array) -> Array:
+    """log(x) for x >= 0 with a zero derivative at 0: jnp.log's is inf there, and inf times
+    the zero cotangent that exp(-inf) sends back would be NaN."""
+    return jnp.log(x)
+
+
+@_log0.defjvp
+def _log0_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    positive = x > 0
+    return jnp.log(x), jnp.where(positive, dx / jnp.where(positive, x, 1.0), 0.0)
+
+
+def _max_shift(s: Array) -> tuple[Array, Array]:
+    """(exp(s - m), m) with m = max(s) over the last axis: the largest entry is exactly 1.
+
+    m carries no gradient: what is built from the pair does not depend on the shift, so the
+    gradient with m held fixed is the true one. An all -inf s (an impossible step) gives zeros
+    and m = 0; the zeros carry the -inf on.
+    """
+    peak = lax.stop_gradient(jnp.max(s, axis=-1))
+    peak = jnp.where(peak > -jnp.inf, peak, 0.0)
+    return jnp.exp(s - peak[..., None]), peak
+
+
+def _vecmat(v: Array, m: Array) -> Array:
+    """v @ m for v[K], m[K, K]: a broadcast sum for small K (one fused kernel of a loop body),
+    a dot above (faster, and far quicker to compile at K = 64)."""
+    if v.shape[-1] > _UNROLL_MAX_OPTIONS:
+        return jnp.dot(v, m, precision=lax.Precision.HIGHEST)
+    return jnp.sum(v[:, None] * m, axis=0)
+
+
+def _matvec(m: Array, v: Array) -> Array:
+    """m @ v for m[K, K], v[K], in the same two forms as `_vecmat`."""
+    if v.shape[-1] > _UNROLL_MAX_OPTIONS:
+        return jnp.dot(m, v, precision=lax.Precision.HIGHEST)
+    return jnp.sum(m * v[None, :], axis=1)
 
 
 def _check_shapes(log_init, log_trans, log_emit, mask) -> None:
@@ -78,11 +122,7 @@ def _check_shapes(log_init, log_trans, log_emit, mask) -> None:
     if log_emit.ndim != 2:
         raise ValueError(f"log_emit must be [T, K] for one trajectory (vmap for a batch); got {log_emit.shape}")
     num_steps, num_options = log_emit.shape
-    expected = {
-        "log_init": (num_options,),
-        "log_trans": (num_steps, num_options, num_options),
-        "mask": (num_steps,),
-    }
+    expected = {"log_init": (num_options,), "log_trans": (num_steps, num_options, num_options), "mask": (num_steps,)}
     for name, arr in (("log_init", log_init), ("log_trans", log_trans), ("mask", mask)):
         if tuple(arr.shape) != expected[name]:
             raise ValueError(
@@ -92,11 +132,9 @@ def _check_shapes(log_init, log_trans, log_emit, mask) -> None:
 
 
 def _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_lik) -> Posterior:
-    """gamma_t ∝ alpha_t beta_t and xi_t ∝ alpha_{t-1} pi_H pi_L beta_t, each normalised per step.
-
-    Normalising each step locally is exact (gamma_t and xi_t each sum to one) and needs no
-    subtraction of the global log-likelihood, which loses all precision in float32 at large T.
-    """
+    """gamma_t ∝ alpha_t beta_t and xi_t ∝ alpha_{t-1} pi_H pi_L beta_t from log messages, each
+    normalised locally: exact, and no subtraction of the global log-likelihood (which loses all
+    precision in float32 at large T)."""
     log_gamma, _ = _normalize(log_alpha + log_beta, axis=-1)
     pair = log_alpha[:-1, :, None] + log_trans[1:] + (log_emit[1:] + log_beta[1:])[:, None, :]
     num_options = log_emit.shape[-1]
@@ -108,7 +146,113 @@ def _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log
     return Posterior(log_gamma, log_xi, log_lik)
 
 
-# --------------------------------------------------------------------------- sequential
+# --------------------------------------------------------------------------- sequential, scaled
+
+
+def _identity_padding(log_trans, log_emit, mask) -> tuple[Array, Array]:
+    """Transition probabilities A_t and log-emissions, padded steps made identity steps (A_t = I,
+    emission 1): the recursions then carry their messages through the padding with no select."""
+    eye = jnp.eye(log_emit.shape[-1], dtype=log_emit.dtype)
+    return jnp.where(mask[:, None, None], jnp.exp(log_trans), eye), jnp.where(mask[:, None], log_emit, 0.0)
+
+
+def _scaled_forward(log_init, trans, emit) -> tuple[Array, Array, Array]:
+    """Filtered messages in probability space, pred_t = alpha_{t-1} A_t, alpha_t ∝ pred_t pi_L(a_t | .),
+    each shifted by m_t = max_k (log pred_t(k) + log_emit_t(k)) to a largest entry of exactly 1.
+
+    log p(tau) = sum_t m_t + log sum(alpha_{T-1}). Shifting by the max over the product, not over
+    the emissions alone (as dynamax's filter does), keeps a reachable option whose emission lies
+    100 nats under an unreachable one's, which exp(log_emit - max log_emit) underflows to an
+    all-zero (then NaN) message. What is lost: entries under ~1e-38 of the largest.
+    Returns (alphas[T, K], preds[T-1, K] with preds[t - 1] = pred_t, log p(tau)).
+    """
+    num_options = emit.shape[-1]
+    alpha0, log_c0 = _max_shift(log_init + emit[0])
+
+    def _step(carry, t):
+        alpha_prev, log_lik = carry
+        pred = _vecmat(alpha_prev, trans[t])
+        alpha, log_c = _max_shift(_log0(pred) + emit[t])
+        # One output per step: on XLA's CPU runtime every scan output costs a kernel per step.
+        return (alpha, log_lik + log_c), jnp.concatenate([alpha, pred])
+
+    (alpha_last, log_lik), packed = lax.scan(_step, (alpha0, log_c0), jnp.arange(1, emit.shape[0]))
+    alphas = jnp.concatenate([alpha0[None], packed[:, :num_options]])
+    return alphas, packed[:, num_options:], log_lik + _log0(jnp.sum(alpha_last))
+
+
+def _scaled_backward(alphas, preds, trans) -> Float[Array, "T K"]:
+    """g_t ∝ gamma_t in the smoother's (RTS) form, from g_{L-1} = alpha_{L-1} backwards:
+
+        g_{t-1}(i) = alpha_{t-1}(i) sum_j A_t[i, j] g_t(j) / pred_t(j).
+
+    alpha_{t-1}(i) A_t[i, j] / pred_t(j) = p(o_{t-1} = i | o_t = j, a_{0:t-1}) is column-stochastic,
+    so g keeps its sum (no normaliser per step) and the emissions are not needed again. `preds`
+    comes floored at float's tiny: pred_t(j) = 0 only where g_t(j) = 0.
+    """
+    if alphas.shape[0] == 1:  # nothing to smooth, and no pred_t to index
+        return alphas
+
+    def _step(g, t):
+        # alpha_{t-1}(i) A_t[i, j] <= pred_t(j) first: no factor of the sum exceeds g_t(j).
+        g_prev = _matvec(alphas[t - 1][:, None] * trans[t], g / preds[t - 1])
+        return g_prev, g_prev
+
+    _, gs = lax.scan(_step, alphas[-1], jnp.arange(1, alphas.shape[0]), reverse=True)
+    return jnp.concatenate([gs, alphas[-1:]])
+
+
+def forward_backward(
+    log_init: Float[Array, "K"],
+    log_trans: Float[Array, "T K K"],
+    log_emit: Float[Array, "T K"],
+    mask: Bool[Array, "T"],
+) -> Posterior:
+    """The SPFFO E-step for one trajectory: gamma, xi and log p(tau), sequential `lax.scan`.
+
+    Matrix-vector products in probability space, rescaled every step (`_scaled_forward`,
+    `_scaled_backward`), then the posteriors in log space by additions only, -inf exactly at
+    structural zeros:
+        log xi_t(i, j) = log alpha_{t-1}(i) + log_trans_t(i, j) + log gamma_t(j) - log pred_t(j).
+    Agrees with `forward_backward_log` to float32 rounding unless an option path whose filtered
+    probability falls under ~1e-38 of the leading one's later dominates. O(T K^2) time.
+    """
+    _check_shapes(log_init, log_trans, log_emit, mask)
+    mask = jnp.asarray(mask, bool)
+    num_steps, num_options = log_emit.shape
+    trans, emit = _identity_padding(log_trans, log_emit, mask)
+    alphas, preds, log_lik = _scaled_forward(log_init, trans, emit)
+    preds = jnp.maximum(preds, jnp.finfo(preds.dtype).tiny)
+    gs = _scaled_backward(alphas, preds, trans)
+    total = jnp.sum(gs, axis=-1, keepdims=True)
+    log_gamma = _log0(gs) - jnp.where(total > 0, _log0(total), 0.0)
+    # The t = 0 row goes on the [T, K] factors: a concatenated [T, K, K] is slow on XLA's CPU.
+    zero = jnp.zeros((1, num_options), log_emit.dtype)
+    row = jnp.concatenate([zero, _log0(alphas[:-1])])
+    col = jnp.concatenate([zero, log_gamma[1:] - _log0(preds)])
+    keep = mask & (jnp.arange(num_steps) > 0)
+    log_xi = jnp.where(keep[:, None, None], row[:, :, None] + log_trans + col[:, None, :], -jnp.inf)
+    return Posterior(jnp.where(mask[:, None], log_gamma, -jnp.inf), log_xi, log_lik)
+
+
+def log_likelihood(
+    log_init: Float[Array, "K"],
+    log_trans: Float[Array, "T K K"],
+    log_emit: Float[Array, "T K"],
+    mask: Bool[Array, "T"],
+) -> Float[Array, ""]:
+    """log p(a_{0:L-1} | s) by the scaled forward pass alone: O(K) memory when not differentiated.
+
+    Its gradient with respect to (log_init, log_trans, log_emit) is the posterior
+    (gamma_0, xi, gamma): the Fisher identity that makes EM's Q and the marginal likelihood
+    share a gradient at the current parameters.
+    """
+    _check_shapes(log_init, log_trans, log_emit, mask)
+    trans, emit = _identity_padding(log_trans, log_emit, jnp.asarray(mask, bool))
+    return _scaled_forward(log_init, trans, emit)[2]  # XLA drops the unused stacked messages
+
+
+# --------------------------------------------------------------------------- sequential, log space
 
 
 def forward_filter(
@@ -117,14 +261,10 @@ def forward_filter(
     log_emit: Float[Array, "T K"],
     mask: Bool[Array, "T"],
 ) -> tuple[Float[Array, "T K"], Float[Array, ""]]:
-    """Filtered messages log alpha_hat_t(o) = log p(o_t = o | a_{0:t}, s_{0:t}) and log p(tau).
-
-    The SPFFO forward recursion (DESIGN.md 2, E-step):
-        alpha_0(o) = pi_H(o | s_0, start) pi_L(a_0 | s_0, o)
-        alpha_t(o) = pi_L(a_t | s_t, o) sum_{o'} alpha_{t-1}(o') pi_H(o | s_t, o')
-    normalised each step; the log-normalisers c_t sum to log p(tau). A padded step repeats
-    the previous message and adds nothing to the likelihood.
-    """
+    """Filtered messages log alpha_hat_t(o) = log p(o_t = o | a_{0:t}, s_{0:t}) and log p(tau), in
+    log space: alpha_0 = pi_H(. | s_0, start) pi_L(a_0 | s_0, .) and
+    alpha_t(o) = pi_L(a_t | s_t, o) sum_{o'} alpha_{t-1}(o') pi_H(o | s_t, o'), normalised each
+    step; the log-normalisers sum to log p(tau). A padded step repeats the previous message."""
     _check_shapes(log_init, log_trans, log_emit, mask)
     mask = jnp.asarray(mask, bool)
     log_alpha0, log_c0 = _normalize(log_init + log_emit[0])
@@ -132,22 +272,17 @@ def forward_filter(
     def _step(carry, inputs):
         log_alpha_prev, log_lik = carry
         trans_t, emit_t, valid = inputs
-        pred = _lse(log_alpha_prev[:, None] + trans_t, axis=0)
-        log_alpha, log_c = _normalize(pred + emit_t)
+        log_alpha, log_c = _normalize(_lse(log_alpha_prev[:, None] + trans_t, axis=0) + emit_t)
         log_alpha = jnp.where(valid, log_alpha, log_alpha_prev)
-        log_lik = log_lik + jnp.where(valid, log_c, 0.0)
-        return (log_alpha, log_lik), log_alpha
+        return (log_alpha, log_lik + jnp.where(valid, log_c, 0.0)), log_alpha
 
     (_, log_lik), log_alphas = lax.scan(_step, (log_alpha0, log_c0), (log_trans[1:], log_emit[1:], mask[1:]))
     return jnp.concatenate([log_alpha0[None], log_alphas]), log_lik
 
 
 def _backward_messages(log_trans, log_emit, mask) -> Float[Array, "T K"]:
-    """log beta_hat_t(o') ∝ log p(a_{t+1:L-1} | s, o_t = o'), normalised per step.
-
-        beta_{L-1} = 1,  beta_{t-1}(o') = sum_o pi_H(o | s_t, o') pi_L(a_t | s_t, o) beta_t(o).
-    Padded steps keep beta = 1 (log 0), so the recursion starts at the last valid step.
-    """
+    """log beta_hat_t(o') ∝ log p(a_{t+1:L-1} | s, o_t = o'), normalised per step: beta_{L-1} = 1,
+    beta_{t-1}(o') = sum_o pi_H(o | s_t, o') pi_L(a_t | s_t, o) beta_t(o); padding keeps beta = 1."""
     num_options = log_emit.shape[-1]
 
     def _step(log_beta, inputs):
@@ -161,15 +296,17 @@ def _backward_messages(log_trans, log_emit, mask) -> Float[Array, "T K"]:
     return jnp.concatenate([log_betas, zero[None]])
 
 
-def forward_backward(
+def forward_backward_log(
     log_init: Float[Array, "K"],
     log_trans: Float[Array, "T K K"],
     log_emit: Float[Array, "T K"],
     mask: Bool[Array, "T"],
 ) -> Posterior:
-    """The SPFFO E-step for one trajectory: gamma, xi and log p(tau), sequential `lax.scan`.
+    """The same E-step as `forward_backward` with log-space messages (a logsumexp per step).
 
-    O(T K^2) time, O(T K) memory (plus the O(T K^2) xi it returns). See `Posterior`.
+    Exact to float32 rounding however wide the range of the terms, paths whose probability
+    drops under float's range for a while included; 2-3x slower on a CPU (K^2 exponentials per
+    step against K). The reference for the other two E-steps.
     """
     mask = jnp.asarray(mask, bool)
     log_alpha, log_lik = forward_filter(log_init, log_trans, log_emit, mask)
@@ -177,70 +314,50 @@ def forward_backward(
     return _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_lik)
 
 
-def log_likelihood(
-    log_init: Float[Array, "K"],
-    log_trans: Float[Array, "T K K"],
-    log_emit: Float[Array, "T K"],
-    mask: Bool[Array, "T"],
-) -> Float[Array, ""]:
-    """log p(a_{0:L-1} | s) by the forward pass alone: O(K) memory when not differentiated.
-
-    Its gradient with respect to (log_init, log_trans, log_emit) is the posterior
-    (gamma_0, xi, gamma): the Fisher identity that makes EM's Q and the marginal likelihood
-    share a gradient at the current parameters.
-    """
-    # The stacked messages are dead code here and XLA drops them, leaving an O(K) carry.
-    return forward_filter(log_init, log_trans, log_emit, mask)[1]
-
-
 # --------------------------------------------------------------------------- parallel
 
 
-_UNROLL_MAX_OPTIONS = 8
-
-
 def _log_matmul(a: Array, b: Array) -> Array:
-    """log(exp(a) @ exp(b)) over the last two axes, exactly (no underflow of small terms).
+    """log(exp(a) @ exp(b)) over the last two axes, in O([..., K, K]) memory.
 
-    For small K the sum over the inner index is unrolled into K elementwise terms: XLA then
-    fuses the whole product into one elementwise kernel instead of materialising a
-    [..., K, K, K] tensor and reducing it twice (max, then sum), the costly part on a GPU.
+    K <= 8: the inner sum unrolled into K elementwise terms, shifted by their maximum per entry
+    (exact); XLA fuses them into one kernel. Larger K: the matrix product of exp(a - row max + c)
+    and exp(b - column max + c) at full float32 precision, not a logsumexp over a [..., K, K, K]
+    broadcast (40 GB at T = 10,000, K = 100). -inf (a structural zero) stays an exact zero. c puts
+    the largest possible sum, K e^(2c), just under float's maximum, so a term is lost only ~87 + 2c
+    nats (169 in float32 at K = 100) under its entry's bound, row max + column max.
     """
     num_options = a.shape[-1]
     if num_options > _UNROLL_MAX_OPTIONS:
-        return _lse(a[..., :, :, None] + b[..., None, :, :], axis=-2)
+        offset = 0.5 * (math.log(float(jnp.finfo(a.dtype).max)) - math.log(num_options)) - 1.0
+        row = lax.stop_gradient(jnp.max(a, axis=-1, keepdims=True))
+        col = lax.stop_gradient(jnp.max(b, axis=-2, keepdims=True))
+        row, col = (jnp.where(m > -jnp.inf, m, 0.0) - offset for m in (row, col))
+        prod = jnp.matmul(jnp.exp(a - row), jnp.exp(b - col), precision=lax.Precision.HIGHEST)
+        return _log0(prod) + row + col
     terms = [a[..., :, k, None] + b[..., None, k, :] for k in range(num_options)]
     peak = terms[0]
     for term in terms[1:]:
         peak = jnp.maximum(peak, term)
     safe = jnp.where(jnp.isfinite(peak), peak, 0.0)
-    total = sum(jnp.exp(term - safe) for term in terms)
-    return jnp.log(total) + safe
+    return jnp.log(sum(jnp.exp(term - safe) for term in terms)) + safe
 
 
 def _combine(earlier, later):
-    """Associative product of (log-matrix, log-scale) pairs, renormalised to max 0.
-
-    Renormalising keeps entries O(1) however many steps a product spans; the scales add up
-    to the log-likelihood. Where a whole product is -inf (impossible data) the scale is -inf.
-    """
-    mat_a, scale_a = earlier
-    mat_b, scale_b = later
-    mat = _log_matmul(mat_a, mat_b)
+    """Associative product of (log-matrix, log-scale) pairs, renormalised to max 0: entries stay
+    O(1) however many steps a product spans, and the scales add up to the log-likelihood (-inf
+    where a whole product is, on impossible data)."""
+    mat = _log_matmul(earlier[0], later[0])
     peak = jnp.max(mat, axis=(-2, -1))
     peak = jnp.where(jnp.isfinite(peak), peak, 0.0)
-    return mat - peak[..., None, None], scale_a + scale_b + peak
+    return mat - peak[..., None, None], earlier[1] + later[1] + peak
 
 
 def _step_matrices(log_init, log_trans, log_emit, mask) -> Float[Array, "T K K"]:
     """M_t[i, j] = log pi_H(j | s_t, i) + log pi_L(a_t | s_t, j); M_0's rows all start the chain.
-
-    Padded steps are the log identity (0 on the diagonal, -inf off it): the product skips them.
-    """
+    Padded steps are the log identity (0 on the diagonal, -inf off it): the product skips them."""
     num_options = log_emit.shape[-1]
-    mats = log_trans + log_emit[:, None, :]
-    first = jnp.broadcast_to(log_init + log_emit[0], (num_options, num_options))
-    mats = mats.at[0].set(first)
+    mats = (log_trans + log_emit[:, None, :]).at[0].set(jnp.broadcast_to(log_init + log_emit[0], (num_options,) * 2))
     return jnp.where(mask[:, None, None], mats, _log_identity(num_options, log_emit.dtype))
 
 
@@ -254,46 +371,32 @@ def _vec_matmul(log_v: Array, log_m: Array) -> Array:
 
 
 def _prefix_messages_scan(mats: Array, start: Array) -> tuple[Array, Array]:
-    """start ⊗ M_0 ⊗ ... ⊗ M_t for every t by one associative scan over matrices.
-
-    Returns (messages[T, K] unnormalised but bounded, log-scales[T]); the true message is
-    messages + scales.
-    """
+    """start ⊗ M_0 ⊗ ... ⊗ M_t for every t by one associative scan over matrices: (messages[T, K],
+    bounded, and log-scales[T]; the true message is messages + scales)."""
     prods, scales = lax.associative_scan(_combine, (mats, jnp.zeros(mats.shape[:1], mats.dtype)))
     return _vec_matmul(start, prods), scales
 
 
 def _prefix_messages_blocked(mats: Array, start: Array, block_size: int) -> tuple[Array, Array]:
-    """The same prefix messages with blocks of `block_size` steps.
-
-    Inside each block the running products are built step by step, all blocks at once; an
-    associative scan runs over the T / block_size block totals only; each step's message is
-    then its block's entering vector times its local product, a vector-matrix product.
-    Fewer passes over memory than a scan over all T matrices, the same exact arithmetic.
-    """
+    """The same prefix messages with blocks of `block_size` steps: running products inside every
+    block built step by step (all blocks at once), an associative scan over the T / block_size
+    block totals, then each step's message from its block's entering vector. Fewer passes over
+    memory than a scan over all T matrices, the same arithmetic."""
     num_steps, num_options, _ = mats.shape
     num_blocks = -(-num_steps // block_size)
-    pad = num_blocks * block_size - num_steps
-    eye = jnp.broadcast_to(_log_identity(num_options, mats.dtype), (pad, num_options, num_options))
+    eye = jnp.broadcast_to(_log_identity(num_options, mats.dtype), (num_blocks * block_size - num_steps, num_options, num_options))
     blocks = jnp.concatenate([mats, eye]).reshape(num_blocks, block_size, num_options, num_options)
-
-    run = (blocks[:, 0], jnp.zeros((num_blocks,), mats.dtype))
-    local = [run]
+    no_scale = jnp.zeros((num_blocks,), mats.dtype)
+    local = [(blocks[:, 0], no_scale)]
     for b in range(1, block_size):
-        run = _combine(run, (blocks[:, b], jnp.zeros((num_blocks,), mats.dtype)))
-        local.append(run)
+        local.append(_combine(local[-1], (blocks[:, b], no_scale)))
     local_mats = jnp.stack([m for m, _ in local], axis=1)  # [C, B, K, K]
     local_scales = jnp.stack([sc for _, sc in local], axis=1)  # [C, B]
-
     totals, total_scales = lax.associative_scan(_combine, (local_mats[:, -1], local_scales[:, -1]))
     entering = jnp.concatenate([start[None], _vec_matmul(start, totals[:-1])])  # [C, K]
-    entering_scales = jnp.concatenate([jnp.zeros((1,), mats.dtype), total_scales[:-1]])
+    scales = jnp.concatenate([jnp.zeros((1,), mats.dtype), total_scales[:-1]])[:, None] + local_scales
     messages = _vec_matmul(entering[:, None, :], local_mats)  # [C, B, K]
-    scales = entering_scales[:, None] + local_scales
-    return (
-        messages.reshape(-1, num_options)[:num_steps],
-        scales.reshape(-1)[:num_steps],
-    )
+    return messages.reshape(-1, num_options)[:num_steps], scales.reshape(-1)[:num_steps]
 
 
 def forward_backward_parallel(
@@ -306,11 +409,10 @@ def forward_backward_parallel(
     """The same E-step as `forward_backward` by `lax.associative_scan`: O(log T) depth.
 
     The forward message is row 0 of the prefix product M_0 ⊗ ... ⊗ M_t, the backward message
-    the row sums of the suffix product S_{t+1} = M_{t+1} ⊗ ... ⊗ M_{T-1} (⊗ is the log-semiring
-    matrix product, exact in float32 however wide the range of the terms). One scan does both:
-    S_t^T is the prefix product of the reversed sequence of transposes, so the two sequences
-    are stacked and scanned together, halving the sequential steps. O(T K^3) work instead of
-    O(T K^2): it pays where T is long and K small, on parallel hardware.
+    the row sums of the suffix product S_{t+1} = M_{t+1} ⊗ ... ⊗ M_{T-1} (⊗ the log-semiring
+    matrix product, `_log_matmul`). One scan does both: S_t^T is the prefix product of the
+    reversed sequence of transposes, so the two are stacked and scanned together. O(T K^3) work
+    instead of O(T K^2), O(T K^2) memory: it pays where T is long and K small, on parallel hardware.
 
     `block_size`: None scans all T step matrices; an integer B runs B sequential steps inside
     blocks and the associative scan over the T / B block totals (depth B + log(T / B)).
@@ -330,12 +432,34 @@ def forward_backward_parallel(
     else:
         messages, scales = jax.vmap(lambda m, v: _prefix_messages_blocked(m, v, block_size))(both, starts)
     forward, backward = messages[0], messages[1, ::-1]  # backward[t] ∝ beta_{t-1}
-
     log_alpha, log_z = _normalize(forward)
-    log_lik = log_z[-1] + scales[0, -1]
     log_beta_head, _ = _normalize(backward[1:])
     log_beta = jnp.concatenate([log_beta_head, jnp.zeros((1, num_options), mats.dtype)])
-    return _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_lik)
+    return _posterior_from_messages(log_alpha, log_beta, log_trans, log_emit, mask, log_z[-1] + scales[0, -1])
+
+
+# --------------------------------------------------------------------------- choice
+
+PARALLEL_MAX_OPTIONS = 16
+
+
+def choose_smoother(num_options: int, horizon: int, backend: str | None = None) -> Callable[..., Posterior]:
+    """The E-step for K = num_options options and T = horizon steps on `backend` (JAX's default
+    backend if None): `forward_backward_parallel` or `forward_backward`, same signature.
+
+    The parallel pass does O(T K^3) work in O(log T) depth, the sequential one O(T K^2) work in
+    T steps. On a CPU the extra work always loses (5-7x slower at K = 2..8 and 1000 to 10,000
+    steps, results/bench_inference_cpu.md). On a GPU the depth wins while K is small: on an H100
+    (results/bench_inference_gpu.md, 1024 trajectories x 1000 steps) it is 31x faster at K = 2,
+    11x at K = 4 and 3.7x at K = 8, the ratio falling ~3x per doubling of K, which puts the
+    break-even near K = 18, so it is taken up to PARALLEL_MAX_OPTIONS = 16. The horizon counts
+    only at the bottom: one step has nothing to parallelise (longer ones favour the parallel pass
+    further: 13x at K = 4 and 10,000 steps).
+    """
+    backend = jax.default_backend() if backend is None else backend
+    if backend == "cpu" or horizon < 2 or num_options > PARALLEL_MAX_OPTIONS:
+        return forward_backward
+    return forward_backward_parallel
 
 
 # --------------------------------------------------------------------------- Viterbi
