@@ -361,3 +361,26 @@ def test_train_window_trains_on_pieces_of_the_trajectories(small_ds, small_cfg):
     assert short.best_heldout.shape == whole.best_heldout.shape == (1,)
     with pytest.raises(ValueError, match="train_window"):
         spffo.Config(train_window=0)
+
+
+def test_only_constraints_that_ask_for_it_are_differentiated_through_the_e_step(small_ds, small_cfg):
+    """With the usage constraint on (it needs the posterior's gradient), a task constraint that
+    reads the posterior without asking for it sees the fixed posterior: no gradient through
+    forward-backward reaches theta from it. The usage constraint's does."""
+    from spffo_jax import objective
+
+    reads_gamma = cons.Constraint("reads_gamma", lambda x: jnp.sum(x.gamma[..., 0] * x.mask) / jnp.sum(x.mask))
+    cfg = spffo.Config(**{**small_cfg.__dict__, "task_constraints": (reads_gamma,)})
+    assert [c.name for c in spffo.constraint_set(cfg)] == ["option_usage", "reads_gamma"]
+    state = spffo.init_state(cfg, small_ds, jax.random.PRNGKey(0))
+    batch = spffo.make_batch(small_ds, np.arange(4))
+
+    def value(params, which):
+        inputs = objective._e_and_constraint_inputs(cfg, params, state.normalizer, batch)[2]
+        return spffo.constraint_set(cfg)[which].fn(inputs[which])[..., 0] if which == 0 else \
+            spffo.constraint_set(cfg)[which].fn(inputs[which])
+
+    g_task = jax.grad(lambda p: value(p, 1))(state.params)
+    g_usage = jax.grad(lambda p: jnp.sum(value(p, 0)))(state.params)
+    assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g_task)) == 0.0
+    assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g_usage)) > 0.0
