@@ -1,4 +1,9 @@
-"""Task registry: ``make(name, **overrides)`` for the nine SPFFO tasks.
+"""Task registry: ``make(name, **overrides)`` for the nine SPFFO tasks and the staged ones.
+
+``NAMES`` are the nine tasks of Table 2 (other code derives Table 2's columns from it);
+``STAGED_NAMES`` are the point-mass memory tasks (``envs/patrol.py``, ``envs/cue.py``),
+whose hidden stage is needed for success and barely visible in the state;
+``ALL_NAMES`` is both. ``make`` accepts any of ``ALL_NAMES``.
 
 Every env returned follows Brax's ``Env`` API on the MJX backend
 (``reset(rng) -> State``, ``step(state, action) -> State``, ``observation_size``,
@@ -37,6 +42,23 @@ NAMES: tuple[str, ...] = (
 )
 
 
+#: The staged memory tasks: not Table 2 columns. Each sets its own episode_length.
+STAGED_NAMES: tuple[str, ...] = ("patrol", "cue")
+ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES
+
+
+def _make_patrol(**overrides: Any) -> Env:
+    from envs.patrol import Patrol
+
+    return Patrol(**overrides)
+
+
+def _make_cue(**overrides: Any) -> Env:
+    from envs.cue import Cue
+
+    return Cue(**overrides)
+
+
 def _make_swimmer(**overrides: Any) -> Env:
     from envs.swimmer import Swimmer
 
@@ -65,12 +87,14 @@ _FACTORIES: dict[str, Callable[..., Env]] = {
     **{name: _brax(name) for name in brax_tasks.BRAX_TASKS},
     "swimmer": _make_swimmer,
     "biped": _make_biped,
+    "patrol": _make_patrol,
+    "cue": _make_cue,
 }
-assert set(_FACTORIES) == set(NAMES)
+assert set(_FACTORIES) == set(ALL_NAMES)
 
 
 def make(name: str, **overrides: Any) -> Env:
-    """Build task ``name`` (one of ``NAMES``) on MJX.
+    """Build task ``name`` (one of ``ALL_NAMES``: ``NAMES`` or ``STAGED_NAMES``) on MJX.
 
     ``overrides`` go to the env's constructor (e.g. ``ctrl_cost_weight=...``,
     ``n_frames=...``, ``terminate_when_unhealthy=False``). The returned env carries
@@ -78,7 +102,7 @@ def make(name: str, **overrides: Any) -> Env:
     Raises ValueError for an unknown name (listing the valid ones).
     """
     if name not in _FACTORIES:
-        raise ValueError(f"Unknown env {name!r}; valid names: {', '.join(NAMES)}")
+        raise ValueError(f"Unknown env {name!r}; valid names: {', '.join(ALL_NAMES)}")
     env = _FACTORIES[name](**overrides)
     # An env that has its own horizon (the biped's episode_length argument) keeps it.
     if not hasattr(env, "episode_length"):
