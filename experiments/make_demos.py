@@ -1,19 +1,27 @@
-"""Non-Markov demonstrations and their Markov controls, from the saved experts.
+"""Non-Markov demonstrations and their Markov controls, from the saved and scripted experts.
 
     .venv/bin/python experiments/make_demos.py                          # every task with an expert
     .venv/bin/python experiments/make_demos.py --tasks biped hopper --num 25
     .venv/bin/python experiments/make_demos.py --tasks biped --num 4 --horizon 50 --out /tmp/d --bc-epochs 20
+    .venv/bin/python experiments/make_demos.py --tasks patrol cue       # the staged memory tasks
+    .venv/bin/python experiments/make_demos.py --cards-only             # only refresh the cards' checks
 
 For each task writes, under OUT (default data/demos):
-  <task>.npz          non-Markov demos: the hidden variable (envs.commands.describe) is saved
-                      as `mode` and omitted from `obs`
+  <task>.npz          non-Markov demos: the hidden variable (envs.commands.describe, or the
+                      staged task's MECHANISM) is saved as `mode` and omitted from `obs`
   <task>_markov.npz   the Markov control: the same expert with the hidden variable held fixed
                       (locomotion: the middle speed; pusher/humanoidstandup: always working) or,
-                      for the biped, with its gait phase (sin, cos) appended to the observation
+                      for the biped, with its gait phase (sin, cos) appended to the observation,
+                      for the staged tasks (patrol, cue) with the stage appended as a one-hot
   <task>.json         the card: mechanism, expert and random-policy returns (the task's own
-                      reward), generator version, seeds, N, T, and the hidden-variable check:
-                      held-out action log-likelihood per step of a Markov BC on the demos, and of
-                      the same BC given the mode as a one-hot
+                      reward; staged tasks also their success rates), generator version, seeds,
+                      N, T, and two hidden-variable checks: held-out action log-likelihood per
+                      step of a Markov BC on the demos and of the same BC given the mode as a
+                      one-hot; and `mode_observability` (spffo_jax/observability.py), how well
+                      the mode is predicted from the current observation alone (also for the
+                      Markov control, inside `markov_control`)
+`--cards-only` regenerates no data: it adds the observability check to the cards from the
+saved .npz files and rewrites results/demos.md.
 Deterministic: the same seed gives the same files. obs/act are stored as float16 (compressed
 .npz) where every value fits; rewards as float32.
 """
@@ -21,6 +29,8 @@ Deterministic: the same seed gives the same files. obs/act are stored as float16
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib
 import json
 import sys
 import time
@@ -37,10 +47,15 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import commands  # noqa: E402
+from envs.registry import ALL_NAMES, STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
+from spffo_jax.observability import mode_observability  # noqa: E402
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
+#: (N, T) of the staged tasks' datasets: patrol 500 steps (about 6 target visits), a cue trial
+#: ends at its goal (under 80 steps); N keeps each pair of files under about 1 MB.
+DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 80)}
 
 
 def _compact(x: np.ndarray) -> np.ndarray:
@@ -106,15 +121,82 @@ def biped_trajectories(num: int, horizon: int, seed: int, markov: bool, noise: f
     return dict(obs=obs, act=act, mask=mask, mode=mode, reward=reward)
 
 
-def random_return(task: str, episodes: int, horizon: int, seed: int) -> tuple[float, float]:
-    env = envs.make(task)
+@functools.lru_cache(maxsize=None)
+def _staged_program(task: str, horizon: int):
+    """(env, jitted episodes over a batch of keys): one compile per (task, horizon), shared by the
+    demos, their Markov control and every noise level and forced stage (traced arguments)."""
+    from envs import pointmass
 
-    def policy(params, carry, obs, key):
-        return jax.random.uniform(key, (env.action_size,), minval=-1.0, maxval=1.0), carry
+    env = pointmass.StageObservation(_task_env(task))
+    params, init_carry, policy_fn = env.expert
+    n = env.hidden_size
 
-    out = envs.rollout(env, policy, (), jax.random.PRNGKey(seed), episodes, horizon)
+    def episode(key, noise, forced):
+        k_reset, k_run = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(c, k):
+            state, carry, alive = c
+            k_policy, k_noise = jax.random.split(k)
+            seen = jnp.where(forced >= 0, jnp.concatenate([state.obs[:-n], jax.nn.one_hot(forced, n)]), state.obs)
+            act, carry = policy_fn(params, carry, seen, k_policy)
+            executed = jnp.clip(act + noise * jax.random.normal(k_noise, act.shape), -1.0, 1.0)
+            nxt = env.step(state, executed)
+            rec = {"obs": state.obs, "act": act, "reward": nxt.reward, "mask": alive, "mode": state.info["stage"],
+                   "info": nxt.info}
+            new_alive = alive & (nxt.done == 0)
+            nxt = jax.tree.map(lambda n, o: jnp.where(new_alive, n, o), nxt, state)
+            return (nxt, carry, new_alive), rec
+
+        _, rec = jax.lax.scan(body, (state, init_carry(), jnp.array(True)), jax.random.split(k_run, horizon))
+        return rec
+
+    return env, jax.jit(jax.vmap(episode, in_axes=(0, None, None)))
+
+
+def staged_trajectories(task: str, num: int, horizon: int, seed: int, markov: bool, noise: float = 0.0,
+                        forced: int = -1) -> dict:
+    """Scripted-expert episodes of a staged memory task (envs/patrol.py, envs/cue.py).
+
+    The expert acts in ``StageObservation(env)`` (it reads the true stage from the appended
+    one-hot); the demos drop that one-hot and keep the stage as ``mode``, the Markov control
+    keeps it. ``noise`` > 0 executes the expert's action + N(0, noise^2) and records its own
+    action (DART), so the demos show how the expert recovers from small errors. ``forced`` >= 0
+    makes the expert read that stage instead of the true one: the flat chooser (always the
+    same arm, as averaging the arms does), for tests. Also returns each episode's success
+    (``info['success']`` at some recorded step) and the env's ``info`` after each step.
+    """
+    env, program = _staged_program(task, int(horizon))
+    rec = program(jax.random.split(jax.random.PRNGKey(seed), num), jnp.float32(noise), jnp.int32(forced))
+    rec = jax.tree.map(np.asarray, rec)
+    obs = rec["obs"] if markov else rec["obs"][..., : -env.hidden_size]
+    success = np.any(rec["info"]["success"] & rec["mask"], axis=1)
+    return dict(obs=obs, act=rec["act"], mask=rec["mask"], mode=rec["mode"], reward=rec["reward"], success=success,
+                info=rec["info"])
+
+
+@functools.lru_cache(maxsize=None)
+def _task_env(task: str):
+    """One env object per task, so repeated calls reuse envs.rollout's compiled program."""
+    return envs.make(task)
+
+
+def _uniform_policy(params, carry, obs, key):
+    """Uniform random actions in [-1, 1]; ``params`` is a zero action (it gives the shape)."""
+    return jax.random.uniform(key, params.shape, minval=-1.0, maxval=1.0), carry
+
+
+def random_return(task: str, episodes: int, horizon: int, seed: int) -> tuple[float, float, float | None]:
+    """Mean and std of a uniform-random policy's return; for a staged task also its success rate."""
+    from envs import pointmass
+
+    env = _task_env(task)
+    staged = task in STAGED_NAMES
+    out = envs.rollout(env, _uniform_policy, jnp.zeros(env.action_size), jax.random.PRNGKey(seed), episodes, horizon,
+                       return_trajectory=staged)
     r = np.asarray(out.returns)
-    return float(r.mean()), float(r.std())
+    success = float(pointmass.episode_success(out.info, out.mask).mean()) if staged else None
+    return float(r.mean()), float(r.std()), success
 
 
 def bc_check(ds: D.Demonstrations, epochs: int, seed: int) -> dict:
@@ -134,18 +216,29 @@ def bc_check(ds: D.Demonstrations, epochs: int, seed: int) -> dict:
             "epochs": epochs, "held_out_trajectories": int(len(markov.test_indices))}
 
 
+def _mechanism(task: str) -> str:
+    if task in STAGED_NAMES:
+        return importlib.import_module(f"envs.{task}").MECHANISM
+    return commands.describe(task)
+
+
 def make_task(task: str, opts) -> dict:
     start = time.perf_counter()
-    card = {"task": task, "mechanism": commands.describe(task), "generator": "experiments/make_demos.py",
-            "generator_version": GENERATOR_VERSION, "seed": opts.seed, "N": opts.num, "T": opts.horizon}
+    num, horizon = opts.num or DEFAULT_SIZE.get(task, (25, 0))[0], opts.horizon or DEFAULT_SIZE.get(task, (0, 1000))[1]
+    card = {"task": task, "mechanism": _mechanism(task), "generator": "experiments/make_demos.py",
+            "generator_version": GENERATOR_VERSION, "seed": opts.seed, "N": num, "T": horizon}
     for markov in (False, True):
         seed = opts.seed + (1000 if markov else 0)
         if task == "biped":
-            traj = biped_trajectories(opts.num, opts.horizon, seed, markov, opts.biped_noise)
+            traj = biped_trajectories(num, horizon, seed, markov, opts.biped_noise)
             card["expert"] = "envs/biped_expert.py (model-based gait-clock controller, default ExpertParams)"
             card["dart_noise"] = opts.biped_noise
+        elif task in STAGED_NAMES:
+            traj = staged_trajectories(task, num, horizon, seed, markov, opts.staged_noise)
+            card["expert"] = f"envs/{task}.py (scripted, reads the true stage; executed with DART noise)"
+            card["dart_noise"] = opts.staged_noise
         else:
-            traj = ppo_trajectories(task, opts.num, opts.horizon, seed, markov, opts.experts)
+            traj = ppo_trajectories(task, num, horizon, seed, markov, opts.experts)
             card["expert"] = f"data/experts/{task}.msgpack (Brax PPO; card data/experts/{task}.json), deterministic"
         returns = (traj["reward"] * traj["mask"]).sum(1)
         name = f"{task}_markov" if markov else task
@@ -161,69 +254,137 @@ def make_task(task: str, opts) -> dict:
                      "expert_return_std": meta["expert_return_std"], "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
                      "mean_length": float(ds.lengths.mean()), "bytes": path.stat().st_size,
                      "mode_values": sorted(int(v) for v in np.unique(ds.mode[ds.mask]))}
+        if "success" in traj:
+            card[key]["expert_success"] = float(traj["success"].mean())
+        card[key]["mode_observability"] = mode_observability(ds, seed=opts.seed)
+        if not markov:
+            card["mode_observability"] = card[key].pop("mode_observability")
         if not markov and opts.bc_epochs > 0:
             card["hidden_variable_check"] = bc_check(ds.subset(np.arange(ds.num_trajectories)), opts.bc_epochs, opts.seed)
         print(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
               f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB", flush=True)
-    card["random_return_mean"], card["random_return_std"] = random_return(task, 16, opts.horizon, opts.seed)
+    mean, std, success = random_return(task, 16, horizon, opts.seed)
+    card["random_return_mean"], card["random_return_std"] = mean, std
+    if success is not None:
+        card["random_success"] = success
     card["wall_s"] = time.perf_counter() - start
     (Path(opts.out) / f"{task}.json").write_text(json.dumps(card, indent=2) + "\n")
+    _print_observability(task, card["mode_observability"])
     if "hidden_variable_check" in card:
         print(f"  {task}: held-out log-lik/step, Markov BC {card['hidden_variable_check']['markov_bc_heldout_loglik']:.3f}"
               f" vs BC given the mode {card['hidden_variable_check']['bc_with_mode_heldout_loglik']:.3f}", flush=True)
     return card
 
 
+def _print_observability(task: str, obs: dict) -> None:
+    print(f"  {task}: mode from the current obs, held-out accuracy {obs['accuracy']:.3f} vs majority "
+          f"{obs['majority']:.3f}", flush=True)
+
+
+def update_cards(demos_dir: Path, tasks=None, seed: int = 0) -> list[str]:
+    """Add (or refresh) ``mode_observability`` in the cards of demos_dir from their saved .npz,
+    without regenerating anything: the demos' check at the card's top level, the Markov
+    control's inside ``markov_control``. Only those fields change. Returns the tasks updated."""
+    done = []
+    for card_path in sorted(Path(demos_dir).glob("*.json")):
+        card = json.loads(card_path.read_text())
+        if tasks and card["task"] not in tasks:
+            continue
+        for key in ("demos", "markov_control"):
+            ds = D.Demonstrations.load(Path(demos_dir) / card[key]["file"])
+            obs = mode_observability(ds, seed=int(card.get("seed", seed)))
+            if key == "demos":
+                card["mode_observability"] = obs
+                _print_observability(card["task"], obs)
+            else:
+                card[key]["mode_observability"] = obs
+        card_path.write_text(json.dumps(card, indent=2) + "\n")
+        done.append(card["task"])
+    return done
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", choices=envs.NAMES, default=None,
-                   help="default: the biped and every task with a saved expert")
-    p.add_argument("--num", type=int, default=25, help="trajectories per dataset (default 25: 20 train, 5 held out)")
-    p.add_argument("--horizon", type=int, default=1000)
+    p.add_argument("--tasks", nargs="+", choices=ALL_NAMES, default=None,
+                   help="default: the biped, every task with a saved expert, and the staged tasks")
+    p.add_argument("--num", type=int, default=None,
+                   help="trajectories per dataset (default 25: 20 train, 5 held out; staged tasks: DEFAULT_SIZE)")
+    p.add_argument("--horizon", type=int, default=None, help="default 1000; staged tasks: DEFAULT_SIZE")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--biped-noise", type=float, default=0.05,
                    help="DART noise on the biped's executed actions (labels stay the expert's); 0: clean demos")
+    p.add_argument("--staged-noise", type=float, default=0.2,
+                   help="DART noise on the staged tasks' executed actions (labels stay the expert's)")
     p.add_argument("--out", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--experts", default=str(REPO_ROOT / "data" / "experts"))
     p.add_argument("--bc-epochs", type=int, default=1500, help="epochs of the hidden-variable BC check (0: skip)")
+    p.add_argument("--cards-only", action="store_true",
+                   help="regenerate nothing: add the mode-observability check to the existing cards in --out "
+                        "(of --tasks, default all) from their .npz, then rewrite the summary")
     opts = p.parse_args(argv)
-    if opts.num < 2 or opts.horizon < 2:
+    if (opts.num is not None and opts.num < 2) or (opts.horizon is not None and opts.horizon < 2):
         p.error("--num and --horizon must be at least 2")
-    if not 0.0 <= opts.biped_noise < 1.0:
-        p.error(f"--biped-noise {opts.biped_noise}: a std in [0, 1) of the normalised action")
-    tasks = opts.tasks or ["biped"] + [t for t in envs.NAMES if (Path(opts.experts) / f"{t}.msgpack").exists()]
-    missing = [t for t in tasks if t != "biped" and not (Path(opts.experts) / f"{t}.msgpack").exists()]
+    for flag, noise in (("--biped-noise", opts.biped_noise), ("--staged-noise", opts.staged_noise)):
+        if not 0.0 <= noise < 1.0:
+            p.error(f"{flag} {noise}: a std in [0, 1) of the normalised action")
+    if opts.cards_only:
+        if not update_cards(Path(opts.out), opts.tasks, opts.seed):
+            p.error(f"no cards in {opts.out} for {opts.tasks or 'any task'}")
+        _summary(opts)
+        return 0
+    tasks = opts.tasks or (["biped"] + [t for t in envs.NAMES if (Path(opts.experts) / f"{t}.msgpack").exists()]
+                           + list(STAGED_NAMES))
+    scripted = ("biped",) + STAGED_NAMES
+    missing = [t for t in tasks if t not in scripted and not (Path(opts.experts) / f"{t}.msgpack").exists()]
     if missing:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")
     for task in tasks:
         make_task(task, opts)
-    if Path(opts.out).resolve() == (REPO_ROOT / "data" / "demos").resolve():
-        write_summary(Path(opts.out), REPO_ROOT / "results" / "demos.md")
+    _summary(opts)
     return 0
 
 
+def _summary(opts) -> None:
+    if Path(opts.out).resolve() == (REPO_ROOT / "data" / "demos").resolve():
+        write_summary(Path(opts.out), REPO_ROOT / "results" / "demos.md")
+
+
 def write_summary(demos_dir: Path, path: Path) -> None:
-    """results/demos.md: one row per dataset card in demos_dir."""
+    """results/demos.md: one row per dataset card in demos_dir. Notes written below the
+    table by hand (anything after its last row) are kept."""
+    notes = []
+    if path.exists():
+        old = path.read_text().splitlines()
+        rows = [i for i, line in enumerate(old) if line.startswith("|")]
+        notes = old[rows[-1] + 1:] if rows else []
     lines = ["# Demonstration datasets (data/demos)", "",
              "Written by `experiments/make_demos.py` from the cards `data/demos/<task>.json`. Returns use the "
-             "task's own reward over the recorded steps (1000 unless the demonstrator fell). Hidden-variable "
-             "check: held-out action log-likelihood per step of a Markov BC (SPFFO with K=1) on the non-Markov "
-             "demos, against the same BC given the hidden mode as a one-hot; a positive gap means the hidden "
-             "variable carries information about the action that the state does not.", "",
+             "task's own reward over the recorded steps (1000 unless the demonstrator fell; the staged tasks "
+             "have their own horizons and sparse rewards, and their expert success is in `results/stages.md`). "
+             "Hidden-variable check: held-out action log-likelihood per step of a Markov BC (SPFFO with K=1) on "
+             "the non-Markov demos, against the same BC given the hidden mode as a one-hot; a positive gap means "
+             "the hidden variable carries information about the action that the state does not. Mode from obs: "
+             "held-out accuracy of an MLP classifier predicting the hidden mode from the current observation "
+             "alone (`spffo_jax/observability.py`: 80/20 split by trajectory), against the majority-class rate; "
+             "near 1, a flat policy already knows the mode.", "",
              "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
-             "| Markov BC | BC + mode | gap | MB |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| Markov BC | BC + mode | gap | mode from obs | majority | MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for card_path in sorted(demos_dir.glob("*.json")):
         c = json.loads(card_path.read_text())
         d, m, h = c["demos"], c["markov_control"], c.get("hidden_variable_check", {})
+        o = c.get("mode_observability", {})
         fmt = lambda k: f"{h[k]:.2f}" if k in h else ""  # noqa: E731
+        ofmt = lambda k: f"{o[k]:.3f}" if k in o else ""  # noqa: E731
         lines.append(
             f"| {c['task']} | {c['mechanism'].split(':')[0]} | {c['N']} x {c['T']} | "
             f"{d['expert_return_mean']:.1f} ± {d['expert_return_std']:.1f} | "
             f"{m['expert_return_mean']:.1f} ± {m['expert_return_std']:.1f} | "
             f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
-            f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {(d['bytes'] + m['bytes']) / 1e6:.1f} |")
+            f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {ofmt('accuracy')} | {ofmt('majority')} | "
+            f"{(d['bytes'] + m['bytes']) / 1e6:.1f} |")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines + notes) + "\n")
 
 
 if __name__ == "__main__":

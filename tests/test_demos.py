@@ -90,12 +90,19 @@ SHIPPED = sorted((REPO / "data" / "demos").glob("*.npz"))
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_shipped_dataset_is_valid(path):
     ds = D.Demonstrations.load(path)  # validates shapes, dtypes, finiteness, masks
-    card = json.loads((path.parent / f"{ds.meta['task']}.json").read_text())
-    assert ds.meta["task"] in envs.NAMES and ds.mode is not None and ds.reward is not None
-    assert ds.num_trajectories == card["N"] >= 25 and ds.horizon == card["T"] == 1000
+    task = ds.meta["task"]
+    card = json.loads((path.parent / f"{task}.json").read_text())
+    assert task in envs.registry.ALL_NAMES and ds.mode is not None and ds.reward is not None
+    horizon = 1000 if task in envs.NAMES else envs.make(task).episode_length  # staged tasks: their own
+    assert ds.num_trajectories == card["N"] >= 25 and ds.horizon == card["T"] == horizon
     if not ds.meta["markov_control"]:
         check = card["hidden_variable_check"]
         assert check["bc_with_mode_heldout_loglik"] > check["markov_bc_heldout_loglik"]
+        # How much of the mode the current observation gives away (make_demos --cards-only).
+        seen = card["mode_observability"]
+        assert 0.0 <= seen["majority"] <= seen["accuracy"] + 0.05 and seen["accuracy"] <= 1.0
+        if task in envs.registry.STAGED_NAMES:  # built to need memory: barely above the majority class
+            assert seen["accuracy"] <= seen["majority"] + 0.2
 
 
 def test_biped_noise_is_executed_but_not_recorded():
