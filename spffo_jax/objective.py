@@ -61,9 +61,10 @@ class Config:
     # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
     # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
     train_window: int | None = None
-    # E-step by associative scan (True) or sequential scan (False); None picks by backend:
-    # parallel on accelerators, where it is ~8x faster (results/bench_inference_gpu.md), and
-    # sequential on CPU, where the parallel one's O(K^3) work makes it slower.
+    # E-step by associative scan (True) or sequential scan (False); None picks by backend, K and
+    # T (inference.choose_smoother): parallel on accelerators for small K, where its O(log T)
+    # depth wins (results/bench_inference_gpu.md), sequential on CPU and for large K, where the
+    # parallel one's O(T K^3) work makes it slower.
     parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
 
@@ -138,15 +139,25 @@ def potentials(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Cha
     return jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
 
 
-def _smoother(cfg: Config):
-    parallel = cfg.parallel_inference if cfg.parallel_inference is not None else jax.default_backend() != "cpu"
-    return inference.forward_backward_parallel if parallel else inference.forward_backward
+def _smoother(cfg: Config, horizon: int, differentiable: bool = False):
+    """The E-step pass: as configured, or inference.choose_smoother's pick for K and T.
+
+    Where the posterior itself is differentiated (`differentiable`: the usage constraint), the
+    sequential pass is the log-space one: the scaled pass is faster but its logs of exact
+    zeros (padding, structural zeros) have no finite gradient."""
+    if cfg.parallel_inference is None:
+        fn = inference.choose_smoother(cfg.num_options, horizon)
+    else:
+        fn = inference.forward_backward_parallel if cfg.parallel_inference else inference.forward_backward
+    if differentiable and fn is inference.forward_backward:
+        return inference.forward_backward_log
+    return fn
 
 
 def e_step(cfg: Config, chain: ChainPotentials, mask: Array) -> inference.Posterior:
     """Posteriors over options of a batch, with no gradient to the parameters."""
     chain = jax.tree.map(jax.lax.stop_gradient, chain)
-    return jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, mask)
+    return jax.vmap(_smoother(cfg, mask.shape[-1]))(chain.log_init, chain.log_trans, chain.log_emit, mask)
 
 
 def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior,
@@ -189,7 +200,8 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
     chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
     constraints = constraint_set(cfg)
     if any(c.needs_posterior_grad for c in constraints):
-        live = jax.vmap(_smoother(cfg))(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+        smoother = _smoother(cfg, batch.mask.shape[-1], differentiable=True)
+        live = jax.vmap(smoother)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
         post = jax.tree.map(jax.lax.stop_gradient, live)
     else:
         post = live = e_step(cfg, chain, batch.mask)

@@ -384,3 +384,26 @@ def test_only_constraints_that_ask_for_it_are_differentiated_through_the_e_step(
     g_usage = jax.grad(lambda p: jnp.sum(value(p, 0)))(state.params)
     assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g_task)) == 0.0
     assert max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(g_usage)) > 0.0
+
+
+def test_the_usage_constraint_gradient_is_finite_on_padded_demos(small_ds, small_cfg):
+    """The usage constraint is differentiated through forward-backward; padded steps (small_ds
+    has trajectories of 10-30 steps) and exact zeros must not make that gradient NaN."""
+    from spffo_jax import objective
+
+    assert not small_ds.mask.all()  # padding present
+    cfg = spffo.Config(**{**small_cfg.__dict__, "min_usage": 0.2})
+    state = spffo.init_state(cfg, small_ds, jax.random.PRNGKey(0))
+    batch = spffo.make_batch(small_ds, np.arange(small_ds.num_trajectories))
+
+    def usage_penalty(params):
+        inputs = objective._e_and_constraint_inputs(cfg, params, state.normalizer, batch)[2]
+        return jnp.sum(spffo.constraint_set(cfg)[0].fn(inputs[0]))
+
+    grads = jax.grad(usage_penalty)(state.params)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    step = spffo.make_train_step(cfg)
+    for _ in range(5):
+        state, metrics = step(state, batch)
+    assert np.isfinite(float(metrics["loss"])) and all(np.all(np.isfinite(np.asarray(x)))
+                                                        for x in jax.tree.leaves(state.params))

@@ -50,7 +50,7 @@ from spffo_jax.models import (
 class Config(_fit.TrainConfig):
     num_options: int = 4
     continue_bias: float = 2.0  # prior logit against terminating, the analogue of SPFFO's stay_bias
-    parallel_inference: bool | None = None  # None: parallel on accelerators
+    parallel_inference: bool | None = None  # None: inference.choose_smoother's pick for 2K states and T
 
 
 class OptionsWithTermination(nn.Module):
@@ -100,9 +100,12 @@ def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch) -> Cha
     return jax.vmap(joint_chain)(log_pi_h, log_beta, log_cont, log_emit)
 
 
-def _smoother(cfg: Config):
-    parallel = cfg.parallel_inference if cfg.parallel_inference is not None else jax.default_backend() != "cpu"
-    return inference.forward_backward_parallel if parallel else inference.forward_backward
+def _smoother(cfg: Config, horizon: int):
+    """The E-step over the 2K states of the (option, termination) chain: as configured, or
+    inference.choose_smoother's pick."""
+    if cfg.parallel_inference is None:
+        return inference.choose_smoother(2 * cfg.num_options, horizon)
+    return inference.forward_backward_parallel if cfg.parallel_inference else inference.forward_backward
 
 
 def _safe_mul(p, log_x):
@@ -131,10 +134,10 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = _model(cfg, ds.act_dim)
-    smoother = jax.vmap(_smoother(cfg))
 
     def loss(params, b, key):
         chain = chains(cfg, params, normalizer, b)
+        smoother = jax.vmap(_smoother(cfg, b.mask.shape[-1]))
         post = smoother(*jax.tree.map(jax.lax.stop_gradient, chain), b.mask)  # E-step, no gradient
         q = jax.vmap(expected_log_likelihood)(chain, post)
         return -jnp.sum(q) / jnp.maximum(jnp.sum(b.mask), 1)
