@@ -103,18 +103,15 @@ def _max_shift(s: Array) -> tuple[Array, Array]:
 
 
 def _vecmat(v: Array, m: Array) -> Array:
-    """v @ m for v[K], m[K, K]: a broadcast sum for small K (one fused kernel of a loop body),
-    a dot above (faster, and far quicker to compile at K = 64)."""
-    if v.shape[-1] > _UNROLL_MAX_OPTIONS:
-        return jnp.dot(v, m, precision=lax.Precision.HIGHEST)
-    return jnp.sum(v[:, None] * m, axis=0)
+    """v @ m for v[K], m[K, K] as a dot. Inside a scan over a batch, a broadcast-and-sum is
+    ~15% faster for a small batch but is handed to YNNPACK from ~4096 elements per step
+    ([64, 8, 8], [256, 4, 4]), which is 2-3x slower there; a dot is fast at every size."""
+    return jnp.dot(v, m, precision=lax.Precision.HIGHEST)
 
 
 def _matvec(m: Array, v: Array) -> Array:
-    """m @ v for m[K, K], v[K], in the same two forms as `_vecmat`."""
-    if v.shape[-1] > _UNROLL_MAX_OPTIONS:
-        return jnp.dot(m, v, precision=lax.Precision.HIGHEST)
-    return jnp.sum(m * v[None, :], axis=1)
+    """m @ v for m[K, K], v[K]: a dot, for the reason `_vecmat` gives."""
+    return jnp.dot(m, v, precision=lax.Precision.HIGHEST)
 
 
 def _check_shapes(log_init, log_trans, log_emit, mask) -> None:
@@ -194,8 +191,8 @@ def _scaled_backward(alphas, preds, trans) -> Float[Array, "T K"]:
         return alphas
 
     def _step(g, t):
-        # alpha_{t-1}(i) A_t[i, j] <= pred_t(j) first: no factor of the sum exceeds g_t(j).
-        g_prev = _matvec(alphas[t - 1][:, None] * trans[t], g / preds[t - 1])
+        # Rows of A_t sum to 1 and g_t(j) / pred_t(j) <= g_t(j) / tiny: A_t (g_t / pred_t) stays finite.
+        g_prev = alphas[t - 1] * _matvec(trans[t], g / preds[t - 1])
         return g_prev, g_prev
 
     _, gs = lax.scan(_step, alphas[-1], jnp.arange(1, alphas.shape[0]), reverse=True)
