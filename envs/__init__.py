@@ -1,11 +1,16 @@
-"""SPFFO's nine tasks on MuJoCo MJX, and jitted vmapped rollouts.
+"""SPFFO's nine tasks (NAMES) and the staged memory tasks (STAGED_NAMES) on MuJoCo MJX, and
+jitted vmapped rollouts.
 
     env = envs.make("hopper")            # Brax Env API, MJX backend
     env.episode_length                   # 1000
     out = envs.rollout(env, policy_fn, params, rng, num_episodes=8, episode_length=1000)
 """
 
-from envs.registry import EPISODE_LENGTH, NAMES, make
-from envs.rollout import Rollout, rollout
+from envs import _quiet
 
-__all__ = ["EPISODE_LENGTH", "NAMES", "make", "Rollout", "rollout"]
+_quiet.install()  # before mujoco.mjx and brax are first imported
+
+from envs.registry import ALL_NAMES, EPISODE_LENGTH, NAMES, STAGED_NAMES, make  # noqa: E402
+from envs.rollout import Rollout, rollout  # noqa: E402
+
+__all__ = ["ALL_NAMES", "EPISODE_LENGTH", "NAMES", "STAGED_NAMES", "make", "Rollout", "rollout"]
