@@ -46,7 +46,9 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
 
     Keys: torque [10] (applied, clipped to the limits), torque_demand [10] (the PD torque the
     action asks for at the step's first substep, before clipping), contact_force [2, 3],
-    foot_pos [2, 3], v_x, height, sole_z [2], x, qpos [17] (for envs/biped_render), alive
+    foot_pos [2, 3], v_x, v_forward (the pelvis's forward velocity in its own frame, obs[4], the
+    observation's and the demos' definition of speed), height, sole_z [2], x, qpos [17] (for
+    envs/biped_render), alive
     (bool: the step happened before any fall), option (int, -1 without options).
     """
 
@@ -68,7 +70,8 @@ def make_recorder(env: B.Biped, policy_fn: Callable, init_carry: Callable | None
             ns = jax.tree.map(lambda new, old: jnp.where(dead, old, new), ns, state)
             option = getattr(carry2, "option", jnp.asarray(-1))
             rec = dict(torque=ns.info["torque"], torque_demand=demand, contact_force=ns.info["contact_force"],
-                       foot_pos=ns.info["foot_pos"], v_x=ns.metrics["v_x"], height=ns.pipeline_state.qpos[2],
+                       foot_pos=ns.info["foot_pos"], v_x=ns.metrics["v_x"], v_forward=ns.obs[4],
+                       height=ns.pipeline_state.qpos[2],
                        sole_z=ns.pipeline_state.site_xpos[env.ids.sole_sites][:, 2], x=ns.pipeline_state.qpos[0],
                        qpos=ns.pipeline_state.qpos,
                        alive=~dead, option=jnp.asarray(option, jnp.int32))
@@ -96,13 +99,19 @@ def record(env: B.Biped, policy_fn: Callable, init_carry: Callable | None, param
 
 
 def summarize(rec: dict[str, np.ndarray], reference_speed) -> dict:
-    """Fall-free fraction, forward speed (distance / time alive) against `reference_speed`
-    (a scalar or one per episode), and the fraction of alive steps within Table 1."""
+    """Fall-free fraction, forward speed against `reference_speed` (a scalar or one per episode),
+    and the fraction of alive steps within Table 1.
+
+    Speed is the mean over the alive steps of the pelvis's forward velocity in its own frame
+    (obs[4]), the definition the expert's reference speed uses on its demos, so the ratio
+    compares like with like. (World-x displacement over time, `mean_progress_speed`, is also
+    reported: it is lower where the robot veers or sways.)"""
     alive = rec["alive"]
     steps = alive.sum(1)
     last = np.maximum(steps - 1, 0)
     distance = rec["x"][np.arange(len(steps)), last] - rec["x"][:, 0]
-    speeds = distance / np.maximum(steps * DT, 1e-9)
+    progress = distance / np.maximum(steps * DT, 1e-9)
+    speeds = np.where(alive, rec["v_forward"], 0.0).sum(1) / np.maximum(steps, 1)
     ok = table1_ok(rec["torque"], rec["contact_force"], rec["foot_pos"])[alive]
     fz = rec["contact_force"][..., 2][alive]
     # The actuator clips torques to Table 1's limits, so the applied ones are within them by
@@ -111,6 +120,7 @@ def summarize(rec: dict[str, np.ndarray], reference_speed) -> dict:
     return dict(episodes=int(len(steps)), seconds=float(alive.shape[1] * DT),
                 fall_free_fraction=float(np.mean(steps == alive.shape[1])),
                 mean_steps_alive=float(steps.mean()), mean_speed=float(speeds.mean()),
+                mean_progress_speed=float(progress.mean()),
                 mean_speed_ratio=float(np.mean(speeds / np.asarray(reference_speed))),
                 table1_within_fraction=float(ok.mean()) if ok.size else 0.0,
                 torque_demand_within_fraction=float(demand_ok.mean()) if demand_ok.size else float("nan"),
@@ -123,6 +133,7 @@ def plot(rec: dict[str, np.ndarray], path: str, episode: int = 0, title: str = "
     forward speed, foot heights, contact forces, torques against their limits and, where the
     policy has options, the option over time."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -174,8 +185,10 @@ def plot(rec: dict[str, np.ndarray], path: str, episode: int = 0, title: str = "
     if has_options:
         ax[5].step(t, r["option"], where="post")
         ax[5].set_ylabel("option")
+        ax[5].yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))  # options are integers
     ax[-1].set_xlabel("time, s")
     fig.suptitle(title or "biped gait")
-    fig.tight_layout()
+    # Leave the top for the title: the filmstrip's frame labels sit right under it.
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(path, dpi=80)
     plt.close(fig)

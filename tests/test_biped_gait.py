@@ -12,7 +12,7 @@ def _rec(episodes=2, steps=5):
     rec = {"torque": np.zeros((episodes, steps, 10)), "torque_demand": np.zeros((episodes, steps, 10)),
            "contact_force": np.zeros((episodes, steps, 2, 3)),
            "foot_pos": np.tile(np.array([0.0, 0.0, -0.63]), (episodes, steps, 2, 1)),
-           "v_x": np.zeros((episodes, steps)), "height": np.full((episodes, steps), 0.68),
+           "v_x": np.zeros((episodes, steps)), "v_forward": np.full((episodes, steps), 0.5), "height": np.full((episodes, steps), 0.68),
            "sole_z": np.zeros((episodes, steps, 2)), "x": np.tile(np.arange(steps) * 0.01, (episodes, 1)),
            "alive": np.ones((episodes, steps), bool), "option": np.full((episodes, steps), -1)}
     return rec
@@ -36,11 +36,15 @@ def test_summary_counts_falls_speed_and_only_alive_steps():
     rec = _rec()
     rec["alive"][1, 3:] = False  # episode 1 fell after 3 steps...
     rec["torque"][1, 4, 0] = 100.0  # ...so this violation after the fall does not count
+    rec["v_forward"][1, 3:] = 9.0  # ...nor its speed after the fall
+    rec["v_forward"][0, 0] = 1.0
     s = biped_gait.summarize(rec, reference_speed=0.25)
     assert s["fall_free_fraction"] == 0.5 and s["mean_steps_alive"] == 4.0
-    # distance / time alive: 4 steps x 0.01 m over 5 x 0.02 s, and 2 x 0.01 m over 3 x 0.02 s
-    assert s["mean_speed"] == pytest.approx((0.04 / 0.1 + 0.02 / 0.06) / 2)
+    # speed: the pelvis-frame forward velocity (obs[4], the demos' definition) over alive steps
+    assert s["mean_speed"] == pytest.approx(((1.0 + 4 * 0.5) / 5 + 0.5) / 2)
     assert s["mean_speed_ratio"] == pytest.approx(s["mean_speed"] / 0.25)
+    # world-x progress: 4 steps x 0.01 m over 5 x 0.02 s, and 2 x 0.01 m over 3 x 0.02 s
+    assert s["mean_progress_speed"] == pytest.approx((0.04 / 0.1 + 0.02 / 0.06) / 2)
     assert s["table1_within_fraction"] == 1.0
     assert s["torque_demand_within_fraction"] == 1.0
 
@@ -66,6 +70,8 @@ def test_record_a_standing_policy_in_mjx(tmp_path):
                             batched_params=True)
     assert rec["alive"].shape == (2, 2, 6) and rec["torque"].shape == (2, 2, 6, 10) and rec["alive"].all()
     assert (rec["option"] == -1).all() and rec["torque_demand"].shape == (2, 2, 6, 10)
+    # the recorded forward speed is the observation's: what the demos' expert speed is measured in
+    assert rec["v_forward"].shape == (2, 2, 6)
     s = biped_gait.summarize(jax.tree.map(lambda x: x[0], rec), 0.5)
     assert s["fall_free_fraction"] == 1.0 and abs(s["mean_speed"]) < 0.2  # standing, not walking
     biped_gait.plot(jax.tree.map(lambda x: x[0], rec), str(tmp_path / "g.png"))
