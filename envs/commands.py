@@ -1,4 +1,4 @@
-"""Hidden variables that make a task's demonstrations non-Markov (DESIGN.md section 4).
+"""Hidden variables that make a task's demonstrations non-Markov (docs/design.md section 4).
 
 Two mechanisms, both with the variable switching on a semi-Markov schedule (a segment
 lasts a uniform number of control steps in [min_steps, max_steps], then the variable

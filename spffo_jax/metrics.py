@@ -1,4 +1,4 @@
-"""Evaluation metrics that need the hidden ground truth (DESIGN.md section 6).
+"""Evaluation metrics that need the hidden ground truth (docs/design.md section 6).
 
 Option recovery compares the options a model infers (e.g. the argmax of the E-step
 posterior gamma_t) with the hidden mode recorded in the dataset. Option indices are

@@ -1,6 +1,6 @@
 """Tabular SPFFO: discrete states and actions, exact EM with a closed-form M-step.
 
-The model is DESIGN.md section 2 with categorical tables in place of networks:
+The model is docs/design.md section 2 with categorical tables in place of networks:
 
     pi_H(o_t | s_t, o_{t-1}) = exp(log_pi_h[s_t, o_{t-1}, o_t]),  o_{-1} = start = index K
     pi_L(a_t | s_t, o_t)     = exp(log_pi_l[s_t, o_t, a_t])
@@ -210,7 +210,7 @@ def potentials(params: TabularParams, obs: Array, act: Array) -> tuple[Array, Ar
 def e_step(
     params: TabularParams, obs: Array, act: Array, mask: Array, smoother: Optional[Smoother] = None
 ) -> Posterior:
-    """SPFFO E-step (DESIGN.md sec. 2) on a batch: forward-backward vmapped over trajectories.
+    """SPFFO E-step (docs/design.md section 2) on a batch: forward-backward vmapped over trajectories.
 
     obs, act: int [N, T]; mask: bool [N, T]. Returns the smoother's Posterior with a leading N
     axis: log_gamma [N, T, K] = log p(o_t | tau), log_xi [N, T, K, K] = log p(o_{t-1}, o_t | tau),
@@ -275,7 +275,7 @@ def m_step(
 ) -> TabularParams:
     """Closed-form SPFFO M-step: argmax_theta Q(theta) + log Dir(theta; 1 + c).
 
-    Q (DESIGN.md sec. 2), with gamma, xi the posteriors of the current parameters:
+    Q (docs/design.md section 2), with gamma, xi the posteriors of the current parameters:
         Q = sum_{n,t,o} gamma_t(o) log pi_L(a_t | s_t, o)
           + sum_{n,t>=1,o',o} xi_t(o', o) log pi_H(o | s_t, o')
           + sum_{n,o} gamma_0(o) log pi_H(o | s_0, start).

@@ -104,7 +104,7 @@ def random_markov_posterior(rng, T):
 
 
 def numpy_closed_form(gamma, xi, obs, act, mask, c):
-    """The M-step formulas written out, with the gamma_{t-1} denominator of DESIGN.md sec. 2.
+    """The M-step formulas written out, with the gamma_{t-1} denominator of docs/design.md section 2.
 
     pi_H(o | s, o')    = (sum_t xi_t(o', o)[s_t = s] + c) / (sum_t gamma_{t-1}(o')[s_t = s] + K c)
     pi_H(o | s, start) = (sum_n gamma_0(o)[s_0 = s] + c) / (sum_n [s_0 = s] + K c)
