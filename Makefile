@@ -1,5 +1,8 @@
-# spffo-jax: every entry point a user types. PY is the project's virtual environment.
+# spffo-jax: every entry point a user types (`make help` lists them). PY is the project's virtual
+# environment; SPFFO the `spffo` command (as a module, so it also works where the package is on
+# PYTHONPATH rather than installed, as on the GPU machine).
 PY ?= .venv/bin/python
+SPFFO ?= $(PY) -m spffo_jax.cli
 TASK ?= synthetic
 SEEDS ?= 3
 OPTIONS ?= 4
@@ -10,85 +13,74 @@ BENCH_ARGS ?=
 METHOD ?= spffo
 METHODS ?= spffo
 ARGS ?=
-# Run directories of K other than 4 get a suffix: runs/<task>/spffo-k8/...
-KSUF = $(if $(filter 4,$(OPTIONS)),,-k$(OPTIONS))
-ALL_METHODS ?= spffo,spffo_plain,bc,pffo,hips,iswbc,dvl,option_gail
-ABLATION_K ?= 1 2 8
 SWEEP_SEEDS ?= 5
+TASKS ?=
 
-.PHONY: install test test-all train sweep sweep-all table bench bench-envs demos clean
+.DEFAULT_GOAL := help
+.PHONY: help install test test-all train sweep sweep-all table bench bench-envs bench-recovery demos stages clean
 
-install:
+help: ## this list
+	@echo "spffo-jax: make <target> [VAR=value ...]"
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  %-15s %s\n", $$1, $$2}'
+	@echo "Variables: TASK=$(TASK) METHOD=$(METHOD) METHODS=$(METHODS) SEEDS=$(SEEDS) OPTIONS=$(OPTIONS) EPOCHS=$(EPOCHS) RUNS=$(RUNS) ARGS='$(ARGS)'"
+
+install: ## create .venv and install the package with its pinned dependencies (and the test extras)
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[test]"
 
-test:
+test: ## the fast test suite (CPU, tiny problems; what CI runs)
 	$(PY) -m pytest tests -m "not slow"
 
-test-all:
+test-all: ## every test, the slow end-to-end MJX runs included
 	$(PY) -m pytest tests
 
-# train writes a new timestamped run directory each time; sweep keeps one directory per
-# (task, seeds) and passes --resume, so a killed sweep continues where it stopped.
 # TASK=synthetic (the default) fits SPFFO on a generated switching-linear-system dataset with a
-# hidden mode; any other TASK reads data/demos/$(TASK).npz.
+# hidden mode; any other TASK reads data/demos/$(TASK).npz and evaluates in the MJX env (a task
+# or demos that do not exist get an error from the command that says what to do).
 DATA = $(if $(filter synthetic,$(TASK)),data/synthetic/switching.npz,data/demos/$(TASK).npz)
 
 data/synthetic/switching.npz:
 	$(PY) -m spffo_jax.synthetic --out $@
 
-data/demos/%.npz:
-	@echo "error: $@ does not exist: make it with 'make demos TASKS=$*' (needs data/experts/$*.msgpack, except the biped); TASK=synthetic works" >&2; exit 2
-
-# TASK=<one of the nine> also evaluates the learned policy in the MJX env (spffo_jax.experiment).
-train: $(DATA)
+train: $(if $(filter synthetic,$(TASK)),$(DATA)) ## fit one seed: SPFFO on the synthetic task by default; TASK=<task> [METHOD=bc] evaluates in MJX
 ifeq ($(TASK),synthetic)
-	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) --seeds 0 \
-	  --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S)
+	$(SPFFO) train --data $(DATA) --options $(OPTIONS) --seeds 0 \
+	  --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/spffo/$$(date +%Y%m%d-%H%M%S) $(ARGS)
 else
-	$(PY) -m spffo_jax.experiment --task $(TASK) --method $(METHOD) --data $(DATA) --options $(OPTIONS) --seeds 0 \
-	  --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/$(METHOD)/$$(date +%Y%m%d-%H%M%S)
+	$(SPFFO) experiment --task $(TASK) --method $(METHOD) --data $(DATA) --options $(OPTIONS) --seeds 0 \
+	  --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/$(METHOD)/$$(date +%Y%m%d-%H%M%S) $(ARGS)
 endif
 
-sweep: $(DATA)
+sweep: $(if $(filter synthetic,$(TASK)),$(DATA)) ## seeds 0..SEEDS-1 of each of METHODS on TASK, one program per method; resumable
 ifeq ($(TASK),synthetic)
-	$(PY) -m spffo_jax.train --data $(DATA) --options $(OPTIONS) \
+	$(SPFFO) train --data $(DATA) --options $(OPTIONS) \
 	  --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $(RUNS)/$(TASK)/spffo-sweep-$(SEEDS)seeds --resume
 else
-	for m in $$(echo $(METHODS) | tr ',' ' '); do \
-	  case $$m in spffo*|pffo|option_gail) suf=$(KSUF);; *) suf=;; esac; d=$(RUNS)/$(TASK)/$$m$$suf/sweep-$(SEEDS)seeds; \
-	  if [ -f $$d/summary.json ]; then echo "$$d: done, skipped"; continue; fi; \
-	  $(PY) -m spffo_jax.experiment --task $(TASK) --method $$m --data $(DATA) --options $(OPTIONS) \
-	    --seeds $$(seq -s ' ' 0 $$(($(SEEDS)-1))) --max-epochs $(EPOCHS) --out $$d \
-	    $$(case $$m in spffo*) echo --resume;; esac) $(ARGS) || exit 1; done
+	$(SPFFO) sweep --task $(TASK) --methods $(METHODS) --seeds $(SEEDS) --options $(OPTIONS) --max-epochs $(EPOCHS) \
+	  --runs $(RUNS) -- $(ARGS)
 endif
 
-# Every task that has demos x every method x SWEEP_SEEDS (default 5), plus SPFFO with K in ABLATION_K:
-# for the GPU. Resumable: finished runs are skipped, SPFFO runs continue from their checkpoints.
-# ISW-BC and DVL run where data/demos/<task>_supp.npz exists (experiments/make_supplementary.py).
-sweep-all:
-	for t in $$(ls data/demos/*.npz | xargs -n1 basename | sed 's/\.npz$$//' | grep -v -e _markov -e _supp); do \
-	  ms=$(ALL_METHODS); [ -f data/demos/$${t}_supp.npz ] || ms=$$(echo $$ms | tr ',' '\n' | grep -v -e iswbc -e dvl | paste -sd,); \
-	  $(MAKE) sweep TASK=$$t SEEDS=$(SWEEP_SEEDS) METHODS=$$ms ARGS="$(ARGS)" || exit 1; \
-	  for k in $(ABLATION_K); do $(MAKE) sweep TASK=$$t SEEDS=$(SWEEP_SEEDS) METHODS=spffo OPTIONS=$$k ARGS="$(ARGS)" || exit 1; done; \
-	done
+sweep-all: ## every task with demos x every method x SWEEP_SEEDS, plus SPFFO with K = 1, 2, 8 (a GPU job)
+	$(SPFFO) sweep --all --seeds $(SWEEP_SEEDS) --max-epochs $(EPOCHS) --runs $(RUNS) -- $(ARGS)
 
-# results/table2.{md,csv}, biped.md and the figures (fig2, fig3, fig4, fig_options_*) from every runs/<task>/<method>/*/summary.json
-table:
-	$(PY) experiments/make_table.py --runs $(RUNS) --out results
+table: ## results/table2.{md,csv}, the fidelity table, results/biped.md and the figures from runs/
+	$(SPFFO) table --runs $(RUNS) --out results
 
-bench:
+bench: ## E-step and EM-step benchmark: results/bench_inference_<cpu,gpu>.{json,md}
 	$(PY) experiments/bench_inference.py --out results $(BENCH_ARGS)
 
-# Env steps/s of the nine tasks: 16 envs on CPU, 1024 and 4096 on a GPU (results/bench_envs_<cpu,gpu>.md).
-bench-envs:
+bench-envs: ## env steps/s of the nine tasks: results/bench_envs_<cpu,gpu>.md
 	$(PY) experiments/bench_envs.py --out results $(BENCH_ARGS)
 
-# Demonstrations from the saved experts (TASKS= a subset; default the biped and every task with an expert).
-TASKS ?=
-demos:
-	$(PY) experiments/make_demos.py $(if $(TASKS),--tasks $(TASKS))
+bench-recovery: ## option recovery of the default fit on generated non-Markov problems: results/recovery.md
+	$(PY) experiments/bench_recovery.py --out results $(BENCH_ARGS)
 
-clean:
-	rm -rf runs .pytest_cache
+demos: ## regenerate the demonstrations from data/experts (TASKS="biped ant" for a subset)
+	$(SPFFO) demos $(if $(TASKS),--tasks $(TASKS))
+
+stages: ## the staged memory tasks: success of every method (results/stages.md)
+	$(PY) experiments/stages.py $(ARGS)
+
+clean: ## remove runs/ and caches
+	rm -rf runs .pytest_cache .jax_cache

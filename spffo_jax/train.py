@@ -11,10 +11,9 @@ code 2, a one-line message and no output written.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import os
-import platform
 import sys
 import time
 
@@ -22,37 +21,45 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spffo_jax import spffo
+from spffo_jax import cli, datasets, methods, spffo, summary as summary_lib
 from spffo_jax.data import DataError, Demonstrations
 from spffo_jax.metrics import option_recovery
 
-
-def parse_args(argv=None) -> argparse.Namespace:
-    defaults = spffo.Config()
-    p = argparse.ArgumentParser(prog="python -m spffo_jax.train", description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, help="demonstrations .npz (spffo_jax.data format)")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--options", type=int, default=defaults.num_options, help="number of options K")
-    p.add_argument("--seeds", type=int, nargs="+", default=[defaults.seed], help="training seeds (a vmap axis)")
-    p.add_argument("--max-epochs", type=int, default=defaults.max_epochs)
-    p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden_sizes), help="MLP hidden sizes")
-    p.add_argument("--lr", type=float, default=defaults.learning_rate)
-    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    p.add_argument("--grad-clip", type=float, default=defaults.grad_clip)
-    p.add_argument("--patience", type=int, default=defaults.patience, help="early-stopping patience in epochs (0: off)")
-    p.add_argument("--eval-every", type=int, default=defaults.eval_every, help="epochs per compiled chunk")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="epochs between checkpoints (default: every chunk)")
-    p.add_argument("--test-fraction", type=float, default=defaults.test_fraction)
-    p.add_argument("--min-usage", type=float, default=defaults.min_usage, help="option-usage constraint epsilon")
-    p.add_argument("--no-usage-constraint", action="store_true", help="switch the option-usage constraint off")
-    p.add_argument("--inference", choices=["auto", "sequential", "parallel"], default="auto",
-                   help="E-step: lax.scan, lax.associative_scan, or by backend (parallel on GPU)")
-    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p.parse_args(argv)
+_DEFAULTS = spffo.Config()
 
 
-def config_from_args(args: argparse.Namespace) -> spffo.Config:
+@dataclasses.dataclass(frozen=True)
+class Args:
+    data: str = cli.arg(help="demonstrations: a spffo-jax .npz, minari:<id> (a local Minari dataset) or a "
+                             "D4RL-style .hdf5; add ?mode=<info key> to name a Minari/HDF5 hidden-mode field",
+                        metavar="SPEC", required=True)
+    out: str = cli.arg(help="output directory", metavar="DIR", required=True)
+    options: int = cli.arg(_DEFAULTS.num_options, help="number of options K")
+    seeds: tuple[int, ...] = cli.arg((_DEFAULTS.seed,), help="training seeds, fitted at once (a vmap axis)")
+    restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
+    max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
+    hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
+    lr: float = cli.arg(_DEFAULTS.learning_rate, help="Adam learning rate")
+    batch_size: int = cli.arg(_DEFAULTS.batch_size, help="trajectories per step")
+    grad_clip: float = cli.arg(_DEFAULTS.grad_clip, help="gradient clipping (global norm)")
+    patience: int = cli.arg(_DEFAULTS.patience, help="early-stopping patience in epochs (0: off)")
+    eval_every: int = cli.arg(_DEFAULTS.eval_every, help="epochs per compiled chunk")
+    checkpoint_every: int | None = cli.arg(help="epochs between checkpoints (default: every chunk)")
+    test_fraction: float = cli.arg(_DEFAULTS.test_fraction, help="held-out fraction of the trajectories")
+    min_usage: float = cli.arg(_DEFAULTS.min_usage, help="option-usage constraint epsilon")
+    no_usage_constraint: bool = cli.arg(False, help="switch the option-usage constraint off")
+    inference: str = cli.arg("auto", help="E-step: lax.scan, lax.associative_scan, or by backend",
+                             choices=("auto", "sequential", "parallel"))
+    resume: bool = cli.arg(False, help="continue from the checkpoints in --out (same settings)")
+    progress: bool = cli.arg(True, help="progress bar and status lines")
+    tensorboard: bool = cli.arg(False, help="also log to OUT/tensorboard (tensorboard --logdir runs/)")
+
+
+def parse_args(argv=None) -> Args:
+    return cli.parse(Args, argv, prog="spffo train", description=__doc__.split("\n\n")[0])
+
+
+def config_from_args(args: Args) -> spffo.Config:
     return spffo.Config(
         num_options=args.options,
         hidden_sizes=tuple(args.hidden),
@@ -63,6 +70,7 @@ def config_from_args(args: argparse.Namespace) -> spffo.Config:
         patience=args.patience or None,
         seed=args.seeds[0],
         eval_every=args.eval_every,
+        restarts=args.restarts,
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
@@ -75,58 +83,37 @@ def _fail(message: str) -> int:
 
 
 def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
-    test = ds.subset(result.test_indices)
-    per_seed = []
-    for i, seed in enumerate(result.seeds):
-        row = {
-            "seed": seed,
-            "best_epoch": int(result.best_epoch[i]),
-            "heldout_log_likelihood_per_step": float(result.best_heldout[i]),
-        }
-        if test.mode is not None:
-            rec = option_recovery(np.asarray(spffo.segment(result, test, i)), test.mode, test.mask)
-            row["option_accuracy"] = rec["accuracy"]
-            row["option_nmi"] = rec["nmi"]
-        per_seed.append(row)
-
-    def mean_std(key):
-        vals = [r[key] for r in per_seed if key in r]
-        return {"mean": float(np.mean(vals)), "std": float(np.std(vals))} if vals else None
-
-    return {
-        "method": "SPFFO",
-        "num_options": result.cfg.num_options,
-        "epochs_run": result.epochs_run,
-        "resumed_from_epoch": result.resumed_from,
-        "wall_time_s": result.wall_time_s,
-        "device": str(jax.devices()[0].device_kind),
-        "host": platform.node(),
-        "heldout_log_likelihood_per_step": mean_std("heldout_log_likelihood_per_step"),
-        "option_accuracy": mean_std("option_accuracy"),
-        "option_nmi": mean_std("option_nmi"),
-        "seeds": per_seed,
-    }
+    """summary.json of a fit (spffo_jax/summary.py's schema)."""
+    return summary_lib.fit_summary(methods.get("spffo"), result, ds)
 
 
 def plot_curves(result: spffo.FitResult, path: str) -> None:
+    """Train and held-out log-likelihood per step over epochs, one line per seed and restart
+    (the restart each seed keeps drawn solid, the others thin)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    num_seeds = len(result.seeds)
+    restarts = result.num_restarts
+    chosen = result.chosen_restart if result.chosen_restart is not None else np.zeros(len(result.seeds), int)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for name, ax in zip(("log_likelihood", "heldout_ll"), axes):
-        values = result.history[name].reshape(-1, num_seeds)
+        values = np.asarray(result.history[name]).reshape(-1, len(result.seeds) * restarts)
         epochs = np.arange(1, values.shape[0] + 1)
-        for s in range(num_seeds):
-            ok = np.isfinite(values[:, s])
-            ax.plot(epochs[ok], values[ok, s], marker="." if name == "heldout_ll" else None, label=f"seed {result.seeds[s]}")
+        for m in range(values.shape[1]):
+            s, r = divmod(m, restarts)
+            ok = np.isfinite(values[:, m])
+            kept = r == chosen[s]
+            label = f"seed {result.seeds[s]}" + (f" restart {r}" if restarts > 1 else "") if kept or restarts < 4 else None
+            ax.plot(epochs[ok], values[ok, m], marker="." if name == "heldout_ll" else None, markersize=3,
+                    lw=1.4 if kept else 0.5, alpha=1.0 if kept else 0.5, color=f"C{s % 10}", label=label)
         ax.set_xlabel("epoch")
         ax.set_title("train log-likelihood / step" if name == "log_likelihood" else "held-out log-likelihood / step")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"SPFFO, K={result.cfg.num_options}")
+    axes[0].legend(fontsize=7)
+    extra = f", {restarts} restarts per seed (kept: solid)" if restarts > 1 else ""
+    fig.suptitle(f"SPFFO, K={result.cfg.num_options}{extra}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -197,41 +184,63 @@ def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
     act_dim = low[last]["kernel"].shape[-1] // (2 * cfg.num_options)
     seeds = tuple(saved.get("seeds", [cfg.seed]))
     test_indices = np.array([], int)
-    if os.path.exists(saved.get("data", "")):
-        test_indices = Demonstrations.load(saved["data"]).split_indices(cfg.test_fraction, cfg.split_seed)[1]
+    data = saved.get("data", "")
+    if data.startswith("minari:") or os.path.exists(data.split("?")[0]):
+        try:
+            test_indices = datasets.load_any(data).split_indices(cfg.test_fraction, cfg.split_seed)[1]
+        except (DataError, ImportError):
+            pass  # the data moved or its reader is not installed: the model is usable without the split
     zeros = np.zeros(len(seeds))
-    return spffo.FitResult(cfg, seeds, params, normalizer, int(normalizer.mean.shape[-1]), int(act_dim), {},
-                           zeros.astype(int), zeros, 0, 0, 0.0, test_indices)
+    return spffo.FitResult(method="spffo", cfg=cfg, seeds=seeds, params=params, normalizer=normalizer,
+                           obs_dim=int(normalizer.mean.shape[-1]), act_dim=int(act_dim), test_indices=test_indices,
+                           best_heldout=zeros, best_epoch=zeros.astype(int))
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
+    try:
+        args = parse_args(argv)
+    except cli.UsageExit as e:
+        return e.code
     try:
         cfg = config_from_args(args)
     except ValueError as e:
         return _fail(str(e))
     try:
-        ds = Demonstrations.load(args.data)
+        ds = datasets.load_any(args.data)
     except DataError as e:
+        return _fail(str(e))
+    except ImportError as e:  # a Minari or HDF5 dataset without the optional extra
         return _fail(str(e))
     if ds.num_trajectories < 2:
         return _fail(f"{args.data}: needs at least 2 trajectories (one is held out), found {ds.num_trajectories}")
     ckpt_dir = os.path.join(args.out, "checkpoints")
     if not args.resume and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
         return _fail(f"{args.out} already holds a run: pass --resume to continue it, or choose another --out")
-    if args.resume and os.path.exists(os.path.join(args.out, "config.json")):
-        with open(os.path.join(args.out, "config.json")) as f:
+    data = args.data if args.data.startswith("minari:") else os.path.abspath(args.data)
+    settings = {"config": cfg.to_json(), "seeds": list(args.seeds), "data": data}
+    config_path = os.path.join(args.out, "config.json")
+    if args.resume and os.path.exists(config_path):
+        with open(config_path) as f:
             old = json.load(f)
-        if old.get("config") != json.loads(json.dumps(cfg.to_json())) or old.get("seeds") != args.seeds:
-            return _fail(f"--resume with settings that differ from those saved in {args.out}/config.json")
-
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "config.json"), "w") as f:
-        json.dump({"config": cfg.to_json(), "seeds": args.seeds, "data": os.path.abspath(args.data), "meta": ds.meta}, f, indent=2)
+        differ = [k for k in settings if old.get(k) != json.loads(json.dumps(settings[k]))]
+        if differ:
+            return _fail(f"--resume with settings that differ from those saved in {config_path}: {', '.join(differ)}")
+    else:
+        os.makedirs(args.out, exist_ok=True)
+        with open(config_path, "w") as f:
+            json.dump({**settings, "method": "spffo", "meta": ds.meta}, f, indent=2)
     t0 = time.time()
+    tb = None
+    if args.tensorboard:
+        from spffo_jax import tensorboard
+
+        tb = tensorboard.Writer(os.path.join(args.out, "tensorboard"))
     result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=args.out, resume=args.resume,
-                       checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
-    summary = summarize(result, ds)
+                       checkpoint_every=args.checkpoint_every, progress=args.progress,
+                       callback=None if tb is None else tb.scalars)
+    if tb is not None:
+        tb.close()
+    summary = summary_lib.fit_summary(methods.get("spffo"), result, ds, args.out)
     summary["total_time_s"] = time.time() - t0
     save_model(result, os.path.join(args.out, "model.msgpack"))
     plot_curves(result, os.path.join(args.out, "curves.png"))
@@ -244,6 +253,8 @@ def main(argv=None) -> int:
     if summary["option_accuracy"] is not None:
         acc = summary["option_accuracy"]
         line += f", option accuracy {acc['mean']:.3f} ± {acc['std']:.3f}"
+    if result.num_restarts > 1:
+        line += f", restarts kept {list(map(int, result.chosen_restart))} of {result.num_restarts}"
     print(line + f"  ({result.epochs_run} epochs, {summary['total_time_s']:.1f} s) -> {args.out}")
     return 0
 

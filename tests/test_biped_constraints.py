@@ -117,3 +117,33 @@ def test_contact_excess_counts_force_over_the_limits_and_its_gradient_lowers_it(
     assert np.all(np.asarray(grad)[~mask] == 0)
     step = act_mean - 1e-3 * grad / jnp.max(jnp.abs(grad))
     assert float(bc.contact_excess(inputs._replace(act_mean=step))[0]) < c[0]
+
+
+def test_table1_constraints_change_a_fit():
+    """Demos whose actions ask for 3x the torque limits: plain EM fits them, the Lagrangian
+    M-step with the torque and foot-box constraints keeps the predicted actions within Table 1.
+    (Fails if the constraints do not reach the M-step, or their multipliers never move.)"""
+    from spffo_jax import spffo
+
+    rng = np.random.default_rng(0)
+    n, t = 8, 12
+    obs = np.broadcast_to(np.asarray(_obs()), (n, t, biped.OBS_SIZE)).copy()
+    obs += 0.01 * rng.standard_normal(obs.shape).astype(np.float32)
+    act = np.full((n, t, 10), 2.5, np.float32) + 0.05 * rng.standard_normal((n, t, 10)).astype(np.float32)
+    ds = Demonstrations.create(obs, act, np.ones((n, t), bool), meta={"task": "biped"})
+    base = dict(num_options=2, hidden_sizes=(16,), batch_size=8, max_epochs=300, eval_every=100, patience=None,
+                learning_rate=3e-3, min_usage=None, test_fraction=0.25)
+    free = spffo.fit(ds, spffo.Config(**base), progress=False)
+    held = spffo.fit(ds, spffo.Config(**base, task_constraints=bc.table1_constraints(step_size=5.0, contact=False)),
+                     progress=False)
+
+    def excess(result):
+        batch = spffo.make_batch(ds, np.arange(n))
+        log_pi_h, mean, log_std = spffo.heads(result.cfg, 10, result.member(0), result.normalizer, batch.obs)
+        k = result.cfg.num_options
+        inputs = ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.full((n, t, k), 1.0 / k), log_pi_h, mean,
+                                  log_std)
+        return float(jnp.max(bc.torque_excess(inputs)))
+
+    assert excess(free) > 0.5  # plain EM imitates the over-limit actions
+    assert excess(held) < 0.1 < excess(free)  # the Lagrangian pulls them back to the limits

@@ -1,159 +1,230 @@
-"""`python -m spffo_jax.experiment`: fit, evaluate in the MJX env, summary and figures."""
+"""`spffo experiment`: resolve -> fit -> evaluate -> write, on a cheap MJX task (a point mass)
+for every method, and (slow) on the biped with its constraints and gait report."""
 
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import make_demos
+import envs
 from spffo_jax import data as D
-from spffo_jax import experiment
+from spffo_jax import experiment, methods
+
+TASK = "patrol"  # a point mass in MJX: compiles in seconds, unlike the biped
+COMMON = ["--task", TASK, "--max-epochs", "20", "--eval-every", "10", "--eval-every-epochs", "10",
+          "--eval-episodes", "2", "--episode-length", "15", "--no-progress"]
+
+
+def _demos(num, horizon, seed, env):
+    """Smooth random demos of the env's sizes with a two-valued hidden mode (the pipeline, not the skill)."""
+    rng = np.random.default_rng(seed)
+    mode = (np.arange(horizon)[None, :] // 5 + rng.integers(0, 2, (num, 1))) % 2
+    obs = np.cumsum(0.05 * rng.standard_normal((num, horizon, env.observation_size)), axis=1).astype(np.float32)
+    act = (np.where(mode[..., None] == 0, 0.5, -0.5) + 0.1 * rng.standard_normal((num, horizon, env.action_size)))
+    return D.Demonstrations.create(obs, np.clip(act, -1, 1).astype(np.float32), np.ones((num, horizon), bool),
+                                   mode.astype(np.int8), np.zeros((num, horizon), np.float32), {"task": TASK})
 
 
 @pytest.fixture(scope="module")
-def biped_demos(tmp_path_factory):
+def demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos")
-    traj = make_demos.biped_trajectories(4, 30, seed=0, markov=False)
-    ds = D.Demonstrations.create(traj["obs"], traj["act"], traj["mask"], traj["mode"].astype(np.int8),
-                                 traj["reward"], {"task": "biped"})
-    ds.save(root / "biped.npz")
-    supp = make_demos.biped_trajectories(3, 30, seed=1, markov=False, noise=0.3)  # imperfect: for ISW-BC, DVL
-    D.Demonstrations.create(supp["obs"], supp["act"], supp["mask"], supp["mode"].astype(np.int8), supp["reward"],
-                            {"task": "biped"}).save(root / "biped_supp.npz")
-    (root / "biped.json").write_text(json.dumps({"demos": {"expert_return_mean": 30.0}, "random_return_mean": -100.0}))
-    return root / "biped.npz"
+    env = envs.make(TASK)
+    _demos(6, 24, 0, env).save(root / f"{TASK}.npz")
+    _demos(4, 24, 1, env).save(root / f"{TASK}_supp.npz")  # imperfect demos: for ISW-BC, DVL
+    (root / f"{TASK}.json").write_text(json.dumps({"demos": {"expert_return_mean": 30.0}, "random_return_mean": -100.0}))
+    return root / f"{TASK}.npz"
 
 
 @pytest.fixture(scope="module")
-def run(biped_demos, tmp_path_factory):
+def run(demos, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "r"
-    code = experiment.main(["--task", "biped", "--data", str(biped_demos), "--max-epochs", "20", "--eval-every", "10",
-                            "--eval-every-epochs", "10", "--eval-episodes", "2", "--episode-length", "20",
-                            "--seeds", "0", "1", "--out", str(out), "--no-progress", "--gait-episodes", "3"])
-    assert code == 0
+    assert experiment.main(COMMON + ["--data", str(demos), "--seeds", "0", "1", "--out", str(out)]) == 0
     return out
 
 
-def test_summary_has_returns_scores_and_recovery(run):
+def test_summary_has_returns_scores_recovery_and_provenance(run):
     s = json.loads((run / "summary.json").read_text())
     for name in ("deterministic", "marginal", "stochastic"):
         r = s[f"return_{name}"]
         assert len(r["per_seed"]) == 2 and np.all(np.isfinite(r["per_seed"])) and r["episodes_per_seed"] == 2
         expected = (np.mean(r["per_seed"]) - (-100.0)) / (30.0 - (-100.0))
         assert s[f"normalized_score_{name}"]["mean"] == pytest.approx(expected, rel=1e-5)
-    assert s["task"] == "biped" and s["method"] == "SPFFO" and s["option_accuracy"] is not None
-    assert np.isfinite(s["heldout_log_likelihood_per_step"]["mean"])
-    gait = s["gait"]  # the biped's gait report: per seed, 3 episodes of the evaluation horizon
-    assert gait["episodes_per_seed"] == 3 and gait["seconds"] == pytest.approx(20 * 0.02)
-    for key in ("fall_free_fraction", "table1_within_fraction"):
-        assert len(gait[key]["per_seed"]) == 2 and all(0 <= v <= 1 for v in gait[key]["per_seed"])
-    assert all(0 < v <= 20 for v in gait["mean_steps_alive"]["per_seed"]) and np.isfinite(gait["expert_speed"])
-    assert (run / "fig4_biped_walk.png").stat().st_size > 0
-    assert (run / "biped_walk.gif").read_bytes()[:3] == b"GIF"
-    # the option-marginal variant gets a gait report (and figure) of its own
-    assert s["gait_marginal"]["variant"] == "marginal" and len(s["gait_marginal"]["fall_free_fraction"]["per_seed"]) == 2
-    assert (run / "fig4_biped_walk_marginal.png").stat().st_size > 0
+    assert s["task"] == TASK and s["method"] == "SPFFO" and s["method_key"] == "spffo"
+    assert 0 <= s["option_accuracy"]["mean"] <= 1 and np.isfinite(s["heldout_log_likelihood_per_step"]["mean"])
+    assert s["seeds"] == [0, 1] and [r["seed"] for r in s["per_seed"]] == [0, 1] and s["restarts"] == 1
+    for key in ("commit", "device", "date", "run"):  # every stored result names its run, device and commit
+        assert s[key], key
+    assert "gait" not in s  # the biped's report only
 
 
-def test_evaluations_between_chunks_and_figures(run):
+def test_evaluations_between_chunks_and_files(run):
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [10, 20]
     assert all(len(r["deterministic_return_per_seed"]) == 2 for r in rows)
     for name in ("eval.png", "curves.png", "options.png", "model.msgpack", "metrics.jsonl"):
         assert (run / name).stat().st_size > 0
-    # The biped fits with Table 1's constraints by default; their multipliers and violation
-    # rates are logged every epoch.
     metrics = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert len(metrics) == 2 * 20
-    for row in metrics:
-        for name in ("torque", "foot_box", "contact"):
-            assert np.all(np.asarray(row[f"multiplier/{name}"]) >= 0)
-            assert 0 <= np.min(row[f"violation/{name}"]) <= np.max(row[f"violation/{name}"]) <= 1
+    assert len(metrics) == 2 * 20 and {m["restart"] for m in metrics} == {0}
     config = json.loads((run / "config.json").read_text())
-    assert config["config"]["task_constraints"] == ["torque", "foot_box", "contact"]
-    assert config["config"]["head_smoothing"] == experiment.BIPED_HEAD_SMOOTHING == 0.5  # the biped's default
-    assert config["config"]["train_window"] == experiment.BIPED_TRAIN_WINDOW == 100  # likewise
+    assert config["method"] == "spffo" and config["config"]["num_options"] == 4 and config["seeds"] == [0, 1]
 
 
-def test_bad_inputs_exit_2_and_write_nothing(biped_demos, tmp_path, capsys):
-    assert experiment.main(["--task", "reacher", "--out", str(tmp_path / "a")]) == 2
-    assert "unknown task" in capsys.readouterr().err
-    assert experiment.main(["--task", "hopper", "--data", str(biped_demos), "--out", str(tmp_path / "b")]) == 2
-    assert "biped" in capsys.readouterr().err
-    assert experiment.main(["--task", "biped", "--data", str(tmp_path / "none.npz"), "--out", str(tmp_path / "c")]) == 2
-    assert "make demos" in capsys.readouterr().err
-    assert experiment.main(["--task", "biped", "--method", "iswbc", "--data", str(biped_demos), "--supplementary",
-                            str(tmp_path / "none_supp.npz"), "--out", str(tmp_path / "d")]) == 2
+def test_bad_inputs_exit_2_and_write_nothing(demos, tmp_path, capsys):
+    def main(*argv):
+        return experiment.main(list(argv) + ["--out", str(tmp_path / "x")])
+
+    assert main("--task", "reacher") == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'reacher'" in err and "biped" in err  # names the valid tasks
+    assert main("--task", "hopper", "--data", str(demos)) == 2
+    assert TASK in capsys.readouterr().err
+    assert main("--task", TASK, "--data", str(tmp_path / "none.npz")) == 2
+    assert "none.npz" in capsys.readouterr().err
+    assert main("--task", TASK, "--method", "iswbc", "--data", str(demos), "--supplementary",
+                str(tmp_path / "none_supp.npz")) == 2
     assert "make_supplementary" in capsys.readouterr().err
-    for bad, says in (('{"num_env": 4}', "num_env not a field"), ("[4]", "JSON object"), ("{num_envs", "not JSON"),
+    for bad, says in (('{"num_env": 4}', "num_env: not a field"), ("[4]", "JSON object"), ("{num_envs", "not JSON"),
                       ('{"num_envs": 0}', "num_envs")):
-        assert experiment.main(["--task", "biped", "--method", "option_gail", "--data", str(biped_demos),
-                                "--baseline-config", bad, "--out", str(tmp_path / "e")]) == 2
+        assert main("--task", TASK, "--method", "option_gail", "--data", str(demos), "--baseline-config", bad) == 2
         assert says in capsys.readouterr().err
-    assert experiment.main(["--task", "biped", "--data", str(biped_demos), "--baseline-config", "{}",
-                            "--out", str(tmp_path / "f")]) == 2
-    assert "for the baselines" in capsys.readouterr().err
-    assert experiment.main(["--task", "biped", "--data", str(biped_demos), "--train-window", "-1",
-                            "--out", str(tmp_path / "g")]) == 2
+    assert main("--task", TASK, "--data", str(demos), "--baseline-config", '{"nope": 1}') == 2
+    assert "nope: not a field of SPFFO's Config" in capsys.readouterr().err
+    assert main("--task", TASK, "--data", str(demos), "--train-window", "-1") == 2
     assert "--train-window must be" in capsys.readouterr().err
-    assert experiment.main(["--task", "biped", "--method", "dvl", "--data", str(biped_demos), "--train-window", "50",
-                            "--out", str(tmp_path / "h")]) == 2
+    assert main("--task", TASK, "--method", "dvl", "--data", str(demos), "--train-window", "50") == 2
     assert "DVL does not train on batches of demonstrations" in capsys.readouterr().err
+    assert main("--task", TASK, "--method", "bc", "--data", str(demos), "--hidden", "8") == 2
+    assert "--hidden is SPFFO's" in capsys.readouterr().err
+    assert main("--task", TASK, "--method", "spffo_plain", "--physics-constraints", "on", "--data", str(demos)) == 2
+    assert "spffo_plain" in capsys.readouterr().err
+    assert main("--task", TASK, "--data", str(demos), "--physics-constraints", "on") == 2
+    assert "other tasks have none" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
 
 
-def test_rerun_needs_resume_and_resume_continues(run, biped_demos):
-    common = ["--task", "biped", "--data", str(biped_demos), "--eval-every", "10", "--eval-every-epochs", "10",
-              "--eval-episodes", "2", "--episode-length", "20", "--seeds", "0", "1", "--out", str(run), "--no-progress",
-              "--gait-episodes", "0"]
-    assert experiment.main(common + ["--max-epochs", "20"]) == 2  # a run is there: no silent overwrite
-    assert experiment.main(common + ["--max-epochs", "30", "--resume"]) == 0
-    rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
+def test_resume_checks_the_settings_and_continues(demos, tmp_path, capsys):
+    out = tmp_path / "r"
+    base = COMMON + ["--data", str(demos), "--seeds", "0", "--out", str(out), "--method", "bc"]
+    assert experiment.main(base) == 0
+    assert experiment.main(base) == 2  # a run is there: no silent overwrite
+    assert "--resume" in capsys.readouterr().err
+    saved = (out / "config.json").read_text()
+    # A resume must not change hyper-parameters silently, nor rewrite the saved config.
+    assert experiment.main([*base, "--resume", "--baseline-config", '{"learning_rate": 0.01}']) == 2
+    assert "config.learning_rate: 0.0003 -> 0.01" in capsys.readouterr().err
+    assert (out / "config.json").read_text() == saved
+    # It may extend the budget: the baselines resume as SPFFO does, from the loop's checkpoints.
+    base[base.index("--max-epochs") + 1] = "30"
+    assert experiment.main([*base, "--resume"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["max_epochs"] == 30 and config["resumes"][0]["max_epochs"] == [20, 30]
+    rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [10, 20, 30]
-
-
-@pytest.mark.parametrize("method,name", [("bc", "BC"), ("pffo", "PFFO K=2"), ("spffo_plain", "SPFFO (plain EM) K=2"),
-                                         ("hips", "HIPS"), ("iswbc", "ISW-BC"), ("dvl", "DVL")])
-def test_baselines_run_through_the_same_pipeline(biped_demos, tmp_path, method, name):
-    out = tmp_path / method
-    assert experiment.main(["--task", "biped", "--method", method, "--options", "2", "--data", str(biped_demos), "--max-epochs", "20",
-                            "--eval-every", "10", "--eval-every-epochs", "10", "--eval-episodes", "2",
-                            "--episode-length", "20", "--seeds", "0", "1", "--out", str(out), "--no-progress",
-                            "--gait-episodes", "0"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["method"] == name and "gait" not in s and len(s["return_deterministic"]["per_seed"]) == 2
-    if method in ("bc", "iswbc", "dvl"):  # Markov: no options to recover, no option sampling
-        assert s["option_accuracy"] is None and "return_stochastic" not in s
-    else:  # HIPS's segment codes are scored as options; it has no stochastic variant
-        assert 0 <= s["option_accuracy"]["mean"] <= 1 and ("return_stochastic" in s) == (method != "hips")
+    assert s["resumed_from_epoch"] == 20 and s["epochs_run"] == 30
+
+
+@pytest.mark.parametrize("method,name", [
+    ("bc", "BC"), ("pffo", "PFFO K=2"), ("iswbc", "ISW-BC"),
+    pytest.param("spffo_plain", "SPFFO (plain EM) K=2", marks=pytest.mark.slow),
+    pytest.param("hips", "HIPS", marks=pytest.mark.slow), pytest.param("dvl", "DVL", marks=pytest.mark.slow)])
+def test_baselines_run_through_the_same_pipeline(demos, tmp_path, method, name):
+    out = tmp_path / method
+    assert experiment.main(COMMON + ["--method", method, "--options", "2", "--data", str(demos), "--seeds", "0", "1",
+                                     "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == name and s["method_key"] == method and len(s["return_deterministic"]["per_seed"]) == 2
+    m = methods.get(method)
+    assert (s["option_accuracy"] is None) == (method in ("bc", "iswbc", "dvl"))  # HIPS's segment codes are scored
+    assert ("return_stochastic" in s) == ("stochastic" in m.variants)
     assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [10, 20]
     config = json.loads((out / "config.json").read_text())
-    if method == "spffo_plain":  # the ablation: no Lagrangian constraints at all, even on the biped
-        cfg = config["config"]
-        assert cfg["task_constraints"] == [] and cfg["min_usage"] is None and cfg["train_window"] == 100
-    else:  # the biped's training pieces where the batches are demonstrations; whole ones for the unions
-        assert config["baseline_config"]["train_window"] == (None if method in ("iswbc", "dvl") else 100)
+    # Each run records its own method's config: no SPFFO fields in a baseline's.
+    assert config["method"] == method and set(config["config"]) == {f for f in m.config().__dataclass_fields__}
+    if method != "spffo_plain":
+        assert "head_smoothing" not in config["config"] and "task_constraints" not in config["config"]
+    else:  # the ablation: no Lagrangian constraints at all
+        assert config["config"]["task_constraints"] == [] and config["config"]["min_usage"] is None
+    assert (out / "checkpoints").is_dir()  # baselines checkpoint as SPFFO does
 
 
-def test_option_gail_runs_online_through_the_same_pipeline(biped_demos, tmp_path):
+@pytest.mark.slow
+def test_option_gail_runs_online_through_the_same_pipeline(demos, tmp_path):
     # Online: --max-epochs counts training iterations in the env; a tiny sampler keeps it cheap.
     out = tmp_path / "og"
-    assert experiment.main(["--task", "biped", "--method", "option_gail", "--options", "2", "--data", str(biped_demos),
+    assert experiment.main(["--task", TASK, "--method", "option_gail", "--options", "2", "--data", str(demos),
                             "--max-epochs", "2", "--eval-every", "1", "--eval-every-epochs", "1", "--eval-episodes", "2",
-                            "--episode-length", "20", "--seeds", "0", "--out", str(out), "--no-progress",
-                            "--gait-episodes", "0", "--baseline-config",
+                            "--episode-length", "15", "--seeds", "0", "--out", str(out), "--no-progress",
+                            "--baseline-config",
                             '{"num_envs": 2, "rollout_length": 8, "batch_size": 8, "pretrain_epochs": 2}']) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["method"] == "Option-GAIL K=2" and s["epochs_run"] == 2
-    cfg = json.loads((out / "config.json").read_text())["baseline_config"]
+    cfg = json.loads((out / "config.json").read_text())["config"]
     assert cfg["num_envs"] == 2 and cfg["rollout_length"] == 8 and cfg["num_options"] == 2
     assert 0 <= s["option_accuracy"]["mean"] <= 1 and np.isfinite(s["return_stochastic"]["mean"])
     assert [json.loads(x)["epoch"] for x in (out / "eval.jsonl").read_text().splitlines()] == [1, 2]
 
 
-def test_method_names_and_the_plain_ablation_refuses_constraints(biped_demos, tmp_path, capsys):
-    assert experiment.method_name("spffo", 4) == "SPFFO" and experiment.method_name("spffo", 8) == "SPFFO K=8"
-    assert experiment.method_name("bc", 8) == "BC"  # BC has no options
-    assert experiment.main(["--task", "biped", "--method", "spffo_plain", "--physics-constraints",
-                            "--data", str(biped_demos), "--out", str(tmp_path / "x")]) == 2
-    assert "spffo_plain" in capsys.readouterr().err and not (tmp_path / "x").exists()
+def test_method_names_and_run_directories():
+    spffo = methods.get("spffo")
+    assert spffo.name(4) == "SPFFO" and spffo.name(8) == "SPFFO K=8" and spffo.run_dir(8) == "spffo-k8"
+    assert methods.get("bc").name(8) == "BC" and methods.get("bc").run_dir(8) == "bc"  # BC has no options
+    assert methods.by_label("PFFO K=2").key == "pffo" and methods.by_label("nothing") is None
+
+
+def test_the_final_evaluation_uses_the_fitted_normaliser(run, demos, tmp_path):
+    """The evaluator takes the normaliser as an input; the spec's (used between chunks) is the
+    one the fit computed (model.msgpack of the run holds the fitted one)."""
+    from flax import serialization
+
+    from spffo_jax import evaluation
+
+    ds = D.Demonstrations.load(demos)
+    blob = serialization.msgpack_restore((run / "model.msgpack").read_bytes())
+    m = methods.get("spffo")
+    config = json.loads((run / "config.json").read_text())["config"]
+    cfg = m.config(num_options=config["num_options"], max_epochs=config["max_epochs"])
+    spec = m.spec(ds, cfg)
+    for name, value in zip(spec.normalizer._fields, spec.normalizer):
+        np.testing.assert_allclose(np.asarray(value), np.asarray(blob["normalizer"][name]), rtol=1e-6)
+    params = jax.tree.map(jnp.asarray, blob["params"])
+    # The run's own evaluator, shapes included: its compiled program comes from the persistent cache.
+    run_eval = evaluation.make_evaluator(envs.make(TASK), m, spec, ds, episodes=2, horizon=15, seed=12345,
+                                         trajectories=True)
+    same = run_eval(params, spec.normalizer)["deterministic"].act
+    shifted = run_eval(params, spec.normalizer._replace(mean=spec.normalizer.mean + 3.0))["deterministic"].act
+    assert not np.allclose(np.asarray(same), np.asarray(shifted))  # the normaliser given is the one used
+
+
+@pytest.mark.slow
+def test_the_biped_pipeline_with_constraints_and_gait_report(tmp_path):
+    from experiments import make_demos
+
+    root = tmp_path / "demos"
+    root.mkdir()
+    traj = make_demos.biped_trajectories(4, 30, seed=0, markov=False)
+    D.Demonstrations.create(traj["obs"], traj["act"], traj["mask"], traj["mode"].astype(np.int8), traj["reward"],
+                            {"task": "biped"}).save(root / "biped.npz")
+    (root / "biped.json").write_text(json.dumps({"demos": {"expert_return_mean": 30.0}, "random_return_mean": -100.0}))
+    out = tmp_path / "r"
+    assert experiment.main(["--task", "biped", "--data", str(root / "biped.npz"), "--max-epochs", "20",
+                            "--eval-every", "10", "--eval-every-epochs", "10", "--eval-episodes", "2",
+                            "--episode-length", "20", "--seeds", "0", "1", "--out", str(out), "--no-progress",
+                            "--gait-episodes", "3"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    gait = s["gait"]  # the biped's gait report: per seed, 3 episodes of the evaluation horizon
+    assert gait["episodes_per_seed"] == 3 and gait["seconds"] == pytest.approx(20 * 0.02)
+    for key in ("fall_free_fraction", "table1_within_fraction"):
+        assert len(gait[key]["per_seed"]) == 2 and all(0 <= v <= 1 for v in gait[key]["per_seed"])
+    assert all(0 < v <= 20 for v in gait["mean_steps_alive"]["per_seed"]) and np.isfinite(gait["expert_speed"])
+    assert (out / "fig4_biped_walk.png").stat().st_size > 0 and (out / "biped_walk.gif").read_bytes()[:3] == b"GIF"
+    assert s["gait_marginal"]["variant"] == "marginal" and (out / "fig4_biped_walk_marginal.png").stat().st_size > 0
+    assert s["fidelity"]["per_seed"][0]["phase_steps"]["demos"]["count"] > 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["task_constraints"] == ["torque", "foot_box", "contact"]
+    assert config["config"]["head_smoothing"] == experiment.BIPED_HEAD_SMOOTHING == 0.5  # the biped's default
+    assert config["config"]["train_window"] == experiment.BIPED_TRAIN_WINDOW == 100  # likewise
+    metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {"multiplier/contact", "violation/torque"} <= set(metrics[0])

@@ -1,9 +1,11 @@
-"""make_table: Table 2 from run summaries."""
+"""spffo table (spffo_jax/reporting): Table 2 and its companions from run summaries."""
 
 import csv
 import json
 
-from experiments import make_table
+from spffo_jax.reporting import cells as cells_lib
+from spffo_jax.reporting import figures
+from spffo_jax.reporting import tables as make_table
 
 
 def _summary(root, task, method, per_seed, name, acc=0.5):
@@ -12,7 +14,7 @@ def _summary(root, task, method, per_seed, name, acc=0.5):
     mean = sum(per_seed) / len(per_seed)
     std = (sum((x - mean) ** 2 for x in per_seed) / len(per_seed)) ** 0.5
     (d / "summary.json").write_text(json.dumps({
-        "task": task, "method": method, "device": "cpu",
+        "task": task, "method": method, "device": "cpu", "commit": "abc1234",
         "return_deterministic": {"mean": mean, "std": std, "per_seed": per_seed, "episodes_per_seed": 4},
         "normalized_score_deterministic": {"mean": mean / 100, "std": std / 100},
         "option_accuracy": {"mean": acc, "std": 0.0}}))
@@ -35,8 +37,6 @@ def test_table_marks_the_best_and_leaves_missing_cells_empty(tmp_path):
 
 
 def test_figures_draw_measured_curves_only(tmp_path):
-    from experiments import figures
-
     runs = tmp_path / "runs"
     _summary(runs, "ant", "SPFFO", [100.0, 200.0], "a")
     _summary(runs, "biped", "BC", [10.0], "c")
@@ -54,7 +54,7 @@ def test_figures_draw_measured_curves_only(tmp_path):
     assert set(series) == {"loss"} and series["loss"][1].tolist() == [1.5, 2.5]  # mean over seeds
     out = tmp_path / "out"
     assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
-    cells = make_table.cells_from_runs(make_table.collect(runs))
+    cells = cells_lib.cells_from_runs(cells_lib.collect(runs))
     assert figures.fig2(cells, out / "again.png") == ["biped", "ant"]  # Table 2 order, no hopper
     assert (out / "fig2_curves.png").stat().st_size > 1000
     assert (out / "fig3_biped_curves.png").exists()
@@ -100,6 +100,7 @@ def test_cells_survive_a_machine_without_their_runs(tmp_path):
     assert "| BC |  |  |  |  | 15.0 ± 5.0 |  |  |  |  |" in md
     kept = [line for line in md.splitlines() if line.startswith("- SPFFO on ant")]
     assert len(kept) == 1 and "kept from an earlier" in kept[0] and "(2 seeds" in kept[0]
+    assert "commit abc1234" in kept[0]  # every cell names the commit its run was made at
     cells = json.loads((out / make_table.CELLS_FILE).read_text())
     assert set(cells) == {"SPFFO|ant", "BC|biped"} and cells["SPFFO|ant"]["option_accuracy"]["mean"] == 0.5
     # More seeds replace a stored cell.
@@ -151,3 +152,28 @@ def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path, ca
     assert (out / "fig2_curves.png").read_bytes() == b"old"
     assert (out / "fig3_biped_curves.png").stat().st_size > 1000
     assert "fig3_biped_curves.png (no stored return curve: BC)" in capsys.readouterr().out
+
+
+def test_typed_in_cells_say_where_they_came_from_and_fidelity_marks_the_lowest(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    typed = {"method": "BC", "task": "ant", "seeds": 5, "episodes": 64, "device": "H100", "run": "runs/ant/bc/x",
+             "return": {"mean": 1.0, "std": 0.0}, "normalized_score": None, "option_accuracy": None,
+             "source": "typed in from results/table2.md of commit a4284e1", "decoder": None}
+    (out / cells_lib.CELLS_FILE).write_text(json.dumps({"BC|ant": typed}))
+    runs = tmp_path / "runs"
+    for method, w in (("SPFFO", 0.1), ("BC", 0.3)):
+        _summary(runs, "hopper", method, [1.0, 2.0], method)
+        path = runs / "hopper" / method.lower() / method / "summary.json"
+        s = json.loads(path.read_text())
+        s["fidelity"] = {"mean": {"speed_wasserstein": w}, "std": {"speed_wasserstein": 0.01}}
+        path.write_text(json.dumps(s))
+    assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
+    md = (out / "table2.md").read_text()
+    line = next(x for x in md.splitlines() if x.startswith("- BC on ant"))
+    assert "typed in from results/table2.md of commit a4284e1" in line and "kept from an earlier" not in line
+    fid = md.split("## Fidelity")[1].split("## Runs")[0]
+    assert "| SPFFO |  |  |  |  |  |  |  | **0.10 ± 0.01** |  |" in fid  # lower is closer: the lowest is bold
+    assert "| BC |  |  |  |  |  |  |  | 0.30 ± 0.01 |  |" in fid
+    spffo = json.loads((out / cells_lib.CELLS_FILE).read_text())["SPFFO|hopper"]
+    assert spffo["decoder"].startswith("the most likely option") and spffo["source"].startswith("run ")

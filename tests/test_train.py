@@ -72,7 +72,8 @@ def test_outputs_and_summary(data_file, tmp_path):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert summary["num_options"] == 3 and summary["epochs_run"] == 10
-    assert [s["seed"] for s in summary["seeds"]] == [4]
+    assert summary["seeds"] == [4] and [s["seed"] for s in summary["per_seed"]] == [4]
+    assert summary["method"] == "SPFFO K=3" and summary["restarts"] == 1 and summary["commit"]
     assert 0.0 <= summary["option_accuracy"]["mean"] <= 1.0
     row = json.loads(open(os.path.join(out, "metrics.jsonl")).readline())
     for key in ("loss", "q", "log_likelihood", "usage", "multiplier/option_usage", "heldout_ll"):

@@ -1,0 +1,101 @@
+"""The cells of Table 2 and its companion tables: one per (method, task), from the runs' summaries.
+
+`collect` finds every runs/<task>/<method>/**/summary.json written by `spffo experiment`;
+per (method, task) the run with the most seeds counts (the latest among equals). A cell keeps
+the statistics of every table, the biped's gait report, the return curve and its provenance
+(run directory, device, commit, option decoder, source), and the cells are stored in
+results/table2_cells.json, so a table rebuilt on a checkout without the runs keeps them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+import envs
+from spffo_jax import methods
+
+TASKS: tuple[str, ...] = envs.NAMES
+METHODS: tuple[str, ...] = tuple(m.label for m in methods.METHODS.values())
+
+
+def collect(runs: Path) -> dict:
+    """{(method, task): summary} keeping the run with most seeds, then the latest."""
+    best: dict = {}
+    for path in sorted(runs.glob("*/*/**/summary.json")):
+        s = json.loads(path.read_text())
+        if "return_deterministic" not in s or s.get("task") not in TASKS:
+            continue
+        key = (s.get("method", "SPFFO"), s["task"])
+        rank = (len(s["return_deterministic"]["per_seed"]), path.stat().st_mtime)
+        if key not in best or rank >= best[key][0]:
+            best[key] = (rank, s, str(path.parent))
+    return {k: (s, where) for k, (_, s, where) in best.items()}
+
+
+def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(epochs [E], deterministic returns [E, S]) from run/eval.jsonl, or None."""
+    path = run / "eval.jsonl"
+    if not path.exists():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if "deterministic_return_per_seed" in r]
+    if not rows:
+        return None
+    return (np.array([r["epoch"] for r in rows]),
+            np.array([r["deterministic_return_per_seed"] for r in rows], dtype=float))
+
+
+# The cells of every table, kept across machines: runs/ is not committed, so a table rebuilt on a
+# fresh checkout would otherwise lose every cell whose run lives elsewhere.
+CELLS_FILE = "table2_cells.json"
+CELL_METRICS = {"return": "return_deterministic", "normalized_score": "normalized_score_deterministic",
+                "option_accuracy": "option_accuracy"}
+
+
+#: How the evaluation picks an option, for cells whose summary does not say (runs made since
+#: commit 6f720c3, 2026-12-12: the most likely option of the filtered chain).
+FILTERED = "the most likely option of the filtered chain (deterministic)"
+
+
+def cells_from_runs(found: dict) -> dict:
+    """{"method|task": cell} from collect()'s summaries; a cell holds the tables' statistics
+    ({"mean", "std"} or None), the number of seeds, episodes per seed, and its provenance: the
+    run directory, device, commit, the option decoder of the evaluation and `source`."""
+    out = {}
+    for (method, task), (s, where) in found.items():
+        r = s["return_deterministic"]
+        has_options = (methods.by_label(method) or methods.get("spffo")).has_options
+        cell = {"method": method, "task": task, "seeds": len(r["per_seed"]), "episodes": r.get("episodes_per_seed"),
+                "device": s.get("device", "?"), "run": where, "commit": s.get("commit"),
+                "decoder": s.get("option_decoder_eval", FILTERED if has_options else None),
+                "source": f"run {where} (summary.json)"}
+        for name, key in CELL_METRICS.items():
+            stat = s.get(key)
+            cell[name] = None if stat is None else {"mean": float(stat["mean"]), "std": float(stat["std"])}
+        fid = s.get("fidelity") or {}
+        if fid.get("mean"):
+            cell["fidelity"] = {k: {"mean": float(v), "std": float(fid.get("std", {}).get(k, 0.0))}
+                                for k, v in fid["mean"].items()}
+        # What biped.md and the curve figures need, so that they too survive without the run.
+        for key in ("gait", "gait_marginal", "return_marginal", "expert_return", "random_return"):
+            if key in s:
+                cell[key] = s[key]
+        curve = load_eval(Path(where))
+        if curve is not None:
+            cell["curve"] = {"epochs": curve[0].tolist(), "per_seed": curve[1].tolist()}
+        out[f"{method}|{task}"] = cell
+    return out
+
+
+def merge_cells(stored: dict, new: dict) -> dict:
+    """A run found now replaces the stored cell unless that one has more seeds (collect's rule)."""
+    merged = dict(stored)
+    for key, cell in new.items():
+        if key not in merged or cell["seeds"] >= merged[key]["seeds"]:
+            merged[key] = cell
+    return merged
+
+

@@ -1,0 +1,162 @@
+"""Table 2 and its companions from the runs: `spffo table` (`make table`).
+
+    spffo table --runs runs --out results
+
+Writes results/table2.md and table2.csv (episode return of the deterministic-option policy,
+mean ± std over seeds; normalised score; option recovery; fidelity to the demonstrations),
+results/biped.md (the biped runs' gait reports side by side) and the figures (figures.py).
+Reads the cells of cells.py: per (method, task) the run with the most seeds, merged into
+results/table2_cells.json, which keeps those whose run is not on this machine (a run found now
+replaces a stored cell unless the stored one has more seeds). A method not run on a task is
+empty; the best mean per column is bold where two or more methods ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+from spffo_jax.reporting.cells import (CELLS_FILE, METHODS, TASKS, cells_from_runs, collect,  # noqa: F401
+                                       merge_cells)
+
+
+def _cell(stat, digits: int = 1):
+    return "" if stat is None else f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def _grid(found, get, fmt, lower_is_better: bool = False):
+    rows = []
+    methods = [m for m in METHODS if any(m == k[0] for k in found)] + sorted({k[0] for k in found} - set(METHODS))
+    for m in methods:
+        rows.append([m] + [get(found[(m, t)][0]) if (m, t) in found else None for t in TASKS])
+    best = {}  # marked only where at least two methods ran
+    for j, _ in enumerate(TASKS, start=1):
+        vals = [r[j]["mean"] for r in rows if r[j] is not None]
+        best[j] = (min(vals) if lower_is_better else max(vals)) if len(vals) > 1 else None
+    lines = ["| method | " + " | ".join(TASKS) + " |", "|---" * (len(TASKS) + 1) + "|"]
+    for r in rows:
+        cells = []
+        for j, stat in enumerate(r[1:], start=1):
+            text = fmt(stat) if stat is not None else ""
+            cells.append(f"**{text}**" if stat is not None and stat["mean"] == best[j] else text)
+        lines.append(f"| {r[0]} | " + " | ".join(cells) + " |")
+    return rows, lines
+
+
+def write_biped(cells: dict, path: Path, kept=()) -> bool:
+    """results/biped.md: the walking numbers side by side for every biped cell (cells_from_runs,
+    merged with the stored ones) that has a gait report; `kept` names the (method, task) cells
+    whose run is not on this machine."""
+    rows = [(c["method"], c, f"`{c['run']}`" + (" (kept)" if (c["method"], "biped") in kept else ""))
+            for c in cells.values() if c["task"] == "biped" and c.get("gait")]
+    if not rows:
+        return False
+    order = {m: i for i, m in enumerate(METHODS)}
+    rows.sort(key=lambda r: (order.get(r[0].split(" K=")[0], len(METHODS)), r[0]))
+    g0 = rows[0][1]["gait"]
+    lines = ["# Biped: the imitated policy walking in MJX", "",
+             f"Deterministic policy of each seed (the most likely option's mean action; rows marked 'marginal action': "
+             "the mean action averaged over the same option belief), "
+             f"episodes of {g0['seconds']:.0f} s, "
+             "mean ± std over seeds; written by `spffo table` (`make table`) from the runs' `summary.json` (`gait`). "
+             "Targets: fall-free >= 0.95, speed ratio within 0.8-1.2 of the expert's, Table 1 ranges on >= 99% of "
+             f"steps. The expert's speed is the demos' mean forward pelvis velocity ({g0['expert_speed']:.3f} m/s); "
+             "the expert itself: 64/64 episodes fall-free, Table 1 on 99.97% of steps (`experiments/biped_walk.py`). "
+             "'Table 1 within': applied torques (which the actuator clips to the limits), contact forces and foot "
+             "positions all within range on a step; 'torque asked within': the PD torque the action asks for, before "
+             "the clip, within the limits (empty for runs recorded before it was measured).", "",
+             "| method | seeds x episodes | fall-free | steps alive (of " + f"{g0['seconds'] / 0.02:.0f}" + ") | speed / expert | "
+             "Table 1 within | torque asked within | option accuracy | return | run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for method, s, where in rows:
+        # SPFFO runs also report the option-marginal action (experiment.SPFFO_VARIANTS), a row of its own.
+        for variant, name in (("deterministic", method), ("marginal", f"{method}, marginal action")):
+            g = s.get("gait" if variant == "deterministic" else f"gait_{variant}")
+            if g is None:
+                continue
+            lines.append(f"| {name} | {s['seeds']} x {g['episodes_per_seed']} | "
+                         f"{_cell(g['fall_free_fraction'], 2)} | "
+                         f"{_cell(g['mean_steps_alive'], 0)} | {_cell(g['mean_speed_ratio'], 2)} | "
+                         f"{_cell(g['table1_within_fraction'], 3)} | {_cell(g.get('torque_demand_within_fraction'), 3)} | "
+                         f"{_cell(s.get('option_accuracy'), 2)} | "
+                         f"{_cell(s.get('return' if variant == 'deterministic' else f'return_{variant}'))} | {where} |")
+    path.write_text("\n".join(lines) + "\n")
+    return True
+
+
+def _fidelity(cell):
+    from spffo_jax import fidelity
+
+    key = fidelity.primary(cell["task"])
+    return None if key is None else (cell.get("fidelity") or {}).get(key)
+
+
+def _source_line(method: str, task: str, c: dict, kept: bool) -> str:
+    """Where a cell comes from: its run (and whether that run is on this machine), or its source."""
+    facts = f"{c['seeds']} seeds, {c['episodes']} episodes each, {c['device']}"
+    if c.get("commit"):
+        facts += f", commit {c['commit']}"
+    if c.get("decoder"):
+        facts += f"; options: {c['decoder']}"
+    source = c.get("source", "")
+    if source.startswith("run ") or not source:
+        where = f"`{c['run']}`" + (" (this run is not under --runs here; its cell is kept from an earlier "
+                                   "`make table`)" if kept else "")
+    else:
+        where = source
+    return f"- {method} on {task}: {where} ({facts})"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="spffo table", description=__doc__.splitlines()[0])
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--out", default="results")
+    opts = p.parse_args(argv)
+    found = collect(Path(opts.runs))
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    store = out / CELLS_FILE
+    stored = json.loads(store.read_text()) if store.exists() else {}
+    cells = merge_cells(stored, cells_from_runs(found))
+    store.write_text(json.dumps(dict(sorted(cells.items())), indent=1) + "\n")
+    by_key = {(c["method"], c["task"]): (c, c["run"]) for c in cells.values()}
+    ret_rows, ret_lines = _grid(by_key, lambda c: c["return"], lambda st: f"{st['mean']:.1f} ± {st['std']:.1f}")
+    _, score_lines = _grid(by_key, lambda c: c["normalized_score"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    _, acc_lines = _grid(by_key, lambda c: c["option_accuracy"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
+    _, fid_lines = _grid(by_key, _fidelity, lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}", lower_is_better=True)
+    kept = sorted(k for k, (c, run) in by_key.items() if k not in found or found[k][1] != run)
+    sources = [_source_line(m, t, c, (m, t) in kept) for (m, t), (c, _) in sorted(by_key.items())]
+    md = ["# Table 2: episode return (mean ± std over seeds)", "",
+          "Deterministic option choice, mean low-level action, in the MJX env; written by "
+          "`spffo table` (`make table`) from the runs listed at the end (their cells are kept in "
+          f"`{CELLS_FILE}`, so a cell survives on a machine that lacks its run). Empty: not run yet.", "",
+          *ret_lines, "",
+          "## Normalised score (R - R_random) / (R_expert - R_random)", "", *score_lines, "",
+          "## Option recovery: accuracy against the hidden mode (held-out demos)", "", *acc_lines, "",
+          "## Fidelity to the demonstrations (lower is closer; spffo_jax/fidelity.py)", "",
+          "What the return cannot see: how the closed-loop behaviour's distribution matches the demos'. "
+          "Speed-command tasks: 1-D Wasserstein distance between the forward-speed distributions (m/s); "
+          "staged tasks: between the rest-dwell distributions (steps); the biped: between the gait-phase "
+          "durations (steps). Mean ± std over seeds; empty where the run predates the metric.", "", *fid_lines, "",
+          "## Runs", "", *(sources or ["- none yet"])]
+    (out / "table2.md").write_text("\n".join(md) + "\n")
+    with open(out / "table2.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", *TASKS])
+        for r in ret_rows:
+            w.writerow([r[0], *(_cell(c) for c in r[1:])])
+    if write_biped(cells, out / "biped.md", kept):
+        print(f"biped gait report -> {out / 'biped.md'}")
+    from spffo_jax.reporting.figures import write_all
+
+    wrote = write_all(found, out, cells, set(kept))
+    print(f"figures -> {out}: " + (", ".join(wrote) if wrote else "none (no runs with curves)"))
+    print(f"{len(found)} (method, task) cells -> {out / 'table2.md'}, {out / 'table2.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
