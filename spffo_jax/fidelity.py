@@ -7,8 +7,8 @@ the learned policy's evaluation rollouts (from the observations alone, so both s
 one definition):
 
 * speed-command tasks: the 1-D Wasserstein distance between the forward-speed distributions;
-  the fraction of time spent near each commanded speed (within half the gap to the nearest
-  other one); and the dwell times between switches of the nearest commanded speed (runs of
+  the fraction of time spent near each commanded speed (within half the smallest gap between
+  two commanded speeds, one window for all); and the dwell times between switches of the nearest commanded speed (runs of
   at least `MIN_RUN` steps, so noise does not count as a switch), with the Wasserstein
   distance between the two dwell distributions;
 * staged tasks (pusher, humanoidstandup): the rest/work alternation, a step being rest when
@@ -52,14 +52,19 @@ def runs(labels: np.ndarray) -> list[tuple[int, int]]:
 
 def dwell_times(labels: np.ndarray, min_run: int = MIN_RUN) -> list[int]:
     """Steps between switches of one trajectory's labels, after merging runs shorter than
-    `min_run` into the run before them; the first and last runs are cut by the episode, so
-    only the runs between two switches count."""
+    `min_run` into the run before them (a short first run, which has none before it, into the
+    run after it); the first and last runs are cut by the episode, so only the runs between
+    two switches count."""
     merged: list[list[int]] = []
     for label, length in runs(labels):
         if merged and (length < min_run or merged[-1][0] == label):
             merged[-1][1] += length
         else:
             merged.append([label, length])
+    # E.g. the first steps from rest, labelled the slowest speed while the robot accelerates:
+    # without this the segment they lead into, cut by the episode start, would count as a dwell.
+    if len(merged) > 1 and merged[0][1] < min_run:
+        merged[1][1] += merged.pop(0)[1]
     return [length for _, length in merged[1:-1]]
 
 
@@ -155,7 +160,10 @@ def report(task: str, ds, rollout) -> dict | None:
             per_seed.append(gait(d_obs, d_mask, obs[s], mask[s]))
         else:
             return None
-    distances = [k for k, v in per_seed[0].items() if k.endswith(("wasserstein", "_l1")) and v is not None]
+    # A distance is averaged over the seeds that have it (a seed whose policy never switches has
+    # no dwell times), whichever seed comes first.
+    distances = [k for k in per_seed[0]
+                 if k.endswith(("wasserstein", "_l1")) and any(p[k] is not None for p in per_seed)]
     values = {k: [p[k] for p in per_seed if p[k] is not None] for k in distances}
     return {"per_seed": per_seed, "mean": {k: float(np.mean(v)) for k, v in values.items()},
             "std": {k: float(np.std(v)) for k, v in values.items()}, "primary": primary(task)}
