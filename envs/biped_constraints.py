@@ -29,7 +29,7 @@ simulations. The force is that of the control step rather than the first substep
 torque jump puts 7% of the demonstrations' own steps above 400 N (0.8% after the step).
 E[.] is over valid steps and options with weights gamma; tol = 1e-3 leaves room for float
 noise and for demonstrations that themselves touch a limit. Multipliers start at
-lambda_phys = 0.01 (the issue's value) and move by projected dual ascent like every
+lambda_phys = 0.01 (the value the biped task specifies) and move by projected dual ascent like every
 constraint of the core (spffo_jax/constraints.py); their values and violation rates are
 logged every epoch in metrics.jsonl.
 """

@@ -36,7 +36,8 @@ velocities, command speeds U[0.3, 0.5], 1000 control steps = 20 s per episode):
 Robust to action noise, which is what imitation needs (a learner's errors are such noise):
 executing action + N(0, 0.1^2) per step, 20 s episodes, the defaults keep 69% of 32 episodes
 upright (`biped_walk.py --episodes 32 --action-noise 0.1`; 79% of 24 in the grid's draw), where
-the session-1 gains (k_pitch 3, k_roll 1, k_roll_d 0.1, 0.5 m/s) kept 0% (38% at noise 0.05). Found by a grid over the gains under that noise: roll
+the earlier gains (before commit 5c2b6f1, 2026-12-12: k_pitch 3, k_roll 1, k_roll_d 0.1, 0.5 m/s)
+kept 0% (38% at noise 0.05). Found by a grid over the gains under that noise: roll
 stiffness and damping (3, 0.3) mattered most, then a slower command (0.4) and k_pitch 5;
 swing_power 1.25 (a softer touchdown) brings f_z back under 400 N, which the stiffer roll
 loop had pushed to 97% of steps; swing_power 2 holds f_z on 100% of steps but keeps only

@@ -1,4 +1,5 @@
-"""envs.biped_gait: the gait numbers of issue 8, on hand-made records and a short MJX rollout."""
+"""envs.biped_gait: the biped's gait numbers (falls, speed, Table 1 ranges, the torque asked), on hand-made
+records and a short MJX rollout."""
 
 import jax
 import jax.numpy as jnp

@@ -1,5 +1,5 @@
 <!-- spffo-jax biped: floating pelvis/torso and two 5-joint legs (hip yaw, hip roll,
-     hip pitch, knee, ankle pitch), 25.0 kg in all. Built for MJX speed (DESIGN.md 3):
+     hip pitch, knee, ankle pitch), 25.0 kg in all. Built for MJX speed (docs/design.md):
      only the feet collide, and only with the floor; 4 ms steps; Newton with few
      iterations. Torques come from envs/biped.py's software PD law through motors whose
      ctrlrange is the per-joint torque limit, so ctrl is a torque in N*m.

@@ -61,11 +61,11 @@ Where this module departs from the reference, and why:
     with a free log-std per option clamped to (-20, 0) and the mean to +-10, so that H-BC is
     SPFFO's own fit and the policy is SPFFO's function class. The critic is one tanh MLP
     with K outputs (the reference's OptionCritic file is not in our index). The
-    discriminator is one tanh MLP on [s, a, onehot(o_{t-1}), onehot(o_t)] (the issue's
+    discriminator is one tanh MLP on [s, a, onehot(o_{t-1}), onehot(o_t)] (the paper's
     form) rather than (K+1) K separate ReLU MLPs, one per (o_{t-1}, o_t).
   * pretraining: the reference's Option-GAIL runs default to use_pretrain=False and its
     pretraining loss (pre_train.py, policy_loss_option_v3) is not the likelihood; ours is
-    SPFFO's EM on the training demos (the issue's H-BC init); pretrain_epochs=0 gives the
+    SPFFO's EM on the training demos (the H-BC initialisation the paper describes); pretrain_epochs=0 gives the
     reference's random initialisation.
   * sampling: vectorised envs step in lock step for rollout_length steps, so the last step
     of a segment bootstraps with v_H of the next state (for both levels: o_T is not drawn
