@@ -1,7 +1,7 @@
 """Synthetic non-Markov demonstrations with a known hidden mode.
 
 ``switching_linear``: a point s in R^d driven by an expert that switches among M
-feedback laws on a hidden semi-Markov schedule (DESIGN.md section 4's recipe, on a
+feedback laws on a hidden semi-Markov schedule (docs/design.md section 4's recipe, on a
 system small enough to test in seconds):
 
     mode m has a goal g_m; goals lie evenly on a circle (d = 2) or spread on a sphere
@@ -164,6 +164,137 @@ def switching_linear(
         reward=reward.astype(np.float32),
         meta=meta,
     )
+
+
+def _finish(obs, act, mode, reward, lengths, meta) -> Demonstrations:
+    """Mask by `lengths`, zero the padding, and pack a Demonstrations."""
+    horizon = obs.shape[1]
+    mask = np.arange(horizon)[None, :] < lengths[:, None]
+    obs, act = obs * mask[..., None], act * mask[..., None]
+    reward, mode = reward * mask, mode * mask
+    returns = reward.sum(axis=1)
+    meta = {**meta, "expert_return_mean": float(returns.mean()), "expert_return_std": float(returns.std())}
+    return Demonstrations.create(obs=obs.astype(np.float32), act=act.astype(np.float32), mask=mask,
+                                 mode=mode.astype(np.int32), reward=reward.astype(np.float32), meta=meta)
+
+
+def _lengths(rng, n, horizon, min_length):
+    if min_length is None:
+        return np.full(n, horizon)
+    if not 1 <= min_length <= horizon:
+        raise ValueError(f"need 1 <= min_length <= horizon, got {min_length}")
+    return rng.integers(min_length, horizon + 1, size=n)
+
+
+def point_mass(num_trajectories: int = 64, horizon: int = 200, num_modes: int = 3, seed: int = 0, *,
+               min_duration: int = 20, max_duration: int = 60, kp: float = 2.0, kd: float = 2.0,
+               action_noise: float = 0.1, dt: float = 0.1, goal_radius: float = 1.5, start_scale: float = 0.1,
+               min_length: int | None = None) -> Demonstrations:
+    """A 2-D point mass (position p and velocity v observed) whose expert steers, by acceleration,
+    towards one of M goals that switch on a hidden semi-Markov schedule:
+
+        a_t = kp (g_{m_t} - p_t) - kd v_t + N(0, action_noise^2 I),   v_{t+1} = v_t + dt a_t,
+        p_{t+1} = p_t + dt v_{t+1}.
+
+    Unlike `switching_linear` the velocity is in the state, so the state partly gives the active
+    goal away (the mass moves towards it), as on the locomotion tasks; the action still
+    depends on the hidden goal at any state."""
+    if num_trajectories < 1 or horizon < 1 or num_modes < 1 or not 1 <= min_duration <= max_duration:
+        raise ValueError("need num_trajectories, horizon, num_modes >= 1 and 1 <= min_duration <= max_duration")
+    params = dict(num_trajectories=num_trajectories, horizon=horizon, num_modes=num_modes, min_duration=min_duration,
+                  max_duration=max_duration, kp=kp, kd=kd, action_noise=action_noise, dt=dt, goal_radius=goal_radius,
+                  start_scale=start_scale, min_length=min_length)
+    rng = np.random.default_rng(seed)
+    n = num_trajectories
+    g = goals(num_modes, 2, goal_radius, rng)
+    mode = np.stack([mode_schedule(horizon, num_modes, min_duration, max_duration, rng) for _ in range(n)])
+    obs, act = np.empty((n, horizon, 4)), np.empty((n, horizon, 2))
+    p, v = start_scale * rng.normal(size=(n, 2)), np.zeros((n, 2))
+    for t in range(horizon):
+        a = kp * (g[mode[:, t]] - p) - kd * v + action_noise * rng.normal(size=(n, 2))
+        obs[:, t], act[:, t] = np.concatenate([p, v], axis=1), a
+        v = v + dt * a
+        p = p + dt * v
+    reward = -((g[mode] - obs[..., :2]) ** 2).sum(-1) - _ACTION_COST * (act**2).sum(-1)
+    meta = {"task": "point_mass", "generator": "spffo_jax.synthetic.point_mass", "seed": int(seed), "params": params,
+            "goals": g.tolist(), "observation": "(p_t, v_t) (the goal is hidden)"}
+    return _finish(obs, act, mode, reward, _lengths(rng, n, horizon, min_length), meta)
+
+
+def hidden_stage(num_trajectories: int = 64, horizon: int = 200, num_modes: int = 3, seed: int = 0, *,
+                 min_duration: int = 20, max_duration: int = 60, stage_gap: float = 1.0, stage_noise: float = 0.5,
+                 kp: float = 2.0, kd: float = 2.0, action_noise: float = 0.1, dt: float = 0.1,
+                 wander_every: int = 40, wander_radius: float = 1.0, min_length: int | None = None) -> Demonstrations:
+    """A stage that no Markov policy can infer from the state, velocities included.
+
+    A 2-D point mass (p, v observed) is steered by acceleration u_t towards a wander point that
+    is redrawn every `wander_every` steps independently of the stage, so the state's
+    distribution is the same in every stage. The action has a third component, a command
+    z_t ~ N(stage_gap * m_t, stage_noise^2) that depends on the hidden stage m_t only (think
+    of a gripper or a tool setting) and does not move the mass:
+
+        a_t = (kp (w_t - p_t) - kd v_t + N(0, action_noise^2 I),  z_t).
+
+    With stage_noise = stage_gap / 2 one step's z says little about the stage (neighbouring
+    stages overlap), so recovering it needs the stage's persistence over time."""
+    if num_trajectories < 1 or horizon < 1 or num_modes < 1 or not 1 <= min_duration <= max_duration:
+        raise ValueError("need num_trajectories, horizon, num_modes >= 1 and 1 <= min_duration <= max_duration")
+    params = dict(num_trajectories=num_trajectories, horizon=horizon, num_modes=num_modes, min_duration=min_duration,
+                  max_duration=max_duration, stage_gap=stage_gap, stage_noise=stage_noise, kp=kp, kd=kd,
+                  action_noise=action_noise, dt=dt, wander_every=wander_every, wander_radius=wander_radius,
+                  min_length=min_length)
+    rng = np.random.default_rng(seed)
+    n = num_trajectories
+    mode = np.stack([mode_schedule(horizon, num_modes, min_duration, max_duration, rng) for _ in range(n)])
+    obs, act, reward = np.empty((n, horizon, 4)), np.empty((n, horizon, 3)), np.empty((n, horizon))
+    p, v = np.zeros((n, 2)), np.zeros((n, 2))
+    w = wander_radius * rng.uniform(-1, 1, size=(n, 2))
+    for t in range(horizon):
+        if t and t % wander_every == 0:
+            w = wander_radius * rng.uniform(-1, 1, size=(n, 2))
+        u = kp * (w - p) - kd * v + action_noise * rng.normal(size=(n, 2))
+        z = stage_gap * mode[:, t] + stage_noise * rng.normal(size=n)
+        obs[:, t], act[:, t] = np.concatenate([p, v], axis=1), np.concatenate([u, z[:, None]], axis=1)
+        reward[:, t] = -((w - p) ** 2).sum(-1) - _ACTION_COST * (u**2).sum(-1)  # tracking the wander point
+        v = v + dt * u
+        p = p + dt * v
+    meta = {"task": "hidden_stage", "generator": "spffo_jax.synthetic.hidden_stage", "seed": int(seed),
+            "params": params, "observation": "(p_t, v_t) (the stage is hidden and independent of the state)"}
+    return _finish(obs, act, mode, reward, _lengths(rng, n, horizon, min_length), meta)
+
+
+GENERATORS = {"switching_linear": switching_linear, "point_mass": point_mass, "hidden_stage": hidden_stage}
+
+
+def oracle_log_emit(ds: Demonstrations) -> np.ndarray:
+    """log p(a_t | s_t, m_t = k) [N, T, M] under the generator's own action model: what a model
+    given the true mode can know, for deciding whether an instance is identifiable at all."""
+    meta = ds.meta
+    name = str(meta.get("generator", "")).rsplit(".", 1)[-1]
+    if name not in GENERATORS or "params" not in meta:
+        raise ValueError(f"no oracle for generator {meta.get('generator')!r}: the dataset must come from "
+                         f"spffo_jax.synthetic ({', '.join(GENERATORS)}) with its params in meta")
+    prm = meta["params"]
+    obs, act = np.asarray(ds.obs, float), np.asarray(ds.act, float)
+    m = prm["num_modes"]
+
+    def gauss(x, mean, std):
+        return np.sum(-0.5 * ((x - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi), axis=-1)
+
+    if name == "switching_linear":
+        g = np.asarray(meta["goals"])
+        means = prm["gain"] * (g[None, None] - obs[:, :, None, :])
+        return gauss(act[:, :, None, :], means, prm["action_noise"])
+    if name == "point_mass":
+        g = np.asarray(meta["goals"])
+        p, v = obs[..., None, :2], obs[..., None, 2:]
+        means = prm["kp"] * (g[None, None] - p) - prm["kd"] * v
+        return gauss(act[:, :, None, :], means, prm["action_noise"])
+    if name == "hidden_stage":
+        z = act[..., 2:3]
+        centres = prm["stage_gap"] * np.arange(m)[None, None, :, None]
+        return gauss(z[:, :, None, :], centres, prm["stage_noise"])  # u does not depend on the stage
+    raise ValueError(f"no oracle for generator {meta['generator']!r}")
 
 
 def markov_control(num_trajectories: int = 256, horizon: int = 200, obs_dim: int = 2, seed: int = 0, **kwargs):
