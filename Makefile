@@ -29,11 +29,14 @@ install: ## create .venv and install the package with its pinned dependencies (a
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[test]"
 
+# Two workers, each test module on one (its module-scoped compiled functions are shared
+# there): XLA compiles on one thread, so two halve the wall time on 2 cores.
+TEST_WORKERS ?= 2
 test: ## the fast test suite (CPU, tiny problems; what CI runs)
-	$(PY) -m pytest tests -m "not slow"
+	$(PY) -m pytest tests -m "not slow" -n $(TEST_WORKERS) --dist loadfile
 
 test-all: ## every test, the slow end-to-end MJX runs included
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 # TASK=synthetic (the default) fits SPFFO on a generated switching-linear-system dataset with a
 # hidden mode; any other TASK reads data/demos/$(TASK).npz and evaluates in the MJX env (a task

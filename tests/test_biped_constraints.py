@@ -86,6 +86,7 @@ def demo_states():
     return obs, act, mask, bc.contact_linearisation(obs, act, mask)
 
 
+@pytest.mark.slow
 def test_contact_linearisation_is_the_simulated_force_and_tracks_fresh_solves(demo_states):
     obs, act, mask, lin = demo_states
     assert lin["force"].shape == (2, 8, 2, 3) and lin["jacobian"].shape == (2, 8, 2, 3, 10)
@@ -133,8 +134,8 @@ def test_table1_constraints_change_a_fit():
     ds = Demonstrations.create(obs, act, np.ones((n, t), bool), meta={"task": "biped"})
     base = dict(num_options=2, hidden_sizes=(16,), batch_size=8, max_epochs=300, eval_every=100, patience=None,
                 learning_rate=3e-3, min_usage=None, test_fraction=0.25)
-    free = spffo.fit(ds, spffo.Config(**base), progress=False)
-    held = spffo.fit(ds, spffo.Config(**base, task_constraints=bc.table1_constraints(step_size=5.0, contact=False)),
+    free = spffo.fit(ds, spffo.Config(restarts=1, **base), progress=False)
+    held = spffo.fit(ds, spffo.Config(restarts=1, **base, task_constraints=bc.table1_constraints(step_size=5.0, contact=False)),
                      progress=False)
 
     def excess(result):

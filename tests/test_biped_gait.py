@@ -61,6 +61,7 @@ def test_torque_demand_beyond_a_limit_counts_on_alive_steps_only():
     assert s["table1_within_fraction"] == 1.0  # the applied (clipped) torques are within
 
 
+@pytest.mark.slow
 def test_record_a_standing_policy_in_mjx(tmp_path):
     env = biped.Biped(episode_length=11)
 
@@ -79,6 +80,7 @@ def test_record_a_standing_policy_in_mjx(tmp_path):
     assert (tmp_path / "g.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_a_recorder_compiles_once_for_params_of_the_same_shapes():
     env = biped.Biped(episode_length=11)
     traces = []

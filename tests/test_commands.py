@@ -81,6 +81,7 @@ def test_speed_command_observation_and_reward(swimmer):
     assert modes[:3] == [modes[0]] * 3 and modes[3] != modes[0]  # segments of exactly 3 steps
 
 
+@pytest.mark.slow
 def test_hidden_stage_rests_with_zero_action(swimmer):
     env = commands.HiddenStage(swimmer, commands.Schedule(2, min_steps=2, max_steps=2))
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))

@@ -25,6 +25,7 @@ def tiny_expert(tmp_path_factory):
     return out, card
 
 
+@pytest.mark.slow
 def test_train_experts_writes_params_and_card(tiny_expert):
     out, card = tiny_expert
     saved = json.loads((out / "swimmer.json").read_text())
@@ -35,6 +36,7 @@ def test_train_experts_writes_params_and_card(tiny_expert):
     assert saved["network"]["observation_size"] == envs.make("swimmer").observation_size + 3  # + command one-hot
 
 
+@pytest.mark.slow
 def test_loaded_expert_acts_deterministically(tiny_expert):
     out, _ = tiny_expert
     expert = experts.load("swimmer", out)
@@ -53,6 +55,7 @@ def test_missing_expert_says_how_to_train_one(tmp_path):
         experts.load("ant", tmp_path)
 
 
+@pytest.mark.slow
 def test_make_demos_hides_the_command(tiny_expert, tmp_path):
     out, _ = tiny_expert
     make_demos.main(["--tasks", "swimmer", "--num", "4", "--horizon", "40", "--out", str(tmp_path),
@@ -105,6 +108,7 @@ def test_shipped_dataset_is_valid(path):
             assert seen["accuracy"] <= seen["majority"] + 0.2
 
 
+@pytest.mark.slow
 def test_biped_noise_is_executed_but_not_recorded():
     """DART-style demos: the env sees expert action + noise, the dataset keeps the expert's action."""
     clean = make_demos.biped_trajectories(2, 12, seed=0, markov=False)

@@ -84,7 +84,16 @@ def tasks():
     return get
 
 
-@pytest.mark.parametrize("name", TASKS)
+# One Brax task (walker2d) and the swimmer port in the fast suite; every other task is the
+# same code path with another model, compiled in the slow suite.
+FAST_TASKS = ("walker2d", "swimmer")
+
+
+def _slow_unless_fast(names):
+    return [n if n in FAST_TASKS else pytest.param(n, marks=pytest.mark.slow) for n in names]
+
+
+@pytest.mark.parametrize("name", _slow_unless_fast(TASKS))
 def test_task_reset_step_shapes_finite_deterministic(tasks, name):
     t = tasks(name)
     env = t.env
@@ -108,7 +117,7 @@ def test_task_reset_step_shapes_finite_deterministic(tasks, name):
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("name", sorted(FALLS))
+@pytest.mark.parametrize("name", _slow_unless_fast(sorted(FALLS)))
 def test_forced_fall_sets_done(tasks, name):
     t = tasks(name)  # same compiled program as above, perturbed qpos
     idx, delta = FALLS[name]
@@ -117,6 +126,7 @@ def test_forced_fall_sets_done(tasks, name):
     assert (done[0] == 1).all(), done
 
 
+@pytest.mark.slow
 def test_swimmer_matches_mujoco_c():
     """MJX swimmer vs mujoco.mj_step on the same MjModel, initial state and controls."""
     env = envs.make("swimmer")
@@ -256,6 +266,7 @@ def test_rollout_deterministic_and_cached():
         rollout(COUNTDOWN, noisy_policy, 0.0, key, E_TOY)
 
 
+@pytest.mark.slow
 def test_rollout_real_env_hopper():
     """A real MJX rollout: random-ish actions make the hopper fall before T."""
     env = envs.make("hopper")

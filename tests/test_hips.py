@@ -144,6 +144,7 @@ def test_reinforce_learns_the_subgoal_structure(fitted, switching):
     _check_learned(fitted, switching, min_f1=0.8)
 
 
+@pytest.mark.slow
 def test_exact_gradient_learns_it_too(switching):
     cfg = dataclasses.replace(CFG, detector_gradient="exact", max_epochs=100, eval_every=25)
     _check_learned(hips.fit(switching, cfg, seeds=[0]), switching, min_f1=0.8)

@@ -155,7 +155,8 @@ def long_chain(num_steps, num_options, seed):
 FB_BLOCKED_32 = jax.jit(functools.partial(inference.forward_backward_parallel, block_size=32))
 
 
-@pytest.mark.parametrize("fb,num_options", [(FB, 64), (FB_PAR, 8), (FB_BLOCKED_32, 8)])
+@pytest.mark.parametrize("fb,num_options", [(FB, 64), pytest.param(FB_PAR, 8, marks=pytest.mark.slow),
+                                             pytest.param(FB_BLOCKED_32, 8, marks=pytest.mark.slow)])
 def test_numerically_robust_at_twenty_thousand_steps(fb, num_options):
     args = long_chain(20_000, num_options, seed=num_options)
     post = fb(*args)
@@ -212,7 +213,7 @@ def test_parallel_agrees_with_sequential_on_a_long_batch():
     np.testing.assert_allclose(np.asarray(par.log_likelihood), np.asarray(seq.log_likelihood), rtol=1e-5)
 
 
-@pytest.mark.parametrize("num_options", [3, 8, 12])
+@pytest.mark.parametrize("num_options", [3, pytest.param(8, marks=pytest.mark.slow), 12])
 def test_both_forms_of_the_log_semiring_product(num_options):
     """K <= 8 takes the unrolled elementwise product, larger K the reduction: both exact."""
     args = long_chain(300, num_options, seed=num_options)

@@ -159,6 +159,7 @@ def swimmer_fit(swimmer):
     return result, calls
 
 
+@pytest.mark.slow
 def test_tiny_swimmer_run_is_finite_for_a_vmapped_seed_axis(swimmer, swimmer_fit):
     env, ds = swimmer
     result, calls = swimmer_fit

@@ -50,7 +50,7 @@ def _brute_force(log_pi_h, log_beta, log_cont, log_emit):
     return np.log(total), o_marg / total, b_marg / total
 
 
-@pytest.mark.parametrize("T,K", [(4, 2), (3, 3)])
+@pytest.mark.parametrize("T,K", [pytest.param(4, 2, marks=pytest.mark.slow), (3, 3)])
 def test_joint_chain_matches_brute_force(T, K):
     heads = _random_heads(jax.random.PRNGKey(T * 10 + K), T, K)
     chain = pffo.joint_chain(*heads)
