@@ -312,6 +312,10 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
         if expert_r is not None and random_r is not None and expert_r != random_r:
             score = (per_seed - random_r) / (expert_r - random_r)
             s[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
+        info = getattr(r, "info", None) or {}
+        if "success" in info:  # the staged tasks: the episode met its goal at some valid step
+            done = np.any(np.asarray(info["success"]) & np.asarray(r.mask), axis=-1)
+            s[f"success_{name}"] = {**evaluation.over_seeds(done.mean(-1)), "episodes_per_seed": plan.episodes}
     s["fidelity"] = fidelity.report(plan.args.task, plan.ds, final["deterministic"])
     if plan.args.task == "biped" and (plan.args.gait_episodes is None or plan.args.gait_episodes > 0):
         gait_episodes = plan.args.gait_episodes or (16 if jax.default_backend() == "cpu" else 64)
@@ -356,6 +360,8 @@ def final_line(s: dict, out: Path) -> str:
             if s.get(key) is not None]
     if refs:
         line += f" ({', '.join(refs)})"
+    if s.get("success_deterministic"):
+        line += f", success {100 * s['success_deterministic']['mean']:.0f}%"
     if s.get("option_accuracy"):
         line += f", option accuracy {s['option_accuracy']['mean']:.2f}"
     if s.get("gait"):

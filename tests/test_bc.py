@@ -15,7 +15,7 @@ def markov_ds():
 
 
 def test_spffo_with_one_option_has_exactly_the_bc_likelihood(markov_ds):
-    cfg = spffo.Config(num_options=1, hidden_sizes=(16,), min_usage=None)
+    cfg = spffo.Config(restarts=1, num_options=1, hidden_sizes=(16,), min_usage=None)
     state = spffo.init_state(cfg, markov_ds, jax.random.PRNGKey(0))
     model = bc.GaussianPolicy(markov_ds.act_dim, (16,))
     bc_params = model.init(jax.random.PRNGKey(1), jnp.zeros((1, markov_ds.obs_dim)))
@@ -32,7 +32,7 @@ def test_bc_learns_and_matches_spffo_k1(markov_ds):
     res = bc.fit(markov_ds, cfg, seeds=[0, 1])
     untrained = bc.fit(markov_ds, bc.Config(hidden_sizes=(32,), max_epochs=1, eval_every=1, learning_rate=1e-9))
     assert np.all(res.best_heldout > untrained.best_heldout[0] + 1.0)  # it learned, by a wide margin
-    k1 = spffo.fit(markov_ds, spffo.Config(num_options=1, hidden_sizes=(32,), max_epochs=400, eval_every=20,
+    k1 = spffo.fit(markov_ds, spffo.Config(restarts=1, num_options=1, hidden_sizes=(32,), max_epochs=400, eval_every=20,
                                            patience=None, learning_rate=3e-3, min_usage=None), seeds=[0, 1],
                    progress=False)
     assert abs(float(np.mean(res.best_heldout)) - float(np.mean(k1.best_heldout))) < 0.15

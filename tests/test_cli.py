@@ -13,7 +13,7 @@ from spffo_jax import cli, synthetic, train
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--options", "2", "--hidden", "8", "--batch-size", "8", "--max-epochs", "4", "--eval-every", "2",
-        "--no-progress"]
+        "--no-progress", "--restarts", "1"]
 
 
 def test_spffo_lists_its_commands_and_refuses_unknown_ones(capsys):

@@ -14,7 +14,7 @@ from spffo_jax import experiment, methods
 
 TASK = "patrol"  # a point mass in MJX: compiles in seconds, unlike the biped
 COMMON = ["--task", TASK, "--max-epochs", "20", "--eval-every", "10", "--eval-every-epochs", "10",
-          "--eval-episodes", "2", "--episode-length", "15", "--no-progress"]
+          "--eval-episodes", "2", "--episode-length", "15", "--no-progress", "--restarts", "1"]
 
 
 def _demos(num, horizon, seed, env):
@@ -57,6 +57,10 @@ def test_summary_has_returns_scores_recovery_and_provenance(run):
     for key in ("commit", "device", "date", "run"):  # every stored result names its run, device and commit
         assert s[key], key
     assert "gait" not in s  # the biped's report only
+    # A staged task also scores success: per seed the fraction of its episodes that met the goal.
+    sr = s["success_deterministic"]
+    assert len(sr["per_seed"]) == 2 and sr["episodes_per_seed"] == 2
+    assert all(x in (0.0, 0.5, 1.0) for x in sr["per_seed"])
 
 
 def test_evaluations_between_chunks_and_files(run):
@@ -127,7 +131,8 @@ def test_resume_checks_the_settings_and_continues(demos, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("method,name", [
-    ("bc", "BC"), ("pffo", "PFFO K=2"), ("iswbc", "ISW-BC"),
+    ("bc", "BC"), pytest.param("pffo", "PFFO K=2", marks=pytest.mark.slow),
+    pytest.param("iswbc", "ISW-BC", marks=pytest.mark.slow),
     pytest.param("spffo_plain", "SPFFO (plain EM) K=2", marks=pytest.mark.slow),
     pytest.param("hips", "HIPS", marks=pytest.mark.slow), pytest.param("dvl", "DVL", marks=pytest.mark.slow)])
 def test_baselines_run_through_the_same_pipeline(demos, tmp_path, method, name):
@@ -212,7 +217,7 @@ def test_the_biped_pipeline_with_constraints_and_gait_report(tmp_path):
     assert experiment.main(["--task", "biped", "--data", str(root / "biped.npz"), "--max-epochs", "20",
                             "--eval-every", "10", "--eval-every-epochs", "10", "--eval-episodes", "2",
                             "--episode-length", "20", "--seeds", "0", "1", "--out", str(out), "--no-progress",
-                            "--gait-episodes", "3"]) == 0
+                            "--gait-episodes", "3", "--restarts", "1"]) == 0
     s = json.loads((out / "summary.json").read_text())
     gait = s["gait"]  # the biped's gait report: per seed, 3 episodes of the evaluation horizon
     assert gait["episodes_per_seed"] == 3 and gait["seconds"] == pytest.approx(20 * 0.02)

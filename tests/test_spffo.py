@@ -20,7 +20,7 @@ def small_ds():
 
 @pytest.fixture(scope="module")
 def small_cfg():
-    return spffo.Config(num_options=3, hidden_sizes=(16, 16), batch_size=4, max_epochs=4, eval_every=2, patience=None)
+    return spffo.Config(restarts=1, num_options=3, hidden_sizes=(16, 16), batch_size=4, max_epochs=4, eval_every=2, patience=None)
 
 
 def test_fisher_identity_grad_of_log_likelihood_equals_grad_of_q(small_ds, small_cfg):
@@ -64,7 +64,7 @@ def test_head_smoothing_spreads_the_low_level_weights_over_options_on_valid_step
     np.testing.assert_allclose(float(spffo.expected_log_likelihood(chain, post, 1.0)) - rest,
                                emit[np.asarray(mask)].sum() / k, rtol=1e-5)
     with pytest.raises(ValueError, match="head_smoothing"):
-        spffo.Config(head_smoothing=1.5)
+        spffo.Config(restarts=1, head_smoothing=1.5)
 
 
 def test_train_step_ignores_padded_steps(small_ds, small_cfg):
@@ -86,6 +86,7 @@ def test_train_step_ignores_padded_steps(small_ds, small_cfg):
     assert step._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_parallel_e_step_gives_the_same_update(small_ds, small_cfg):
     batch = spffo.make_batch(small_ds, np.arange(4))
     state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
@@ -98,6 +99,7 @@ def test_parallel_e_step_gives_the_same_update(small_ds, small_cfg):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_vmap_over_seeds_equals_separate_runs(small_ds, small_cfg):
     joint = spffo.fit(small_ds, small_cfg, seeds=(3, 5), progress=False)
     for i, seed in enumerate((3, 5)):
@@ -126,11 +128,11 @@ def test_dual_ascent_enforces_a_task_constraint(small_ds):
     task = cons.Constraint("mean_action", mean_action_bound, step_size=0.5)
     base = dict(num_options=2, hidden_sizes=(16,), batch_size=12, max_epochs=300, eval_every=50, patience=None,
                 min_usage=None, learning_rate=3e-3)
-    free = spffo.make_train_chunk(spffo.Config(**base), 12, 300)
-    held = spffo.make_train_chunk(spffo.Config(**base, task_constraints=(task,)), 12, 300)
+    free = spffo.make_train_chunk(spffo.Config(restarts=1, **base), 12, 300)
+    held = spffo.make_train_chunk(spffo.Config(restarts=1, **base, task_constraints=(task,)), 12, 300)
     data = spffo.make_batch(small_ds, np.arange(12))
-    s_free = spffo.init_state(spffo.Config(**base), small_ds, jax.random.PRNGKey(0))
-    s_held = spffo.init_state(spffo.Config(**base, task_constraints=(task,)), small_ds, jax.random.PRNGKey(0))
+    s_free = spffo.init_state(spffo.Config(restarts=1, **base), small_ds, jax.random.PRNGKey(0))
+    s_held = spffo.init_state(spffo.Config(restarts=1, **base, task_constraints=(task,)), small_ds, jax.random.PRNGKey(0))
     _, m_free = jax.jit(free)(s_free, data)
     s_held, m_held = jax.jit(held)(s_held, data)
     c = np.asarray(m_held["constraint/mean_action"])
@@ -164,6 +166,7 @@ def test_precomputed_features_travel_with_their_trajectories(small_ds, small_cfg
         jax.jit(spffo.make_train_chunk(cfg, 12, 1))(state, spffo.make_batch(small_ds, np.arange(12)))
 
 
+@pytest.mark.slow
 def test_precomputed_features_are_kept_for_a_resume(small_ds, small_cfg, tmp_path):
     """fit keeps what a constraint precomputes beside its checkpoints: a resume reads it back
     instead of computing it again; other trajectories get their own."""
@@ -211,7 +214,7 @@ def test_usage_constraint_prevents_collapse():
     data = spffo.make_batch(ds, np.arange(16))
     usage = {}
     for eps in (None, 0.2):
-        cfg = spffo.Config(num_options=3, hidden_sizes=(16,), batch_size=16, max_epochs=600, eval_every=600,
+        cfg = spffo.Config(restarts=1, num_options=3, hidden_sizes=(16,), batch_size=16, max_epochs=600, eval_every=600,
                            patience=None, min_usage=eps, usage_step_size=5.0, learning_rate=3e-3)
         states = jax.tree.map(lambda *xs: jnp.stack(xs), *[spffo.init_state(cfg, ds, jax.random.PRNGKey(s)) for s in (0, 1)])
         chunk = jax.jit(jax.vmap(spffo.make_train_chunk(cfg, 16, 600), in_axes=(0, None)))
@@ -223,11 +226,11 @@ def test_usage_constraint_prevents_collapse():
 
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="num_options"):
-        spffo.Config(num_options=0)
+        spffo.Config(restarts=1, num_options=0)
     with pytest.raises(ValueError, match="test_fraction"):
-        spffo.Config(test_fraction=1.5)
+        spffo.Config(restarts=1, test_fraction=1.5)
     with pytest.raises(ValueError, match="min_usage"):
-        spffo.Config(num_options=4, min_usage=0.3)
+        spffo.Config(restarts=1, num_options=4, min_usage=0.3)
 
 
 def test_model_rejects_data_of_other_dimensions(small_ds, small_cfg):
@@ -325,7 +328,7 @@ def recovery_data():
 @pytest.fixture(scope="module")
 def recovery_fit(recovery_data):
     # Only the number of options, the epochs and the seed: the defaults must do the rest.
-    return spffo.fit(recovery_data, spffo.Config(num_options=4, max_epochs=600, seed=0), progress=False)
+    return spffo.fit(recovery_data, spffo.Config(restarts=1, num_options=4, max_epochs=600, seed=0), progress=False)
 
 
 def test_spffo_recovers_hidden_modes_on_held_out_trajectories(recovery_data, recovery_fit):
@@ -339,7 +342,7 @@ def test_spffo_recovers_hidden_modes_on_held_out_trajectories(recovery_data, rec
 
 
 def test_spffo_beats_markov_bc_on_held_out_likelihood(recovery_data, recovery_fit):
-    bc = spffo.fit(recovery_data, spffo.Config(num_options=1, max_epochs=600, seed=0), progress=False)
+    bc = spffo.fit(recovery_data, spffo.Config(restarts=1, num_options=1, max_epochs=600, seed=0), progress=False)
     assert recovery_fit.best_heldout[0] > bc.best_heldout[0] + 0.5, (recovery_fit.best_heldout, bc.best_heldout)
     test = recovery_data.subset(recovery_fit.test_indices)
     # The reported held-out score is the per-step log-likelihood of the held-out trajectories.
@@ -360,7 +363,7 @@ def test_train_window_trains_on_pieces_of_the_trajectories(small_ds, small_cfg):
     # held-out scores are of whole trajectories either way
     assert short.best_heldout.shape == whole.best_heldout.shape == (1,)
     with pytest.raises(ValueError, match="train_window"):
-        spffo.Config(train_window=0)
+        spffo.Config(restarts=1, train_window=0)
 
 
 def test_only_constraints_that_ask_for_it_are_differentiated_through_the_e_step(small_ds, small_cfg):

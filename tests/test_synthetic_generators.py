@@ -330,7 +330,7 @@ def test_spffo_recovers_point_mass_goals():
     from spffo_jax import spffo
 
     ds = point_mass(num_trajectories=20, horizon=60, num_modes=2, seed=0, min_duration=10, max_duration=25)
-    cfg = spffo.Config(num_options=2, hidden_sizes=(32, 32), batch_size=16, max_epochs=100, eval_every=50,
+    cfg = spffo.Config(restarts=1, num_options=2, hidden_sizes=(32, 32), batch_size=16, max_epochs=100, eval_every=50,
                        patience=None, learning_rate=3e-3)
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     test = ds.subset(result.test_indices)

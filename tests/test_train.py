@@ -15,7 +15,7 @@ from flax import serialization
 from spffo_jax import synthetic
 
 CLI = [sys.executable, "-m", "spffo_jax.train"]
-COMMON = ["--options", "3", "--hidden", "16", "--batch-size", "8", "--eval-every", "5", "--no-progress"]
+COMMON = ["--options", "3", "--hidden", "16", "--batch-size", "8", "--eval-every", "5", "--no-progress", "--restarts", "1"]
 
 
 @pytest.fixture(scope="module")

@@ -177,7 +177,7 @@ class Config(_fit.TrainConfig):
 
 def _spffo_config(cfg: Config, max_epochs: int = 1) -> spffo.Config:
     """The SPFFO config whose model is this policy and whose fit is the H-BC pretraining."""
-    return spffo.Config(num_options=cfg.num_options, hidden_sizes=tuple(cfg.hidden_sizes),
+    return spffo.Config(restarts=1, num_options=cfg.num_options, hidden_sizes=tuple(cfg.hidden_sizes),
                         learning_rate=cfg.learning_rate, batch_size=cfg.batch_size, max_epochs=max_epochs,
                         grad_clip=cfg.grad_clip, patience=None, eval_every=min(10, max_epochs),
                         test_fraction=cfg.test_fraction, split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
