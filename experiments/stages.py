@@ -1,0 +1,282 @@
+"""Success on the staged memory tasks: the expert, flat BC, the oracle, and the learners with options.
+
+    .venv/bin/python experiments/stages.py --methods Expert BC "Oracle (BC + true stage)" --seeds 0 1 2 3 4
+    .venv/bin/python experiments/stages.py --tasks patrol --methods SPFFO --seeds 0 --figure
+    .venv/bin/python experiments/stages.py --tasks cue --seeds 0 --episodes 16 --max-epochs 200 --out /tmp/s
+
+For each task of envs.registry.STAGED_NAMES it reads data/demos/<task>.npz (the stage dropped
+from obs) and <task>_markov.npz (the stage appended as a one-hot), builds one policy per seed
+with each chosen method of METHODS, rolls it out in the MJX env (``envs.rollout``: episodes
+vmapped, one jitted program per policy and env) and scores success with the env's own
+bookkeeping (``envs.pointmass.episode_success``). Every result is appended to
+OUT/stages_runs.jsonl, and OUT/stages.md (one row per method, one column per task, success in
+percent as mean ± std over seeds) is rewritten from all of its lines, so methods can be run
+in separate invocations; ``--figure`` draws OUT/stages_paths.png (paths of this invocation's
+methods).
+
+A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
+seed]``; the learners of spffo_jax.methods enter through ``registry``. The flat policy must do
+visibly worse than the oracle, or the task does not test memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+import envs  # noqa: E402
+from envs import pointmass  # noqa: E402
+from envs.registry import STAGED_NAMES  # noqa: E402
+from spffo_jax import data as D  # noqa: E402
+from spffo_jax import methods, summary  # noqa: E402
+from spffo_jax.baselines import bc  # noqa: E402
+
+
+class Data(NamedTuple):
+    demos: D.Demonstrations  # stage not in obs
+    markov: D.Demonstrations  # stage appended to obs as a one-hot
+
+
+class Policy(NamedTuple):
+    """What ``envs.rollout`` needs: the env it acts in (the oracle's shows the stage)."""
+
+    env: Any
+    policy_fn: Callable
+    params: Any
+    init_carry: Callable | None
+
+
+def expert(task, data: Data, seeds, opts) -> list[Policy]:
+    """The scripted expert, reading the true stage (its seeds differ only in the episodes)."""
+    env = pointmass.StageObservation(envs.make(task))
+    params, init_carry, policy_fn = env.expert
+    return [Policy(env, policy_fn, params, init_carry) for _ in seeds]
+
+
+def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
+    cfg = bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window)
+    result = bc.fit(ds, cfg, seeds=seeds)
+    _, init_carry, policy_fn = bc.make_policy(result)
+    return [Policy(env, policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
+            for i in range(len(seeds))]
+
+
+def flat_bc(task, data: Data, seeds, opts) -> list[Policy]:
+    """BC on the demos: a Markov policy of the observation alone."""
+    return _bc_policies(data.demos, envs.make(task), seeds, opts)
+
+
+def oracle(task, data: Data, seeds, opts) -> list[Policy]:
+    """BC on the Markov control (obs + stage one-hot), acting with the env's own true stage."""
+    return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
+
+
+def registry(key: str) -> Callable[..., list[Policy]]:
+    """A learner of spffo_jax.methods fitted on the demos (stage not in obs), every seed in one
+    program; methods with options get one option per stage. Its deterministic policy acts."""
+
+    def fit(task, data: Data, seeds, opts) -> list[Policy]:
+        method = methods.get(key)
+        fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window)
+        if method.has_options:
+            fields["num_options"] = envs.make(task).num_stages
+        result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
+        init_carry, policy_fn = method.policies(result)["deterministic"]
+        return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
+                for i in range(len(seeds))]
+
+    fit.__doc__ = f"{key} through spffo_jax.methods"
+    return fit
+
+
+#: Row name -> method; the learners' rows are named as in Table 2.
+METHODS: dict[str, Callable[..., list[Policy]]] = {
+    "Expert": expert,
+    "BC": flat_bc,
+    "Oracle (BC + true stage)": oracle,
+    **{methods.get(k).label: registry(k) for k in ("spffo", "spffo_plain", "pffo", "hips")},
+}
+
+
+def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False):
+    """Success rate of ``episodes`` episodes (and the rollout, if ``trajectory``)."""
+    out = envs.rollout(policy.env, policy.policy_fn, policy.params, jax.random.PRNGKey(10_000 + seed), episodes,
+                       init_carry=policy.init_carry, return_trajectory=True)
+    rate = float(pointmass.episode_success(out.info, out.mask).mean())
+    return (rate, out) if trajectory else rate
+
+
+def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -> tuple[dict, dict]:
+    """{method: {task: [success per seed]}}, and {(method, task): rollout of the first seed} for
+    the figure. With `runs_path`, every (task, method) result is appended there as it finishes
+    (one JSON line per seed, with the commit), so a cut run keeps what it measured."""
+    results = {m: {} for m in methods}
+    rollouts = {}
+    prov = summary.provenance()
+    for task in tasks:
+        data = Data(D.Demonstrations.load(Path(opts.data) / f"{task}.npz"),
+                    D.Demonstrations.load(Path(opts.data) / f"{task}_markov.npz"))
+        for name in methods:
+            t0 = time.perf_counter()
+            policies = METHODS[name](task, data, seeds, opts)
+            rates = []
+            for seed, policy in zip(seeds, policies):
+                rate, out = evaluate(policy, opts.episodes, seed, trajectory=True)
+                rates.append(rate)
+                if seed == seeds[0]:
+                    rollouts[(name, task)] = jax.tree.map(np.asarray, out)
+            results[name][task] = rates
+            wall = time.perf_counter() - t0
+            log(f"{task:7s} {name:26s} success {100 * np.mean(rates):5.1f} ± {100 * np.std(rates):4.1f} %  "
+                f"{wall:5.0f} s", flush=True)
+            if runs_path is not None:
+                with open(runs_path, "a") as f:
+                    f.writelines(json.dumps({"task": task, "method": name, "seed": int(seed), "success": float(r),
+                                             "episodes": opts.episodes, "max_epochs": opts.max_epochs,
+                                             "option_window": opts.option_window, "wall_s": wall,
+                                             "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
+                                 + "\n" for seed, r in zip(seeds, rates))
+    return results, rollouts
+
+
+def read_runs(path: Path) -> dict:
+    """{method: {task: [success per seed]}} from every line of `path` (a later line for the same
+    (task, method, seed) replaces an earlier one), in METHODS' order."""
+    latest = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                latest[(r["method"], r["task"], r["seed"])] = r
+    out = {}
+    for name in METHODS:
+        for (m, task, _), r in sorted(latest.items(), key=lambda kv: kv[0][2]):
+            if m == name:
+                out.setdefault(name, {}).setdefault(task, []).append(r["success"])
+    return out
+
+
+def table(results: dict, tasks) -> list[str]:
+    lines = ["| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for name, per_task in results.items():
+        cells = [f"{100 * np.mean(per_task[t]):.1f} ± {100 * np.std(per_task[t]):.1f}" if t in per_task else ""
+                 for t in tasks]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_markdown(path: Path, results: dict, tasks, opts) -> None:
+    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates) + f" ({len(rates)} seeds)"
+                for name, per_task in results.items() for t, rates in per_task.items()]
+    text = ["# Success on the staged memory tasks", "",
+            "Written by `experiments/stages.py` from every run recorded in `stages_runs.jsonl` (one line per "
+            "task, method and seed, with its commit, device and date). Success in percent of the MJX episodes "
+            "of each seed, mean ± std over the seeds listed below. Patrol: the first 4 target visits are each the "
+            "next in the cycle (`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`). "
+            "BC sees the observation only; the oracle is the same BC given the true stage as a one-hot, trained on "
+            "the Markov control demos and acting with the env's own stage; the expert's seeds differ only in the "
+            "episodes. BC and the oracle: `spffo_jax.baselines.bc` (policy (64, 64), Adam 3e-4) trained on "
+            f"{opts.train_window or 'whole'}-step pieces. The methods with options (SPFFO, SPFFO plain EM, PFFO) "
+            "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
+            "action); HIPS with its own segmentation. Epochs and pieces per run are in `stages_runs.jsonl`.", "",
+            *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(text))
+
+
+def figure(path: Path, rollouts: dict, tasks, methods, max_paths: int = 12) -> None:
+    """One row per task, one column per method: recorded paths over the maze."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = ["tab:blue", "tab:orange", "tab:green"]
+    fig, axes = plt.subplots(len(tasks), len(methods), figsize=(3.2 * len(methods), 3.6 * len(tasks)),
+                             squeeze=False)
+    for r, task in enumerate(tasks):
+        maze = envs.make(task).maze
+        for c, name in enumerate(methods):
+            ax = axes[r, c]
+            for k, end in enumerate(maze.ends):
+                ax.plot([maze.junction[0], end[0]], [maze.junction[1], end[1]], color="0.85", lw=6, zorder=0)
+                ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
+                ax.annotate(("T" if task == "patrol" else "G") + str(k), end + [0.0, 0.13], ha="center")
+            ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
+            out = rollouts[(name, task)]
+            stage = out.info["stage"]
+            if task == "patrol":  # one episode, coloured by the leg it is on
+                xy, m = out.obs[0, :, :2], out.mask[0]
+                for t in range(int(m.sum()) - 1):
+                    ax.plot(xy[t:t + 2, 0], xy[t:t + 2, 1], color=colours[int(stage[0, t])], lw=1)
+                ax.set_title(f"{name}\nvisits {out.info['visits'][0, -1]}, in order {out.info['prefix'][0, -1]}",
+                             fontsize=8)
+            else:  # several trials, each coloured by its cue
+                for e in range(min(max_paths, len(stage))):
+                    n = int(out.mask[e].sum())
+                    ax.plot(out.obs[e, :n, 0], out.obs[e, :n, 1], color=colours[int(stage[e, 0])], lw=0.8)
+                ok = pointmass.episode_success(out.info, out.mask)
+                ax.set_title(f"{name}\n{int(ok.sum())}/{len(ok)} reached the cued goal", fontsize=8)
+            ax.set_aspect("equal")
+            ax.set_xlim(-0.6, 0.6)
+            ax.set_ylim(-0.2, 2.05)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        axes[r, 0].set_ylabel(f"{task} (colour: true stage)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", choices=STAGED_NAMES, default=list(STAGED_NAMES))
+    p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=64, help="evaluation episodes per seed")
+    p.add_argument("--max-epochs", type=int, default=1500)
+    p.add_argument("--patience", type=int, default=300)
+    p.add_argument("--train-window", type=int, default=50,
+                   help="BC trains on pieces of this many steps (more, smaller batches per epoch); 0: whole")
+    p.add_argument("--option-window", type=int, default=0,
+                   help="the methods with options train on pieces of this many steps; 0: whole trajectories "
+                        "(a piece shorter than a trip cuts the history the stage is inferred from)")
+    p.add_argument("--progress", action="store_true", help="progress lines of every fit")
+    p.add_argument("--figure", action="store_true",
+                   help="draw stages_paths.png from this invocation's rollouts (the first seed of each method)")
+    p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"))
+    p.add_argument("--out", default=str(REPO_ROOT / "results"))
+    opts = p.parse_args(argv)
+    opts.train_window = opts.train_window or None
+    opts.option_window = opts.option_window or None
+    missing = [f"{t}{s}.npz" for t in opts.tasks for s in ("", "_markov") if not (Path(opts.data) / f"{t}{s}.npz").exists()]
+    if missing:
+        p.error(f"missing in {opts.data}: {', '.join(missing)}; make them with experiments/make_demos.py --tasks "
+                + " ".join(opts.tasks))
+    t0 = time.perf_counter()
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results, rollouts = run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
+    print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
+    everything = read_runs(out / "stages_runs.jsonl")
+    write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts)
+    if opts.figure:
+        figure(out / "stages_paths.png", rollouts, opts.tasks, opts.methods)
+    print("\n".join(table(everything, list(STAGED_NAMES))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,228 @@
+"""The staged memory tasks (envs/patrol.py, envs/cue.py), the observability check, their demos.
+
+MJX compiles are slow on CPU, so each task compiles ONE program: make_demos' expert rollout
+(``make_demos._staged_program``, cached on (task, horizon); the noise and a forced stage are
+traced arguments). Every test of a task reuses it, the tiny make_demos run included, through
+a module-scoped cache of its results.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import envs
+from envs import cue, patrol, pointmass
+from envs.registry import ALL_NAMES, NAMES, STAGED_NAMES
+from experiments import make_demos
+from spffo_jax import data as D
+from spffo_jax.observability import mode_observability
+
+EPISODES = 4
+HORIZON = {"patrol": 500, "cue": 80}
+
+
+class _Runs:
+    """``get(task, seed, forced, noise)``: the expert's episodes as make_demos records them, with
+    the stage in obs (the Markov control layout); ``forced`` = k >= 0 makes it read stage k."""
+
+    def __init__(self):
+        self._cache = {}
+
+    def get(self, task: str, seed: int = 0, forced: int = -1, noise: float = 0.0) -> dict:
+        key = (task, seed, forced, noise)
+        if key not in self._cache:
+            self._cache[key] = make_demos.staged_trajectories(task, EPISODES, HORIZON[task], seed, True, noise, forced)
+        return self._cache[key]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return _Runs()
+
+
+def test_registry_keeps_table2_names_and_adds_the_staged_tasks():
+    assert len(NAMES) == 9 and "patrol" not in NAMES and "cue" not in NAMES
+    assert STAGED_NAMES == ("patrol", "cue") and ALL_NAMES == NAMES + STAGED_NAMES
+    assert envs.NAMES == NAMES
+    p, c = envs.make("patrol"), envs.make("cue", episode_length=50)
+    assert (p.observation_size, p.action_size, p.episode_length) == (4, 2, 500)
+    assert (c.observation_size, c.action_size, c.episode_length) == (7, 2, 50)
+    assert pointmass.StageObservation(p).observation_size == 4 + 3
+    with pytest.raises(ValueError, match="valid names: .*patrol, cue"):
+        envs.make("tmaze")
+
+
+def test_patrol_shapes_determinism_and_no_stage_in_obs(runs):
+    out = runs.get("patrol")
+    assert out["obs"].shape == (EPISODES, 500, 7) and out["act"].shape == (EPISODES, 500, 2)
+    np.testing.assert_array_equal(make_demos.staged_trajectories("patrol", EPISODES, 500, 0, True)["act"], out["act"])
+    assert not np.allclose(runs.get("patrol", seed=1)["obs"][:, 0], out["obs"][:, 0])  # other seed, other reset
+    # The base observation is the ball's position and velocity, nothing else (so no stage);
+    # the one-hot the wrapper appends is exactly the env's stage, which the demos keep as mode.
+    info = out["info"]
+    np.testing.assert_array_equal(out["obs"][:, 1:, :2], info["pos"][:, :-1])
+    np.testing.assert_array_equal(out["obs"][..., 4:].argmax(-1), out["mode"])
+    np.testing.assert_array_equal(out["mode"][:, 1:], info["stage"][:, :-1])
+    # The same position and velocity occur under every stage: at the hub, waiting.
+    at_hub = np.linalg.norm(out["obs"][..., :2], axis=-1) < 0.1
+    assert set(np.unique(out["mode"][at_hub])) == {0, 1, 2}
+
+
+def test_patrol_expert_succeeds_and_env_agrees_with_the_path_scorer(runs):
+    for noise in (0.0, 0.2):  # also under the demos' DART noise
+        out = runs.get("patrol", noise=noise)
+        assert out["success"].all()
+    info = out["info"]
+    for e in range(EPISODES):
+        first = int(out["mode"][e, 0])
+        scored = patrol.success_from_path(info["pos"][e], first)
+        assert scored["visits"][:4] == [(first + i) % 3 for i in range(4)]
+        assert scored["prefix"] == int(info["prefix"][e, -1]) == int(info["visits"][e, -1]) >= 4
+        assert scored["success"] and out["reward"][e].sum() == scored["prefix"]  # +1 per visit in order
+
+
+def test_patrol_flat_choice_fails(runs):
+    """The expert that always reads leg 1 (what averaging the arms does: straight on) visits T1
+    over and over: one visit at most in order, never a success."""
+    out = runs.get("patrol", forced=1)
+    info = out["info"]
+    assert not out["success"].any()
+    assert (info["visits"][:, -1] >= 3).all() and (info["prefix"][:, -1] <= 1).all()
+    assert set(np.unique(info["visit"])) == {-1, 1}
+    assert (out["reward"].sum(1) < 0).all()  # -1 for each visit out of order
+
+
+def test_patrol_path_scorer_on_hand_made_paths():
+    m = pointmass.Maze()
+    hub, t = m.hub, m.ends
+
+    def path(*points):  # straight-line hops, 20 samples each
+        return np.concatenate([np.linspace(a, b, 20) for a, b in zip(points[:-1], points[1:])])
+
+    good = path(hub, t[2], hub, t[0], hub, t[1], hub, t[2], hub)
+    assert patrol.success_from_path(good, first_target=2) == {"visits": [2, 0, 1, 2], "prefix": 4, "success": True}
+    assert patrol.success_from_path(good, first_target=0)["prefix"] == 0  # the first trip went to the wrong one
+    wrong = path(hub, t[0], hub, t[1], hub, t[1], hub, t[2], hub)
+    assert patrol.success_from_path(wrong, 0) == {"visits": [0, 1, 1, 2], "prefix": 2, "success": False}
+    # Leaving and re-entering a target without the hub in between is one visit.
+    jitter = path(hub, t[0], m.junction, t[0], hub, t[1], hub, t[2], hub, t[0], hub)
+    assert patrol.success_from_path(jitter, 0)["visits"] == [0, 1, 2, 0]
+    assert patrol.success_from_path(good, 2, n_required=5)["success"] is False  # only 4 visits
+
+
+def test_cue_shapes_cue_vanishes_expert_succeeds(runs):
+    out = runs.get("cue")
+    cue_steps = envs.make("cue").cue_steps
+    assert out["obs"].shape == (EPISODES, 80, 10)
+    shown, stage = out["obs"][..., 4:7], out["obs"][..., 7:]
+    np.testing.assert_array_equal(shown[:, :cue_steps], stage[:, :cue_steps])  # the cue, for a few steps
+    assert np.all(shown[:, cue_steps:] == 0)  # then gone
+    assert out["success"].all() and runs.get("cue", noise=0.2)["success"].all()
+    lengths = out["mask"].sum(1)
+    assert (lengths < 80).all() and (lengths > 15).all()  # the wait, the stem (1.5 m at 1 m/s), then a goal
+    for e in range(EPISODES):
+        scored = cue.success_from_path(out["info"]["pos"][e, :lengths[e]], int(out["mode"][e, 0]))
+        assert scored["success"] and scored["step"] == lengths[e] - 1
+
+
+def test_cue_flat_choice_succeeds_only_for_its_own_goal(runs):
+    for seed in (0, 1):
+        out = runs.get("cue", seed=seed, forced=1)
+        last = out["mask"].sum(1) - 1
+        np.testing.assert_array_equal(out["success"], out["mode"][:, 0] == 1)
+        assert (out["info"]["reached"][np.arange(EPISODES), last] == 1).all()
+
+
+def test_cue_path_scorer_on_hand_made_paths():
+    m = pointmass.Maze()
+    up = np.linspace(m.hub, m.junction, 20)
+    to = lambda k: np.concatenate([up, np.linspace(m.junction, m.ends[k], 10)])  # noqa: E731
+    assert cue.success_from_path(to(0), 0) == {"reached": 0, "step": 27, "success": True}  # 0.08 from G0
+    assert cue.success_from_path(to(2), 0)["success"] is False
+    assert cue.success_from_path(up, 1) == {"reached": -1, "step": -1, "success": False}
+    via = np.concatenate([to(1), np.linspace(m.ends[1], m.ends[0], 10)])  # the first goal entered counts
+    assert cue.success_from_path(via, 0)["reached"] == 1
+
+
+def _synthetic(mode_in_obs: bool, n=100, t=30, seed=0):
+    rng = np.random.default_rng(seed)
+    mode = np.repeat(rng.integers(0, 3, (n, 1)), t, axis=1)
+    obs = rng.normal(size=(n, t, 3)).astype(np.float32)
+    if mode_in_obs:
+        obs[..., 0] += 6.0 * mode  # a feature that names the mode (classes 6 std apart)
+    return D.Demonstrations.create(obs, np.zeros((n, t, 1), np.float32), mode=mode)
+
+
+def test_observability_detects_a_mode_in_the_obs_and_not_otherwise():
+    seen = mode_observability(_synthetic(True))
+    hidden = mode_observability(_synthetic(False))
+    assert seen["accuracy"] > 0.95 and seen["accuracy"] > seen["majority"] + 0.4
+    assert hidden["accuracy"] < hidden["majority"] + 0.1
+    assert seen["heldout_trajectories"] == 20 and seen["num_classes"] == 3
+    assert mode_observability(_synthetic(True), seed=0) == seen  # deterministic
+
+
+def test_make_demos_tiny_staged_run(tmp_path, runs):
+    runs.get("cue", noise=0.2)  # compiles the program the run below reuses (same task, horizon, N)
+    make_demos.main(["--tasks", "cue", "--num", str(EPISODES), "--horizon", "80", "--bc-epochs", "0",
+                     "--out", str(tmp_path)])
+    demos = D.Demonstrations.load(tmp_path / "cue.npz")
+    control = D.Demonstrations.load(tmp_path / "cue_markov.npz")
+    assert demos.obs.shape == (4, 80, 7) and demos.obs.dtype == np.float16 and control.obs.shape == (4, 80, 10)
+    # The stage is `mode`, never in the demos' obs; the Markov control carries it as its one-hot.
+    np.testing.assert_array_equal(control.obs[..., 7:].argmax(-1)[control.mask], control.mode[control.mask])
+    assert np.all(demos.obs[:, 3:, 4:] == 0)
+    # Deterministic: the same seed (0) gives the same episodes as a separate call.
+    np.testing.assert_array_equal(demos.act, runs.get("cue", noise=0.2)["act"].astype(np.float16))
+    card = json.loads((tmp_path / "cue.json").read_text())
+    assert card["T"] == 80 and card["dart_noise"] == 0.2 and card["demos"]["expert_success"] == 1.0
+    assert 0.0 <= card["random_success"] <= 1.0
+    for obs in (card["mode_observability"], card["markov_control"]["mode_observability"]):
+        assert {"accuracy", "majority", "margin"} <= set(obs)
+    assert card["markov_control"]["mode_observability"]["accuracy"] > 0.95  # the one-hot names it
+
+
+def test_cards_only_updates_observability_and_nothing_else(tmp_path):
+    ds = _synthetic(True, n=10, t=20)
+    ds.save(tmp_path / "toy.npz")
+    ds.save(tmp_path / "toy_markov.npz")
+    card = {"task": "toy", "seed": 0, "demos": {"file": "toy.npz", "bytes": 1},
+            "markov_control": {"file": "toy_markov.npz", "bytes": 1}, "other": [1, 2]}
+    (tmp_path / "toy.json").write_text(json.dumps(card))
+    assert make_demos.update_cards(tmp_path) == ["toy"]
+    new = json.loads((tmp_path / "toy.json").read_text())
+    assert new["mode_observability"]["accuracy"] > 0.9 and "mode_observability" in new["markov_control"]
+    del new["mode_observability"], new["markov_control"]["mode_observability"]
+    assert new == card
+
+
+def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
+    from experiments import stages
+
+    path = tmp_path / "stages_runs.jsonl"
+    lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.25},
+             {"task": "patrol", "method": "BC", "seed": 1, "success": 0.75},
+             {"task": "patrol", "method": "BC", "seed": 0, "success": 0.5},  # a rerun of seed 0 replaces it
+             {"task": "cue", "method": "SPFFO", "seed": 3, "success": 1.0},
+             {"task": "cue", "method": "Expert", "seed": 0, "success": 1.0}]
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    runs = stages.read_runs(path)
+    assert list(runs) == ["Expert", "BC", "SPFFO"]  # METHODS' order, not the file's
+    assert runs["BC"] == {"patrol": [0.5, 0.75]} and runs["SPFFO"] == {"cue": [1.0]}
+    rows = stages.table(runs, ["patrol", "cue"])
+    assert rows[0] == "| method | patrol | cue |"
+    assert "| BC | 62.5 ± 12.5 |  |" in rows and "| SPFFO |  | 100.0 ± 0.0 |" in rows
+
+
+@pytest.mark.slow
+def test_stages_runs_the_expert_end_to_end(tmp_path):
+    from experiments import stages
+
+    assert stages.main(["--tasks", "cue", "--methods", "Expert", "--seeds", "0", "--episodes", "2",
+                        "--out", str(tmp_path)]) == 0
+    runs = stages.read_runs(tmp_path / "stages_runs.jsonl")
+    assert runs["Expert"]["cue"] == [1.0]  # the scripted expert reaches the cued goal
+    assert "| Expert |" in (tmp_path / "stages.md").read_text()
