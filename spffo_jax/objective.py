@@ -48,7 +48,7 @@ class Config:
     # Initialisations per seed, one vmap axis with the seeds; each seed keeps the one with the best
     # held-out log-likelihood. EM falls into bad optima on some inits (3 of 16 on the 3-goal point
     # problem, recovery 0.54-0.62 against 1.0), which the held-out score ranks last every time;
-    # 4 restarts cost 2.7x one fit on the 2-core CPU (results/restarts.md).
+    # 4 restarts cost 2.5x one fit on the 2-core CPU (results/restarts.md).
     restarts: int = 4
     test_fraction: float = 0.2  # held-out trajectories for early stopping and reporting
     split_seed: int = 0  # the split is shared by all training seeds, so they are comparable

@@ -1,0 +1,163 @@
+"""Option recovery of the default SPFFO fit on generated non-Markov problems: results/recovery.md.
+
+    .venv/bin/python experiments/bench_recovery.py --out results                # the CPU grid
+    .venv/bin/python experiments/bench_recovery.py --out results --grid full    # K x N x T x 5 (a GPU job)
+
+Three families of problems (spffo_jax/synthetic.py), each with a known hidden mode:
+  switching_linear  a first-order point steering to one of K goals (the state is its position)
+  point_mass        a second-order point mass (position and velocity observed) steering by
+                    acceleration to one of K goals: the state partly gives the goal away
+  hidden_stage      a command in the action that depends on a hidden stage only, the state
+                    being independent of it: no Markov policy can infer it
+on a grid of K (modes = options), N (demos), T (horizon), several instance seeds per cell.
+
+For each instance: the **oracle** decodes the held-out demos with the generator's own action
+model and a Markov approximation of the schedule (stay with probability 1 - 1/mean duration);
+an instance is *identifiable* when the oracle recovers the mode at >= 0.95. Then the default
+fit (`spffo.Config(num_options=K)`, every other field at its default: restarts included)
+is scored on the held-out demos: recovery accuracy (options matched to modes), NMI, held-out
+log-likelihood, wall time. Goal: >= 0.9 recovery on >= 90% of identifiable instances.
+
+Every finished instance is a line of OUT/recovery_runs.jsonl (with the machine and commit), so a
+killed run resumes where it stopped, and the table is rewritten from all lines each time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jax
+
+from spffo_jax import inference, spffo, summary, synthetic
+from spffo_jax.metrics import option_recovery
+
+GRIDS = {
+    # What the 2-core CPU runs in a few hours: every K, the smaller N x T.
+    "cpu": dict(K=(2, 3, 5), N=(16, 64), T=(100,), instances=5),
+    "full": dict(K=(2, 3, 5), N=(16, 64, 256), T=(100, 1000), instances=5),
+    "smoke": dict(K=(2,), N=(16,), T=(50,), instances=1),
+}
+FAMILIES = tuple(synthetic.GENERATORS)
+IDENTIFIABLE = 0.95
+
+
+def instance(family: str, k: int, n: int, t: int, seed: int):
+    """The demos of one instance: durations scale with T so that a trajectory sees a few switches."""
+    dur = dict(min_duration=max(5, t // 10), max_duration=max(10, t // 4))
+    return synthetic.GENERATORS[family](num_trajectories=n, horizon=t, num_modes=k, seed=1000 * seed + 7, **dur)
+
+
+def oracle_recovery(ds, test_idx) -> float:
+    test = ds.subset(test_idx)
+    log_emit = synthetic.oracle_log_emit(test)
+    prm = ds.meta["params"]
+    k = prm["num_modes"]
+    stay = 1.0 - 2.0 / (prm["min_duration"] + prm["max_duration"])
+    trans = np.full((k, k), (1.0 - stay) / max(k - 1, 1))
+    np.fill_diagonal(trans, stay if k > 1 else 1.0)
+    t = test.horizon
+    log_trans = np.broadcast_to(np.log(trans), (t, k, k))
+    path = jax.vmap(inference.viterbi, in_axes=(None, None, 0, 0))(
+        np.full(k, -np.log(k), np.float32), log_trans.astype(np.float32), log_emit.astype(np.float32), test.mask)
+    return option_recovery(np.asarray(path), test.mode, test.mask)["accuracy"]
+
+
+def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None) -> dict:
+    ds = instance(family, k, n, t, seed)
+    fields = {"num_options": k}
+    if restarts is not None:
+        fields["restarts"] = restarts
+    if max_epochs is not None:
+        fields["max_epochs"] = max_epochs
+    cfg = spffo.Config(**fields)
+    test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
+    t0 = time.time()
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False)
+    wall = time.time() - t0
+    test = ds.subset(result.test_indices)
+    rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)
+    return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts,
+            "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
+            "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
+            "chosen_restart": int(result.chosen_restart[0]),
+            "restart_heldout": [float(x) for x in result.restart_heldout[0]], "wall_s": wall,
+            "device": summary.provenance()["device"], "commit": summary.commit()}
+
+
+def table(rows: list[dict]) -> list[str]:
+    lines = ["| family | K | N | T | instances | identifiable | recovery mean | recovery min | >= 0.9 (identifiable) "
+             "| oracle mean | wall s (mean) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    keyf = lambda r: (r["family"], r["K"], r["N"], r["T"])  # noqa: E731
+    for key, group in itertools.groupby(sorted(rows, key=keyf), key=keyf):
+        g = list(group)
+        ok = [r for r in g if r["oracle"] >= IDENTIFIABLE]
+        rec = np.array([r["recovery"] for r in g])
+        good = sum(r["recovery"] >= 0.9 for r in ok)
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(g)} | {len(ok)} | {rec.mean():.3f} | "
+                     f"{rec.min():.3f} | {good}/{len(ok)} | {np.mean([r['oracle'] for r in g]):.3f} | "
+                     f"{np.mean([r['wall_s'] for r in g]):.0f} |")
+    return lines
+
+
+def write(rows: list[dict], path: Path, note: str = "") -> None:
+    ok = [r for r in rows if r["oracle"] >= IDENTIFIABLE]
+    good = sum(r["recovery"] >= 0.9 for r in ok)
+    frac = good / len(ok) if ok else float("nan")
+    devices = sorted({r["device"] for r in rows})
+    commits = sorted({str(r["commit"]) for r in rows})
+    restarts = sorted({r["restarts"] for r in rows})
+    md = ["# Option recovery of the default SPFFO fit (`make bench-recovery`)", "",
+          f"Written by `experiments/bench_recovery.py` from `recovery_runs.jsonl` ({len(rows)} instances; "
+          f"device {', '.join(devices)}; commit {', '.join(commits)}; restarts per seed {restarts}). "
+          "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes. "
+          f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column).", "",
+          f"**Goal: >= 0.9 recovery on >= 90% of identifiable instances. Measured: {good}/{len(ok)} "
+          f"({100 * frac:.0f}%).**", "", *table(rows), ""]
+    if note:
+        md += [note, ""]
+    path.write_text("\n".join(md))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results")
+    p.add_argument("--grid", choices=sorted(GRIDS), default="cpu")
+    p.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    p.add_argument("--restarts", type=int, default=None, help="override Config.restarts (default: the default)")
+    p.add_argument("--max-epochs", type=int, default=None, help="override Config.max_epochs (default: the default)")
+    p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
+    opts = p.parse_args(argv)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
+    rows = [json.loads(x) for x in runs_file.read_text().splitlines()] if runs_file.exists() else []
+    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"]) for r in rows}
+    grid = GRIDS[opts.grid]
+    # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
+    todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
+            for n in grid["N"] for t in grid["T"]]
+    restarts = opts.restarts or spffo.Config().restarts
+    t0 = time.time()
+    for i, (f, k, n, t, s) in enumerate(todo, 1):
+        if (f, k, n, t, s, restarts) in done:
+            continue
+        row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs)
+        rows.append(row)
+        with open(runs_file, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {row['recovery']:.3f} "
+              f"(oracle {row['oracle']:.3f}), {row['epochs']} epochs, {row['wall_s']:.0f} s", flush=True)
+        write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+    write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
