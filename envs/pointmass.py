@@ -171,5 +171,6 @@ def track(pos, vel, a, b, v_end, v_cruise=1.0, slow=0.3, lookahead: float = 0.15
 
 
 def episode_success(info: dict, mask) -> np.ndarray:
-    """bool [E]: the episode succeeded at some valid step (``info['success']`` from a rollout)."""
-    return np.any(np.asarray(info["success"]) & np.asarray(mask), axis=1)
+    """bool [..., E]: the episode succeeded at some valid step (``info['success']`` from a
+    rollout, [..., E, T]: a leading seed axis allowed)."""
+    return np.any(np.asarray(info["success"]) & np.asarray(mask), axis=-1)

@@ -314,7 +314,9 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
             s[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
         info = getattr(r, "info", None) or {}
         if "success" in info:  # the staged tasks: the episode met its goal at some valid step
-            done = np.any(np.asarray(info["success"]) & np.asarray(r.mask), axis=-1)
+            from envs import pointmass
+
+            done = pointmass.episode_success(info, r.mask)
             s[f"success_{name}"] = {**evaluation.over_seeds(done.mean(-1)), "episodes_per_seed": plan.episodes}
     s["fidelity"] = fidelity.report(plan.args.task, plan.ds, final["deterministic"])
     if plan.args.task == "biped" and (plan.args.gait_episodes is None or plan.args.gait_episodes > 0):
