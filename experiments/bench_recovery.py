@@ -125,6 +125,17 @@ def write(rows: list[dict], path: Path, note: str = "") -> None:
     path.write_text("\n".join(md))
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The finished instances; a last line cut by a kill (a timeout mid-write) is skipped and redone."""
+    rows = []
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            print(f"{path}: skipping an unfinished line ({len(line)} characters)", file=sys.stderr)
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results")
@@ -133,11 +144,19 @@ def main(argv=None) -> int:
     p.add_argument("--restarts", type=int, default=None, help="override Config.restarts (default: the default)")
     p.add_argument("--max-epochs", type=int, default=None, help="override Config.max_epochs (default: the default)")
     p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
+    p.add_argument("--shard", default="0/1", metavar="I/N",
+                   help="run every N-th instance from the I-th: N processes share a machine (and one runs file)")
+    p.add_argument("--table-only", action="store_true", help="rewrite recovery.md from the runs file, fit nothing")
     opts = p.parse_args(argv)
+    try:
+        shard, num_shards = (int(x) for x in opts.shard.split("/"))
+        assert 0 <= shard < num_shards
+    except (ValueError, AssertionError):
+        p.error(f"--shard must be I/N with 0 <= I < N; got {opts.shard!r}")
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
-    rows = [json.loads(x) for x in runs_file.read_text().splitlines()] if runs_file.exists() else []
+    rows = read_rows(runs_file)
     done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"]) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
@@ -146,7 +165,7 @@ def main(argv=None) -> int:
     restarts = opts.restarts or spffo.Config().restarts
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if (f, k, n, t, s, restarts) in done:
+        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts) in done:
             continue
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs)
         rows.append(row)
@@ -154,7 +173,10 @@ def main(argv=None) -> int:
             fh.write(json.dumps(row) + "\n")
         print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {row['recovery']:.3f} "
               f"(oracle {row['oracle']:.3f}), {row['epochs']} epochs, {row['wall_s']:.0f} s", flush=True)
-        write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+        if num_shards == 1:  # shards share the runs file but not their rows: the last table is written apart
+            write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+    if num_shards > 1:
+        rows = read_rows(runs_file)
     write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
     return 0
 

@@ -43,8 +43,6 @@ class Config:
     patience: int | None = 300  # epochs without a held-out improvement; None never stops early
     seed: int = 0
     eval_every: int = 10  # epochs per compiled chunk; held-out evaluation and early stopping between chunks
-    # Independent initialisations per seed, trained side by side (one vmap axis with the seeds);
-    # each seed keeps the one with the best held-out log-likelihood (loop.py).
     # Initialisations per seed, one vmap axis with the seeds; each seed keeps the one with the best
     # held-out log-likelihood. EM falls into bad optima on some inits (3 of 16 on the 3-goal point
     # problem, recovery 0.54-0.62 against 1.0), which the held-out score ranks last every time;

@@ -160,13 +160,20 @@ def test_info_matches_mujoco_c(env, fns, keys):
   rel = dc.site_xpos[env.ids.sole_sites] - dc.site_xpos[env.ids.hip_sites]
   np.testing.assert_allclose(state.info['foot_pos'], rel @ head, atol=1e-5)
 
-  # contact forces: mj_contactForce over each foot's contacts, contact frame -> world
+  # contact forces: each foot contact's force decoded from the solver's pyramid rows (as
+  # mj_contactForce does for condim 3: normal = sum of the 4 edge forces, tangent i = (edge 2i -
+  # edge 2i+1) * friction_i), contact frame -> world. Decoded here from md's arrays rather than by
+  # mj_contactForce itself: in a long full-suite process that call once returned 1e248 for one
+  # contact of this same (deterministic) state, which passes in a fresh process; the cause was
+  # not found, and this form checks the same physics from the arrays get_data fills.
+  assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
   expect = np.zeros((2, 3))
-  f6 = np.zeros(6)
   for i in range(md.ncon):
     c = md.contact[i]
-    mujoco.mj_contactForce(m, md, i, f6)
-    f_world = c.frame.reshape(3, 3).T @ f6[:3]  # force on geom2
+    assert c.dim == 3 and 0 <= c.efc_address and c.efc_address + 4 <= md.nefc, (i, c.dim, c.efc_address, md.nefc)
+    edges = np.array(md.efc_force[c.efc_address:c.efc_address + 4], np.float64)
+    f3 = np.array([edges.sum(), (edges[0] - edges[1]) * c.friction[0], (edges[2] - edges[3]) * c.friction[1]])
+    f_world = c.frame.reshape(3, 3).T @ f3  # force on geom2
     for k, g in enumerate(env.ids.foot_geoms):
       expect[k] += f_world * (float(c.geom2 == g) - float(c.geom1 == g))
   assert expect[:, 2].sum() > 50.0  # the state has the robot on the floor

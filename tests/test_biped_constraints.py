@@ -102,10 +102,24 @@ def test_contact_linearisation_is_the_simulated_force_and_tracks_fresh_solves(de
     assert np.abs(linear - fresh).mean() < 0.6 * np.abs(f0 - fresh).mean()
 
 
-def test_contact_excess_counts_force_over_the_limits_and_its_gradient_lowers_it(demo_states):
-    obs, act, mask, lin = demo_states
-    jac = np.asarray(lin["jacobian"])
-    # Synthetic linear model: 450 N on the left foot at the demonstrated action, real Jacobians.
+@pytest.fixture(scope="module")
+def linear_contact_model():
+    """The demo steps of `demo_states` with a random force Jacobian of the linearisation's shape:
+    what contact_excess does with a linear model does not depend on where the Jacobian came from
+    (the slow test above checks the real one), and the real one costs two minutes of compile."""
+    ds = Demonstrations.load(os.path.join(os.path.dirname(__file__), "..", "data", "demos", "biped.npz"))
+    obs = ds.obs[:2, 200:208].astype(np.float32)
+    act = ds.act[:2, 200:208].astype(np.float32)
+    mask = np.ones((2, 8), bool)
+    mask[1, 6:] = False  # two padded steps
+    jac = 100.0 * np.random.default_rng(0).standard_normal((2, 8, 2, 3, 10)).astype(np.float32)
+    jac[~mask] = 0.0  # as contact_linearisation leaves padded steps
+    return obs, act, mask, jac
+
+
+def test_contact_excess_counts_force_over_the_limits_and_its_gradient_lowers_it(linear_contact_model):
+    obs, act, mask, jac = linear_contact_model
+    # Synthetic linear model: 450 N on the left foot at the demonstrated action.
     force = np.zeros((2, 8, 2, 3), np.float32)
     force[..., 0, 2] = 450.0
     features = {"contact": {"force": jnp.asarray(force), "jacobian": jnp.asarray(jac), "action": jnp.asarray(act)}}
