@@ -112,6 +112,10 @@ def test_resume_checks_the_settings_and_continues(demos, tmp_path, capsys):
     out = tmp_path / "r"
     base = COMMON + ["--data", str(demos), "--seeds", "0", "--out", str(out), "--method", "bc"]
     assert experiment.main(base) == 0
+    config = json.loads((out / "config.json").read_text())  # a baseline records its own config, not SPFFO's
+    assert config["method"] == "bc" and set(config["config"]) == set(methods.get("bc").config().__dataclass_fields__)
+    assert "head_smoothing" not in config["config"] and (out / "checkpoints").is_dir()
+    assert json.loads((out / "summary.json").read_text())["option_accuracy"] is None
     assert experiment.main(base) == 2  # a run is there: no silent overwrite
     assert "--resume" in capsys.readouterr().err
     saved = (out / "config.json").read_text()
@@ -131,7 +135,8 @@ def test_resume_checks_the_settings_and_continues(demos, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("method,name", [
-    ("bc", "BC"), pytest.param("pffo", "PFFO K=2", marks=pytest.mark.slow),
+    # BC is in the fast suite through the resume test below (same pipeline, same config checks).
+    pytest.param("bc", "BC", marks=pytest.mark.slow), pytest.param("pffo", "PFFO K=2", marks=pytest.mark.slow),
     pytest.param("iswbc", "ISW-BC", marks=pytest.mark.slow),
     pytest.param("spffo_plain", "SPFFO (plain EM) K=2", marks=pytest.mark.slow),
     pytest.param("hips", "HIPS", marks=pytest.mark.slow), pytest.param("dvl", "DVL", marks=pytest.mark.slow)])

@@ -233,15 +233,21 @@ def test_config_rejects_bad_values():
         spffo.Config(restarts=1, num_options=4, min_usage=0.3)
 
 
-def test_model_rejects_data_of_other_dimensions(small_ds, small_cfg):
-    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+@pytest.fixture(scope="module")
+def two_epoch_fit(small_ds, small_cfg):
+    """A model that is barely trained: what the policy and shape checks below need of one."""
+    return spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+
+
+def test_model_rejects_data_of_other_dimensions(small_ds, small_cfg, two_epoch_fit):
+    result = two_epoch_fit
     other = synthetic.switching_linear(num_trajectories=3, horizon=10, num_modes=2, obs_dim=3, seed=0)
     with pytest.raises(ValueError, match="obs_dim=3"):
         spffo.segment(result, other)
 
 
-def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg):
-    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg, two_epoch_fit):
+    result = two_epoch_fit
     params, init_carry, policy = spffo.make_policy(result)
 
     def rollout(key):
@@ -258,8 +264,8 @@ def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg):
     assert np.all(np.isfinite(np.asarray(acts)))
 
 
-def test_marginal_policy_acts_with_the_belief_weighted_mean_of_the_option_heads(small_ds, small_cfg):
-    result = spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
+def test_marginal_policy_acts_with_the_belief_weighted_mean_of_the_option_heads(small_ds, small_cfg, two_epoch_fit):
+    result = two_epoch_fit
     params, init_carry, marginal = spffo.make_policy(result, sample_option=False, marginal=True)
     _, _, argmax = spffo.make_policy(result, sample_option=False)
     obs = jax.random.normal(jax.random.PRNGKey(3), (6, small_ds.obs_dim))
