@@ -125,3 +125,19 @@ def test_init_inputs_reach_each_seeds_restarts():
     cfg = loop.LoopConfig(max_epochs=1, eval_every=1, batch_size=None, patience=None, restarts=2)
     out = loop.run(learner, None, cfg, seeds=[0, 1], init_inputs=jnp.array([2.0, -5.0]), progress=False)
     np.testing.assert_allclose(np.asarray(out.params["w"]), [2.0, -5.0])
+
+
+def test_checkpoints_keep_zero_size_arrays(tmp_path):
+    """An MJX env state holds zero-size arrays (`act` where no actuator has an activation), which
+    orbax refuses to write: the checkpointer stores and restores them by their template."""
+    from spffo_jax import checkpoint
+
+    tree = {"w": jnp.arange(6.0).reshape(2, 3), "act": jnp.zeros((4, 0)), "step": jnp.asarray(7, jnp.int32)}
+    ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")
+    ckpt.save(3, tree)
+    like = jax.tree.map(jnp.zeros_like, tree)
+    back = ckpt.restore(like)
+    ckpt.close()
+    assert back["act"].shape == (4, 0) and back["act"].dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(back["w"]), np.asarray(tree["w"]))
+    assert int(back["step"]) == 7
