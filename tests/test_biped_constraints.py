@@ -75,14 +75,20 @@ def test_constraints_build_with_the_issue_multiplier():
     assert [c.name for c in bc.table1_constraints(contact=False)] == ["torque", "foot_box"]
 
 
-@pytest.fixture(scope="module")
-def demo_states():
-    """16 demonstration steps of two trajectories (single and double support), with their linearisation."""
+def _demo_steps():
+    """16 demonstration steps of two trajectories (single and double support), two of them padding."""
     ds = Demonstrations.load(os.path.join(os.path.dirname(__file__), "..", "data", "demos", "biped.npz"))
     obs = ds.obs[:2, 200:208].astype(np.float32)
     act = ds.act[:2, 200:208].astype(np.float32)
     mask = np.ones((2, 8), bool)
     mask[1, 6:] = False  # two padded steps
+    return obs, act, mask
+
+
+@pytest.fixture(scope="module")
+def demo_states():
+    """The demo steps with their linearisation."""
+    obs, act, mask = _demo_steps()
     return obs, act, mask, bc.contact_linearisation(obs, act, mask)
 
 
@@ -107,11 +113,7 @@ def linear_contact_model():
     """The demo steps of `demo_states` with a random force Jacobian of the linearisation's shape:
     what contact_excess does with a linear model does not depend on where the Jacobian came from
     (the slow test above checks the real one), and the real one costs two minutes of compile."""
-    ds = Demonstrations.load(os.path.join(os.path.dirname(__file__), "..", "data", "demos", "biped.npz"))
-    obs = ds.obs[:2, 200:208].astype(np.float32)
-    act = ds.act[:2, 200:208].astype(np.float32)
-    mask = np.ones((2, 8), bool)
-    mask[1, 6:] = False  # two padded steps
+    obs, act, mask = _demo_steps()
     jac = 100.0 * np.random.default_rng(0).standard_normal((2, 8, 2, 3, 10)).astype(np.float32)
     jac[~mask] = 0.0  # as contact_linearisation leaves padded steps
     return obs, act, mask, jac

@@ -239,11 +239,10 @@ def two_epoch_fit(small_ds, small_cfg):
     return spffo.fit(small_ds, spffo.Config(**{**small_cfg.__dict__, "max_epochs": 2}), progress=False)
 
 
-def test_model_rejects_data_of_other_dimensions(small_ds, small_cfg, two_epoch_fit):
-    result = two_epoch_fit
+def test_model_rejects_data_of_other_dimensions(two_epoch_fit):
     other = synthetic.switching_linear(num_trajectories=3, horizon=10, num_modes=2, obs_dim=3, seed=0)
     with pytest.raises(ValueError, match="obs_dim=3"):
-        spffo.segment(result, other)
+        spffo.segment(two_epoch_fit, other)
 
 
 def test_policy_runs_in_a_jitted_vmapped_rollout(small_ds, small_cfg, two_epoch_fit):

@@ -367,9 +367,7 @@ def test_restarts_keep_the_best_and_tol_freezes(chain_fit):
     hist = np.asarray(res.log_likelihood_history)
     assert 0 < n_run < 200
     assert np.all(hist[n_run:] == hist[n_run]) and hist[n_run] == float(res.log_likelihood)
-    # and it moved on (nearly) every iteration before that: near convergence a float32 sum of
-    # ~1e4 log-likelihoods can round to the same value two iterations running.
-    assert np.mean(np.diff(hist[: n_run + 1]) != 0) >= 0.9
+    assert np.all(np.diff(hist[: n_run + 1]) != 0)  # and it moved on every iteration before that
 
 
 def test_match_options_and_relabel():
