@@ -227,9 +227,13 @@ def hidden_stage(num_trajectories: int = 64, horizon: int = 200, num_modes: int 
                  wander_every: int = 40, wander_radius: float = 1.0, min_length: int | None = None) -> Demonstrations:
     """A stage that no Markov policy can infer from the state, velocities included.
 
-    A 2-D point mass (p, v observed) is steered by acceleration u_t towards a wander point that
-    is redrawn every `wander_every` steps independently of the stage, so the state's
-    distribution is the same in every stage. The action has a third component, a command
+    A 2-D point mass is steered by acceleration u_t towards a wander point w_t that is redrawn
+    every `wander_every` steps independently of the stage, so the state's distribution is the
+    same in every stage. The observation is (p_t, v_t, w_t): the wander point is shown (a
+    visible waypoint), because a hidden one would be a second persistent hidden variable,
+    and a far louder one than the stage: with it hidden, EM spent the options on explaining
+    u by w (per-option u std 0.4-0.75 against the 0.1 of the noise, the stage recovered at
+    0.41 with K = 3). The action has a third component, a command
     z_t ~ N(stage_gap * m_t, stage_noise^2) that depends on the hidden stage m_t only (think
     of a gripper or a tool setting) and does not move the mass:
 
@@ -246,7 +250,7 @@ def hidden_stage(num_trajectories: int = 64, horizon: int = 200, num_modes: int 
     rng = np.random.default_rng(seed)
     n = num_trajectories
     mode = np.stack([mode_schedule(horizon, num_modes, min_duration, max_duration, rng) for _ in range(n)])
-    obs, act, reward = np.empty((n, horizon, 4)), np.empty((n, horizon, 3)), np.empty((n, horizon))
+    obs, act, reward = np.empty((n, horizon, 6)), np.empty((n, horizon, 3)), np.empty((n, horizon))
     p, v = np.zeros((n, 2)), np.zeros((n, 2))
     w = wander_radius * rng.uniform(-1, 1, size=(n, 2))
     for t in range(horizon):
@@ -254,12 +258,12 @@ def hidden_stage(num_trajectories: int = 64, horizon: int = 200, num_modes: int 
             w = wander_radius * rng.uniform(-1, 1, size=(n, 2))
         u = kp * (w - p) - kd * v + action_noise * rng.normal(size=(n, 2))
         z = stage_gap * mode[:, t] + stage_noise * rng.normal(size=n)
-        obs[:, t], act[:, t] = np.concatenate([p, v], axis=1), np.concatenate([u, z[:, None]], axis=1)
+        obs[:, t], act[:, t] = np.concatenate([p, v, w], axis=1), np.concatenate([u, z[:, None]], axis=1)
         reward[:, t] = -((w - p) ** 2).sum(-1) - _ACTION_COST * (u**2).sum(-1)  # tracking the wander point
         v = v + dt * u
         p = p + dt * v
     meta = {"task": "hidden_stage", "generator": "spffo_jax.synthetic.hidden_stage", "seed": int(seed),
-            "params": params, "observation": "(p_t, v_t) (the stage is hidden and independent of the state)"}
+            "params": params, "observation": "(p_t, v_t, w_t) (the stage is hidden and independent of the state)"}
     return _finish(obs, act, mode, reward, _lengths(rng, n, horizon, min_length), meta)
 
 

@@ -17,6 +17,7 @@ from spffo_jax.synthetic import GENERATORS, hidden_stage, oracle_log_emit, point
 SMALL = dict(num_trajectories=48, horizon=120)
 NEW = {"point_mass": point_mass, "hidden_stage": hidden_stage}
 ACT_DIM = {"point_mass": 2, "hidden_stage": 3}
+OBS_DIM = {"point_mass": 4, "hidden_stage": 6}  # (p, v), and hidden_stage's wander point w
 FIELDS = ("obs", "act", "mask", "mode", "reward")
 
 
@@ -62,7 +63,7 @@ def test_shapes_dtypes_and_full_mask(full, name):
     d = full[name]
     n, t = SMALL["num_trajectories"], SMALL["horizon"]
     assert isinstance(d, Demonstrations)
-    assert d.obs.shape == (n, t, 4)  # (p, v) in R^2 x R^2
+    assert d.obs.shape == (n, t, OBS_DIM[name])
     assert d.act.shape == (n, t, ACT_DIM[name])
     assert d.mask.shape == d.mode.shape == d.reward.shape == (n, t)
     assert d.obs.dtype == np.float32 and d.act.dtype == np.float32 and d.reward.dtype == np.float32
@@ -193,10 +194,21 @@ def test_hidden_stage_command_does_not_move_the_mass():
     dt = 0.1
     d = hidden_stage(**SMALL, seed=6, dt=dt, min_length=30)
     o, u = d.obs.astype(float), d.act[..., :2].astype(float)
-    p, v = o[..., :2], o[..., 2:]
+    p, v = o[..., :2], o[..., 2:4]
     both = d.mask[:, 1:]
     assert np.abs((v[:, 1:] - v[:, :-1] - dt * u[:, :-1])[both]).max() < 1e-5
     assert np.abs((p[:, 1:] - p[:, :-1] - dt * v[:, 1:])[both]).max() < 1e-5
+
+
+def test_hidden_stage_steering_is_markov_in_the_observation():
+    """The wander point is observed: u is kp (w - p) - kd v plus the action noise exactly, so the
+    stage is the only hidden variable (a hidden w would be a louder one EM explains first)."""
+    d = hidden_stage(**SMALL, seed=6, min_length=30)
+    o, u = d.obs.astype(float), d.act[..., :2].astype(float)
+    prm = d.meta["params"]
+    resid = (u - (prm["kp"] * (o[..., 4:6] - o[..., :2]) - prm["kd"] * o[..., 2:4]))[d.mask]
+    assert rms(resid) == pytest.approx(prm["action_noise"], rel=0.05)
+    assert d.meta["observation"].startswith("(p_t, v_t, w_t)")
 
 
 def test_hidden_stage_state_is_independent_of_the_stage_unlike_point_mass():
