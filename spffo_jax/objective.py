@@ -69,6 +69,10 @@ class Config:
     # parallel one's O(T K^3) work makes it slower.
     parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
+    # Adam steps whose M-step weighs Q with given option labels (`fit(..., init_labels=...)`)
+    # instead of the E-step's posterior: a warm start that EM then refines. Without labels the
+    # field does nothing. (Steps, not epochs: the step counter is what the train step sees.)
+    label_warmup_steps: int = 0
 
     def __post_init__(self):
         checks = {
@@ -85,6 +89,7 @@ class Config:
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
             "train_window": self.train_window is None or self.train_window >= 1,
+            "label_warmup_steps": self.label_warmup_steps >= 0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -103,6 +108,7 @@ class Batch(NamedTuple):
     act: Float[Array, "B T da"]
     mask: Array  # [B, T] bool
     features: dict | None = None  # constraint name -> pytree of [B, T, ...] (Constraint.precompute)
+    labels: Array | None = None  # [B, T] int option labels of a warm start (Config.label_warmup_steps)
 
 
 class TrainState(NamedTuple):
@@ -180,6 +186,17 @@ def expected_log_likelihood(chain: ChainPotentials, post: inference.Posterior,
         + jnp.sum(xi * chain.log_trans)
         + jnp.sum(gamma[:, 0] * chain.log_init)
     )
+
+
+def label_posterior(labels: Int[Array, "B T"], mask: Array, num_options: int) -> inference.Posterior:
+    """The posterior a warm start puts in the E-step's place: gamma_t the one-hot of the label,
+    xi_t = gamma_{t-1} gamma_t^T (the labels' own transitions); -inf on padding and at t = 0, as
+    in inference.Posterior. (Config.head_smoothing still spreads the pi_L weight if set.)"""
+    gamma = jnp.where(mask[..., None], jax.nn.one_hot(labels, num_options), 0.0)
+    pair_valid = jnp.concatenate([jnp.zeros_like(mask[:, :1]), mask[:, 1:] & mask[:, :-1]], axis=1)
+    prev = jnp.concatenate([jnp.zeros_like(gamma[:, :1]), gamma[:, :-1]], axis=1)
+    xi = jnp.where(pair_valid[..., None, None], prev[..., :, None] * gamma[..., None, :], 0.0)
+    return inference.Posterior(jnp.log(gamma), jnp.log(xi), jnp.zeros(labels.shape[0]))
 
 
 def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, "B"]:
@@ -268,6 +285,11 @@ def _train_step_fn(cfg: Config):
             raise ValueError(f"constraints {missing} precompute features the batch lacks: build it with "
                              "spffo.make_batch(ds, indices, spffo.constraint_set(cfg))")
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
+        if batch.labels is not None and cfg.label_warmup_steps:
+            warm = label_posterior(batch.labels, batch.mask, cfg.num_options)
+            use = state.step < cfg.label_warmup_steps
+            post = post._replace(log_gamma=jnp.where(use, warm.log_gamma, post.log_gamma),
+                                 log_xi=jnp.where(use, warm.log_xi, post.log_xi))
         num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
         q = expected_log_likelihood(chain, post, cfg.head_smoothing) / num_valid
         values = cons.evaluate(constraint_fns, inputs)

@@ -16,6 +16,7 @@ choice among restarts use.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Any, Callable, Sequence
 
@@ -34,6 +35,7 @@ from spffo_jax.objective import (  # noqa: F401  (the train step's public names)
     expected_log_likelihood,
     heads,
     init_state,
+    label_posterior,
     learner,
     make_batch,
     make_model,
@@ -76,6 +78,7 @@ def fit(
     evaluate_every: int | None = None,
     devices: Sequence[Any] | None = None,
     log: Callable[[str], None] | None = None,
+    init_labels: np.ndarray | None = None,
 ) -> FitResult:
     """Fit SPFFO on `ds` for every seed (and `cfg.restarts` initialisations of each) at once.
 
@@ -85,14 +88,18 @@ def fit(
     `checkpoint_every` epochs (default every chunk) and the constraint features; `resume=True`
     continues from the last checkpoint and reaches the same parameters as an uninterrupted run.
     `evaluate(epoch, params [S, ...])` runs every `evaluate_every` epochs and after the last
-    chunk; `callback(epoch, summary)` after every chunk (loop.run).
+    chunk; `callback(epoch, summary)` after every chunk (loop.run). `init_labels` (int [N, T],
+    options in [0, K) per step of `ds`, e.g. `init.residual_labels`) replace the E-step's
+    posterior for the first `cfg.label_warmup_steps` Adam steps: a warm start that EM refines.
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     say = log or (print if progress else (lambda _msg: None))
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
+    labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
+    train = train._replace(labels=labels)
     test = make_batch(ds, test_idx)
     normalizer = Normalizer.fit(train_ds.obs, train_ds.mask)
     shape_batch = jax.tree.map(lambda x: x[:2, :1], train)
@@ -102,6 +109,22 @@ def fit(
                    callback=callback, devices=devices, log=log)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      test_indices=test_idx)
+
+
+def _label_pieces(ds: Demonstrations, cfg: Config, labels, train_idx) -> jax.Array:
+    """`labels` of the training trajectories, cut into the same pieces as the demos."""
+    labels = np.asarray(labels)
+    if labels.shape != ds.mask.shape or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"init_labels: need int labels of shape {ds.mask.shape} (the demos' [N, T]), "
+                         f"got {labels.dtype} {labels.shape}")
+    bad = ds.mask & ((labels < 0) | (labels >= cfg.num_options))
+    if bad.any():
+        n, t = np.argwhere(bad)[0]
+        raise ValueError(f"init_labels: label {labels[n, t]} at trajectory {n}, step {t} is not an option "
+                         f"in [0, {cfg.num_options})")
+    train_ds = dataclasses.replace(ds.subset(train_idx), mode=np.where(ds.mask, labels, 0)[train_idx])
+    pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
+    return jax.numpy.asarray(pieces.mode, jax.numpy.int32)
 
 
 def spec(ds: Demonstrations, cfg: Config) -> FitResult:

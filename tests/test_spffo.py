@@ -415,3 +415,45 @@ def test_the_usage_constraint_gradient_is_finite_on_padded_demos(small_ds, small
         state, metrics = step(state, batch)
     assert np.isfinite(float(metrics["loss"])) and all(np.all(np.isfinite(np.asarray(x)))
                                                         for x in jax.tree.leaves(state.params))
+
+
+# ------------------------------------------------------------------ warm start from labels
+
+
+def test_label_posterior_is_the_labels_own_chain_on_valid_steps():
+    labels = jnp.array([[0, 0, 2, 1], [1, 2, 0, 0]])
+    mask = jnp.array([[True] * 4, [True, True, False, False]])
+    post = spffo.label_posterior(labels, mask, 3)
+    gamma, xi = np.exp(np.asarray(post.log_gamma)), np.exp(np.asarray(post.log_xi))
+    np.testing.assert_array_equal(gamma[0], np.eye(3)[[0, 0, 2, 1]])
+    np.testing.assert_array_equal(gamma[1, :2], np.eye(3)[[1, 2]])
+    assert (gamma[1, 2:] == 0).all() and (xi[1, 2:] == 0).all() and (xi[:, 0] == 0).all()  # padding, t = 0
+    assert xi[0, 2, 0, 2] == 1 and xi[0, 3, 2, 1] == 1 and xi[1, 1, 1, 2] == 1
+    np.testing.assert_array_equal(xi.sum(-1)[:, 1:], gamma[:, :-1] * np.asarray(mask)[:, 1:, None])  # sum_o xi = gamma_{t-1}
+
+
+def test_warm_start_names_the_options_after_the_labels(small_ds):
+    """Trained on the labels alone (the warm start lasting the whole fit), option k is label k:
+    with the true modes permuted as labels, the options recover the permutation, not the
+    identity; without the labels the same fit's option names are arbitrary."""
+    perm = np.array([2, 0, 1])
+    ds = synthetic.switching_linear(num_trajectories=24, horizon=40, num_modes=3, seed=3)
+    cfg = spffo.Config(restarts=1, num_options=3, hidden_sizes=(16, 16), batch_size=8, max_epochs=60, eval_every=20,
+                       patience=None, learning_rate=3e-3, label_warmup_steps=10**6, min_usage=None)
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False, init_labels=perm[ds.mode])
+    test = ds.subset(result.test_indices)
+    path = np.asarray(spffo.segment(result, test, 0))
+    assert (path == perm[test.mode])[test.mask].mean() > 0.9
+
+
+def test_warm_start_rejects_bad_labels_before_writing(small_ds, small_cfg, tmp_path):
+    labels = np.zeros(small_ds.mask.shape, np.int32)
+    with pytest.raises(ValueError, match=r"shape \(12, 30\)"):
+        spffo.fit(small_ds, small_cfg, init_labels=labels[:, :5], out_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="int labels"):
+        spffo.fit(small_ds, small_cfg, init_labels=labels.astype(float), out_dir=tmp_path, progress=False)
+    bad = labels.copy()
+    bad[4, 3] = 3
+    with pytest.raises(ValueError, match="label 3 at trajectory 4, step 3"):
+        spffo.fit(small_ds, small_cfg, init_labels=bad, out_dir=tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
