@@ -29,13 +29,17 @@ too wide to copy; a long slow approach made going out and coming back alike).
 
 Success. ``state.info`` keeps the env's own bookkeeping: ``next_target`` (the successor in
 the cycle of the last target visited; at reset, the leg), ``visits``, ``prefix`` (how many
-of the first visits were each the expected next target), ``success`` = the first
-``n_required`` (default 4) visits are all in order, and ``pos`` (the position after the
-step). A visit is the first entry into a target's disc (``visit_radius``) after being at
-the hub: jitter at a disc's edge is one visit. A policy that picks a target uniformly at
-random succeeds with probability 3^-4 ~ 1%; one that always goes straight on never does.
-Reward: +1 for a visit in order, -1 for one out of order, 0 otherwise (sparse, so the
-stored rewards compress well).
+of the first visits were each in order), ``success`` = the first ``n_required`` (default 4)
+visits are all in order, and ``pos`` (the position after the step). A visit is in order
+when it is the successor of the previous one; the first visit of an episode always is. The
+first leg is drawn at reset and shown to no policy but the expert and the oracle, and no
+history precedes it, so no imitator could know it: demanding it would cap every policy
+without the stage at 1/3 whatever it remembers. What success measures is the memory: each
+later trip must go to the successor of the last target visited. A visit is the first entry
+into a target's disc (``visit_radius``) after being at the hub: jitter at a disc's edge is
+one visit. A policy that picks a target uniformly at random succeeds with probability
+3^-3 ~ 4%; one that always goes straight on never does. Reward: +1 for a visit in order,
+-1 for one out of order, 0 otherwise (sparse, so the stored rewards compress well).
 
 ``success_from_path`` scores a recorded path the same way, without the env.
 """
@@ -96,7 +100,7 @@ class Patrol(P.PointMassEnv):
         # of the disc) before the hub is one visit, not an out-of-order second one.
         visit = jnp.where((now >= 0) & i["armed"], now, -1)
         visited = visit >= 0
-        in_order = visited & (visit == i["next_target"])
+        in_order = visited & ((visit == i["next_target"]) | (i["visits"] == 0))  # the first is free
         prefix = i["prefix"] + (in_order & (i["prefix"] == i["visits"])).astype(jnp.int32)
         next_target = jnp.where(visited, (visit + 1) % NUM_TARGETS, i["next_target"])
         at_hub = jnp.linalg.norm(pos - jnp.asarray(self.maze.hub)) < self.hub_radius
@@ -188,27 +192,55 @@ def _expert_policy(env: Patrol, params, carry, obs, key):
     return act, {"phase": new_phase, "park": park, "target": target, "started": jnp.asarray(True)}
 
 
-def success_from_path(xy: np.ndarray, first_target: int, n_required: int = 4, maze: P.Maze = P.Maze(),
-                      visit_radius: float = 0.1, hub_radius: float = 0.15) -> dict:
-    """Score a recorded path ``xy[T, 2]`` (positions after each step) as the env does.
-
-    A visit is the first entry into a target's disc after the path was last in the hub's
-    disc (the start counts as at the hub). Returns {'visits': [target, ...] in order,
-    'prefix': how many leading visits were each the successor of the previous (the first
-    must be ``first_target``), 'success': prefix >= n_required}.
-    """
+def visit_steps(xy: np.ndarray, maze: P.Maze = P.Maze(), visit_radius: float = 0.1,
+                hub_radius: float = 0.15) -> list[tuple[int, int]]:
+    """(step, target) of every visit of a recorded path ``xy[T, 2]`` (positions after each step),
+    as the env counts them: the first entry into a target's disc after the path was last in
+    the hub's disc (the start counts as at the hub)."""
     xy = np.asarray(xy, np.float64)
     d = np.linalg.norm(xy[:, None] - np.asarray(maze.ends)[None], axis=-1)
     at_hub = np.linalg.norm(xy - np.asarray(maze.hub), axis=-1) < hub_radius
     visits, armed = [], True
     for t in range(len(xy)):
         if armed and (d[t] < visit_radius).any():
-            visits.append(int(np.argmax(d[t] < visit_radius)))
+            visits.append((t, int(np.argmax(d[t] < visit_radius))))
             armed = False
         armed = armed or bool(at_hub[t])
-    expected, prefix = int(first_target), 0
+    return visits
+
+
+def success_from_path(xy: np.ndarray, n_required: int = 4, **geometry) -> dict:
+    """Score a recorded path ``xy[T, 2]`` (positions after each step) as the env does.
+
+    Returns {'visits': [target, ...] in order (``visit_steps``), 'prefix': how many leading
+    visits were each the successor of the previous (the first always counts), 'success':
+    prefix >= n_required}. ``geometry``: visit_steps' maze and radii.
+    """
+    visits = [k for _, k in visit_steps(xy, **geometry)]
+    expected, prefix = None, 0
     for k in visits:
-        if k != expected:
+        if expected is not None and k != expected:
             break
         prefix, expected = prefix + 1, (k + 1) % NUM_TARGETS
     return {"visits": visits, "prefix": prefix, "success": prefix >= n_required}
+
+
+def next_target_labels(ds) -> np.ndarray:
+    """int [N, T]: the env's ``next_target`` at every step of patrol demos (the successor of the
+    last target visited; before the first visit, the leg the episode starts with, ``ds.mode[:, 0]``).
+
+    The demos' mode is the leg, which advances back at the hub; this one advances on the visit,
+    at a target's disc: a state that names the target, so the switch is a function of the
+    state alone, which pi_H(o_t | s_t, o_{t-1}) can express exactly. (The leg's switch comes on
+    the first step inside the hub, the same states as the wait that follows: no function of the
+    state can tell it.) Diagnostic labels for a fit with options, not a learner's input."""
+    out = np.zeros(ds.mask.shape, np.int32)
+    for n in range(ds.num_trajectories):
+        length = int(ds.mask[n].sum())
+        label, start = int(ds.mode[n, 0]), 0
+        # obs[t] is the position before step t; the visit at step t is seen in obs[t + 1].
+        for t, k in visit_steps(ds.obs[n, 1:length, :2]):
+            out[n, start:t + 1] = label
+            label, start = (k + 1) % NUM_TARGETS, t + 1
+        out[n, start:length] = label
+    return out

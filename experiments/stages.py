@@ -11,8 +11,8 @@ vmapped, one jitted program per policy and env) and scores success with the env'
 bookkeeping (``envs.pointmass.episode_success``). Every result is appended to
 OUT/stages_runs.jsonl, and OUT/stages.md (one row per method, one column per task, success in
 percent as mean ± std over seeds) is rewritten from all of its lines, so methods can be run
-in separate invocations; ``--figure`` draws OUT/stages_paths.png (paths of this invocation's
-methods).
+in separate invocations; each method's first-seed paths are kept in OUT/stages_paths/ and
+``--figure`` draws OUT/stages_paths.png from all of them.
 
 A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
 seed]``; the learners of spffo_jax.methods enter through ``registry``. The flat policy must do
@@ -36,7 +36,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 import envs  # noqa: E402
-from envs import pointmass  # noqa: E402
+from envs import patrol, pointmass  # noqa: E402
 from envs.registry import STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, summary  # noqa: E402
@@ -100,12 +100,37 @@ def registry(key: str) -> Callable[..., list[Policy]]:
     return fit
 
 
+#: Labels a fit with options may be handed in place of EM's own options (the diagnostic row
+#: below): per task, a function of the demos -> int [N, T].
+OPTION_LABELS = {"patrol": patrol.next_target_labels}
+LABELLED = "SPFFO on next-target labels (diagnostic)"
+
+
+def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
+    """SPFFO's model fitted with its options given (OPTION_LABELS: the E-step's posterior replaced
+    by the labels for the whole fit, Config.label_warmup_steps), acting as SPFFO does, without
+    them. Not a learner: it asks whether the model class can solve the task once it has the
+    right options, which separates EM's choice of options from everything after it."""
+    if task not in OPTION_LABELS:
+        raise SystemExit(f"{LABELLED}: no option labels for {task} (only {', '.join(OPTION_LABELS)})")
+    method = methods.get("spffo")
+    cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
+                        train_window=opts.option_window, label_warmup_steps=2**31 - 1,
+                        restarts=1)  # restarts choose among EM's optima; with the options given there is none
+    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
+                        init_labels=OPTION_LABELS[task](data.demos))
+    init_carry, policy_fn = method.policies(result)["deterministic"]
+    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
+            for i in range(len(seeds))]
+
+
 #: Row name -> method; the learners' rows are named as in Table 2.
 METHODS: dict[str, Callable[..., list[Policy]]] = {
     "Expert": expert,
     "BC": flat_bc,
     "Oracle (BC + true stage)": oracle,
     **{methods.get(k).label: registry(k) for k in ("spffo", "spffo_plain", "pffo", "hips")},
+    LABELLED: labelled_spffo,
 }
 
 
@@ -136,6 +161,8 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                 rates.append(rate)
                 if seed == seeds[0]:
                     rollouts[(name, task)] = jax.tree.map(np.asarray, out)
+                    if runs_path is not None:
+                        save_paths(runs_path.parent, name, task, rollouts[(name, task)])
             results[name][task] = rates
             wall = time.perf_counter() - t0
             log(f"{task:7s} {name:26s} success {100 * np.mean(rates):5.1f} ± {100 * np.std(rates):4.1f} %  "
@@ -183,26 +210,63 @@ def write_markdown(path: Path, results: dict, tasks, opts) -> None:
             "Written by `experiments/stages.py` from every run recorded in `stages_runs.jsonl` (one line per "
             "task, method and seed, with its commit, device and date). Success in percent of the MJX episodes "
             "of each seed, mean ± std over the seeds listed below. Patrol: the first 4 target visits are each the "
-            "next in the cycle (`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`). "
+            "successor in the cycle of the one before (the first visit is free: no history decides it; "
+            "`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`). "
             "BC sees the observation only; the oracle is the same BC given the true stage as a one-hot, trained on "
             "the Markov control demos and acting with the env's own stage; the expert's seeds differ only in the "
             "episodes. BC and the oracle: `spffo_jax.baselines.bc` (policy (64, 64), Adam 3e-4) trained on "
             f"{opts.train_window or 'whole'}-step pieces. The methods with options (SPFFO, SPFFO plain EM, PFFO) "
             "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
-            "action); HIPS with its own segmentation. Epochs and pieces per run are in `stages_runs.jsonl`.", "",
+            "action); HIPS with its own segmentation. The diagnostic row is SPFFO's model fitted with its options "
+            "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`), acting without "
+            "them as SPFFO does. Epochs and pieces per run are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(text))
 
 
-def figure(path: Path, rollouts: dict, tasks, methods, max_paths: int = 12) -> None:
-    """One row per task, one column per method: recorded paths over the maze."""
+MAX_PATHS = 12
+
+
+def _paths_file(out: Path, name: str, task: str) -> Path:
+    slug = "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
+    return out / "stages_paths" / f"{task}__{slug}.npz"
+
+
+def save_paths(out: Path, name: str, task: str, rollout) -> None:
+    """The first MAX_PATHS episodes of one method's first seed (positions, mask and the env's
+    bookkeeping the figure reads), so that a figure can join methods run in separate invocations."""
+    path = _paths_file(out, name, task)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in ("stage", "visits", "prefix", "success")}
+    np.savez_compressed(path, xy=np.asarray(rollout.obs)[:MAX_PATHS, :, :2].astype(np.float32),
+                        mask=np.asarray(rollout.mask)[:MAX_PATHS], **keep)
+
+
+def load_paths(out: Path, tasks) -> dict:
+    """{(method, task): rollout-like namespace} of every method with stored paths, in METHODS' order."""
+    from types import SimpleNamespace
+
+    found = {}
+    for task in tasks:
+        for name in METHODS:
+            path = _paths_file(out, name, task)
+            if path.exists():
+                z = np.load(path)
+                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={
+                    k: z[k] for k in ("stage", "visits", "prefix", "success")})
+    return found
+
+
+def figure(path: Path, rollouts: dict, tasks, max_paths: int = MAX_PATHS) -> None:
+    """One row per task, one column per method with stored paths: recorded paths over the maze."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     colours = ["tab:blue", "tab:orange", "tab:green"]
+    methods = [m for m in METHODS if any((m, t) in rollouts for t in tasks)]
     fig, axes = plt.subplots(len(tasks), len(methods), figsize=(3.2 * len(methods), 3.6 * len(tasks)),
                              squeeze=False)
     for r, task in enumerate(tasks):
@@ -214,6 +278,9 @@ def figure(path: Path, rollouts: dict, tasks, methods, max_paths: int = 12) -> N
                 ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
                 ax.annotate(("T" if task == "patrol" else "G") + str(k), end + [0.0, 0.13], ha="center")
             ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
+            if (name, task) not in rollouts:
+                ax.set_axis_off()
+                continue
             out = rollouts[(name, task)]
             stage = out.info["stage"]
             if task == "patrol":  # one episode, coloured by the leg it is on
@@ -250,12 +317,14 @@ def main(argv=None) -> int:
     p.add_argument("--patience", type=int, default=300)
     p.add_argument("--train-window", type=int, default=50,
                    help="BC trains on pieces of this many steps (more, smaller batches per epoch); 0: whole")
-    p.add_argument("--option-window", type=int, default=0,
-                   help="the methods with options train on pieces of this many steps; 0: whole trajectories "
-                        "(a piece shorter than a trip cuts the history the stage is inferred from)")
+    p.add_argument("--option-window", type=int, default=50,
+                   help="the methods with options train on pieces of this many steps, as BC does; 0: whole "
+                        "trajectories (on patrol's 76 x 500 training steps an epoch is then one Adam step of 64, "
+                        "11x fewer than BC's; the smoothed posterior of a piece still sees the arm it visits)")
     p.add_argument("--progress", action="store_true", help="progress lines of every fit")
     p.add_argument("--figure", action="store_true",
-                   help="draw stages_paths.png from this invocation's rollouts (the first seed of each method)")
+                   help="draw stages_paths.png from the stored paths (OUT/stages_paths/: the first seed of each "
+                        "method, from this or an earlier invocation)")
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--out", default=str(REPO_ROOT / "results"))
     opts = p.parse_args(argv)
@@ -273,7 +342,7 @@ def main(argv=None) -> int:
     everything = read_runs(out / "stages_runs.jsonl")
     write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts)
     if opts.figure:
-        figure(out / "stages_paths.png", rollouts, opts.tasks, opts.methods)
+        figure(out / "stages_paths.png", load_paths(out, opts.tasks), opts.tasks)
     print("\n".join(table(everything, list(STAGED_NAMES))))
     return 0
 

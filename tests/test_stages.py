@@ -78,10 +78,22 @@ def test_patrol_expert_succeeds_and_env_agrees_with_the_path_scorer(runs):
     info = out["info"]
     for e in range(EPISODES):
         first = int(out["mode"][e, 0])
-        scored = patrol.success_from_path(info["pos"][e], first)
+        scored = patrol.success_from_path(info["pos"][e])
         assert scored["visits"][:4] == [(first + i) % 3 for i in range(4)]
         assert scored["prefix"] == int(info["prefix"][e, -1]) == int(info["visits"][e, -1]) >= 4
         assert scored["success"] and out["reward"][e].sum() == scored["prefix"]  # +1 per visit in order
+
+
+def test_next_target_labels_are_the_envs_next_target(runs):
+    """Recomputed from the recorded positions alone, the labels are the env's own next_target
+    (the label of obs[t] is the value after step t - 1; at t = 0 the starting leg), and differ
+    from the leg (the demos' mode) between a visit and the return to the hub."""
+    out = runs.get("patrol", noise=0.2)
+    ds = D.Demonstrations.create(out["obs"][..., :4], out["act"], mode=out["mode"])
+    labels = patrol.next_target_labels(ds)
+    np.testing.assert_array_equal(labels[:, 1:], out["info"]["next_target"][:, :-1])
+    np.testing.assert_array_equal(labels[:, 0], out["mode"][:, 0])
+    assert 0.3 < (labels != ds.mode).mean() < 0.7
 
 
 def test_patrol_flat_choice_fails(runs):
@@ -103,14 +115,16 @@ def test_patrol_path_scorer_on_hand_made_paths():
         return np.concatenate([np.linspace(a, b, 20) for a, b in zip(points[:-1], points[1:])])
 
     good = path(hub, t[2], hub, t[0], hub, t[1], hub, t[2], hub)
-    assert patrol.success_from_path(good, first_target=2) == {"visits": [2, 0, 1, 2], "prefix": 4, "success": True}
-    assert patrol.success_from_path(good, first_target=0)["prefix"] == 0  # the first trip went to the wrong one
+    # The first visit is free (no history decides it); each later one must be the successor.
+    assert patrol.success_from_path(good) == {"visits": [2, 0, 1, 2], "prefix": 4, "success": True}
     wrong = path(hub, t[0], hub, t[1], hub, t[1], hub, t[2], hub)
-    assert patrol.success_from_path(wrong, 0) == {"visits": [0, 1, 1, 2], "prefix": 2, "success": False}
+    assert patrol.success_from_path(wrong) == {"visits": [0, 1, 1, 2], "prefix": 2, "success": False}
+    back = path(hub, t[1], hub, t[0], hub, t[1], hub, t[2], hub)  # T1 then T0: out of order at once
+    assert patrol.success_from_path(back) == {"visits": [1, 0, 1, 2], "prefix": 1, "success": False}
     # Leaving and re-entering a target without the hub in between is one visit.
     jitter = path(hub, t[0], m.junction, t[0], hub, t[1], hub, t[2], hub, t[0], hub)
-    assert patrol.success_from_path(jitter, 0)["visits"] == [0, 1, 2, 0]
-    assert patrol.success_from_path(good, 2, n_required=5)["success"] is False  # only 4 visits
+    assert patrol.success_from_path(jitter) == {"visits": [0, 1, 2, 0], "prefix": 4, "success": True}
+    assert patrol.success_from_path(good, n_required=5)["success"] is False  # only 4 visits
 
 
 def test_cue_shapes_cue_vanishes_expert_succeeds(runs):
@@ -226,3 +240,39 @@ def test_stages_runs_the_expert_end_to_end(tmp_path):
     runs = stages.read_runs(tmp_path / "stages_runs.jsonl")
     assert runs["Expert"]["cue"] == [1.0]  # the scripted expert reaches the cued goal
     assert "| Expert |" in (tmp_path / "stages.md").read_text()
+
+
+def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
+    from experiments import stages
+
+    assert stages.LABELLED in stages.METHODS and set(stages.OPTION_LABELS) == {"patrol"}
+    with pytest.raises(SystemExit, match="no option labels for cue .only patrol."):
+        stages.labelled_spffo("cue", None, (0,), None)
+
+
+def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_path):
+    """Each invocation keeps its methods' first-seed paths; the figure draws every stored one,
+    in METHODS' order, whichever invocation ran it."""
+    from types import SimpleNamespace
+
+    from experiments import stages
+
+    rng = np.random.default_rng(0)
+
+    def rollout(episodes=16, steps=30):
+        info = {"stage": rng.integers(0, 3, (episodes, steps)), "visits": np.full((episodes, steps), 2),
+                "prefix": np.ones((episodes, steps), int), "success": np.zeros((episodes, steps), bool)}
+        return SimpleNamespace(obs=rng.normal(size=(episodes, steps, 4)), mask=np.ones((episodes, steps), bool),
+                               info=info)
+
+    spffo_run, bc_run = rollout(), rollout()
+    stages.save_paths(tmp_path, "SPFFO", "patrol", spffo_run)  # one invocation
+    stages.save_paths(tmp_path, "BC", "patrol", bc_run)  # another
+    found = stages.load_paths(tmp_path, ["patrol", "cue"])
+    assert list(found) == [("BC", "patrol"), ("SPFFO", "patrol")]
+    got = found[("SPFFO", "patrol")]
+    assert got.obs.shape == (stages.MAX_PATHS, 30, 2)  # positions of the first MAX_PATHS episodes only
+    np.testing.assert_allclose(got.obs, spffo_run.obs[:stages.MAX_PATHS, :, :2], rtol=1e-6)
+    np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages.MAX_PATHS])
+    stages.figure(tmp_path / "paths.png", found, ["patrol"])
+    assert (tmp_path / "paths.png").stat().st_size > 10_000

@@ -1,0 +1,81 @@
+"""Which options SPFFO's model needs on patrol, and which EM finds: one fit, three policies.
+
+    .venv/bin/python experiments/patrol_options.py                               # EM, K = 3
+    .venv/bin/python experiments/patrol_options.py --labels next --warm-steps all  # options given
+    .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 8000 # given, then EM
+    .venv/bin/python experiments/patrol_options.py --options 9 --hidden 256 256    # more room
+
+Fits SPFFO (one seed, one initialisation) on data/demos/patrol.npz in 50-step pieces, optionally
+warm-started from option labels (`spffo.fit(init_labels=...)`, `Config.label_warmup_steps`):
+``stage``, the demos' mode (the leg, which advances back at the hub), or ``next``, the env's
+next target (advancing at the visit: `envs.patrol.next_target_labels`). Then it reports the
+held-out log-likelihood per step, the Viterbi options' match with the leg, and the success of
+the deterministic, stochastic and marginal policies in MJX episodes (`experiments/stages.py`'s
+rollout and scoring), as one JSON line with the commit and device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+import envs  # noqa: E402
+from envs import patrol  # noqa: E402
+from experiments import stages  # noqa: E402
+from spffo_jax import data as D  # noqa: E402
+from spffo_jax import methods, spffo, summary  # noqa: E402
+from spffo_jax.metrics import option_recovery  # noqa: E402
+
+LABELS = {"stage": lambda ds: ds.mode.astype(np.int32), "next": patrol.next_target_labels}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--labels", choices=("none", *LABELS), default="none")
+    p.add_argument("--warm-steps", default="0", help="Adam steps of the warm start, or 'all' (the whole fit)")
+    p.add_argument("--options", type=int, default=3)
+    p.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
+    p.add_argument("--epochs", type=int, default=1500)
+    p.add_argument("--window", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=32)
+    p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos" / "patrol.npz"))
+    a = p.parse_args(argv)
+    warm = 2**31 - 1 if a.warm_steps == "all" else int(a.warm_steps)
+    if (a.labels == "none") != (warm == 0):
+        p.error("--labels and --warm-steps go together: labels need warm-start steps, and steps need labels")
+    ds = D.Demonstrations.load(a.data)
+    cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=1, max_epochs=a.epochs,
+                       train_window=a.window or None, label_warmup_steps=warm)
+    t0 = time.time()
+    result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
+                       init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
+    fit_s = time.time() - t0
+    test = ds.subset(result.test_indices)
+    match = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
+    success = {}
+    params = jax.tree.map(lambda x: x[0], result.params)
+    for variant, (init_carry, policy_fn) in methods.get("spffo").policies(result).items():
+        policy = stages.Policy(envs.make("patrol"), policy_fn, params, init_carry)
+        success[variant] = stages.evaluate(policy, a.episodes, a.seed)
+    prov = summary.provenance()
+    print(json.dumps({"labels": a.labels, "warm_steps": a.warm_steps, "options": a.options, "hidden": a.hidden,
+                      "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
+                      "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
+                      "success": success, "episodes": a.episodes, "fit_s": round(fit_s),
+                      "commit": prov["commit"], "device": prov["device"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
