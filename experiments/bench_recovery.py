@@ -69,9 +69,9 @@ def oracle_recovery(ds, test_idx) -> float:
     return option_recovery(np.asarray(path), test.mode, test.mask)["accuracy"]
 
 
-def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None) -> dict:
+def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
     ds = instance(family, k, n, t, seed)
-    fields = {"num_options": k}
+    fields = {"num_options": k} if init is None else {"num_options": k, "init": init}
     if restarts is not None:
         fields["restarts"] = restarts
     if max_epochs is not None:
@@ -83,7 +83,7 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None) -> dict:
     wall = time.time() - t0
     test = ds.subset(result.test_indices)
     rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)
-    return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts,
+    return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
             "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
             "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
             "chosen_restart": int(result.chosen_restart[0]),
@@ -113,9 +113,11 @@ def write(rows: list[dict], path: Path, note: str = "") -> None:
     devices = sorted({r["device"] for r in rows})
     commits = sorted({str(r["commit"]) for r in rows})
     restarts = sorted({r["restarts"] for r in rows})
+    inits = sorted({r.get("init", "random") for r in rows})
     md = ["# Option recovery of the default SPFFO fit (`make bench-recovery`)", "",
           f"Written by `experiments/bench_recovery.py` from `recovery_runs.jsonl` ({len(rows)} instances; "
-          f"device {', '.join(devices)}; commit {', '.join(commits)}; restarts per seed {restarts}). "
+          f"device {', '.join(devices)}; commit {', '.join(commits)}; restarts per seed {restarts}; "
+          f"init {', '.join(inits)}). "
           "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes. "
           f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column).", "",
           f"**Goal: >= 0.9 recovery on >= 90% of identifiable instances. Measured: {good}/{len(ok)} "
@@ -143,6 +145,8 @@ def main(argv=None) -> int:
     p.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
     p.add_argument("--restarts", type=int, default=None, help="override Config.restarts (default: the default)")
     p.add_argument("--max-epochs", type=int, default=None, help="override Config.max_epochs (default: the default)")
+    p.add_argument("--init", choices=("random", "residual_clusters"), default=None,
+                   help="override Config.init (default: the default); the table shows one init's rows")
     p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
     p.add_argument("--shard", default="0/1", metavar="I/N",
                    help="run every N-th instance from the I-th: N processes share a machine (and one runs file)")
@@ -157,27 +161,32 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
     rows = read_rows(runs_file)
-    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"]) for r in rows}
+    # Rows from before Config.init existed started at random.
+    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"], r.get("init", "random")) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
             for n in grid["N"] for t in grid["T"]]
     restarts = opts.restarts or spffo.Config().restarts
+    init = opts.init or spffo.Config().init
+
+    def current(r):  # the rows of this configuration: the table never mixes two
+        return r["restarts"] == restarts and r.get("init", "random") == init
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts) in done:
+        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init) in done:
             continue
-        row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs)
+        row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)
         with open(runs_file, "a") as fh:
             fh.write(json.dumps(row) + "\n")
         print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {row['recovery']:.3f} "
               f"(oracle {row['oracle']:.3f}), {row['epochs']} epochs, {row['wall_s']:.0f} s", flush=True)
         if num_shards == 1:  # shards share the runs file but not their rows: the last table is written apart
-            write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+            write([r for r in rows if current(r)], out / "recovery.md")
     if num_shards > 1:
         rows = read_rows(runs_file)
-    write([r for r in rows if r["restarts"] == restarts], out / "recovery.md")
+    write([r for r in rows if current(r)], out / "recovery.md")
     return 0
 
 

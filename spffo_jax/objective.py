@@ -69,10 +69,14 @@ class Config:
     # parallel one's O(T K^3) work makes it slower.
     parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
-    # Adam steps whose M-step weighs Q with given option labels (`fit(..., init_labels=...)`)
-    # instead of the E-step's posterior: a warm start that EM then refines. Without labels the
-    # field does nothing. (Steps, not epochs: the step counter is what the train step sees.)
-    label_warmup_steps: int = 0
+    # Where EM starts: "random" (the networks' initialisation) or "residual_clusters", a warm
+    # start from k-means of what a linear fit of the action on the observation leaves
+    # unexplained (warm_start.py). Labels given to `fit(..., init_labels=...)` override it.
+    init: str = "random"
+    # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
+    # posterior; EM refines from there. Without labels (init="random" and none given) it does
+    # nothing. (Steps, not epochs: the step counter is what the train step sees.)
+    label_warmup_steps: int = 200
 
     def __post_init__(self):
         checks = {
@@ -90,6 +94,7 @@ class Config:
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
             "train_window": self.train_window is None or self.train_window >= 1,
             "label_warmup_steps": self.label_warmup_steps >= 0,
+            "init": self.init in ("random", "residual_clusters"),
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

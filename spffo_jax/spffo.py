@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 import jax
 import numpy as np
 
-from spffo_jax import features, loop
+from spffo_jax import features, loop, warm_start
 from spffo_jax.data import Demonstrations
 from spffo_jax.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
 from spffo_jax.objective import (  # noqa: F401  (the train step's public names)
@@ -97,6 +97,9 @@ def fit(
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
+    if init_labels is None and cfg.init == "residual_clusters":
+        init_labels = warm_start.residual_clusters(train_ds, cfg.num_options, cfg.split_seed)
+        init_labels = _scatter(ds, train_idx, init_labels)
     labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
@@ -109,6 +112,13 @@ def fit(
                    callback=callback, devices=devices, log=log)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      test_indices=test_idx)
+
+
+def _scatter(ds: Demonstrations, idx, labels_of_subset) -> np.ndarray:
+    """Labels of the trajectories `idx` placed in an [N, T] array of all of `ds` (0 elsewhere)."""
+    out = np.zeros(ds.mask.shape, np.int32)
+    out[np.asarray(idx)] = labels_of_subset
+    return out
 
 
 def _label_pieces(ds: Demonstrations, cfg: Config, labels, train_idx) -> jax.Array:
