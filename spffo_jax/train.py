@@ -37,6 +37,9 @@ class Args:
     options: int = cli.arg(_DEFAULTS.num_options, help="number of options K")
     seeds: tuple[int, ...] = cli.arg((_DEFAULTS.seed,), help="training seeds, fitted at once (a vmap axis)")
     restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
+    init: str = cli.arg(_DEFAULTS.init, help="where EM starts: random, or a warm start from k-means of the "
+                                             "linear-policy residuals (spffo_jax/warm_start.py)",
+                        choices=("random", "residual_clusters"))
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
     lr: float = cli.arg(_DEFAULTS.learning_rate, help="Adam learning rate")
@@ -71,6 +74,7 @@ def config_from_args(args: Args) -> spffo.Config:
         seed=args.seeds[0],
         eval_every=args.eval_every,
         restarts=args.restarts,
+        init=args.init,
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],

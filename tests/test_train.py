@@ -126,3 +126,16 @@ def test_bad_data_exits_2_with_a_message_and_writes_nothing(tmp_path, problem):
 def test_bad_settings_exit_2(data_file, tmp_path):
     res = run(["--data", data_file, "--out", str(tmp_path / "o"), "--options", "0"])
     assert res.returncode == 2 and "num_options" in res.stderr and not (tmp_path / "o").exists()
+
+
+def test_init_reaches_the_config_and_a_bad_one_is_refused():
+    from spffo_jax import train
+
+    args = train.parse_args(["--data", "d.npz", "--out", "o", "--init", "residual_clusters"])
+    assert train.config_from_args(args).init == "residual_clusters"
+    assert train.config_from_args(train.parse_args(["--data", "d.npz", "--out", "o"])).init == "random"
+    from spffo_jax import cli
+
+    with pytest.raises(cli.UsageExit) as e:
+        train.parse_args(["--data", "d.npz", "--out", "o", "--init", "kmeans"])
+    assert e.value.code == 2
