@@ -35,7 +35,7 @@ import numpy as np
 
 import jax
 
-from spffo_jax import inference, spffo, summary, synthetic
+from spffo_jax import inference, spffo, summary, synthetic, warm_start
 from spffo_jax.metrics import option_recovery
 
 GRIDS = {
@@ -71,7 +71,9 @@ def oracle_recovery(ds, test_idx) -> float:
 
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
     ds = instance(family, k, n, t, seed)
-    fields = {"num_options": k} if init is None else {"num_options": k, "init": init}
+    fields = {"num_options": k}
+    if init is not None:
+        fields["init"] = init
     if restarts is not None:
         fields["restarts"] = restarts
     if max_epochs is not None:
@@ -145,7 +147,7 @@ def main(argv=None) -> int:
     p.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
     p.add_argument("--restarts", type=int, default=None, help="override Config.restarts (default: the default)")
     p.add_argument("--max-epochs", type=int, default=None, help="override Config.max_epochs (default: the default)")
-    p.add_argument("--init", choices=("random", "residual_clusters"), default=None,
+    p.add_argument("--init", choices=warm_start.INITS, default=None,
                    help="override Config.init (default: the default); the table shows one init's rows")
     p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
     p.add_argument("--shard", default="0/1", metavar="I/N",

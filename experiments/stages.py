@@ -82,6 +82,13 @@ def oracle(task, data: Data, seeds, opts) -> list[Policy]:
     return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
 
 
+def _deterministic_policies(method, result, task) -> list[Policy]:
+    """One Policy per fitted seed of `result`: the method's deterministic variant in the task's env."""
+    init_carry, policy_fn = method.policies(result)["deterministic"]
+    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
+            for i in range(len(result.seeds))]
+
+
 def registry(key: str) -> Callable[..., list[Policy]]:
     """A learner of spffo_jax.methods fitted on the demos (stage not in obs), every seed in one
     program; methods with options get one option per stage. Its deterministic policy acts."""
@@ -92,9 +99,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
         if method.has_options:
             fields["num_options"] = envs.make(task).num_stages
         result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
-        init_carry, policy_fn = method.policies(result)["deterministic"]
-        return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
-                for i in range(len(seeds))]
+        return _deterministic_policies(method, result, task)
 
     fit.__doc__ = f"{key} through spffo_jax.methods"
     return fit
@@ -119,9 +124,7 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
                         restarts=1)  # restarts choose among EM's optima; with the options given there is none
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
                         init_labels=OPTION_LABELS[task](data.demos))
-    init_carry, policy_fn = method.policies(result)["deterministic"]
-    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
-            for i in range(len(seeds))]
+    return _deterministic_policies(method, result, task)
 
 
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -226,6 +229,7 @@ def write_markdown(path: Path, results: dict, tasks, opts) -> None:
 
 
 MAX_PATHS = 12
+PATH_INFO = ("stage", "visits", "prefix", "success")  # the env bookkeeping the figure reads
 
 
 def _paths_file(out: Path, name: str, task: str) -> Path:
@@ -238,7 +242,7 @@ def save_paths(out: Path, name: str, task: str, rollout) -> None:
     bookkeeping the figure reads), so that a figure can join methods run in separate invocations."""
     path = _paths_file(out, name, task)
     path.parent.mkdir(parents=True, exist_ok=True)
-    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in ("stage", "visits", "prefix", "success")}
+    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in PATH_INFO}
     np.savez_compressed(path, xy=np.asarray(rollout.obs)[:MAX_PATHS, :, :2].astype(np.float32),
                         mask=np.asarray(rollout.mask)[:MAX_PATHS], **keep)
 
@@ -253,8 +257,7 @@ def load_paths(out: Path, tasks) -> dict:
             path = _paths_file(out, name, task)
             if path.exists():
                 z = np.load(path)
-                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={
-                    k: z[k] for k in ("stage", "visits", "prefix", "success")})
+                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={k: z[k] for k in PATH_INFO})
     return found
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int
 
-from spffo_jax import constraints as cons, inference, loop
+from spffo_jax import constraints as cons, inference, loop, warm_start
 from spffo_jax.data import Demonstrations
 from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, chain_potentials
 
@@ -94,7 +94,7 @@ class Config:
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
             "train_window": self.train_window is None or self.train_window >= 1,
             "label_warmup_steps": self.label_warmup_steps >= 0,
-            "init": self.init in ("random", "residual_clusters"),
+            "init": self.init in warm_start.INITS,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

@@ -89,7 +89,7 @@ def fit(
     continues from the last checkpoint and reaches the same parameters as an uninterrupted run.
     `evaluate(epoch, params [S, ...])` runs every `evaluate_every` epochs and after the last
     chunk; `callback(epoch, summary)` after every chunk (loop.run). `init_labels` (int [N, T],
-    options in [0, K) per step of `ds`, e.g. `init.residual_labels`) replace the E-step's
+    options in [0, K) per step of `ds`, e.g. `warm_start.residual_clusters`) replace the E-step's
     posterior for the first `cfg.label_warmup_steps` Adam steps: a warm start that EM refines.
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))

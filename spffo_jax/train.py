@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spffo_jax import cli, datasets, methods, spffo, summary as summary_lib
+from spffo_jax import cli, datasets, methods, spffo, summary as summary_lib, warm_start
 from spffo_jax.data import DataError, Demonstrations
 from spffo_jax.metrics import option_recovery
 
@@ -39,7 +39,7 @@ class Args:
     restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
     init: str = cli.arg(_DEFAULTS.init, help="where EM starts: random, or a warm start from k-means of the "
                                              "linear-policy residuals (spffo_jax/warm_start.py)",
-                        choices=("random", "residual_clusters"))
+                        choices=warm_start.INITS)
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
     lr: float = cli.arg(_DEFAULTS.learning_rate, help="Adam learning rate")

@@ -24,6 +24,9 @@ import numpy as np
 
 from spffo_jax.data import Demonstrations
 
+#: The values of Config.init: where EM starts.
+INITS = ("random", "residual_clusters")
+
 
 def residual_clusters(ds: Demonstrations, num_options: int, seed: int = 0, iters: int = 100) -> np.ndarray:
     """int [N, T] labels in [0, num_options): k-means (k-means++ seeding, `seed`) of the
