@@ -68,15 +68,30 @@ def simulate(rows: list[dict], r: int, by: int | None = None) -> list[float]:
     return out
 
 
-def timing(members: int, max_epochs: int) -> dict:
+def timing(members=(1, 4, 8), max_epochs: int = 300) -> list[dict]:
+    """Wall time of one fit (compile included, as a user meets it) with 1 and R members."""
     ds = synthetic.GENERATORS["switching_linear"](seed=0, **PROBLEMS["switching_linear"])
-    out = {}
-    for m in (1, members):
+    prov, rows = summary.provenance(), []
+    for m in members:
         cfg = spffo.Config(num_options=3, max_epochs=max_epochs, patience=None, restarts=m)
         t0 = time.time()
         spffo.fit(ds, cfg, seeds=[0], progress=False)
-        out[m] = time.time() - t0
-    return out
+        rows.append({"members": m, "epochs": max_epochs, "wall_s": time.time() - t0, "problem": "switching_linear",
+                     **{k: prov[k] for k in ("device", "backend", "commit", "date", "jax")}})
+        print(f"restarts = {m}: {rows[-1]['wall_s']:.1f} s", flush=True)
+    return rows
+
+
+def timing_lines(rows: list[dict]) -> list[str]:
+    md = ["Wall time of one fit (switching_linear, 64 demos, K = 3, 300 epochs without early stopping, compile "
+          "included), by device: restarts are members of one compiled program.", "",
+          "| device | commit | date | restarts = 1 | restarts = 4 | restarts = 8 | cost of 4 |", "|---|---|---|---|---|---|---|"]
+    for key in sorted({(r["device"], r["commit"], r["date"][:10]) for r in rows}):
+        by = {r["members"]: r["wall_s"] for r in rows if (r["device"], r["commit"], r["date"][:10]) == key}
+        cell = lambda m: f"{by[m]:.0f} s" if m in by else "-"
+        cost = f"{by[4] / by[1]:.1f}x" if 1 in by and 4 in by else "-"
+        md.append(f"| {key[0]} | {key[1]} | {key[2]} | {cell(1)} | {cell(4)} | {cell(8)} | {cost} |")
+    return md
 
 
 def main(argv=None) -> int:
@@ -86,8 +101,19 @@ def main(argv=None) -> int:
     p.add_argument("--members", type=int, default=8)
     p.add_argument("--max-epochs", type=int, default=1500)
     p.add_argument("--families", nargs="+", default=list(PROBLEMS))
+    p.add_argument("--timing-only", action="store_true",
+                   help="only time fits of 1, 4 and 8 members on this device, appended to OUT/restarts_timing.jsonl")
     opts = p.parse_args(argv)
     out = Path(opts.out)
+    timing_path = out / "restarts_timing.jsonl"
+    timed = [json.loads(x) for x in timing_path.read_text().splitlines()] if timing_path.exists() else []
+    if opts.timing_only or not any(r["backend"] == "cpu" for r in timed):
+        new = timing()
+        timed += new
+        with open(timing_path, "a") as f:
+            f.writelines(json.dumps(r) + "\n" for r in new)
+    if opts.timing_only:
+        return 0
     rows_path = out / "restarts_runs.jsonl"
     rows = [json.loads(x) for x in rows_path.read_text().splitlines()] if rows_path.exists() else []
     for family in opts.families:
@@ -98,7 +124,6 @@ def main(argv=None) -> int:
         with open(rows_path, "a") as f:
             f.writelines(json.dumps(r) + "\n" for r in new)
         print(family, [round(r["recovery"], 3) for r in new], flush=True)
-    t = timing(4, 300)
     prov = summary.provenance()
     md = ["# Restarts: how many the default fit needs (`experiments/restarts.py`)", "",
           f"{opts.members} initialisations of each of {len(opts.data_seeds)} datasets per problem (64 demos of "
@@ -134,9 +159,7 @@ def main(argv=None) -> int:
             mine = [r for r in rows if r["family"] == family and r["data_seed"] == ds_seed]
             md.append(f"- {family}, data seed {ds_seed}: " + ", ".join(
                 f"{r['recovery']:.2f} ({r['heldout_ll']:.2f})" for r in sorted(mine, key=lambda x: x["init"])))
-    md += ["", f"Wall time of one fit, 300 epochs without early stopping, switching_linear: 1 member {t[1]:.0f} s, "
-           f"4 members (restarts = 4) {t[4]:.0f} s: restarts cost {t[4] / t[1]:.1f}x on this machine "
-           f"({prov['device']}).", ""]
+    md += [""] + timing_lines(timed) + [""]
     (out / "restarts.md").write_text("\n".join(md))
     return 0
 
