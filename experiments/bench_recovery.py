@@ -69,6 +69,16 @@ def oracle_recovery(ds, test_idx) -> float:
     return option_recovery(np.asarray(path), test.mode, test.mask)["accuracy"]
 
 
+def labelled_recovery(ds, k: int, max_epochs=None) -> float:
+    """Held-out recovery of the SPFFO model fitted on the true mode throughout (no EM, one
+    initialisation): what the model itself can do given the answer, with these few demos."""
+    cfg = spffo.Config(num_options=k, restarts=1, init="random", label_warmup_steps=spffo.LABELS_THROUGHOUT,
+                       **({} if max_epochs is None else {"max_epochs": max_epochs}))
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False, init_labels=np.where(ds.mask, ds.mode, 0).astype(np.int32))
+    test = ds.subset(result.test_indices)
+    return option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
+
+
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
     ds = instance(family, k, n, t, seed)
     fields = {"num_options": k}
@@ -86,6 +96,7 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
     test = ds.subset(result.test_indices)
     rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)
     return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
+            "warmup": cfg.label_warmup_steps, "labelled": labelled_recovery(ds, k, max_epochs),
             "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
             "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
             "chosen_restart": int(result.chosen_restart[0]),
@@ -95,15 +106,20 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
 
 def table(rows: list[dict]) -> list[str]:
     lines = ["| family | K | N | T | instances | identifiable | recovery mean | recovery min | >= 0.9 (identifiable) "
-             "| oracle mean | wall s (mean) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| oracle mean | labelled mean | >= 0.9 (labelled >= 0.9) | wall s (mean) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     keyf = lambda r: (r["family"], r["K"], r["N"], r["T"])  # noqa: E731
     for key, group in itertools.groupby(sorted(rows, key=keyf), key=keyf):
         g = list(group)
         ok = [r for r in g if r["oracle"] >= IDENTIFIABLE]
         rec = np.array([r["recovery"] for r in g])
         good = sum(r["recovery"] >= 0.9 for r in ok)
+        lab = [r["labelled"] for r in g if "labelled" in r]
+        fit_ok = [r for r in g if r.get("labelled", 0.0) >= 0.9]
         lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {key[3]} | {len(g)} | {len(ok)} | {rec.mean():.3f} | "
                      f"{rec.min():.3f} | {good}/{len(ok)} | {np.mean([r['oracle'] for r in g]):.3f} | "
+                     f"{f'{np.mean(lab):.3f}' if lab else '-'} | "
+                     f"{sum(r['recovery'] >= 0.9 for r in fit_ok)}/{len(fit_ok)} | "
                      f"{np.mean([r['wall_s'] for r in g]):.0f} |")
     return lines
 
@@ -116,14 +132,21 @@ def write(rows: list[dict], path: Path, note: str = "") -> None:
     commits = sorted({str(r["commit"]) for r in rows})
     restarts = sorted({r["restarts"] for r in rows})
     inits = sorted({r.get("init", "random") for r in rows})
+    warmups = sorted({r.get("warmup", 200) for r in rows})
+    fit_ok = [r for r in rows if r.get("labelled", 0.0) >= 0.9]
+    fit_good = sum(r["recovery"] >= 0.9 for r in fit_ok)
     md = ["# Option recovery of the default SPFFO fit (`make bench-recovery`)", "",
           f"Written by `experiments/bench_recovery.py` from `recovery_runs.jsonl` ({len(rows)} instances; "
           f"device {', '.join(devices)}; commit {', '.join(commits)}; restarts per seed {restarts}; "
-          f"init {', '.join(inits)}). "
+          f"init {', '.join(inits)} for restart 0, random for the others; label warm-up {warmups} steps). "
           "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes. "
-          f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column).", "",
+          f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column). "
+          "Labelled: the SPFFO model fitted on the true mode throughout (no EM), decoded the same way: what the "
+          "network model can do with the answer given and this few demos; where it is below 0.9 the goal "
+          "is out of reach for any initialisation.", "",
           f"**Goal: >= 0.9 recovery on >= 90% of identifiable instances. Measured: {good}/{len(ok)} "
-          f"({100 * frac:.0f}%).**", "", *table(rows), ""]
+          f"({100 * frac:.0f}%); on the instances whose labelled model reaches 0.9: {fit_good}/{len(fit_ok)} "
+          f"({100 * fit_good / max(len(fit_ok), 1):.0f}%).**", "", *table(rows), ""]
     if note:
         md += [note, ""]
     path.write_text("\n".join(md))
@@ -164,19 +187,21 @@ def main(argv=None) -> int:
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
     rows = read_rows(runs_file)
     # Rows from before Config.init existed started at random.
-    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"], r.get("init", "random")) for r in rows}
+    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"], r.get("init", "random"),
+             r.get("warmup", 200)) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
             for n in grid["N"] for t in grid["T"]]
     restarts = opts.restarts or spffo.Config().restarts
     init = opts.init or spffo.Config().init
+    warmup = spffo.Config().label_warmup_steps
 
     def current(r):  # the rows of this configuration: the table never mixes two
-        return r["restarts"] == restarts and r.get("init", "random") == init
+        return r["restarts"] == restarts and r.get("init", "random") == init and r.get("warmup", 200) == warmup
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init) in done:
+        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init, warmup) in done:
             continue
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)

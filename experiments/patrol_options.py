@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos" / "patrol.npz"))
     a = p.parse_args(argv)
-    warm = 2**31 - 1 if a.warm_steps == "all" else int(a.warm_steps)
+    warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
     if (a.labels == "none") != (warm == 0):
         p.error("--labels and --warm-steps go together: labels need warm-start steps, and steps need labels")
     ds = D.Demonstrations.load(a.data)

@@ -39,7 +39,7 @@ import envs  # noqa: E402
 from envs import patrol, pointmass  # noqa: E402
 from envs.registry import STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
-from spffo_jax import methods, summary  # noqa: E402
+from spffo_jax import methods, spffo, summary  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
 
 
@@ -120,7 +120,7 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
         raise SystemExit(f"{LABELLED}: no option labels for {task} (only {', '.join(OPTION_LABELS)})")
     method = methods.get("spffo")
     cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
-                        train_window=opts.option_window, label_warmup_steps=2**31 - 1,
+                        train_window=opts.option_window, label_warmup_steps=spffo.LABELS_THROUGHOUT,
                         restarts=1)  # restarts choose among EM's optima; with the options given there is none
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
                         init_labels=OPTION_LABELS[task](data.demos))

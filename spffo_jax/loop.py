@@ -172,7 +172,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         resume: bool = False, progress: bool = True, desc: str = "fit",
         evaluate: Callable[[int, Any], dict] | None = None, evaluate_every: int | None = None,
         callback: Callable[[int, dict], None] | None = None, devices: Sequence[Any] | None = None,
-        log: Callable[[str], None] | None = None, init_inputs=None,
+        log: Callable[[str], None] | None = None, init_inputs=None, restart_inputs=None,
         show: Sequence[str] = ("loss",)) -> LoopResult:
     """Train every seed x restart of `learner` on `data` (a pytree whose leaves lead with the
     trajectory axis, or None for an online learner).
@@ -184,7 +184,9 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     evaluation; the bar shows the `show` metrics of it. With `out_dir`: metrics.jsonl and
     checkpoints/; `resume=True` continues from the last checkpoint there. `init_inputs`: a
     pytree with a leading [S] axis, seed s's entry given to init of each of its restarts
-    (e.g. a pretrained policy per seed).
+    (e.g. a pretrained policy per seed). `restart_inputs`: a pytree with a leading [R] axis,
+    restart r's entry given to init of restart r of every seed (e.g. which restart starts from
+    a warm start); at most one of the two.
     """
     seeds = tuple(int(s) for s in seeds)
     if not seeds or len(set(seeds)) != len(seeds):
@@ -194,10 +196,19 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     say = log or (print if progress else (lambda _msg: None))
     keys = member_keys(seeds, restarts)
     init_keys, rngs = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-    if init_inputs is None:
+    if init_inputs is not None and restart_inputs is not None:
+        raise ValueError("run: give init_inputs (per seed) or restart_inputs (per restart), not both")
+    if init_inputs is None and restart_inputs is None:
         states = jax.jit(jax.vmap(learner.init))(init_keys)
     else:
-        per_member = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
+        if init_inputs is not None:  # members are seed-major: seed s's restarts are consecutive
+            per_member = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
+        else:
+            sizes = {np.shape(x)[0] for x in jax.tree.leaves(restart_inputs)}
+            if sizes != {restarts}:
+                raise ValueError(f"run: restart_inputs need a leading axis of {restarts} (the restarts), got {sizes}")
+            per_member = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (num_seeds,) + (1,) * (np.ndim(x) - 1)),
+                                      restart_inputs)
         states = jax.jit(jax.vmap(learner.init))(init_keys, per_member)
     loop = {"state": states, "rng": rngs, "best_params": jax.vmap(learner.params)(states),
             "best_ll": jnp.full((num_members,), -jnp.inf), "best_epoch": jnp.zeros((num_members,), jnp.int32),

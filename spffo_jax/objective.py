@@ -69,14 +69,19 @@ class Config:
     # parallel one's O(T K^3) work makes it slower.
     parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
-    # Where EM starts: "random" (the networks' initialisation) or "residual_clusters", a warm
-    # start from k-means of what a linear fit of the action on the observation leaves
-    # unexplained (warm_start.py). Labels given to `fit(..., init_labels=...)` override it.
-    init: str = "random"
+    # Where restart 0 of each seed starts EM (the other restarts start at random, and the
+    # held-out likelihood chooses): "linear_hmm", the options of a switching linear regression
+    # fitted by exact EM; "residual_clusters", k-means of what a linear fit of the action on the
+    # observation leaves unexplained; or "random" (warm_start.py). Labels given to
+    # `fit(..., init_labels=...)` override it and start every restart.
+    init: str = "linear_hmm"
     # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
     # posterior; EM refines from there. Without labels (init="random" and none given) it does
-    # nothing. (Steps, not epochs: the step counter is what the train step sees.)
-    label_warmup_steps: int = 200
+    # nothing. (Steps, not epochs: the step counter is what the train step sees.) Long enough
+    # for the heads to converge on the labels: after 200 steps (200 epochs of 51 demos) EM took
+    # the hidden stage's heads from 0.93 to 0.66 and its held-out score from 0.59 to 0.43 per
+    # step; after 1000 it kept them (results/recovery.md). LABELS_THROUGHOUT never lets go.
+    label_warmup_steps: int = 1000
 
     def __post_init__(self):
         checks = {
@@ -106,6 +111,10 @@ class Config:
         return out
 
 
+#: label_warmup_steps for a model fitted on given labels throughout (no EM): a diagnostic.
+LABELS_THROUGHOUT = 2**31 - 1
+
+
 class Batch(NamedTuple):
     """Trajectories as the learner sees them (never the hidden mode), and what constraints precomputed of them."""
 
@@ -123,6 +132,9 @@ class TrainState(NamedTuple):
     normalizer: Normalizer
     rng: Array
     step: Int[Array, ""]
+    # Adam steps whose M-step weighs Q with the batch's warm-start labels (0: this member starts
+    # at random; Config.label_warmup_steps for the members that start from the labels).
+    warmup: Int[Array, ""]
 
 
 # --------------------------------------------------------------------------- model pieces
@@ -242,11 +254,12 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
 
 
 def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch | None = None,
-               normalizer: Normalizer | None = None) -> TrainState:
+               normalizer: Normalizer | None = None, warm: bool | Array = True) -> TrainState:
     """A fresh train state; `ds` supplies the observation normaliser (unless given) and the shapes.
 
     `shape_batch`: a small batch of `ds` with its constraint features, to size the multipliers
-    (default: one step of two trajectories, with features precomputed for it).
+    (default: one step of two trajectories, with features precomputed for it). `warm`: whether
+    this member's first `cfg.label_warmup_steps` steps follow the batch's labels, if it has any.
     """
     normalizer = Normalizer.fit(ds.obs, ds.mask) if normalizer is None else normalizer
     model = make_model(cfg, ds.act_dim)
@@ -259,7 +272,8 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch |
     inputs = jax.eval_shape(lambda p: _e_and_constraint_inputs(cfg, p, normalizer, batch)[2], params)
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
-    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32))
+    warmup = jnp.where(jnp.asarray(warm, bool), cfg.label_warmup_steps, 0).astype(jnp.int32)
+    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32), warmup)
 
 
 def make_batch(ds: Demonstrations, indices, constraints: Sequence[cons.Constraint] = ()) -> Batch:
@@ -292,7 +306,7 @@ def _train_step_fn(cfg: Config):
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         if batch.labels is not None and cfg.label_warmup_steps:
             warm = label_posterior(batch.labels, batch.mask, cfg.num_options)
-            use = state.step < cfg.label_warmup_steps
+            use = state.step < state.warmup
             post = post._replace(log_gamma=jnp.where(use, warm.log_gamma, post.log_gamma),
                                  log_xi=jnp.where(use, warm.log_xi, post.log_xi))
         num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
@@ -341,8 +355,8 @@ def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Ba
     valid step of `test`. A learner for `make_train_chunk` alone needs none of them."""
     step = _train_step_fn(cfg)
 
-    def init(key):
-        return init_state(cfg, train_ds, key, shape_batch, normalizer)
+    def init(key, warm=True):
+        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm)
 
     def score(state: TrainState):
         ll = marginal_log_likelihood(cfg, state.params, state.normalizer, test)

@@ -27,6 +27,7 @@ from spffo_jax import features, loop, warm_start
 from spffo_jax.data import Demonstrations
 from spffo_jax.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
 from spffo_jax.objective import (  # noqa: F401  (the train step's public names)
+    LABELS_THROUGHOUT,
     Batch,
     Config,
     TrainState,
@@ -90,16 +91,20 @@ def fit(
     `evaluate(epoch, params [S, ...])` runs every `evaluate_every` epochs and after the last
     chunk; `callback(epoch, summary)` after every chunk (loop.run). `init_labels` (int [N, T],
     options in [0, K) per step of `ds`, e.g. `warm_start.residual_clusters`) replace the E-step's
-    posterior for the first `cfg.label_warmup_steps` Adam steps: a warm start that EM refines.
+    posterior for the first `cfg.label_warmup_steps` Adam steps of every restart: a warm start
+    that EM refines. Without them, `cfg.init` (default "linear_hmm") warm-starts restart 0.
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     say = log or (print if progress else (lambda _msg: None))
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    if init_labels is None and cfg.init == "residual_clusters":
-        init_labels = warm_start.residual_clusters(train_ds, cfg.num_options, cfg.split_seed)
-        init_labels = _scatter(ds, train_idx, init_labels)
+    # Given labels start every restart; Config.init's start restart 0 (see Config.init).
+    warm = np.ones(cfg.restarts, bool)
+    if init_labels is None and cfg.init != "random":
+        say(f"SPFFO: warm start of restart 0 from {cfg.init} labels of the {len(train_idx)} training demos")
+        init_labels = _scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, cfg.split_seed))
+        warm[1:] = False
     labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
@@ -109,7 +114,7 @@ def fit(
     out = loop.run(learner(cfg, train_ds, shape_batch, test, normalizer), train,
                    loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds, out_dir=out_dir, resume=resume,
                    progress=progress, desc="SPFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
-                   callback=callback, devices=devices, log=log)
+                   callback=callback, devices=devices, log=log, restart_inputs=warm)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      test_indices=test_idx)
 

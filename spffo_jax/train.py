@@ -37,8 +37,9 @@ class Args:
     options: int = cli.arg(_DEFAULTS.num_options, help="number of options K")
     seeds: tuple[int, ...] = cli.arg((_DEFAULTS.seed,), help="training seeds, fitted at once (a vmap axis)")
     restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
-    init: str = cli.arg(_DEFAULTS.init, help="where EM starts: random, or a warm start from k-means of the "
-                                             "linear-policy residuals (spffo_jax/warm_start.py)",
+    init: str = cli.arg(_DEFAULTS.init, help="where restart 0 starts EM (the others start at random): "
+                                             "linear_hmm (a switching linear regression's options), "
+                                             "residual_clusters, or random (spffo_jax/warm_start.py)",
                         choices=warm_start.INITS)
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")

@@ -13,6 +13,16 @@ the steps by the action's unexplained offset. Those per-step labels are noisy (o
 hidden command says little); the warm start only has to put the heads in the right basin,
 and EM then uses the options' persistence to clean them up.
 
+`linear_hmm` goes one step further and uses that persistence before any network is trained:
+a switching linear regression, an HMM whose option k emits a_t ~ N(W_k [s_t, 1], diag var_k),
+fitted by exact EM (the library's forward-backward for the E-step, weighted least squares for
+the M-step), started from the residual clusters. It is SPFFO with linear heads and a
+state-independent pi_H, so its optima are cheap to find: on the recovery benchmark's hidden
+stage it reaches 0.96-0.98 of the true stage where k-means of the residuals gets 0.60-0.85
+(results/recovery.md). Its labels start restart 0 of every seed (`Config.init`), the other
+restarts start at random, and the held-out likelihood chooses (loop.run), so a problem whose
+modes are not linear in the state loses nothing but one restart.
+
 The residuals are not rescaled per action dimension: a dimension that only carries noise
 would weigh as much as the one the hidden variable moves, and k-means would split the noise.
 Actions with very different units need scaling by their user first.
@@ -20,12 +30,17 @@ Actions with very different units need scaling by their user first.
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from spffo_jax import inference
 from spffo_jax.data import Demonstrations
 
-#: The values of Config.init: where EM starts.
-INITS = ("random", "residual_clusters")
+#: The values of Config.init: where restart 0 of each seed starts EM.
+INITS = ("random", "residual_clusters", "linear_hmm")
 
 
 def residual_clusters(ds: Demonstrations, num_options: int, seed: int = 0, iters: int = 100) -> np.ndarray:
@@ -66,3 +81,93 @@ def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10
         labels = new
         centres = np.stack([points[labels == j].mean(0) for j in range(k)])
     return labels
+
+
+def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0) -> np.ndarray | None:
+    """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random"."""
+    if init not in INITS:
+        raise ValueError(f"init: {init!r} is not one of {INITS}")
+    if init == "random":
+        return None
+    return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
+
+
+def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = 2, iters: int = 60,
+               ridge: float = 1e-3, stay: float = 0.95, tol: float = 1e-5, window: int = 10) -> np.ndarray:
+    """int [N, T] labels in [0, num_options): the smoothed most likely option of each step
+    under a switching linear regression fitted by EM, kept from the start of highest
+    likelihood among `inits` k-means seeds (seed, seed + 1, ...) of each of two kinds of
+    clusters: `residual_clusters` and `window_clusters`; 0 on padding."""
+    starts = [f(ds, num_options, seed + i) for f in (residual_clusters, lambda d, k, s: window_clusters(d, k, s, window))
+              for i in range(inits)]
+    fits = [_linear_hmm_em(ds, num_options, labels, iters, ridge, stay, tol) for labels in starts]
+    return max(fits, key=lambda f: f[1])[0]
+
+
+def window_clusters(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10) -> np.ndarray:
+    """int [N, T] labels: k-means of the mean residual of each `window`-step piece under the
+    *within* least-squares fit (obs and act centred in each piece). A mode that persists over
+    a piece adds a constant there, which centring removes, so the slope is not biased by the
+    mode the way the global fit's is where the state follows the mode (a point near its goal);
+    each step gets its piece's cluster. What is constant within pieces but not a mode (a
+    waypoint held for 40 steps) lands in the residual too, hence both kinds of start."""
+    mask = np.asarray(ds.mask, bool)
+    obs, act = np.asarray(ds.obs, np.float64)[mask], np.asarray(ds.act, np.float64)[mask]
+    n, t = mask.shape
+    piece = (np.arange(n)[:, None] * (t // window + 1) + np.arange(t)[None, :] // window)[mask]
+    _, piece, count = np.unique(piece, return_inverse=True, return_counts=True)
+
+    def piece_mean(v):
+        sums = np.zeros((count.size, v.shape[1]))
+        np.add.at(sums, piece, v)
+        return sums / count[:, None]
+
+    coef, *_ = np.linalg.lstsq(obs - piece_mean(obs)[piece], act - piece_mean(act)[piece], rcond=None)
+    labels = kmeans(piece_mean(act - obs @ coef), num_options, np.random.default_rng(seed))
+    out = np.zeros(mask.shape, np.int32)
+    out[mask] = labels[piece]
+    return out
+
+
+@jax.jit
+@functools.partial(jax.vmap, in_axes=(None, None, 0, 0))
+def _smooth(log_init, log_trans, log_emit, mask):
+    """The library's E-step with one [K, K] transition matrix for every step."""
+    return inference.forward_backward(log_init, jnp.broadcast_to(log_trans, log_emit.shape[:1] + log_trans.shape),
+                                      log_emit, mask)
+
+
+def _linear_hmm_em(ds, k, labels, iters, ridge, stay, tol):
+    """(labels, log-likelihood) of EM for the switching linear regression from `labels`."""
+    mask = np.asarray(ds.mask, bool)
+    obs, act = np.asarray(ds.obs, np.float64), np.asarray(ds.act, np.float64)
+    valid_obs = obs[mask]
+    scale = np.where(valid_obs.std(0) > 0, valid_obs.std(0), 1.0)  # a conditioned design; ridge in its units
+    x = np.concatenate([(obs - valid_obs.mean(0)) / scale, np.ones(obs.shape[:2] + (1,))], axis=-1)
+    xv, yv = x[mask], act[mask]
+    floor = 1e-6 * max(float(yv.var(0).max()), 1e-12)  # a deterministic action dimension keeps a finite density
+    gamma = np.eye(k)[labels[mask]]
+    trans = np.full((k, k), (1 - stay) / max(k - 1, 1)) + np.eye(k) * (stay - (1 - stay) / max(k - 1, 1))
+    first = np.full(k, 1.0 / k)
+    best_ll, ll = -np.inf, -np.inf
+    for _ in range(iters):
+        log_emit = np.empty(mask.shape + (k,))
+        for j in range(k):  # M-step of option j's regression: weighted ridge least squares
+            w = gamma[:, j]
+            gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(x.shape[-1])
+            coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
+            var = (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
+            log_emit[..., j] = -0.5 * ((act - x @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1)
+        post = _smooth(jnp.log(jnp.asarray(first, jnp.float32)), jnp.log(jnp.asarray(trans, jnp.float32)),
+                       jnp.asarray(np.where(mask[..., None], log_emit, 0.0), jnp.float32), jnp.asarray(mask))
+        g = np.exp(np.asarray(post.log_gamma, np.float64))
+        gamma = g[mask]
+        counts = np.exp(np.asarray(post.log_xi, np.float64)).sum((0, 1)) + 1e-3
+        trans, first = counts / counts.sum(1, keepdims=True), (g[:, 0].sum(0) + 1e-3) / (g[:, 0].sum() + 1e-3 * k)
+        ll = float(np.asarray(post.log_likelihood).sum())
+        if ll - best_ll < tol * abs(ll):
+            break
+        best_ll = ll
+    out = np.zeros(mask.shape, np.int32)
+    out[mask] = gamma.argmax(1)
+    return out, ll

@@ -127,6 +127,20 @@ def test_init_inputs_reach_each_seeds_restarts():
     np.testing.assert_allclose(np.asarray(out.params["w"]), [2.0, -5.0])
 
 
+def test_restart_inputs_reach_that_restart_of_every_seed():
+    """restart r of each seed gets entry r; the held-out choice sees which restart did best."""
+    learner = loop.Learner(init=lambda key, x: {"w": x + 0.0 * jax.random.normal(key, ())},
+                           step=lambda s, b, k: (s, {"loss": jnp.zeros(())}), score=lambda s: s["w"])
+    cfg = loop.LoopConfig(max_epochs=1, eval_every=1, batch_size=None, patience=None, restarts=3)
+    out = loop.run(learner, None, cfg, seeds=[0, 1], restart_inputs=jnp.array([1.0, 3.0, 2.0]), progress=False)
+    np.testing.assert_allclose(out.restart_heldout, [[1.0, 3.0, 2.0]] * 2)
+    np.testing.assert_array_equal(out.chosen_restart, [1, 1])
+    with pytest.raises(ValueError, match="leading axis of 3"):
+        loop.run(learner, None, cfg, seeds=[0], restart_inputs=jnp.array([1.0, 3.0]), progress=False)
+    with pytest.raises(ValueError, match="not both"):
+        loop.run(learner, None, cfg, seeds=[0], restart_inputs=jnp.zeros(3), init_inputs=jnp.zeros(1), progress=False)
+
+
 def test_checkpoints_keep_zero_size_arrays(tmp_path):
     """An MJX env state holds zero-size arrays (`act` where no actuator has an activation), which
     orbax refuses to write: the checkpointer stores and restores them by their template."""

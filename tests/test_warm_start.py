@@ -1,4 +1,5 @@
-"""Specification of spffo_jax.warm_start: k-means, and residual clusters that find a hidden mode."""
+"""Specification of spffo_jax.warm_start: k-means, residual and window clusters, and the switching
+linear regression whose options start EM by default."""
 
 import jax
 import numpy as np
@@ -61,3 +62,54 @@ def test_fit_with_residual_clusters_warm_starts_from_the_training_trajectories_c
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert any(not np.array_equal(np.asarray(a), np.asarray(c))
                for a, c in zip(jax.tree.leaves(auto.params), jax.tree.leaves(rand.params)))
+
+
+@pytest.mark.parametrize("family,k", [("hidden_stage", 3), ("point_mass", 4), ("switching_linear", 5)])
+def test_linear_hmm_recovers_the_hidden_mode_before_any_network(family, k):
+    """The default warm start alone finds the mode on each family of the recovery benchmark,
+    where per-step clusters do not (K = 4 and 5: the global fit's residuals mix the goals)."""
+    ds = synthetic.GENERATORS[family](num_trajectories=24, horizon=100, num_modes=k, seed=1,
+                                      min_duration=10, max_duration=25)
+    labels = warm_start.linear_hmm(ds, k, seed=0)
+    assert labels.shape == ds.mask.shape and labels.dtype == np.int32 and (labels[~ds.mask] == 0).all()
+    assert option_recovery(labels, ds.mode, ds.mask)["accuracy"] >= 0.95
+
+
+def test_window_clusters_label_whole_pieces():
+    """Every step of a `window`-step piece shares its label; padding is 0."""
+    ds = synthetic.point_mass(num_trajectories=6, horizon=40, num_modes=2, seed=0, min_length=20)
+    labels = warm_start.window_clusters(ds, 2, seed=0, window=10)
+    for n in range(6):
+        for start in range(0, 40, 10):
+            piece = labels[n, start:start + 10][ds.mask[n, start:start + 10]]
+            assert len(np.unique(piece)) <= 1
+    assert (labels[~ds.mask] == 0).all() and set(np.unique(labels[ds.mask])) <= {0, 1}
+
+
+def test_labels_for_names_the_bad_init():
+    ds = synthetic.point_mass(num_trajectories=4, horizon=20, num_modes=2, seed=0)
+    assert warm_start.labels_for("random", ds, 2) is None
+    with pytest.raises(ValueError, match="'kmeans' is not one of"):
+        warm_start.labels_for("kmeans", ds, 2)
+
+
+def test_default_init_warm_starts_restart_zero_only():
+    """Config.init's labels start restart 0 of each seed and the other restarts start at random
+    (held out, the likelihood chooses); labels given to fit start every restart."""
+    ds = synthetic.hidden_stage(num_trajectories=12, horizon=30, num_modes=2, seed=1, min_length=10)
+    cfg = spffo.Config(restarts=2, num_options=2, hidden_sizes=(8,), batch_size=4, max_epochs=2, eval_every=1,
+                       patience=None, label_warmup_steps=5)
+    assert spffo.Config().init == "linear_hmm"
+    auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
+    rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
+                     seeds=[0, 1], progress=False)
+    labels = np.zeros(ds.mask.shape, np.int32)
+    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, cfg.split_seed)
+    given = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
+                      seeds=[0, 1], progress=False, init_labels=labels)
+    # restart 1 of each seed trained as from a random start, restart 0 as from the labels
+    np.testing.assert_allclose(auto.restart_heldout[:, 1], rand.restart_heldout[:, 1], rtol=1e-6)
+    np.testing.assert_allclose(auto.restart_heldout[:, 0], given.restart_heldout[:, 0], rtol=1e-6)
+    assert not np.allclose(auto.restart_heldout[:, 0], rand.restart_heldout[:, 0])
+    assert not np.allclose(given.restart_heldout[:, 1], rand.restart_heldout[:, 1])
