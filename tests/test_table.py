@@ -177,3 +177,35 @@ def test_typed_in_cells_say_where_they_came_from_and_fidelity_marks_the_lowest(t
     assert "| BC |  |  |  |  |  |  |  | 0.30 ± 0.01 |  |" in fid
     spffo = json.loads((out / cells_lib.CELLS_FILE).read_text())["SPFFO|hopper"]
     assert spffo["decoder"].startswith("the most likely option") and spffo["source"].startswith("run ")
+
+
+def test_a_smaller_run_lends_its_fidelity_and_the_detail_table_names_it(tmp_path):
+    """A 5-seed cell that predates the fidelity metric keeps its return in Table 2; a 2-seed run
+    that measured fidelity lends it the fidelity numbers, and the detail table shows every
+    distance, the held-out score and the return of that smaller run, naming it."""
+    out = tmp_path / "out"
+    out.mkdir()
+    old = {"method": "BC", "task": "ant", "seeds": 5, "episodes": 64, "device": "H100", "run": "runs/ant/bc/big",
+           "return": {"mean": 1500.0, "std": 40.0}, "normalized_score": None, "option_accuracy": None,
+           "source": "typed in", "decoder": None}
+    (out / cells_lib.CELLS_FILE).write_text(json.dumps({"BC|ant": old}))
+    runs = tmp_path / "runs"
+    _summary(runs, "ant", "BC", [1400.0, 1600.0], "small")
+    path = runs / "ant" / "bc" / "small" / "summary.json"
+    s = json.loads(path.read_text())
+    s["fidelity"] = {"mean": {"speed_wasserstein": 0.42, "time_near_command_l1": 0.7, "dwell_wasserstein": 55.0},
+                     "std": {"speed_wasserstein": 0.02, "time_near_command_l1": 0.1, "dwell_wasserstein": 5.0}}
+    s["heldout_log_likelihood_per_step"] = {"mean": 9.37, "std": 0.15}
+    path.write_text(json.dumps(s))
+    assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
+    md = (out / "table2.md").read_text()
+    assert "1500.0 ± 40.0" in md.split("## Normalised")[0]  # Table 2 keeps the 5-seed return
+    grid = md.split("## Fidelity")[1].split("### Fidelity in detail")[0]
+    assert "0.42 ± 0.02" in grid
+    detail = md.split("### Fidelity in detail")[1].split("## Runs")[0]
+    row = next(x for x in detail.splitlines() if x.startswith("| BC |"))
+    for text in ("0.42 ± 0.02", "0.70 ± 0.10", "55.00 ± 5.00", "9.37 ± 0.15", "1500.0 ± 100.0", "2 seeds"):
+        assert text in row, (text, row)
+    assert str(runs / "ant" / "bc" / "small") in row
+    cell = json.loads((out / cells_lib.CELLS_FILE).read_text())["BC|ant"]
+    assert cell["seeds"] == 5 and cell["fidelity_of"]["seeds"] == 2

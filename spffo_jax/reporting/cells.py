@@ -52,7 +52,7 @@ def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
 # fresh checkout would otherwise lose every cell whose run lives elsewhere.
 CELLS_FILE = "table2_cells.json"
 CELL_METRICS = {"return": "return_deterministic", "normalized_score": "normalized_score_deterministic",
-                "option_accuracy": "option_accuracy"}
+                "option_accuracy": "option_accuracy", "heldout_ll": "heldout_log_likelihood_per_step"}
 
 
 #: How the evaluation picks an option, for cells whose summary does not say (runs made since
@@ -91,11 +91,27 @@ def cells_from_runs(found: dict) -> dict:
 
 
 def merge_cells(stored: dict, new: dict) -> dict:
-    """A run found now replaces the stored cell unless that one has more seeds (collect's rule)."""
+    """A run found now replaces the stored cell unless that one has more seeds (collect's rule).
+    A run with fewer seeds that measured fidelity where the stored cell did not (it predates the
+    metric) lends the cell its fidelity and held-out score under `fidelity_of`, naming that run:
+    the fidelity table then shows the smaller run, and Table 2 keeps the larger one's return."""
     merged = dict(stored)
     for key, cell in new.items():
         if key not in merged or cell["seeds"] >= merged[key]["seeds"]:
             merged[key] = cell
+        elif cell.get("fidelity") and not merged[key].get("fidelity"):
+            merged[key] = dict(merged[key], fidelity_of={
+                **{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
+                "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")})
     return merged
+
+
+def fidelity_source(cell: dict) -> dict | None:
+    """The cell's fidelity numbers with the run they come from: its own, or the smaller run's it
+    was lent (merge_cells); None where no run of the cell measured fidelity."""
+    if cell.get("fidelity"):
+        return {**{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
+                "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")}
+    return cell.get("fidelity_of")
 
 

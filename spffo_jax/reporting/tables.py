@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 from spffo_jax.reporting.cells import (CELLS_FILE, METHODS, TASKS, cells_from_runs, collect,  # noqa: F401
-                                       merge_cells)
+                                       fidelity_source, merge_cells)
 
 
 def _cell(stat, digits: int = 1):
@@ -90,8 +90,36 @@ def write_biped(cells: dict, path: Path, kept=()) -> bool:
 def _fidelity(cell):
     from spffo_jax import fidelity
 
-    key = fidelity.primary(cell["task"])
-    return None if key is None else (cell.get("fidelity") or {}).get(key)
+    key, src = fidelity.primary(cell["task"]), fidelity_source(cell)
+    return None if key is None or src is None else src["fidelity"].get(key)
+
+
+#: The fidelity distances in the order the detail tables show them, with their headers.
+FIDELITY_COLUMNS = {"speed_wasserstein": "forward speed W1 (m/s)", "time_near_command_l1": "time near each command, L1",
+                    "dwell_wasserstein": "dwell between switches W1 (steps)",
+                    "rest_dwell_wasserstein": "rest dwell W1 (steps)", "work_dwell_wasserstein": "work dwell W1 (steps)",
+                    "phase_wasserstein": "gait phase W1 (steps)"}
+
+
+def fidelity_detail(cells: dict) -> list[str]:
+    """One table per task with fidelity: every distance fidelity.report measured, the return and
+    the held-out log-likelihood per step of the same run, and where the numbers come from."""
+    lines = []
+    for task in TASKS:
+        rows = [(c["method"], fidelity_source(c)) for c in cells.values() if c["task"] == task]
+        rows = sorted(((m, src) for m, src in rows if src), key=lambda r: METHODS.index(r[0]) if r[0] in METHODS else 99)
+        if not rows:
+            continue
+        keys = [k for k in FIDELITY_COLUMNS if any(k in src["fidelity"] for _, src in rows)]
+        keys += sorted({k for _, src in rows for k in src["fidelity"]} - set(keys))
+        lines += [f"### {task}", "", "| method | " + " | ".join(FIDELITY_COLUMNS.get(k, k) for k in keys)
+                  + " | held-out log-lik. per step | return | run |", "|---" * (len(keys) + 4) + "|"]
+        for m, src in rows:
+            facts = f"`{src['run']}`, {src['seeds']} seeds x {src['episodes']} episodes, {src['device']}"
+            lines.append(f"| {m} | " + " | ".join(_cell(src["fidelity"].get(k), 2) for k in keys)
+                         + f" | {_cell(src.get('heldout_ll'), 2)} | {_cell(src.get('return'))} | {facts} |")
+        lines.append("")
+    return lines or ["No run has measured fidelity yet.", ""]
 
 
 def _source_line(method: str, task: str, c: dict, kept: bool) -> str:
@@ -141,6 +169,10 @@ def main(argv=None) -> int:
           "Speed-command tasks: 1-D Wasserstein distance between the forward-speed distributions (m/s); "
           "staged tasks: between the rest-dwell distributions (steps); the biped: between the gait-phase "
           "durations (steps). Mean ± std over seeds; empty where the run predates the metric.", "", *fid_lines, "",
+          "### Fidelity in detail", "",
+          "Every distance of `fidelity.report` per task, with the held-out log-likelihood per step and the "
+          "return of the same run. Where Table 2's cell comes from a larger run that predates the metric, "
+          "these numbers come from the smaller run named here.", "", *fidelity_detail(cells),
           "## Runs", "", *(sources or ["- none yet"])]
     (out / "table2.md").write_text("\n".join(md) + "\n")
     with open(out / "table2.csv", "w", newline="") as f:
