@@ -113,3 +113,20 @@ def test_default_init_warm_starts_restart_zero_only():
     np.testing.assert_allclose(auto.restart_heldout[:, 0], given.restart_heldout[:, 0], rtol=1e-6)
     assert not np.allclose(auto.restart_heldout[:, 0], rand.restart_heldout[:, 0])
     assert not np.allclose(given.restart_heldout[:, 1], rand.restart_heldout[:, 1])
+
+
+def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
+    """A recovery-benchmark instance (hidden stage, K = 3, 64 demos of 100 steps) where every
+    random start stayed below 0.56: the default warm start (one restart, to keep it cheap) and
+    EM after it recover the stage on the held-out demos."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import bench_recovery
+
+    ds = bench_recovery.instance("hidden_stage", 3, 64, 100, 0)
+    result = spffo.fit(ds, spffo.Config(num_options=3, restarts=1, max_epochs=1500), progress=False)
+    test = ds.subset(result.test_indices)
+    rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
+    assert rec >= 0.9, rec
