@@ -163,6 +163,40 @@ def read_rows(path: Path) -> list[dict]:
     return rows
 
 
+def warm_start_labels(grid: dict, families, path: Path) -> None:
+    """How close each warm start's labels alone (no network, all demos) come to the mode, on
+    every instance of `grid`: OUT/recovery_labels.md. Seconds per instance on the CPU."""
+    starts = {"residual_clusters": warm_start.residual_clusters, "window_clusters": warm_start.window_clusters,
+              "linear_hmm": warm_start.linear_hmm}
+    rows = []
+    for s in range(grid["instances"]):
+        for f, k, n, t in itertools.product(families, grid["K"], grid["N"], grid["T"]):
+            ds = instance(f, k, n, t, s)
+            row = {"family": f, "K": k, "N": n, "T": t, "instance": s}
+            for name, fn in starts.items():
+                t0 = time.time()
+                row[name] = option_recovery(fn(ds, k, 0), ds.mode, ds.mask)["accuracy"]
+                row[f"{name}_s"] = time.time() - t0
+            rows.append(row)
+    prov = summary.provenance()
+    md = ["# Warm-start labels alone (`bench_recovery.py --labels`)", "",
+          f"Accuracy of each `warm_start` labelling against the mode on all demos of every instance "
+          f"({len(rows)}), before any network; device {prov['device']}, commit {prov['commit']}, {prov['date'][:10]}. "
+          "`linear_hmm` (the default `Config.init`) is EM of a switching linear regression started from both "
+          "kinds of clusters.", "",
+          "| family | K | N | T | instances | " + " | ".join(f"{n} mean (min)" for n in starts) + " | linear_hmm s |",
+          "|---|---|---|---|---|" + "---|" * (len(starts) + 1)]
+    keyf = lambda r: (r["family"], r["K"], r["N"], r["T"])  # noqa: E731
+    for key, group in itertools.groupby(sorted(rows, key=keyf), key=keyf):
+        g = list(group)
+        md.append(f"| {' | '.join(map(str, key))} | {len(g)} | " + " | ".join(
+            f"{np.mean([r[n] for r in g]):.3f} ({np.min([r[n] for r in g]):.2f})" for n in starts)
+            + f" | {np.mean([r['linear_hmm_s'] for r in g]):.1f} |")
+    path.write_text("\n".join(md) + "\n")
+    (path.parent / "recovery_labels.jsonl").write_text("".join(json.dumps({**r, **{"commit": prov["commit"],
+                                                        "device": prov["device"]}}) + "\n" for r in rows))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results")
@@ -176,6 +210,8 @@ def main(argv=None) -> int:
     p.add_argument("--shard", default="0/1", metavar="I/N",
                    help="run every N-th instance from the I-th: N processes share a machine (and one runs file)")
     p.add_argument("--table-only", action="store_true", help="rewrite recovery.md from the runs file, fit nothing")
+    p.add_argument("--labels", action="store_true",
+                   help="only score the warm starts' labels against the mode (no network): OUT/recovery_labels.md")
     opts = p.parse_args(argv)
     try:
         shard, num_shards = (int(x) for x in opts.shard.split("/"))
@@ -184,6 +220,9 @@ def main(argv=None) -> int:
         p.error(f"--shard must be I/N with 0 <= I < N; got {opts.shard!r}")
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
+    if opts.labels:
+        warm_start_labels(GRIDS[opts.grid], opts.families, out / "recovery_labels.md")
+        return 0
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
     rows = read_rows(runs_file)
     # Rows from before Config.init existed started at random.
