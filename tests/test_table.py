@@ -8,7 +8,16 @@ from spffo_jax.reporting import figures
 from spffo_jax.reporting import tables as make_table
 
 
-def _summary(root, task, method, per_seed, name, acc=0.5):
+def _stored_cell(out, key, **fields):
+    """results/table2_cells.json holding one typed-in cell (a run not on this machine)."""
+    method, task = key.split("|")
+    cell = {"method": method, "task": task, "seeds": 5, "episodes": 64, "device": "H100", "normalized_score": None,
+            "option_accuracy": None, "decoder": None, **fields}
+    out.mkdir()
+    (out / cells_lib.CELLS_FILE).write_text(json.dumps({key: cell}))
+
+
+def _summary(root, task, method, per_seed, name, acc=0.5, **extra):
     d = root / task / method.lower() / name
     d.mkdir(parents=True)
     mean = sum(per_seed) / len(per_seed)
@@ -17,7 +26,7 @@ def _summary(root, task, method, per_seed, name, acc=0.5):
         "task": task, "method": method, "device": "cpu", "commit": "abc1234",
         "return_deterministic": {"mean": mean, "std": std, "per_seed": per_seed, "episodes_per_seed": 4},
         "normalized_score_deterministic": {"mean": mean / 100, "std": std / 100},
-        "option_accuracy": {"mean": acc, "std": 0.0}}))
+        "option_accuracy": {"mean": acc, "std": 0.0}, **extra}))
 
 
 def test_table_marks_the_best_and_leaves_missing_cells_empty(tmp_path):
@@ -156,18 +165,12 @@ def test_biped_rows_and_curves_survive_a_machine_without_their_runs(tmp_path, ca
 
 def test_typed_in_cells_say_where_they_came_from_and_fidelity_marks_the_lowest(tmp_path):
     out = tmp_path / "out"
-    out.mkdir()
-    typed = {"method": "BC", "task": "ant", "seeds": 5, "episodes": 64, "device": "H100", "run": "runs/ant/bc/x",
-             "return": {"mean": 1.0, "std": 0.0}, "normalized_score": None, "option_accuracy": None,
-             "source": "typed in from results/table2.md of commit a4284e1", "decoder": None}
-    (out / cells_lib.CELLS_FILE).write_text(json.dumps({"BC|ant": typed}))
+    _stored_cell(out, "BC|ant", run="runs/ant/bc/x", **{"return": {"mean": 1.0, "std": 0.0}},
+                 source="typed in from results/table2.md of commit a4284e1")
     runs = tmp_path / "runs"
     for method, w in (("SPFFO", 0.1), ("BC", 0.3)):
-        _summary(runs, "hopper", method, [1.0, 2.0], method)
-        path = runs / "hopper" / method.lower() / method / "summary.json"
-        s = json.loads(path.read_text())
-        s["fidelity"] = {"mean": {"speed_wasserstein": w}, "std": {"speed_wasserstein": 0.01}}
-        path.write_text(json.dumps(s))
+        _summary(runs, "hopper", method, [1.0, 2.0], method,
+                 fidelity={"mean": {"speed_wasserstein": w}, "std": {"speed_wasserstein": 0.01}})
     assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
     md = (out / "table2.md").read_text()
     line = next(x for x in md.splitlines() if x.startswith("- BC on ant"))
@@ -184,19 +187,12 @@ def test_a_smaller_run_lends_its_fidelity_and_the_detail_table_names_it(tmp_path
     that measured fidelity lends it the fidelity numbers, and the detail table shows every
     distance, the held-out score and the return of that smaller run, naming it."""
     out = tmp_path / "out"
-    out.mkdir()
-    old = {"method": "BC", "task": "ant", "seeds": 5, "episodes": 64, "device": "H100", "run": "runs/ant/bc/big",
-           "return": {"mean": 1500.0, "std": 40.0}, "normalized_score": None, "option_accuracy": None,
-           "source": "typed in", "decoder": None}
-    (out / cells_lib.CELLS_FILE).write_text(json.dumps({"BC|ant": old}))
+    _stored_cell(out, "BC|ant", run="runs/ant/bc/big", **{"return": {"mean": 1500.0, "std": 40.0}}, source="typed in")
     runs = tmp_path / "runs"
-    _summary(runs, "ant", "BC", [1400.0, 1600.0], "small")
-    path = runs / "ant" / "bc" / "small" / "summary.json"
-    s = json.loads(path.read_text())
-    s["fidelity"] = {"mean": {"speed_wasserstein": 0.42, "time_near_command_l1": 0.7, "dwell_wasserstein": 55.0},
-                     "std": {"speed_wasserstein": 0.02, "time_near_command_l1": 0.1, "dwell_wasserstein": 5.0}}
-    s["heldout_log_likelihood_per_step"] = {"mean": 9.37, "std": 0.15}
-    path.write_text(json.dumps(s))
+    _summary(runs, "ant", "BC", [1400.0, 1600.0], "small",
+             fidelity={"mean": {"speed_wasserstein": 0.42, "time_near_command_l1": 0.7, "dwell_wasserstein": 55.0},
+                       "std": {"speed_wasserstein": 0.02, "time_near_command_l1": 0.1, "dwell_wasserstein": 5.0}},
+             heldout_log_likelihood_per_step={"mean": 9.37, "std": 0.15})
     assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
     md = (out / "table2.md").read_text()
     assert "1500.0 ± 40.0" in md.split("## Normalised")[0]  # Table 2 keeps the 5-seed return
