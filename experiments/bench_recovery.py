@@ -97,6 +97,7 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
     rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)
     return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
             "warmup": cfg.label_warmup_steps, "labelled": labelled_recovery(ds, k, max_epochs),
+            "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
             "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
             "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
             "chosen_restart": int(result.chosen_restart[0]),
@@ -227,7 +228,7 @@ def main(argv=None) -> int:
     rows = read_rows(runs_file)
     # Rows from before Config.init existed started at random.
     done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"], r.get("init", "random"),
-             r.get("warmup", 200)) for r in rows}
+             r.get("warmup", 200), r.get("linear_hmm_inits")) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
@@ -235,12 +236,14 @@ def main(argv=None) -> int:
     restarts = opts.restarts or spffo.Config().restarts
     init = opts.init or spffo.Config().init
     warmup = spffo.Config().label_warmup_steps
+    inits = warm_start.LINEAR_HMM_INITS
 
     def current(r):  # the rows of this configuration: the table never mixes two
-        return r["restarts"] == restarts and r.get("init", "random") == init and r.get("warmup", 200) == warmup
+        return (r["restarts"] == restarts and r.get("init", "random") == init and r.get("warmup", 200) == warmup
+                and r.get("linear_hmm_inits") == inits)
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init, warmup) in done:
+        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init, warmup, inits) in done:
             continue
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)

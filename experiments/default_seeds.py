@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from restarts import PROBLEMS  # noqa: E402
 
-from spffo_jax import spffo, summary, synthetic  # noqa: E402
+from spffo_jax import spffo, summary, synthetic, warm_start  # noqa: E402
 from spffo_jax.metrics import option_recovery  # noqa: E402
 
 CRITERION = 0.85
@@ -44,6 +44,7 @@ def run(family: str, data_seed: int, seeds, max_epochs: int) -> dict:
             "heldout_ll": [float(x) for x in result.best_heldout], "chosen_restart": result.chosen_restart.tolist(),
             "restart_heldout": np.asarray(result.restart_heldout).tolist(), "init": cfg.init,
             "restarts": cfg.restarts, "warmup": cfg.label_warmup_steps, "max_epochs": max_epochs,
+            "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
             "epochs": int(result.epochs_run), "wall_s": wall, "device": prov["device"], "commit": prov["commit"],
             "date": prov["date"]}
 
@@ -62,7 +63,8 @@ def main(argv=None) -> int:
     cfg = spffo.Config()
     for family in opts.families:
         if any(r["family"] == family and r["data_seed"] == opts.data_seed and r["init"] == cfg.init
-               and r["warmup"] == cfg.label_warmup_steps for r in rows):
+               and r["warmup"] == cfg.label_warmup_steps and r.get("linear_hmm_inits", 2) == warm_start.LINEAR_HMM_INITS
+               for r in rows):
             continue
         row = run(family, opts.data_seed, opts.seeds, opts.max_epochs)
         rows.append(row)
@@ -76,7 +78,9 @@ def main(argv=None) -> int:
           "| problem | data seed | init | restarts | recovery per seed | held-out per seed | chosen restart | "
           f"all >= {CRITERION} | wall s | device | commit |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['family']} | {r['data_seed']} | {r['init']} (warm-up {r['warmup']}) | {r['restarts']} | "
+        # rows from before the count was recorded (commit 4b60086 to 36de715) ran linear_hmm from 2 seeds
+        md.append(f"| {r['family']} | {r['data_seed']} | {r['init']} (warm-up {r['warmup']}, "
+                  f"{r.get('linear_hmm_inits', 2)} k-means seeds) | {r['restarts']} | "
                   + ", ".join(f"{x:.2f}" for x in r["recovery"]) + " | "
                   + ", ".join(f"{x:.2f}" for x in r["heldout_ll"]) + f" | {r['chosen_restart']} | "
                   f"{'yes' if min(r['recovery']) >= CRITERION else '**no**'} | {r['wall_s']:.0f} | {r['device']} | "

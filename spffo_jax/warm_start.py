@@ -41,6 +41,8 @@ from spffo_jax.data import Demonstrations
 
 #: The values of Config.init: where restart 0 of each seed starts EM.
 INITS = ("random", "residual_clusters", "linear_hmm")
+#: k-means seeds of each kind of cluster that `linear_hmm` runs EM from.
+LINEAR_HMM_INITS = 4
 
 
 def residual_clusters(ds: Demonstrations, num_options: int, seed: int = 0, iters: int = 100) -> np.ndarray:
@@ -92,12 +94,14 @@ def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0) -
     return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
 
 
-def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = 2, iters: int = 60,
+def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = LINEAR_HMM_INITS, iters: int = 60,
                ridge: float = 1e-3, stay: float = 0.95, tol: float = 1e-5, window: int = 10) -> np.ndarray:
     """int [N, T] labels in [0, num_options): the smoothed most likely option of each step
     under a switching linear regression fitted by EM, kept from the start of highest
     likelihood among `inits` k-means seeds (seed, seed + 1, ...) of each of two kinds of
-    clusters: `residual_clusters` and `window_clusters`; 0 on padding."""
+    clusters: `residual_clusters` and `window_clusters`; 0 on padding. Two seeds of each were
+    not enough at K = 5 with 13 demos (point mass: 0.60 and 0.78 of the mode, against 1.00
+    with four; results/recovery_labels.md)."""
     starts = [f(ds, num_options, seed + i) for f in (residual_clusters, lambda d, k, s: window_clusters(d, k, s, window))
               for i in range(inits)]
     fits = [_linear_hmm_em(ds, num_options, labels, iters, ridge, stay, tol) for labels in starts]
