@@ -56,12 +56,13 @@ def main(argv=None) -> int:
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     p.add_argument("--max-epochs", type=int, default=1500)
+    p.add_argument("--table-only", action="store_true", help="rewrite default_seeds.md from the runs file, fit nothing")
     opts = p.parse_args(argv)
     out = Path(opts.out)
     path = out / "default_seeds_runs.jsonl"
     rows = [json.loads(x) for x in path.read_text().splitlines()] if path.exists() else []
     cfg = spffo.Config()
-    for family in opts.families:
+    for family in [] if opts.table_only else opts.families:
         if any(r["family"] == family and r["data_seed"] == opts.data_seed and r["init"] == cfg.init
                and r["warmup"] == cfg.label_warmup_steps and r.get("linear_hmm_inits", 2) == warm_start.LINEAR_HMM_INITS
                for r in rows):
