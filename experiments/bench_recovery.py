@@ -125,7 +125,26 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def write(rows: list[dict], path: Path, note: str = "") -> None:
+def config_of(r: dict) -> tuple:
+    """What a row's fit was: restarts, init, label warm-up and linear_hmm's seeds (rows from
+    before a field existed had the value of their day: random init, 200 warm-up steps)."""
+    return r["restarts"], r.get("init", "random"), r.get("warmup", 200), r.get("linear_hmm_inits")
+
+
+def others(rows: list[dict]) -> list[str]:
+    """One line per earlier configuration in the runs file: the history the table replaced."""
+    lines = []
+    for cfg in sorted({config_of(r) for r in rows}, key=str):
+        g = [r for r in rows if config_of(r) == cfg]
+        ok = [r for r in g if r["oracle"] >= IDENTIFIABLE]
+        good = sum(r["recovery"] >= 0.9 for r in ok)
+        lines.append(f"- restarts {cfg[0]}, init {cfg[1]}, warm-up {cfg[2]}" + (f", {cfg[3]} k-means seeds" if cfg[3] else "")
+                     + f": {len(g)} instances (commit {', '.join(sorted({str(r['commit']) for r in g}))}), "
+                     f">= 0.9 on {good}/{len(ok)} identifiable")
+    return lines
+
+
+def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()) -> None:
     ok = [r for r in rows if r["oracle"] >= IDENTIFIABLE]
     good = sum(r["recovery"] >= 0.9 for r in ok)
     frac = good / len(ok) if ok else float("nan")
@@ -150,6 +169,8 @@ def write(rows: list[dict], path: Path, note: str = "") -> None:
           f"({100 * fit_good / max(len(fit_ok), 1):.0f}%).**", "", *table(rows), ""]
     if note:
         md += [note, ""]
+    if earlier:
+        md += ["Earlier configurations in `recovery_runs.jsonl` (not in the table above):", "", *others(earlier), ""]
     path.write_text("\n".join(md))
 
 
@@ -227,8 +248,7 @@ def main(argv=None) -> int:
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
     rows = read_rows(runs_file)
     # Rows from before Config.init existed started at random.
-    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], r["restarts"], r.get("init", "random"),
-             r.get("warmup", 200), r.get("linear_hmm_inits")) for r in rows}
+    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], *config_of(r)) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
@@ -239,8 +259,7 @@ def main(argv=None) -> int:
     inits = warm_start.LINEAR_HMM_INITS
 
     def current(r):  # the rows of this configuration: the table never mixes two
-        return (r["restarts"] == restarts and r.get("init", "random") == init and r.get("warmup", 200) == warmup
-                and r.get("linear_hmm_inits") == inits)
+        return config_of(r) == (restarts, init, warmup, inits)
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
         if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init, warmup, inits) in done:
@@ -252,10 +271,10 @@ def main(argv=None) -> int:
         print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {row['recovery']:.3f} "
               f"(oracle {row['oracle']:.3f}), {row['epochs']} epochs, {row['wall_s']:.0f} s", flush=True)
         if num_shards == 1:  # shards share the runs file but not their rows: the last table is written apart
-            write([r for r in rows if current(r)], out / "recovery.md")
+            write([r for r in rows if current(r)], out / "recovery.md", earlier=[r for r in rows if not current(r)])
     if num_shards > 1:
         rows = read_rows(runs_file)
-    write([r for r in rows if current(r)], out / "recovery.md")
+    write([r for r in rows if current(r)], out / "recovery.md", earlier=[r for r in rows if not current(r)])
     return 0
 
 
