@@ -78,9 +78,9 @@ class Config:
     # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
     # posterior; EM refines from there. Without labels (init="random" and none given) it does
     # nothing. (Steps, not epochs: the step counter is what the train step sees.) Long enough
-    # for the heads to converge on the labels: after 200 steps (200 epochs of 51 demos) EM took
-    # the hidden stage's heads from 0.93 to 0.66 and its held-out score from 0.59 to 0.43 per
-    # step; after 1000 it kept them (results/recovery.md). LABELS_THROUGHOUT never lets go.
+    # for the heads to converge on the labels: handed EM after 200 steps (200 epochs of 51
+    # demos) a hidden-stage fit ended at 0.66 of the stage (held-out 0.43 per step), after 1000
+    # at 0.93 (0.59) (results/README.md, option recovery). LABELS_THROUGHOUT never lets go.
     label_warmup_steps: int = 1000
 
     def __post_init__(self):

@@ -18,8 +18,8 @@ a switching linear regression, an HMM whose option k emits a_t ~ N(W_k [s_t, 1],
 fitted by exact EM (the library's forward-backward for the E-step, weighted least squares for
 the M-step), started from the residual clusters. It is SPFFO with linear heads and a
 state-independent pi_H, so its optima are cheap to find: on the recovery benchmark's hidden
-stage it reaches 0.96-0.98 of the true stage where k-means of the residuals gets 0.60-0.85
-(results/recovery.md). Its labels start restart 0 of every seed (`Config.init`), the other
+stage it reaches 0.96-0.98 of the true stage where k-means of the residuals gets 0.68-0.84
+(results/recovery_labels.md). Its labels start restart 0 of every seed (`Config.init`), the other
 restarts start at random, and the held-out likelihood chooses (loop.run), so a problem whose
 modes are not linear in the state loses nothing but one restart.
 
