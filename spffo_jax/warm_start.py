@@ -102,8 +102,11 @@ def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int =
     clusters: `residual_clusters` and `window_clusters`; 0 on padding. Two seeds of each were
     not enough at K = 5 with 13 demos (point mass: 0.60 and 0.78 of the mode, against 1.00
     with four; results/recovery_labels.md)."""
-    starts = [f(ds, num_options, seed + i) for f in (residual_clusters, lambda d, k, s: window_clusters(d, k, s, window))
-              for i in range(inits)]
+    kinds = [residual_clusters]
+    pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # upper bound on window_clusters' points
+    if pieces >= num_options:  # too few pieces to cluster (a handful of short demos): the global residuals only
+        kinds.append(lambda d, k, s: window_clusters(d, k, s, window))
+    starts = [f(ds, num_options, seed + i) for f in kinds for i in range(inits)]
     fits = [_linear_hmm_em(ds, num_options, labels, iters, ridge, stay, tol) for labels in starts]
     return max(fits, key=lambda f: f[1])[0]
 

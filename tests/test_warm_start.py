@@ -130,3 +130,11 @@ def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
     test = ds.subset(result.test_indices)
     rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
     assert rec >= 0.9, rec
+
+
+def test_linear_hmm_on_too_few_pieces_uses_the_global_residuals():
+    """Two 8-step demos are two 10-step pieces: too few for K = 3 window clusters, so only the
+    global residuals start EM; the labels still cover every valid step with an option < K."""
+    ds = synthetic.point_mass(num_trajectories=2, horizon=8, num_modes=3, seed=0, min_duration=2, max_duration=4)
+    labels = warm_start.linear_hmm(ds, 3, seed=0)
+    assert labels.shape == ds.mask.shape and labels[ds.mask].max() < 3
