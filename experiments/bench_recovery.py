@@ -35,7 +35,7 @@ import numpy as np
 
 import jax
 
-from spffo_jax import inference, spffo, summary, synthetic, warm_start
+from spffo_jax import inference, methods, spffo, summary, synthetic, warm_start
 from spffo_jax.metrics import option_recovery
 
 GRIDS = {
@@ -75,8 +75,7 @@ def labelled_recovery(ds, k: int, max_epochs=None) -> float:
     cfg = spffo.Config(num_options=k, restarts=1, init="random", label_warmup_steps=spffo.LABELS_THROUGHOUT,
                        **({} if max_epochs is None else {"max_epochs": max_epochs}))
     result = spffo.fit(ds, cfg, seeds=[0], progress=False, init_labels=np.where(ds.mask, ds.mode, 0).astype(np.int32))
-    test = ds.subset(result.test_indices)
-    return option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
+    return summary.option_scores(methods.get("spffo"), result, ds)[0]["accuracy"]
 
 
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
@@ -93,8 +92,7 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     wall = time.time() - t0
-    test = ds.subset(result.test_indices)
-    rec = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)
+    rec = summary.option_scores(methods.get("spffo"), result, ds)[0]
     return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
             "warmup": cfg.label_warmup_steps, "labelled": labelled_recovery(ds, k, max_epochs),
             "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
@@ -105,12 +103,16 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
             "device": summary.provenance()["device"], "commit": summary.commit()}
 
 
+def cell_key(r: dict) -> tuple:
+    """The grid cell of a row: the tables group by it."""
+    return r["family"], r["K"], r["N"], r["T"]
+
+
 def table(rows: list[dict]) -> list[str]:
     lines = ["| family | K | N | T | instances | identifiable | recovery mean | recovery min | >= 0.9 (identifiable) "
              "| oracle mean | labelled mean | >= 0.9 (labelled >= 0.9) | wall s (mean) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    keyf = lambda r: (r["family"], r["K"], r["N"], r["T"])  # noqa: E731
-    for key, group in itertools.groupby(sorted(rows, key=keyf), key=keyf):
+    for key, group in itertools.groupby(sorted(rows, key=cell_key), key=cell_key):
         g = list(group)
         ok = [r for r in g if r["oracle"] >= IDENTIFIABLE]
         rec = np.array([r["recovery"] for r in g])
@@ -208,8 +210,7 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
           "kinds of clusters.", "",
           "| family | K | N | T | instances | " + " | ".join(f"{n} mean (min)" for n in starts) + " | linear_hmm s |",
           "|---|---|---|---|---|" + "---|" * (len(starts) + 1)]
-    keyf = lambda r: (r["family"], r["K"], r["N"], r["T"])  # noqa: E731
-    for key, group in itertools.groupby(sorted(rows, key=keyf), key=keyf):
+    for key, group in itertools.groupby(sorted(rows, key=cell_key), key=cell_key):
         g = list(group)
         md.append(f"| {' | '.join(map(str, key))} | {len(g)} | " + " | ".join(
             f"{np.mean([r[n] for r in g]):.3f} ({np.min([r[n] for r in g]):.2f})" for n in starts)
@@ -247,22 +248,20 @@ def main(argv=None) -> int:
         return 0
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
     rows = read_rows(runs_file)
-    # Rows from before Config.init existed started at random.
-    done = {(r["family"], r["K"], r["N"], r["T"], r["instance"], *config_of(r)) for r in rows}
+    done = {(*cell_key(r), r["instance"], *config_of(r)) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
             for n in grid["N"] for t in grid["T"]]
-    restarts = opts.restarts or spffo.Config().restarts
-    init = opts.init or spffo.Config().init
-    warmup = spffo.Config().label_warmup_steps
-    inits = warm_start.LINEAR_HMM_INITS
+    default = spffo.Config()
+    config = (opts.restarts or default.restarts, opts.init or default.init, default.label_warmup_steps,
+              warm_start.LINEAR_HMM_INITS)
 
     def current(r):  # the rows of this configuration: the table never mixes two
-        return config_of(r) == (restarts, init, warmup, inits)
+        return config_of(r) == config
     t0 = time.time()
     for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, restarts, init, warmup, inits) in done:
+        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, *config) in done:
             continue
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)

@@ -24,8 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from restarts import PROBLEMS  # noqa: E402
 
-from spffo_jax import spffo, summary, synthetic, warm_start  # noqa: E402
-from spffo_jax.metrics import option_recovery  # noqa: E402
+from spffo_jax import methods, spffo, summary, synthetic, warm_start  # noqa: E402
 
 CRITERION = 0.85
 
@@ -36,9 +35,7 @@ def run(family: str, data_seed: int, seeds, max_epochs: int) -> dict:
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=list(seeds), progress=False)
     wall = time.time() - t0
-    test = ds.subset(result.test_indices)
-    rec = [option_recovery(np.asarray(spffo.segment(result, test, i)), test.mode, test.mask)["accuracy"]
-           for i in range(len(seeds))]
+    rec = [score["accuracy"] for score in summary.option_scores(methods.get("spffo"), result, ds)]
     prov = summary.provenance()
     return {"family": family, "data_seed": data_seed, "seeds": list(seeds), "recovery": rec,
             "heldout_ll": [float(x) for x in result.best_heldout], "chosen_restart": result.chosen_restart.tolist(),

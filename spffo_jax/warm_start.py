@@ -103,11 +103,12 @@ def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int =
     not enough at K = 5 with 13 demos (point mass: 0.60 and 0.78 of the mode, against 1.00
     with four; results/recovery_labels.md)."""
     kinds = [residual_clusters]
-    pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # upper bound on window_clusters' points
+    pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # window_clusters' points (valid steps first)
     if pieces >= num_options:  # too few pieces to cluster (a handful of short demos): the global residuals only
         kinds.append(lambda d, k, s: window_clusters(d, k, s, window))
     starts = [f(ds, num_options, seed + i) for f in kinds for i in range(inits)]
-    fits = [_linear_hmm_em(ds, num_options, labels, iters, ridge, stay, tol) for labels in starts]
+    design = _design(ds)
+    fits = [_linear_hmm_em(design, num_options, labels, iters, ridge, stay, tol) for labels in starts]
     return max(fits, key=lambda f: f[1])[0]
 
 
@@ -144,13 +145,18 @@ def _smooth(log_init, log_trans, log_emit, mask):
                                       log_emit, mask)
 
 
-def _linear_hmm_em(ds, k, labels, iters, ridge, stay, tol):
-    """(labels, log-likelihood) of EM for the switching linear regression from `labels`."""
+def _design(ds):
+    """(mask, x, act): the regressors [standardised obs, 1] [N, T, ds + 1] of every start's EM."""
     mask = np.asarray(ds.mask, bool)
     obs, act = np.asarray(ds.obs, np.float64), np.asarray(ds.act, np.float64)
     valid_obs = obs[mask]
     scale = np.where(valid_obs.std(0) > 0, valid_obs.std(0), 1.0)  # a conditioned design; ridge in its units
-    x = np.concatenate([(obs - valid_obs.mean(0)) / scale, np.ones(obs.shape[:2] + (1,))], axis=-1)
+    return mask, np.concatenate([(obs - valid_obs.mean(0)) / scale, np.ones(obs.shape[:2] + (1,))], axis=-1), act
+
+
+def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
+    """(labels, log-likelihood) of EM for the switching linear regression from `labels`."""
+    mask, x, act = design
     xv, yv = x[mask], act[mask]
     floor = 1e-6 * max(float(yv.var(0).max()), 1e-12)  # a deterministic action dimension keeps a finite density
     gamma = np.eye(k)[labels[mask]]

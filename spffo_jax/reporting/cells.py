@@ -100,18 +100,19 @@ def merge_cells(stored: dict, new: dict) -> dict:
         if key not in merged or cell["seeds"] >= merged[key]["seeds"]:
             merged[key] = cell
         elif cell.get("fidelity") and not merged[key].get("fidelity"):
-            merged[key] = dict(merged[key], fidelity_of={
-                **{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
-                "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")})
+            merged[key] = dict(merged[key], fidelity_of=_fidelity_record(cell))
     return merged
+
+
+def _fidelity_record(cell: dict) -> dict:
+    """A cell's fidelity numbers with the run, held-out score and return they go with."""
+    return {**{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
+            "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")}
 
 
 def fidelity_source(cell: dict) -> dict | None:
     """The cell's fidelity numbers with the run they come from: its own, or the smaller run's it
     was lent (merge_cells); None where no run of the cell measured fidelity."""
-    if cell.get("fidelity"):
-        return {**{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
-                "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")}
-    return cell.get("fidelity_of")
+    return _fidelity_record(cell) if cell.get("fidelity") else cell.get("fidelity_of")
 
 
