@@ -1,7 +1,8 @@
 """Task registry: ``make(name, **overrides)`` for the nine SPFFO tasks and the staged ones.
 
 ``NAMES`` are the nine tasks of Table 2 (other code derives Table 2's columns from it);
-``STAGED_NAMES`` are the point-mass memory tasks (``envs/patrol.py``, ``envs/cue.py``),
+``STAGED_NAMES`` are the point-mass memory tasks (``envs/patrol.py``, ``envs/cue.py``,
+``envs/patrol_signal.py``),
 whose hidden stage is needed for success and barely visible in the state;
 ``ALL_NAMES`` is both. ``make`` accepts any of ``ALL_NAMES``.
 
@@ -43,7 +44,7 @@ NAMES: tuple[str, ...] = (
 
 
 #: The staged memory tasks: not Table 2 columns. Each sets its own episode_length.
-STAGED_NAMES: tuple[str, ...] = ("patrol", "cue")
+STAGED_NAMES: tuple[str, ...] = ("patrol", "cue", "patrol_signal")
 ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES
 
 
@@ -51,6 +52,12 @@ def _make_patrol(**overrides: Any) -> Env:
     from envs.patrol import Patrol
 
     return Patrol(**overrides)
+
+
+def _make_patrol_signal(**overrides: Any) -> Env:
+    from envs.patrol_signal import PatrolSignal
+
+    return PatrolSignal(**overrides)
 
 
 def _make_cue(**overrides: Any) -> Env:
@@ -89,6 +96,7 @@ _FACTORIES: dict[str, Callable[..., Env]] = {
     "biped": _make_biped,
     "patrol": _make_patrol,
     "cue": _make_cue,
+    "patrol_signal": _make_patrol_signal,
 }
 assert set(_FACTORIES) == set(ALL_NAMES)
 

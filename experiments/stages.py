@@ -107,7 +107,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
 
 #: Labels a fit with options may be handed in place of EM's own options (the diagnostic row
 #: below): per task, a function of the demos -> int [N, T].
-OPTION_LABELS = {"patrol": patrol.next_target_labels}
+OPTION_LABELS = {"patrol": patrol.next_target_labels, "patrol_signal": patrol.next_target_labels}
 LABELLED = "SPFFO on next-target labels (diagnostic)"
 
 
@@ -214,7 +214,9 @@ def write_markdown(path: Path, results: dict, tasks, opts) -> None:
             "task, method and seed, with its commit, device and date). Success in percent of the MJX episodes "
             "of each seed, mean ± std over the seeds listed below. Patrol: the first 4 target visits are each the "
             "successor in the cycle of the one before (the first visit is free: no history decides it; "
-            "`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`). "
+            "`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`); patrol_signal: patrol's "
+            "rule, on patrol with the expert's next target also written in two action entries that move nothing and "
+            "are not observed (`envs/patrol_signal.py`). "
             "BC sees the observation only; the oracle is the same BC given the true stage as a one-hot, trained on "
             "the Markov control demos and acting with the env's own stage; the expert's seeds differ only in the "
             "episodes. BC and the oracle: `spffo_jax.baselines.bc` (policy (64, 64), Adam 3e-4) trained on "
@@ -279,14 +281,14 @@ def figure(path: Path, rollouts: dict, tasks, max_paths: int = MAX_PATHS) -> Non
             for k, end in enumerate(maze.ends):
                 ax.plot([maze.junction[0], end[0]], [maze.junction[1], end[1]], color="0.85", lw=6, zorder=0)
                 ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
-                ax.annotate(("T" if task == "patrol" else "G") + str(k), end + [0.0, 0.13], ha="center")
+                ax.annotate(("T" if task.startswith("patrol") else "G") + str(k), end + [0.0, 0.13], ha="center")
             ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
             if (name, task) not in rollouts:
                 ax.set_axis_off()
                 continue
             out = rollouts[(name, task)]
             stage = out.info["stage"]
-            if task == "patrol":  # one episode, coloured by the leg it is on
+            if task.startswith("patrol"):  # one episode, coloured by the stage it is in
                 xy, m = out.obs[0, :, :2], out.mask[0]
                 for t in range(int(m.sum()) - 1):
                     ax.plot(xy[t:t + 2, 0], xy[t:t + 2, 1], color=colours[int(stage[0, t])], lw=1)
@@ -328,20 +330,24 @@ def main(argv=None) -> int:
     p.add_argument("--figure", action="store_true",
                    help="draw stages_paths.png from the stored paths (OUT/stages_paths/: the first seed of each "
                         "method, from this or an earlier invocation)")
+    p.add_argument("--table-only", action="store_true",
+                   help="fit and roll out nothing: rewrite OUT/stages.md (and, with --figure, the figure) from "
+                        "OUT/stages_runs.jsonl, e.g. after appending the lines of a run made elsewhere")
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--out", default=str(REPO_ROOT / "results"))
     opts = p.parse_args(argv)
     opts.train_window = opts.train_window or None
     opts.option_window = opts.option_window or None
     missing = [f"{t}{s}.npz" for t in opts.tasks for s in ("", "_markov") if not (Path(opts.data) / f"{t}{s}.npz").exists()]
-    if missing:
+    if missing and not opts.table_only:
         p.error(f"missing in {opts.data}: {', '.join(missing)}; make them with experiments/make_demos.py --tasks "
                 + " ".join(opts.tasks))
     t0 = time.perf_counter()
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    results, rollouts = run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
-    print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
+    if not opts.table_only:
+        run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
+        print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
     everything = read_runs(out / "stages_runs.jsonl")
     write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts)
     if opts.figure:

@@ -21,7 +21,7 @@ from spffo_jax import data as D
 from spffo_jax.observability import mode_observability
 
 EPISODES = 4
-HORIZON = {"patrol": 500, "cue": 80}
+HORIZON = {"patrol": 500, "cue": 80, "patrol_signal": 500}
 
 
 class _Runs:
@@ -45,11 +45,12 @@ def runs():
 
 def test_registry_keeps_table2_names_and_adds_the_staged_tasks():
     assert len(NAMES) == 9 and "patrol" not in NAMES and "cue" not in NAMES
-    assert STAGED_NAMES == ("patrol", "cue") and ALL_NAMES == NAMES + STAGED_NAMES
+    assert STAGED_NAMES == ("patrol", "cue", "patrol_signal") and ALL_NAMES == NAMES + STAGED_NAMES
     assert envs.NAMES == NAMES
     p, c = envs.make("patrol"), envs.make("cue", episode_length=50)
     assert (p.observation_size, p.action_size, p.episode_length) == (4, 2, 500)
     assert (c.observation_size, c.action_size, c.episode_length) == (7, 2, 50)
+    assert (envs.make("patrol_signal").observation_size, envs.make("patrol_signal").action_size) == (4, 4)
     assert pointmass.StageObservation(p).observation_size == 4 + 3
     with pytest.raises(ValueError, match="valid names: .*patrol, cue"):
         envs.make("tmaze")
@@ -105,6 +106,22 @@ def test_patrol_flat_choice_fails(runs):
     assert (info["visits"][:, -1] >= 3).all() and (info["prefix"][:, -1] <= 1).all()
     assert set(np.unique(info["visit"])) == {-1, 1}
     assert (out["reward"].sum(1) < 0).all()  # -1 for each visit out of order
+
+
+def test_patrol_signal_moves_nothing_and_names_the_next_target(runs):
+    """patrol_signal is patrol plus two action entries that move nothing: with the same seed and
+    the same velocity commands the observations are patrol's, whatever the signal; its stage is
+    patrol's next target, and the signal is the unit vector along that target's arm."""
+    sig, base = runs.get("patrol_signal"), runs.get("patrol")
+    assert sig["act"].shape == (EPISODES, 500, 4) and sig["obs"].shape == base["obs"].shape == (EPISODES, 500, 7)
+    np.testing.assert_array_equal(sig["obs"][..., :4], base["obs"][..., :4])
+    np.testing.assert_array_equal(sig["act"][..., :2], base["act"])
+    assert sig["success"].all()
+    np.testing.assert_array_equal(sig["mode"][:, 1:], base["info"]["next_target"][:, :-1])
+    m = pointmass.Maze()
+    arms = (m.ends - m.junction) / np.linalg.norm(m.ends - m.junction, axis=-1, keepdims=True)
+    np.testing.assert_allclose(sig["act"][..., 2:], arms[sig["mode"]], atol=1e-6)
+    assert not np.array_equal(sig["mode"], base["mode"])  # the next target, not the leg
 
 
 def test_patrol_path_scorer_on_hand_made_paths():
@@ -245,8 +262,8 @@ def test_stages_runs_the_expert_end_to_end(tmp_path):
 def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
     from experiments import stages
 
-    assert stages.LABELLED in stages.METHODS and set(stages.OPTION_LABELS) == {"patrol"}
-    with pytest.raises(SystemExit, match="no option labels for cue .only patrol."):
+    assert stages.LABELLED in stages.METHODS and set(stages.OPTION_LABELS) == {"patrol", "patrol_signal"}
+    with pytest.raises(SystemExit, match="no option labels for cue .only patrol, patrol_signal."):
         stages.labelled_spffo("cue", None, (0,), None)
 
 
