@@ -38,13 +38,27 @@ from envs import patrol
 NUM_TARGETS = patrol.NUM_TARGETS
 #: One line for the dataset card.
 MECHANISM = ("patrol next target, signalled: patrol's cyclic order, with the expert's action also holding a unit "
-             "vector along the arm of the next target (moves nothing, not observed); the next target is not in "
-             "the observation")
+             "vector along the arm of the next target, jittered by N(0, 0.1^2) (moves nothing, not observed); the "
+             "next target is not in the observation")
 SIGNAL_SIZE = 2
 
 
 class PatrolSignal(patrol.Patrol):
-    """Patrol with action [4] = (vx, vy, sx, sy); the signal (sx, sy) moves nothing."""
+    """Patrol with action [4] = (vx, vy, sx, sy); the signal (sx, sy) moves nothing.
+
+    ``signal_noise``: the std of the jitter on the expert's signal (a hand's pointing, not a
+    constant). A signal that is exactly the same vector for every step of a stage is a
+    deterministic action entry: a Gaussian policy head then shrinks its std there to the
+    floor, and the 1/std^2 weight of those entries drowns the velocity's gradient. With the
+    signal exact, BC given the true stage succeeded in 0% of episodes (3 seeds) where it
+    succeeds in 100% on patrol.
+    """
+
+    def __init__(self, signal_noise: float = 0.1, **kwargs):
+        super().__init__(**kwargs)
+        if not signal_noise >= 0.0:
+            raise ValueError(f"signal_noise {signal_noise}: need a std >= 0")
+        self.signal_noise = float(signal_noise)
 
     @property
     def action_size(self) -> int:
@@ -70,7 +84,10 @@ def signal_of(maze, target: jax.Array) -> jax.Array:
 
 
 def _expert_policy(env: PatrolSignal, params, carry, obs, key):
-    """Patrol's expert (reading the next target where patrol's reads the leg), plus the signal."""
+    """Patrol's expert (reading the next target where patrol's reads the leg), plus the signal.
+
+    The jitter draws from a key of its own, so the motion is patrol's for the same key."""
     act, carry = patrol._expert_policy(env, params, carry, obs, key)
     target = jnp.argmax(obs[4:4 + NUM_TARGETS])
-    return jnp.concatenate([act, signal_of(env.maze, target)]), carry
+    jitter = env.signal_noise * jax.random.normal(jax.random.fold_in(key, 1), (SIGNAL_SIZE,))
+    return jnp.concatenate([act, signal_of(env.maze, target) + jitter]), carry

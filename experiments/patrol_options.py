@@ -4,6 +4,7 @@
     .venv/bin/python experiments/patrol_options.py --labels next --warm-steps all  # options given
     .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 8000 # given, then EM
     .venv/bin/python experiments/patrol_options.py --options 9 --hidden 256 256    # more room
+    .venv/bin/python experiments/patrol_options.py --task patrol_signal --init linear_hmm  # the default start
 
 Fits SPFFO (one seed, one initialisation) on data/demos/patrol.npz in 50-step pieces, optionally
 warm-started from option labels (`spffo.fit(init_labels=...)`, `Config.label_warmup_steps`):
@@ -11,7 +12,9 @@ warm-started from option labels (`spffo.fit(init_labels=...)`, `Config.label_war
 next target (advancing at the visit: `envs.patrol.next_target_labels`). Then it reports the
 held-out log-likelihood per step, the Viterbi options' match with the leg, and the success of
 the deterministic, stochastic and marginal policies in MJX episodes (`experiments/stages.py`'s
-rollout and scoring), as one JSON line with the commit and device.
+rollout and scoring), and how the deterministic policy's option switches meet the env's
+visits (``switch_events``), as one JSON line with the commit and device. ``--task
+patrol_signal`` runs the same on patrol with the signalled next target.
 """
 
 from __future__ import annotations
@@ -33,46 +36,84 @@ import envs  # noqa: E402
 from envs import patrol  # noqa: E402
 from experiments import stages  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
-from spffo_jax import methods, spffo, summary  # noqa: E402
+from spffo_jax import methods, spffo, summary, warm_start  # noqa: E402
 from spffo_jax.metrics import option_recovery  # noqa: E402
 
 LABELS = {"stage": lambda ds: ds.mode.astype(np.int32), "next": patrol.next_target_labels}
 
 
+def switch_events(policy: stages.Policy, out, window: int = 10) -> dict:
+    """How the deterministic policy's option meets the env's visits, over every episode of ``out``.
+
+    The option the policy acted with at each step is replayed from the recorded observations
+    (without sampling, the carry is a function of them). A visit is *followed* when the option
+    changes within ``window`` steps after it; a switch is *unvisited* when no visit happened in
+    the ``window`` steps before it: the two ways an option can lose the cycle (it stays after
+    the visit, or it moves on from a target the mass never entered)."""
+
+    def replay(obs):
+        def body(carry, o):
+            _, carry = policy.policy_fn(policy.params, carry, o, jax.random.PRNGKey(0))
+            return carry, carry.option
+        return jax.lax.scan(body, policy.init_carry(), obs)[1]
+
+    options = np.asarray(jax.jit(jax.vmap(replay))(out.obs))
+    mask, visit = np.asarray(out.mask, bool), np.asarray(out.info["visit"])
+    # visit[t] is seen in obs[t + 1]: the option the policy takes after a visit is options[t + 1].
+    visit = np.concatenate([np.full_like(visit[:, :1], -1), visit[:, :-1]], 1)
+    counts = dict(visits=0, followed=0, switches=0, unvisited=0)
+    for e in range(len(options)):
+        o, v, n = options[e], visit[e], int(mask[e].sum())
+        change = np.flatnonzero(o[1:n] != o[: n - 1]) + 1
+        hits = np.flatnonzero(v[:n] >= 0)
+        counts["visits"] += len(hits)
+        counts["followed"] += sum(bool(((change >= t) & (change < t + window)).any()) for t in hits)
+        counts["switches"] += len(change)
+        counts["unvisited"] += sum(not ((hits <= t) & (hits > t - window)).any() for t in change)
+    return counts
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--labels", choices=("none", *LABELS), default="none")
-    p.add_argument("--warm-steps", default="0", help="Adam steps of the warm start, or 'all' (the whole fit)")
+    p.add_argument("--warm-steps", default="0", help="Adam steps of the warm start from --labels, or 'all' (the whole fit)")
+    p.add_argument("--init", choices=warm_start.INITS, default="random",
+                   help="without --labels, where EM starts (Config.init; the library's default is linear_hmm)")
     p.add_argument("--options", type=int, default=3)
     p.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
     p.add_argument("--epochs", type=int, default=1500)
     p.add_argument("--window", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=32)
-    p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos" / "patrol.npz"))
+    p.add_argument("--task", choices=("patrol", "patrol_signal"), default="patrol")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
     if (a.labels == "none") != (warm == 0):
         p.error("--labels and --warm-steps go together: labels need warm-start steps, and steps need labels")
-    ds = D.Demonstrations.load(a.data)
+    ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
+    # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
+    extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
     cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=1, max_epochs=a.epochs,
-                       train_window=a.window or None, label_warmup_steps=warm)
+                       train_window=a.window or None, **extra)
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
                        init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
     fit_s = time.time() - t0
     test = ds.subset(result.test_indices)
     match = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
-    success = {}
+    success, switches = {}, None
     params = jax.tree.map(lambda x: x[0], result.params)
     for variant, (init_carry, policy_fn) in methods.get("spffo").policies(result).items():
-        policy = stages.Policy(envs.make("patrol"), policy_fn, params, init_carry)
-        success[variant] = stages.evaluate(policy, a.episodes, a.seed)
+        policy = stages.Policy(envs.make(a.task), policy_fn, params, init_carry)
+        success[variant], out = stages.evaluate(policy, a.episodes, a.seed, trajectory=True)
+        if variant == "deterministic":
+            switches = switch_events(policy, out)
     prov = summary.provenance()
-    print(json.dumps({"labels": a.labels, "warm_steps": a.warm_steps, "options": a.options, "hidden": a.hidden,
+    print(json.dumps({"labels": a.labels, "warm_steps": a.warm_steps, "init": cfg.init, "options": a.options, "hidden": a.hidden,
                       "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
                       "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
-                      "success": success, "episodes": a.episodes, "fit_s": round(fit_s),
+                      "success": success, "deterministic_switches": switches, "episodes": a.episodes,
+                      "task": a.task, "fit_s": round(fit_s),
                       "commit": prov["commit"], "device": prov["device"]}))
     return 0
 

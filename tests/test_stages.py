@@ -120,7 +120,8 @@ def test_patrol_signal_moves_nothing_and_names_the_next_target(runs):
     np.testing.assert_array_equal(sig["mode"][:, 1:], base["info"]["next_target"][:, :-1])
     m = pointmass.Maze()
     arms = (m.ends - m.junction) / np.linalg.norm(m.ends - m.junction, axis=-1, keepdims=True)
-    np.testing.assert_allclose(sig["act"][..., 2:], arms[sig["mode"]], atol=1e-6)
+    jitter = sig["act"][..., 2:] - arms[sig["mode"]]  # the signal: the arm, plus a jitter of std 0.1
+    assert abs(jitter.mean()) < 0.01 and 0.09 < jitter.std() < 0.11
     assert not np.array_equal(sig["mode"], base["mode"])  # the next target, not the leg
 
 
@@ -293,3 +294,26 @@ def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_pat
     np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages.MAX_PATHS])
     stages.figure(tmp_path / "paths.png", found, ["patrol"])
     assert (tmp_path / "paths.png").stat().st_size > 10_000
+
+
+def test_switch_events_count_followed_visits_and_unvisited_switches():
+    """Replayed from the observations: a visit the option leaves within the window is followed,
+    a switch with no visit in the window before it is unvisited."""
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from experiments import patrol_options, stages
+    from spffo_jax.policy import PolicyCarry, initial_carry
+
+    def policy_fn(params, carry, obs, key):  # the option is written in the observation
+        return obs, PolicyCarry(obs[0].astype(jnp.int32), carry.log_belief)
+
+    options = np.array([[0] * 5 + [1] * 10 + [2] * 5, [0] * 20], np.float32)
+    visit = np.full((2, 20), -1)
+    visit[0, 3] = 0  # seen at step 4, the option changes at 5: followed
+    visit[1, 8] = 1  # the option never changes: not followed
+    out = SimpleNamespace(obs=options[..., None], mask=np.ones((2, 20), bool), info={"visit": visit})
+    policy = stages.Policy(None, policy_fn, None, lambda: initial_carry(3))
+    counts = patrol_options.switch_events(policy, out, window=10)
+    assert counts == {"visits": 2, "followed": 1, "switches": 2, "unvisited": 1}  # the change at 15 is unvisited
