@@ -351,7 +351,9 @@ def main(argv=None) -> int:
     everything = read_runs(out / "stages_runs.jsonl")
     write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts)
     if opts.figure:
-        figure(out / "stages_paths.png", load_paths(out, opts.tasks), opts.tasks)
+        paths = load_paths(out, opts.tasks)
+        drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows
+        figure(out / "stages_paths.png", paths, drawn)
     print("\n".join(table(everything, list(STAGED_NAMES))))
     return 0
 

@@ -249,6 +249,17 @@ def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
     assert "| BC | 62.5 ± 12.5 |  |" in rows and "| SPFFO |  | 100.0 ± 0.0 |" in rows
 
 
+def test_stages_table_only_rewrites_the_table_from_the_runs_file_and_fits_nothing(tmp_path):
+    from experiments import stages
+
+    line = {"task": "patrol_signal", "method": "SPFFO", "seed": 2, "success": 1.0}
+    (tmp_path / "stages_runs.jsonl").write_text(json.dumps(line) + "\n")
+    assert stages.main(["--table-only", "--data", str(tmp_path / "no-demos"), "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "stages.md").read_text()
+    assert "| method | patrol | cue | patrol_signal |" in text and "| SPFFO |  |  | 100.0 ± 0.0 |" in text
+    assert not (tmp_path / "stages_paths").exists()  # nothing was rolled out
+
+
 @pytest.mark.slow
 def test_stages_runs_the_expert_end_to_end(tmp_path):
     from experiments import stages
