@@ -231,7 +231,7 @@ def write_markdown(path: Path, results: dict, tasks, opts) -> None:
 
 
 MAX_PATHS = 12
-PATH_INFO = ("stage", "visits", "prefix", "success")  # the env bookkeeping the figure reads
+PATH_INFO = ("stage", "visits", "prefix", "success")  # the env bookkeeping the figure reads, where the task has it
 
 
 def _paths_file(out: Path, name: str, task: str) -> Path:
@@ -244,7 +244,7 @@ def save_paths(out: Path, name: str, task: str, rollout) -> None:
     bookkeeping the figure reads), so that a figure can join methods run in separate invocations."""
     path = _paths_file(out, name, task)
     path.parent.mkdir(parents=True, exist_ok=True)
-    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in PATH_INFO}
+    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in PATH_INFO if k in rollout.info}  # cue counts no visits
     np.savez_compressed(path, xy=np.asarray(rollout.obs)[:MAX_PATHS, :, :2].astype(np.float32),
                         mask=np.asarray(rollout.mask)[:MAX_PATHS], **keep)
 
@@ -259,7 +259,7 @@ def load_paths(out: Path, tasks) -> dict:
             path = _paths_file(out, name, task)
             if path.exists():
                 z = np.load(path)
-                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={k: z[k] for k in PATH_INFO})
+                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={k: z[k] for k in PATH_INFO if k in z})
     return found
 
 
