@@ -64,10 +64,9 @@ class PatrolSignal(patrol.Patrol):
     def action_size(self) -> int:
         return super().action_size + SIGNAL_SIZE
 
-    def reset(self, rng: jax.Array) -> State:
-        return super().reset(rng)  # at reset the stage (the leg) is the next target
-
     def step(self, state: State, action: jax.Array) -> State:
+        """Patrol's step on the velocity command; the stage is the next target (patrol's reset
+        already starts both at the leg)."""
         nxt = super().step(state, action[:-SIGNAL_SIZE])
         return nxt.replace(info={**nxt.info, "stage": nxt.info["next_target"]})
 

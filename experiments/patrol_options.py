@@ -37,7 +37,6 @@ from envs import patrol  # noqa: E402
 from experiments import stages  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, spffo, summary, warm_start  # noqa: E402
-from spffo_jax.metrics import option_recovery  # noqa: E402
 
 LABELS = {"stage": lambda ds: ds.mode.astype(np.int32), "next": patrol.next_target_labels}
 
@@ -99,11 +98,11 @@ def main(argv=None) -> int:
     result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
                        init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
     fit_s = time.time() - t0
-    test = ds.subset(result.test_indices)
-    match = option_recovery(np.asarray(spffo.segment(result, test, 0)), test.mode, test.mask)["accuracy"]
+    method = methods.get("spffo")
+    match = summary.option_scores(method, result, ds)[0]["accuracy"]
     success, switches = {}, None
     params = jax.tree.map(lambda x: x[0], result.params)
-    for variant, (init_carry, policy_fn) in methods.get("spffo").policies(result).items():
+    for variant, (init_carry, policy_fn) in method.policies(result).items():
         policy = stages.Policy(envs.make(a.task), policy_fn, params, init_carry)
         success[variant], out = stages.evaluate(policy, a.episodes, a.seed, trajectory=True)
         if variant == "deterministic":

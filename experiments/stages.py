@@ -275,20 +275,21 @@ def figure(path: Path, rollouts: dict, tasks, max_paths: int = MAX_PATHS) -> Non
     fig, axes = plt.subplots(len(tasks), len(methods), figsize=(3.2 * len(methods), 3.6 * len(tasks)),
                              squeeze=False)
     for r, task in enumerate(tasks):
-        maze = envs.make(task).maze
+        env = envs.make(task)
+        maze, cyclic = env.maze, isinstance(env, patrol.Patrol)  # patrol and its variants: targets in a cycle
         for c, name in enumerate(methods):
             ax = axes[r, c]
             for k, end in enumerate(maze.ends):
                 ax.plot([maze.junction[0], end[0]], [maze.junction[1], end[1]], color="0.85", lw=6, zorder=0)
                 ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
-                ax.annotate(("T" if task.startswith("patrol") else "G") + str(k), end + [0.0, 0.13], ha="center")
+                ax.annotate(("T" if cyclic else "G") + str(k), end + [0.0, 0.13], ha="center")
             ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
             if (name, task) not in rollouts:
                 ax.set_axis_off()
                 continue
             out = rollouts[(name, task)]
             stage = out.info["stage"]
-            if task.startswith("patrol"):  # one episode, coloured by the stage it is in
+            if cyclic:  # one episode, coloured by the stage it is in
                 xy, m = out.obs[0, :, :2], out.mask[0]
                 for t in range(int(m.sum()) - 1):
                     ax.plot(xy[t:t + 2, 0], xy[t:t + 2, 1], color=colours[int(stage[0, t])], lw=1)

@@ -50,7 +50,8 @@ def test_registry_keeps_table2_names_and_adds_the_staged_tasks():
     p, c = envs.make("patrol"), envs.make("cue", episode_length=50)
     assert (p.observation_size, p.action_size, p.episode_length) == (4, 2, 500)
     assert (c.observation_size, c.action_size, c.episode_length) == (7, 2, 50)
-    assert (envs.make("patrol_signal").observation_size, envs.make("patrol_signal").action_size) == (4, 4)
+    s = envs.make("patrol_signal")
+    assert (s.observation_size, s.action_size, s.episode_length) == (4, 4, 500)
     assert pointmass.StageObservation(p).observation_size == 4 + 3
     with pytest.raises(ValueError, match="valid names: .*patrol, cue"):
         envs.make("tmaze")
