@@ -22,6 +22,7 @@ visibly worse than the oracle, or the task does not test memory.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -65,7 +66,8 @@ def expert(task, data: Data, seeds, opts) -> list[Policy]:
 
 
 def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
-    cfg = bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window)
+    cfg = bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window,
+                    nll_beta=opts.nll_beta)
     result = bc.fit(ds, cfg, seeds=seeds)
     _, init_carry, policy_fn = bc.make_policy(result)
     return [Policy(env, policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
@@ -98,11 +100,17 @@ def registry(key: str) -> Callable[..., list[Policy]]:
         fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window)
         if method.has_options:
             fields["num_options"] = envs.make(task).num_stages
+        if _takes_nll_beta(method):
+            fields["nll_beta"] = opts.nll_beta
         result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
         return _deterministic_policies(method, result, task)
 
     fit.__doc__ = f"{key} through spffo_jax.methods"
     return fit
+
+
+def _takes_nll_beta(method) -> bool:
+    return "nll_beta" in {f.name for f in dataclasses.fields(method.config_cls)}
 
 
 #: Labels a fit with options may be handed in place of EM's own options (the diagnostic row
@@ -121,7 +129,7 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     method = methods.get("spffo")
     cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
                         train_window=opts.option_window, label_warmup_steps=spffo.LABELS_THROUGHOUT,
-                        restarts=1)  # restarts choose among EM's optima; with the options given there is none
+                        restarts=1, nll_beta=opts.nll_beta)  # restarts choose among EM's optima; with the options given there is none
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
                         init_labels=OPTION_LABELS[task](data.demos))
     return _deterministic_policies(method, result, task)
@@ -175,9 +183,18 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                     f.writelines(json.dumps({"task": task, "method": name, "seed": int(seed), "success": float(r),
                                              "episodes": opts.episodes, "max_epochs": opts.max_epochs,
                                              "option_window": opts.option_window, "wall_s": wall,
+                                             "nll_beta": nll_beta_of(name, opts),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r in zip(seeds, rates))
     return results, rollouts
+
+
+def nll_beta_of(name: str, opts) -> float | None:
+    """The nll_beta a row's fit trained with (None: the expert, and learners without the field)."""
+    if name in (LABELLED, "BC", "Oracle (BC + true stage)"):
+        return opts.nll_beta
+    key = next((k for k in ("spffo", "spffo_plain", "pffo", "hips") if methods.get(k).label == name), None)
+    return opts.nll_beta if key is not None and _takes_nll_beta(methods.get(key)) else None
 
 
 def read_runs(path: Path) -> dict:
@@ -197,6 +214,20 @@ def read_runs(path: Path) -> dict:
     return out
 
 
+def run_settings(path: Path) -> dict:
+    """{(method, task): sorted nll_beta values of its latest lines} (lines before the field: 0.0)."""
+    latest = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                latest[(r["method"], r["task"], r["seed"])] = r.get("nll_beta", 0.0 if r["method"] != "Expert" else None)
+    out = {}
+    for (m, task, _), beta in latest.items():
+        out.setdefault((m, task), set()).add(beta)
+    return {k: sorted(v, key=lambda b: -1 if b is None else b) for k, v in out.items()}
+
+
 def table(results: dict, tasks) -> list[str]:
     lines = ["| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
     for name, per_task in results.items():
@@ -206,8 +237,14 @@ def table(results: dict, tasks) -> list[str]:
     return lines
 
 
-def write_markdown(path: Path, results: dict, tasks, opts) -> None:
-    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates) + f" ({len(rates)} seeds)"
+def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None = None) -> None:
+    settings = settings or {}
+
+    def beta(name, t):
+        values = [b for b in settings.get((name, t), []) if b is not None]
+        return f", nll_beta {' and '.join(f'{b:g}' for b in values)}" if values else ""
+
+    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates) + f" ({len(rates)} seeds{beta(name, t)})"
                 for name, per_task in results.items() for t, rates in per_task.items()]
     text = ["# Success on the staged memory tasks", "",
             "Written by `experiments/stages.py` from every run recorded in `stages_runs.jsonl` (one line per "
@@ -224,7 +261,9 @@ def write_markdown(path: Path, results: dict, tasks, opts) -> None:
             "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
             "action); HIPS with its own segmentation. The diagnostic row is SPFFO's model fitted with its options "
             "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`), acting without "
-            "them as SPFFO does. Epochs and pieces per run are in `stages_runs.jsonl`.", "",
+            "them as SPFFO does. The per-seed list names the nll_beta of each fit (its training loss weighs each "
+            "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
+            "beta_weighted_log_prob`; 0 is maximum likelihood). Epochs and pieces per run are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(text))
@@ -327,6 +366,11 @@ def main(argv=None) -> int:
                    help="the methods with options train on pieces of this many steps, as BC does; 0: whole "
                         "trajectories (on patrol's 76 x 500 training steps an epoch is then one Adam step of 64, "
                         "11x fewer than BC's; the smoothed posterior of a piece still sees the arm it visits)")
+    p.add_argument("--nll-beta", type=float, default=0.5,
+                   help="BC's, the oracle's and SPFFO's training loss weighs each action dimension's log-density by "
+                        "its stop-gradient sigma^(2 beta) (spffo_jax.models.beta_weighted_log_prob); 0: maximum "
+                        "likelihood, under which the policies' std took the error of the expert's turn at the "
+                        "junction and their mean did not turn")
     p.add_argument("--progress", action="store_true", help="progress lines of every fit")
     p.add_argument("--figure", action="store_true",
                    help="draw stages_paths.png from the stored paths (OUT/stages_paths/: the first seed of each "
@@ -350,7 +394,7 @@ def main(argv=None) -> int:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
     everything = read_runs(out / "stages_runs.jsonl")
-    write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts)
+    write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts, run_settings(out / "stages_runs.jsonl"))
     if opts.figure:
         paths = load_paths(out, opts.tasks)
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

@@ -92,6 +92,26 @@ def gaussian_log_prob(act: Float[Array, "... da"], mean: Float[Array, "... da"],
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * _LOG_2PI, axis=-1)
 
 
+def beta_weighted_log_prob(act: Float[Array, "... da"], mean: Float[Array, "... da"], log_std: Float[Array, "... da"],
+                           beta: float) -> Array:
+    """Sum over action dimensions of sg(sigma^(2 beta)) log N(act; mean, sigma^2), sg = stop-gradient:
+    a training objective for the mean and the std (the beta-NLL of Seitzer et al., ICLR 2022).
+
+    Why: under the plain likelihood (beta = 0) a mean's squared error is weighted 1 / sigma^2,
+    so where the mean is hard to fit (a sharp turn of a scripted expert) the std grows and
+    takes the error, and the mean, the deterministic policy, stays wrong there. On the
+    patrol_signal demos, where the expert turns at the junction with an x-velocity of -0.68
+    or +0.68 m/s, BC given the true stage put its mean at -0.22 and +0.17 with sigma 0.24-0.26
+    (0.02-0.05 on the straight path), and missed the side targets; with beta = 0.5, -0.51 and
+    +0.29 (results/README.md). beta = 1 gives the mean the gradient of squared error; the std
+    is still fitted by the likelihood.
+    Its value is a weighted likelihood, not one: score held-out data with gaussian_log_prob.
+    """
+    weight = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
+    z = (act - mean) * jnp.exp(-log_std)
+    return jnp.sum(weight * (-0.5 * z**2 - log_std - 0.5 * _LOG_2PI), axis=-1)
+
+
 def chain_potentials(log_pi_h: Array, mean: Array, log_std: Array, act: Float[Array, "T da"]) -> ChainPotentials:
     """Gather the chain of one trajectory from the network heads evaluated on its states.
 

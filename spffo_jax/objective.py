@@ -27,7 +27,7 @@ from jaxtyping import Array, Float, Int
 
 from spffo_jax import constraints as cons, inference, loop, warm_start
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, chain_potentials
+from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, beta_weighted_log_prob, chain_potentials
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +82,10 @@ class Config:
     # demos) a hidden-stage fit ended at 0.66 of the stage (held-out 0.43 per step), after 1000
     # at 0.93 (0.59) (results/README.md, option recovery). LABELS_THROUGHOUT never lets go.
     label_warmup_steps: int = 1000
+    # The M-step's pi_L term weighs each action dimension's log-density with its own
+    # stop-gradient sigma^(2 nll_beta) (models.beta_weighted_log_prob). 0 is EM's Q. The E-step,
+    # the held-out score and the reported likelihood stay exact whatever its value.
+    nll_beta: float = 0.0
 
     def __post_init__(self):
         checks = {
@@ -100,6 +104,7 @@ class Config:
             "train_window": self.train_window is None or self.train_window >= 1,
             "label_warmup_steps": self.label_warmup_steps >= 0,
             "init": self.init in warm_start.INITS,
+            "nll_beta": 0.0 <= self.nll_beta <= 1.0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -230,7 +235,8 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
     differentiable pass serves both, Q getting its stop-gradient copy, rather than running the
     E-step twice. Only such constraints see the live posterior: the others (the biped's
     physics limits) see the fixed one, so adding the usage constraint does not change how
-    they are differentiated. Returns (chain, fixed posterior, inputs per constraint).
+    they are differentiated. Returns (the chain Q weighs: the exact one, or with
+    cfg.nll_beta its emissions beta-weighted; fixed posterior; inputs per constraint).
     """
     log_pi_h, mean, log_std = heads(cfg, batch.act.shape[-1], params, normalizer, batch.obs)
     chain = jax.vmap(chain_potentials)(log_pi_h, mean, log_std, batch.act)
@@ -247,6 +253,8 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
                                      log_std, batch.features)
 
     fixed, differentiable = inputs(post), inputs(live)
+    if cfg.nll_beta:  # the chain Q weighs: the E-step above used the exact one
+        chain = chain._replace(log_emit=beta_weighted_log_prob(batch.act[:, :, None, :], mean, log_std, cfg.nll_beta))
     return chain, post, tuple(differentiable if c.needs_posterior_grad else fixed for c in constraints)
 
 

@@ -27,13 +27,23 @@ from spffo_jax.models import (
     LOG_STD_MIN,
     MLP,
     Normalizer,
+    beta_weighted_log_prob,
     gaussian_log_prob,
 )
 
 
 @dataclasses.dataclass(frozen=True)
 class Config(_fit.TrainConfig):
-    """BC needs only the shared training fields (policy (64, 64), Table 3's optimiser)."""
+    """The shared training fields (policy (64, 64), Table 3's optimiser), and ``nll_beta``: the
+    training loss weighs each action dimension's log-density with its own stop-gradient
+    sigma^(2 nll_beta) (``models.beta_weighted_log_prob``; 0 is maximum likelihood, as SPFFO's
+    Config.nll_beta). The held-out score, which early stopping reads, stays the likelihood."""
+
+    nll_beta: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise ValueError(f"Config: invalid nll_beta={self.nll_beta!r} (need 0 <= nll_beta <= 1)")
 
 
 class GaussianPolicy(nn.Module):
@@ -66,7 +76,11 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
 
     def loss(params, b, key):
-        return -log_likelihood(model, params, normalizer, b) / jnp.maximum(jnp.sum(b.mask), 1)
+        if not cfg.nll_beta:
+            return -log_likelihood(model, params, normalizer, b) / jnp.maximum(jnp.sum(b.mask), 1)
+        mean, log_std = model.apply(params, normalizer(b.obs))
+        weighted = beta_weighted_log_prob(b.act, mean, log_std, cfg.nll_beta)
+        return -jnp.sum(jnp.where(b.mask, weighted, 0.0)) / jnp.maximum(jnp.sum(b.mask), 1)
 
     def heldout(params):
         return log_likelihood(model, params, normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
