@@ -50,3 +50,20 @@ def test_bc_train_window_trains_on_pieces(markov_ds):
     first = [np.asarray(jax.tree.leaves(r.params)[0]) for r in (whole, same, short)]
     np.testing.assert_array_equal(first[0], first[1])  # pieces as long as the horizon: the same fit
     assert not np.allclose(first[0], first[2])  # five times the batches per epoch
+
+
+def test_bc_nll_beta_trains_on_the_weighted_loss_and_scores_the_likelihood(markov_ds):
+    """The held-out score early stopping reads stays the likelihood of the returned policy,
+    whatever the training loss; a bad nll_beta is named."""
+    from spffo_jax.models import Normalizer
+
+    cfg = bc.Config(max_epochs=20, eval_every=10, patience=None, nll_beta=0.5)
+    result = bc.fit(markov_ds, cfg, seeds=(0,))
+    test = markov_ds.subset(result.test_indices).to_jax()
+    model = bc.GaussianPolicy(markov_ds.act_dim, tuple(cfg.hidden_sizes))
+    params = jax.tree.map(lambda x: x[0], result.params)
+    assert isinstance(result.normalizer, Normalizer)
+    per_step = bc.log_likelihood(model, params, result.normalizer, test) / jnp.sum(test.mask)
+    np.testing.assert_allclose(float(per_step), float(result.best_heldout[0]), rtol=1e-4)
+    with pytest.raises(ValueError, match="nll_beta"):
+        bc.Config(nll_beta=2.0)

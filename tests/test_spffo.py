@@ -67,6 +67,43 @@ def test_head_smoothing_spreads_the_low_level_weights_over_options_on_valid_step
         spffo.Config(restarts=1, head_smoothing=1.5)
 
 
+def test_beta_weighted_log_prob_keeps_the_likelihoods_optimum_and_reweights_the_mean():
+    """beta = 0 is the log-density, value and gradient; for every beta the std's gradient
+    vanishes where the likelihood's does (sigma = |a - mu|); beta = 1 gives the mean the
+    gradient of squared error, whatever sigma; in between, (a - mu) sigma^(2 beta - 2)."""
+    from spffo_jax.models import beta_weighted_log_prob, gaussian_log_prob
+
+    act, mean, log_std = jnp.array([0.3, -1.0]), jnp.array([0.1, 0.5]), jnp.log(jnp.array([0.05, 2.0]))
+    np.testing.assert_allclose(beta_weighted_log_prob(act, mean, log_std, 0.0), gaussian_log_prob(act, mean, log_std))
+    for beta in (0.0, 0.5, 1.0):
+        g_mean, g_log_std = jax.grad(beta_weighted_log_prob, argnums=(1, 2))(act, mean, log_std, beta)
+        sigma = jnp.exp(log_std)
+        np.testing.assert_allclose(g_mean, (act - mean) * sigma ** (2 * beta - 2), rtol=1e-5)
+        at_optimum = jnp.log(jnp.abs(act - mean))
+        np.testing.assert_allclose(jax.grad(beta_weighted_log_prob, argnums=2)(act, mean, at_optimum, beta), 0.0,
+                                   atol=1e-5)
+    g_ml = jax.grad(gaussian_log_prob, argnums=(1, 2))(act, mean, log_std)
+    g_0 = jax.grad(beta_weighted_log_prob, argnums=(1, 2))(act, mean, log_std, 0.0)
+    for a, b in zip(g_ml, g_0):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+
+
+def test_nll_beta_reweights_the_m_step_only(small_ds, small_cfg):
+    """With nll_beta the update changes, the E-step does not: the likelihood the step reports
+    (the E-step's) is the same, Q is not; out of [0, 1] the Config names the field."""
+    state = spffo.init_state(small_cfg, small_ds, jax.random.PRNGKey(0))
+    batch = spffo.make_batch(small_ds, np.arange(6))
+    s0, m0 = spffo.make_train_step(small_cfg)(state, batch)
+    s1, m1 = spffo.make_train_step(dataclasses.replace(small_cfg, nll_beta=0.5))(state, batch)
+    np.testing.assert_allclose(float(m0["log_likelihood"]), float(m1["log_likelihood"]), rtol=1e-6)
+    assert abs(float(m0["q"]) - float(m1["q"])) > 1e-3
+    moved = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(s0.params), jax.tree.leaves(s1.params))]
+    assert max(moved) > 1e-6
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="nll_beta"):
+            spffo.Config(restarts=1, nll_beta=bad)
+
+
 def test_train_step_ignores_padded_steps(small_ds, small_cfg):
     """Garbage on padded steps changes neither the loss nor the update."""
     step = spffo.make_train_step(small_cfg)

@@ -9,6 +9,7 @@ a module-scoped cache of its results.
 from __future__ import annotations
 
 import json
+import types
 
 import numpy as np
 import pytest
@@ -248,6 +249,23 @@ def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
     rows = stages.table(runs, ["patrol", "cue"])
     assert rows[0] == "| method | patrol | cue |"
     assert "| BC | 62.5 ± 12.5 |  |" in rows and "| SPFFO |  | 100.0 ± 0.0 |" in rows
+
+
+def test_stages_per_seed_list_names_each_fits_nll_beta(tmp_path):
+    """Lines written before the field trained by maximum likelihood (0); the expert fits nothing."""
+    from experiments import stages
+
+    lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.0},
+             {"task": "patrol_signal", "method": "BC", "seed": 0, "success": 0.0, "nll_beta": 0.5},
+             {"task": "patrol_signal", "method": "Expert", "seed": 0, "success": 1.0, "nll_beta": None}]
+    (tmp_path / "stages_runs.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "stages.md").read_text()
+    assert "- BC, patrol: 0.0 (1 seeds, nll_beta 0)" in text and "- BC, patrol_signal: 0.0 (1 seeds, nll_beta 0.5)" in text
+    assert "- Expert, patrol_signal: 100.0 (1 seeds)" in text
+    opts = types.SimpleNamespace(nll_beta=0.5)
+    assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) is None
+    assert stages.nll_beta_of("Expert", opts) is None
 
 
 def test_stages_table_only_rewrites_the_table_from_the_runs_file_and_fits_nothing(tmp_path):
