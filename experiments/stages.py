@@ -318,14 +318,16 @@ def figure(path: Path, rollouts: dict, tasks, max_paths: int = MAX_PATHS) -> Non
         maze, cyclic = env.maze, isinstance(env, patrol.Patrol)  # patrol and its variants: targets in a cycle
         for c, name in enumerate(methods):
             ax = axes[r, c]
+            if (name, task) not in rollouts:  # no stored paths: say so rather than draw an empty maze
+                ax.text(0.5, 0.5, f"{name}\nno stored paths", ha="center", va="center", fontsize=8, color="0.5",
+                        transform=ax.transAxes)
+                ax.set_axis_off()
+                continue
             for k, end in enumerate(maze.ends):
                 ax.plot([maze.junction[0], end[0]], [maze.junction[1], end[1]], color="0.85", lw=6, zorder=0)
                 ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
                 ax.annotate(("T" if cyclic else "G") + str(k), end + [0.0, 0.13], ha="center")
             ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
-            if (name, task) not in rollouts:
-                ax.set_axis_off()
-                continue
             out = rollouts[(name, task)]
             stage = out.info["stage"]
             if cyclic:  # one episode, coloured by the stage it is in
