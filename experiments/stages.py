@@ -135,12 +135,14 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     return _deterministic_policies(method, result, task)
 
 
+#: The learners of spffo_jax.methods with a row here.
+LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
 METHODS: dict[str, Callable[..., list[Policy]]] = {
     "Expert": expert,
     "BC": flat_bc,
     "Oracle (BC + true stage)": oracle,
-    **{methods.get(k).label: registry(k) for k in ("spffo", "spffo_plain", "pffo", "hips")},
+    **{methods.get(k).label: registry(k) for k in LEARNERS},
     LABELLED: labelled_spffo,
 }
 
@@ -189,23 +191,32 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
     return results, rollouts
 
 
+#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic and the learners whose
+#: Config has the field (PFFO and HIPS have none).
+NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED,
+                           *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
+
+
 def nll_beta_of(name: str, opts) -> float | None:
     """The nll_beta a row's fit trained with (None: the expert, and learners without the field)."""
-    if name in (LABELLED, "BC", "Oracle (BC + true stage)"):
-        return opts.nll_beta
-    key = next((k for k in ("spffo", "spffo_plain", "pffo", "hips") if methods.get(k).label == name), None)
-    return opts.nll_beta if key is not None and _takes_nll_beta(methods.get(key)) else None
+    return opts.nll_beta if name in NLL_BETA_ROWS else None
 
 
-def read_runs(path: Path) -> dict:
-    """{method: {task: [success per seed]}} from every line of `path` (a later line for the same
-    (task, method, seed) replaces an earlier one), in METHODS' order."""
+def _latest_lines(path: Path) -> dict:
+    """{(method, task, seed): its last line in `path`}: a later line replaces an earlier one."""
     latest = {}
     if path.exists():
         for line in path.read_text().splitlines():
             if line.strip():
                 r = json.loads(line)
                 latest[(r["method"], r["task"], r["seed"])] = r
+    return latest
+
+
+def read_runs(path: Path) -> dict:
+    """{method: {task: [success per seed]}} from every line of `path` (a later line for the same
+    (task, method, seed) replaces an earlier one), in METHODS' order."""
+    latest = _latest_lines(path)
     out = {}
     for name in METHODS:
         for (m, task, _), r in sorted(latest.items(), key=lambda kv: kv[0][2]):
@@ -216,15 +227,9 @@ def read_runs(path: Path) -> dict:
 
 def run_settings(path: Path) -> dict:
     """{(method, task): sorted nll_beta values of its latest lines} (lines before the field: 0.0)."""
-    latest = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                latest[(r["method"], r["task"], r["seed"])] = r.get("nll_beta", 0.0 if r["method"] != "Expert" else None)
     out = {}
-    for (m, task, _), beta in latest.items():
-        out.setdefault((m, task), set()).add(beta)
+    for (m, task, _), r in _latest_lines(path).items():
+        out.setdefault((m, task), set()).add(r.get("nll_beta", 0.0 if m != "Expert" else None))
     return {k: sorted(v, key=lambda b: -1 if b is None else b) for k, v in out.items()}
 
 

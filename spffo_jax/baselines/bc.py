@@ -75,9 +75,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
 
-    def loss(params, b, key):
-        if not cfg.nll_beta:
-            return -log_likelihood(model, params, normalizer, b) / jnp.maximum(jnp.sum(b.mask), 1)
+    def loss(params, b, key):  # nll_beta = 0: the log-likelihood, value and gradient
         mean, log_std = model.apply(params, normalizer(b.obs))
         weighted = beta_weighted_log_prob(b.act, mean, log_std, cfg.nll_beta)
         return -jnp.sum(jnp.where(b.mask, weighted, 0.0)) / jnp.maximum(jnp.sum(b.mask), 1)
