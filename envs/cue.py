@@ -1,17 +1,20 @@
 """Cue: a T-maze memory task. A cue is shown for a few steps; go to the goal it named.
 
-The task. The point mass (``envs/pointmass.py``, velocity commands) starts at rest near
-the bottom of the trident (start S = the hub), below a stem that leads to the junction J
-and three arms
-with a goal at each end (G0 left, G1 straight on, G2 right). For the first ``cue_steps``
-observations (default 3) the observation carries the cue, a one-hot of the goal to
-reach; afterwards those entries read 0. The expert waits at the start for a random
-delay (uniform in [delay_min, delay_max] = [10, 40] steps, never shorter than the cue, so
-it has not moved while the cue was visible), runs up the stem, and at J turns into the cued
-arm. The episode ends (``done``) when the mass enters any goal's disc (``goal_radius``);
-the horizon, 80 steps, leaves room for a slower policy than the expert (about 45 steps).
-The long wait and the long stem keep the cue's observability low: only the first steps
-and the short arms show it.
+The task. The point mass (``envs/pointmass.py``, velocity commands) starts at rest on a
+random spot of the start's disc (S = the hub, radius ``start_radius``), below a stem that
+leads to the junction J and three arms with a goal at each end (G0 left, G1 straight on,
+G2 right). For the first ``cue_steps`` observations (default 3) the observation carries
+the cue, a one-hot of the goal to reach; afterwards those entries read 0. The expert
+creeps at ``creep_speed`` (5 cm/s) to the start disc's edge, speeds up the stem (its speed
+a function of the height alone, patrol's ``leave_speed``), passes J as patrol's expert
+does and turns into the cued arm. The creep makes a random wait (0-4 s, set by the start
+spot) that is a function of the state: an earlier version waited at rest for a random
+time, which a mean-action policy cannot copy (BC and BC given the cue parked at the start
+for good). The episode ends (``done``) when the mass enters any goal's disc
+(``goal_radius``); the horizon, 150 steps, leaves room for the executed noise of the demos (DART: a
+push down the start disc lengthens the creep; the clean expert takes 30-60 steps) and
+for a slower policy than the expert. The creep and the long stem keep the cue's observability low:
+only the first steps and the short arms show it.
 
 What is hidden. The stage is the cue. The observation is (x, y, vx, vy, cue[3]) with the
 cue zeroed after the first steps, so on the stem and at J, where the choice is made, the
@@ -41,6 +44,7 @@ import numpy as np
 from brax.envs.base import State
 
 from envs import pointmass as P
+from envs.patrol import SLOW_J, V_PASS, V_TURN, leave_speed
 
 NUM_CUES = 3
 #: One line for the dataset card.
@@ -53,20 +57,20 @@ class Cue(P.PointMassEnv):
 
     num_stages = NUM_CUES
 
-    def __init__(self, episode_length: int = 80, cue_steps: int = 3, maze: P.Maze = P.Maze(),
-                 goal_radius: float = 0.1, start_radius: float = 0.1, delay_min: int = 10, delay_max: int = 40,
-                 **kwargs):
+    def __init__(self, episode_length: int = 150, cue_steps: int = 3, maze: P.Maze = P.Maze(),
+                 goal_radius: float = 0.1, start_radius: float = 0.1, creep_speed: float = 0.05, **kwargs):
         super().__init__(**kwargs)
         if maze.num_ends != NUM_CUES:
             raise ValueError(f"cue has {NUM_CUES} goals, the maze has {maze.num_ends} ends")
-        if not 1 <= cue_steps <= delay_min <= delay_max:
-            raise ValueError(f"need 1 <= cue_steps <= delay_min <= delay_max, got {cue_steps}, {delay_min}, "
-                             f"{delay_max}")
+        if not 1 <= cue_steps < episode_length:
+            raise ValueError(f"cue_steps {cue_steps}: need 1 <= cue_steps < episode_length ({episode_length})")
+        if not 0.0 < creep_speed < 1.0:
+            raise ValueError(f"creep_speed {creep_speed}: need a speed in (0, 1) m/s")
         self.episode_length = int(episode_length)
         self.cue_steps = int(cue_steps)
         self.maze = maze
         self.goal_radius, self.start_radius = goal_radius, start_radius
-        self.delay_min, self.delay_max = int(delay_min), int(delay_max)
+        self.creep_speed = float(creep_speed)
 
     def _obs(self, ps, cue, step):
         shown = jax.nn.one_hot(cue, NUM_CUES) * (step < self.cue_steps)
@@ -100,31 +104,30 @@ class Cue(P.PointMassEnv):
         return (), expert_init_carry, functools.partial(_expert_policy, self)
 
 
-WAIT, STEM, ARM = range(3)
-V_PASS = 0.4  # speed through J, as the patroller's
+STEM, ARM = range(2)
 
 
 def expert_init_carry():
-    return {"phase": jnp.asarray(WAIT, jnp.int32), "timer": jnp.asarray(-1, jnp.int32), "start": jnp.zeros(2),
-            "started": jnp.asarray(False)}
+    return {"phase": jnp.asarray(STEM, jnp.int32), "start": jnp.zeros(2), "started": jnp.asarray(False)}
 
 
 def _expert_policy(env: Cue, params, carry, obs, key):
-    """Wait, run up the stem, turn into the cued arm; the cue read from the appended one-hot."""
+    """Creep, run up the stem, turn into the cued arm; the cue read from the appended one-hot.
+    The stem and J are patrol's way out (its speeds and braking), which BC given the stage
+    copies (``envs/patrol.py``); only the arm differs with the cue."""
+    del params, key
     pos, vel = obs[:2], obs[2:4]
     cue = jnp.argmax(obs[4 + NUM_CUES:4 + 2 * NUM_CUES]).astype(jnp.int32)
-    j, ends = jnp.asarray(env.maze.junction), jnp.asarray(env.maze.ends)
-    c = dict(carry)
-    c["start"] = jnp.where(c["started"], c["start"], pos)
-    c["timer"] = jnp.where(c["started"], c["timer"], jax.random.randint(key, (), env.delay_min, env.delay_max + 1))
-    phase = c["phase"]
-    switch = jnp.where(phase == WAIT, c["timer"] <= 1, (phase == STEM) & (jnp.linalg.norm(pos - j) < 0.1))
-    new_phase = jnp.where(switch, jnp.minimum(phase + 1, ARM), phase)
-    a = jnp.stack([c["start"], c["start"], j])[new_phase]
-    b = jnp.stack([c["start"], j, ends[cue]])[new_phase]
-    v_end = jnp.asarray([0.0, V_PASS, 0.3])[new_phase]
-    act = P.track(pos, vel, a, b, v_end)
-    return act, {"phase": new_phase, "timer": c["timer"] - 1, "start": c["start"], "started": jnp.asarray(True)}
+    hub, j, ends = (jnp.asarray(x) for x in (env.maze.hub, env.maze.junction, env.maze.ends))
+    start = jnp.where(carry["started"], carry["start"], pos)  # first call: the episode starts at rest
+    phase = carry["phase"]
+    new_phase = jnp.where((phase == STEM) & (jnp.linalg.norm(pos - j) < 0.1), ARM, phase)
+    on_stem = new_phase == STEM
+    v_cruise = jnp.where(on_stem, leave_speed(pos[1] - hub[1], env.creep_speed), 1.0)
+    act = P.track(pos, vel, jnp.where(on_stem, start, j), jnp.where(on_stem, j, ends[cue]),
+                  jnp.minimum(jnp.where(on_stem, V_PASS, V_TURN), v_cruise), v_cruise=v_cruise,
+                  slow=jnp.where(on_stem, SLOW_J, 0.15))
+    return act, {"phase": new_phase, "start": start, "started": jnp.asarray(True)}
 
 
 def success_from_path(xy: np.ndarray, cue: int, maze: P.Maze = P.Maze(), goal_radius: float = 0.1) -> dict:

@@ -14,7 +14,8 @@ held-out log-likelihood per step, the Viterbi options' match with the leg, and t
 the deterministic, stochastic and marginal policies in MJX episodes (`experiments/stages.py`'s
 rollout and scoring), and how the deterministic policy's option switches meet the env's
 visits (``switch_events``), as one JSON line with the commit and device. ``--task
-patrol_signal`` runs the same on patrol with the signalled next target.
+patrol_signal`` runs the same on patrol with the signalled next target; ``--task cue`` on the
+cued maze (labels ``stage``: the cue; no visits to meet, so no switch events).
 """
 
 from __future__ import annotations
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     p.add_argument("--window", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=32)
-    p.add_argument("--task", choices=("patrol", "patrol_signal"), default="patrol")
+    p.add_argument("--task", choices=("patrol", "patrol_signal", "cue"), default="patrol")
     p.add_argument("--nll-beta", type=float, default=0.0, help="Config.nll_beta (experiments/stages.py uses 0.5)")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
     for variant, (init_carry, policy_fn) in method.policies(result).items():
         policy = stages.Policy(envs.make(a.task), policy_fn, params, init_carry)
         success[variant], out = stages.evaluate(policy, a.episodes, a.seed, trajectory=True)
-        if variant == "deterministic":
+        if variant == "deterministic" and "visit" in out.info:  # patrol's visits; cue has none
             switches = switch_events(policy, out)
     prov = summary.provenance()
     print(json.dumps({"labels": a.labels, "warm_steps": a.warm_steps, "init": cfg.init, "options": a.options, "hidden": a.hidden,

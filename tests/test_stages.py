@@ -22,7 +22,7 @@ from spffo_jax import data as D
 from spffo_jax.observability import mode_observability
 
 EPISODES = 4
-HORIZON = {"patrol": 500, "cue": 80, "patrol_signal": 500}
+HORIZON = {"patrol": 500, "cue": 150, "patrol_signal": 500}
 
 
 class _Runs:
@@ -150,16 +150,30 @@ def test_patrol_path_scorer_on_hand_made_paths():
 def test_cue_shapes_cue_vanishes_expert_succeeds(runs):
     out = runs.get("cue")
     cue_steps = envs.make("cue").cue_steps
-    assert out["obs"].shape == (EPISODES, 80, 10)
+    assert out["obs"].shape == (EPISODES, 150, 10)
     shown, stage = out["obs"][..., 4:7], out["obs"][..., 7:]
     np.testing.assert_array_equal(shown[:, :cue_steps], stage[:, :cue_steps])  # the cue, for a few steps
     assert np.all(shown[:, cue_steps:] == 0)  # then gone
     assert out["success"].all() and runs.get("cue", noise=0.2)["success"].all()
     lengths = out["mask"].sum(1)
-    assert (lengths < 80).all() and (lengths > 15).all()  # the wait, the stem (1.5 m at 1 m/s), then a goal
+    assert (lengths < 80).all() and (lengths > 15).all()  # the creep, the stem (1.5 m at 1 m/s), then a goal
     for e in range(EPISODES):
         scored = cue.success_from_path(out["info"]["pos"][e, :lengths[e]], int(out["mode"][e, 0]))
         assert scored["success"] and scored["step"] == lengths[e] - 1
+
+
+def test_cue_path_before_the_junction_does_not_depend_on_the_cue(runs):
+    # The same resets (seed 0) with the expert made to read goal 0 or goal 2: up to J the path
+    # is the same, so the state there cannot tell the cue; after J the arms part.
+    left, right = (runs.get("cue", forced=k)["info"]["pos"] for k in (0, 2))
+    below_j = left[..., 1] < pointmass.Maze().stem - 0.1
+    assert below_j[:, :10].all() and not below_j[:, -1].any()
+    np.testing.assert_allclose(left[below_j], right[below_j], atol=1e-6)
+    assert (np.abs(left[:, -1] - right[:, -1]).max(-1) > 0.3).all()  # ended at goals 0.5 m apart
+    # The random wait is a creep: slow out of the start disc, at a pace set by the start spot.
+    out = runs.get("cue")
+    speed = np.linalg.norm(np.diff(out["info"]["pos"], axis=1), axis=-1) / envs.make("cue").dt
+    assert (speed[:, :5] < 0.1).all() and len(set(out["mask"].sum(1).tolist())) > 1
 
 
 def test_cue_flat_choice_succeeds_only_for_its_own_goal(runs):
@@ -201,18 +215,18 @@ def test_observability_detects_a_mode_in_the_obs_and_not_otherwise():
 
 def test_make_demos_tiny_staged_run(tmp_path, runs):
     runs.get("cue", noise=0.2)  # compiles the program the run below reuses (same task, horizon, N)
-    make_demos.main(["--tasks", "cue", "--num", str(EPISODES), "--horizon", "80", "--bc-epochs", "0",
+    make_demos.main(["--tasks", "cue", "--num", str(EPISODES), "--horizon", "150", "--bc-epochs", "0",
                      "--out", str(tmp_path)])
     demos = D.Demonstrations.load(tmp_path / "cue.npz")
     control = D.Demonstrations.load(tmp_path / "cue_markov.npz")
-    assert demos.obs.shape == (4, 80, 7) and demos.obs.dtype == np.float16 and control.obs.shape == (4, 80, 10)
+    assert demos.obs.shape == (4, 150, 7) and demos.obs.dtype == np.float16 and control.obs.shape == (4, 150, 10)
     # The stage is `mode`, never in the demos' obs; the Markov control carries it as its one-hot.
     np.testing.assert_array_equal(control.obs[..., 7:].argmax(-1)[control.mask], control.mode[control.mask])
     assert np.all(demos.obs[:, 3:, 4:] == 0)
     # Deterministic: the same seed (0) gives the same episodes as a separate call.
     np.testing.assert_array_equal(demos.act, runs.get("cue", noise=0.2)["act"].astype(np.float16))
     card = json.loads((tmp_path / "cue.json").read_text())
-    assert card["T"] == 80 and card["dart_noise"] == 0.2 and card["demos"]["expert_success"] == 1.0
+    assert card["T"] == 150 and card["dart_noise"] == 0.2 and card["demos"]["expert_success"] == 1.0
     assert 0.0 <= card["random_success"] <= 1.0
     for obs in (card["mode_observability"], card["markov_control"]["mode_observability"]):
         assert {"accuracy", "majority", "margin"} <= set(obs)
