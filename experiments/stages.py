@@ -115,7 +115,10 @@ def _takes_nll_beta(method) -> bool:
 
 #: Labels a fit with options may be handed in place of EM's own options (the diagnostic row
 #: below): per task, a function of the demos -> int [N, T].
-OPTION_LABELS = {"patrol": patrol.next_target_labels, "patrol_signal": patrol.next_target_labels}
+#: The option labels of the diagnostic row: the target the expert is heading for next (on cue the
+#: cued goal, which is the demos' mode and constant over a trial).
+OPTION_LABELS = {"patrol": patrol.next_target_labels, "patrol_signal": patrol.next_target_labels,
+                 "cue": lambda ds: np.asarray(ds.mode, np.int32)}
 LABELLED = "SPFFO on next-target labels (diagnostic)"
 
 
@@ -265,7 +268,7 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             f"{opts.train_window or 'whole'}-step pieces. The methods with options (SPFFO, SPFFO plain EM, PFFO) "
             "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
             "action); HIPS with its own segmentation. The diagnostic row is SPFFO's model fitted with its options "
-            "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`), acting without "
+            "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`; on cue the cue), acting without "
             "them as SPFFO does. The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
             "beta_weighted_log_prob`; 0 is maximum likelihood). Epochs and pieces per run are in `stages_runs.jsonl`.", "",

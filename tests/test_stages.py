@@ -307,9 +307,11 @@ def test_stages_runs_the_expert_end_to_end(tmp_path):
 def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
     from experiments import stages
 
-    assert stages.LABELLED in stages.METHODS and set(stages.OPTION_LABELS) == {"patrol", "patrol_signal"}
-    with pytest.raises(SystemExit, match="no option labels for cue .only patrol, patrol_signal."):
-        stages.labelled_spffo("cue", None, (0,), None)
+    assert stages.LABELLED in stages.METHODS and set(stages.OPTION_LABELS) == {"patrol", "patrol_signal", "cue"}
+    trial = _synthetic(False, n=4, t=6)  # cue's labels are the trial's cue, the demos' mode
+    np.testing.assert_array_equal(stages.OPTION_LABELS["cue"](trial), trial.mode)
+    with pytest.raises(SystemExit, match="no option labels for ant .only patrol, patrol_signal, cue."):
+        stages.labelled_spffo("ant", None, (0,), None)
 
 
 def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_path):
