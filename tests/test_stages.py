@@ -176,6 +176,15 @@ def test_cue_path_before_the_junction_does_not_depend_on_the_cue(runs):
     assert (speed[:, :5] < 0.1).all() and len(set(out["mask"].sum(1).tolist())) > 1
 
 
+def test_cue_rejects_bad_settings_by_name():
+    with pytest.raises(ValueError, match="creep_speed 0.0"):
+        envs.make("cue", creep_speed=0.0)
+    with pytest.raises(ValueError, match="cue_steps 0"):
+        envs.make("cue", cue_steps=0)
+    with pytest.raises(ValueError, match=r"cue_steps 20: need 1 <= cue_steps < episode_length \(20\)"):
+        envs.make("cue", cue_steps=20, episode_length=20)
+
+
 def test_cue_flat_choice_succeeds_only_for_its_own_goal(runs):
     for seed in (0, 1):
         out = runs.get("cue", seed=seed, forced=1)
