@@ -11,10 +11,10 @@ does and turns into the cued arm. The creep makes a random wait (0-4 s, set by t
 spot) that is a function of the state: an earlier version waited at rest for a random
 time, which a mean-action policy cannot copy (BC and BC given the cue parked at the start
 for good). The episode ends (``done``) when the mass enters any goal's disc
-(``goal_radius``); the horizon, 150 steps, leaves room for the executed noise of the demos (DART: a
-push down the start disc lengthens the creep; the clean expert takes 30-60 steps) and
-for a slower policy than the expert. The creep and the long stem keep the cue's observability low:
-only the first steps and the short arms show it.
+(``goal_radius``); the horizon, 150 steps, leaves room for the executed noise of the demos
+(DART: a push down the start disc lengthens the creep; the clean expert takes 30-60 steps)
+and for a slower policy than the expert. The creep and the long stem keep the cue's
+observability low: only the first steps and the short arms show it.
 
 What is hidden. The stage is the cue. The observation is (x, y, vx, vy, cue[3]) with the
 cue zeroed after the first steps, so on the stem and at J, where the choice is made, the

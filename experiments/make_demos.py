@@ -54,7 +54,8 @@ from spffo_jax.observability import mode_observability  # noqa: E402
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
 #: (N, T) of the staged tasks' datasets: patrol 500 steps (about 6 target visits), a cue trial
-#: ends at its goal (under 80 steps); N keeps each pair of files under about 1 MB.
+#: ends at its goal (30-60 steps clean, longer where the noise lengthens the creep; the horizon
+#: is envs/cue.py's 150); N keeps each pair of files under about 1 MB.
 DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 500)}
 
 

@@ -39,7 +39,7 @@ from experiments import stages  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, spffo, summary, warm_start  # noqa: E402
 
-LABELS = {"stage": lambda ds: ds.mode.astype(np.int32), "next": patrol.next_target_labels}
+LABELS = {"stage": stages.mode_labels, "next": patrol.next_target_labels}
 
 
 def switch_events(policy: stages.Policy, out, window: int = 10) -> dict:

@@ -113,12 +113,16 @@ def _takes_nll_beta(method) -> bool:
     return "nll_beta" in {f.name for f in dataclasses.fields(method.config_cls)}
 
 
+def mode_labels(ds) -> np.ndarray:
+    """int [N, T]: the demos' own mode as option labels."""
+    return np.asarray(ds.mode, np.int32)
+
+
 #: Labels a fit with options may be handed in place of EM's own options (the diagnostic row
-#: below): per task, a function of the demos -> int [N, T].
-#: The option labels of the diagnostic row: the target the expert is heading for next (on cue the
-#: cued goal, which is the demos' mode and constant over a trial).
+#: below): per task, a function of the demos -> int [N, T]: the target the expert is heading
+#: for next (on cue the cued goal, which is the demos' mode and constant over a trial).
 OPTION_LABELS = {"patrol": patrol.next_target_labels, "patrol_signal": patrol.next_target_labels,
-                 "cue": lambda ds: np.asarray(ds.mode, np.int32)}
+                 "cue": mode_labels}
 LABELLED = "SPFFO on next-target labels (diagnostic)"
 
 
