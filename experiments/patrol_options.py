@@ -87,6 +87,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--task", choices=("patrol", "patrol_signal", "cue"), default="patrol")
     p.add_argument("--nll-beta", type=float, default=0.0, help="Config.nll_beta (experiments/stages.py uses 0.5)")
+    p.add_argument("--min-dwell", type=float, default=None, help="Config.min_dwell (steps); default none")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
     if (a.labels == "none") != (warm == 0):
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
     # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
     extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
     cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=1, max_epochs=a.epochs,
-                       train_window=a.window or None, nll_beta=a.nll_beta, **extra)
+                       train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, **extra)
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
                        init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
@@ -114,7 +115,7 @@ def main(argv=None) -> int:
                       "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
                       "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
                       "success": success, "deterministic_switches": switches, "episodes": a.episodes,
-                      "task": a.task, "nll_beta": a.nll_beta, "fit_s": round(fit_s),
+                      "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "fit_s": round(fit_s),
                       "commit": prov["commit"], "device": prov["device"]}))
     return 0
 

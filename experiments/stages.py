@@ -142,6 +142,29 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     return _deterministic_policies(method, result, task)
 
 
+#: The dwell row's prior (Config.min_dwell), per task: how many steps the hidden variable lasts.
+#: On cue the cue holds for the whole trial, so no option may switch within one (1000 steps, more
+#: than a trial's 150). Patrol's next target changes at every visit; it has no row yet.
+DWELL_PRIOR = {"cue": 1000.0}
+DWELL = "SPFFO (dwell prior)"
+
+
+def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
+    """SPFFO with a dwell prior (Config.min_dwell = DWELL_PRIOR[task]), started from a mixture of
+    linear regressions with one option per piece as long as the dwell (init="piece_mixture": on
+    cue, per trial), one initialisation per seed. One restart: under the prior the held-out likelihood still ranks a fit whose options
+    ignore the cue above one that carries it (results/README.md), so a choice among restarts by
+    it would undo what the prior does."""
+    if task not in DWELL_PRIOR:
+        raise SystemExit(f"{DWELL}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
+    method = methods.get("spffo")
+    cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
+                        train_window=opts.option_window, nll_beta=opts.nll_beta, min_dwell=DWELL_PRIOR[task],
+                        init="piece_mixture", restarts=1)
+    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress)
+    return _deterministic_policies(method, result, task)
+
+
 #: The learners of spffo_jax.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -150,6 +173,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     "BC": flat_bc,
     "Oracle (BC + true stage)": oracle,
     **{methods.get(k).label: registry(k) for k in LEARNERS},
+    DWELL: dwell_spffo,
     LABELLED: labelled_spffo,
 }
 
@@ -193,6 +217,8 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "episodes": opts.episodes, "max_epochs": opts.max_epochs,
                                              "option_window": opts.option_window, "wall_s": wall,
                                              "nll_beta": nll_beta_of(name, opts),
+                                             **({"min_dwell": DWELL_PRIOR[task], "init": "piece_mixture"}
+                                                if name == DWELL else {}),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r in zip(seeds, rates))
     return results, rollouts
@@ -200,7 +226,7 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
 
 #: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic and the learners whose
 #: Config has the field (PFFO and HIPS have none).
-NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED,
+NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL,
                            *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
 
 

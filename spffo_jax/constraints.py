@@ -9,6 +9,8 @@ Normalisation of pi_H, the constraint the paper names, holds exactly in the neur
 (softmax head, models.py) and yields the closed-form M-step of the tabular model
 (tabular.py); it therefore needs no multiplier here. What goes through this module:
   - option usage: every option keeps an average mass >= epsilon (no collapse onto one);
+  - option dwell: the posterior's segments last at least D steps on average (a prior on how
+    often the hidden variable changes; see `min_option_dwell`);
   - task constraints: a slot that later issues fill (the biped's Table 1 physics limits).
 
 A constraint is a function of `ConstraintInputs` returning c (any shape, each entry a
@@ -39,6 +41,9 @@ class ConstraintInputs(NamedTuple):
     act_log_std: Float[Array, "B T K da"]
     # constraint name -> what its `precompute` made of these trajectories, arrays [B, T, ...]
     features: dict | None = None
+    # p(o_{t-1} = i, o_t = j | tau), zero at t = 0 and on padding; like gamma, live only for a
+    # constraint with needs_posterior_grad. None where a caller has no pairwise posterior.
+    xi: Float[Array, "B T K K"] | None = None
 
 
 class Constraint(NamedTuple):
@@ -75,6 +80,34 @@ def min_option_usage(epsilon: float, step_size: float = 1.0) -> Constraint:
     return Constraint(
         "option_usage", lambda inputs: epsilon - option_usage(inputs), step_size=step_size, needs_posterior_grad=True
     )
+
+
+def switch_rate(inputs: ConstraintInputs) -> Float[Array, ""]:
+    """Expected option switches per valid transition: sum_t sum_{i != j} xi_t(i, j) over the
+    number of (t-1, t) pairs that are both valid."""
+    if inputs.xi is None:
+        raise ValueError("switch_rate needs the pairwise posterior xi in ConstraintInputs")
+    k = inputs.xi.shape[-1]
+    switches = jnp.sum(inputs.xi * (1.0 - jnp.eye(k, dtype=inputs.xi.dtype)))
+    pairs = jnp.sum(inputs.mask[:, 1:] & inputs.mask[:, :-1])
+    return switches / jnp.maximum(pairs, 1).astype(inputs.xi.dtype)
+
+
+def min_option_dwell(steps: float, step_size: float = 50.0) -> Constraint:
+    """c = switch_rate - 1 / steps <= 0: the posterior's options last `steps` steps on average.
+
+    Why: maximum likelihood ranks options by how many steps they sharpen. Where the hidden
+    variable changes the action on a few steps only (a cue read at the start and acted on at a
+    junction), EM prefers options that cut every trial into motion phases, which a Markov
+    policy could tell apart from the state anyway, and switch several times per trial. A dwell
+    prior excludes such segmentations; what is left to explain with options is what persists.
+    The switch count is a function of the posterior, so the constraint is differentiated
+    through forward-backward. Its step size is large because c is a rate (about 1e-2).
+    """
+    if not steps >= 1.0:
+        raise ValueError(f"min_option_dwell: steps must be >= 1, got {steps!r}")
+    return Constraint("option_dwell", lambda inputs: switch_rate(inputs) - 1.0 / steps, step_size=step_size,
+                      needs_posterior_grad=True)
 
 
 class DualState(NamedTuple):

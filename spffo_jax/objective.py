@@ -72,8 +72,10 @@ class Config:
     # Where restart 0 of each seed starts EM (the other restarts start at random, and the
     # held-out likelihood chooses): "linear_hmm", the options of a switching linear regression
     # fitted by exact EM; "residual_clusters", k-means of what a linear fit of the action on the
-    # observation leaves unexplained; or "random" (warm_start.py). Labels given to
-    # `fit(..., init_labels=...)` override it and start every restart.
+    # observation leaves unexplained; "piece_mixture", a mixture of linear regressions with one
+    # option per piece of min_dwell steps (10 without it): the start for options that persist;
+    # or "random" (warm_start.py). Labels given to `fit(..., init_labels=...)` override it and
+    # start every restart.
     init: str = "linear_hmm"
     # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
     # posterior; EM refines from there. Without labels (init="random" and none given) it does
@@ -86,6 +88,11 @@ class Config:
     # stop-gradient sigma^(2 nll_beta) (models.beta_weighted_log_prob). 0 is EM's Q. The E-step,
     # the held-out score and the reported likelihood stay exact whatever its value.
     nll_beta: float = 0.0
+    # Mean steps an option of the posterior lasts, at least (constraints.min_option_dwell): a
+    # prior on how often the hidden variable changes. None leaves EM free to switch. With it,
+    # the held-out score that early stopping and the restarts use is penalised for switching
+    # more often than that (heldout_score), and init="piece_mixture" sorts D-step pieces.
+    min_dwell: float | None = None
 
     def __post_init__(self):
         checks = {
@@ -105,6 +112,7 @@ class Config:
             "label_warmup_steps": self.label_warmup_steps >= 0,
             "init": self.init in warm_start.INITS,
             "nll_beta": 0.0 <= self.nll_beta <= 1.0,
+            "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -155,7 +163,8 @@ def _optimizer(cfg: Config) -> optax.GradientTransformation:
 
 def constraint_set(cfg: Config) -> tuple[cons.Constraint, ...]:
     usage = () if cfg.min_usage is None else (cons.min_option_usage(cfg.min_usage, cfg.usage_step_size),)
-    return usage + tuple(cfg.task_constraints)
+    dwell = () if cfg.min_dwell is None else (cons.min_option_dwell(cfg.min_dwell),)
+    return usage + dwell + tuple(cfg.task_constraints)
 
 
 def heads(cfg: Config, act_dim: int, params, normalizer: Normalizer, obs: Array):
@@ -227,6 +236,33 @@ def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: 
     return jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
 
 
+#: Nats per step the held-out score loses per 1 / min_dwell of switches per step above
+#: DWELL_SLACK / min_dwell: held-out data need not meet the training constraint exactly.
+DWELL_PENALTY, DWELL_SLACK = 10.0, 2.0
+
+
+def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
+    """What early stopping and the choice among restarts rank fits by (higher is better): the
+    log-likelihood per valid step of `batch`, minus, with cfg.min_dwell = D, DWELL_PENALTY x
+    max(0, D r - DWELL_SLACK) for the posterior's switch rate r on `batch`.
+
+    Why: the dwell prior costs likelihood (it forbids the motion-phase options EM prefers), so
+    a held-out likelihood alone ranks a restart or an epoch that ignores the prior first, and
+    the fit would hand back what the constraint excluded. With the penalty a fit within the
+    prior (on data it did not train on) beats one that is not: by 10 nats per step once it
+    switches three times as often as the prior allows, by 70 for motion phases (D r ~ 9 on cue).
+    The slack keeps a fit that holds the prior in training but a little less on held-out
+    trials from being stopped early for it (at slack 1 the cue fits stopped at epoch 410-580)."""
+    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
+    if cfg.min_dwell is None:  # the forward pass alone
+        return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / num_valid
+    post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
+    ll = jnp.sum(post.log_likelihood) / num_valid
+    rate = cons.switch_rate(cons.ConstraintInputs(batch.obs, batch.act, batch.mask, None, None, None, None,
+                                                  xi=jnp.exp(post.log_xi)))
+    return ll - DWELL_PENALTY * jnp.maximum(0.0, cfg.min_dwell * rate - DWELL_SLACK)
+
+
 def _e_and_constraint_inputs(cfg, params, normalizer, batch):
     """The network heads once, the chain, its posterior, and what each constraint sees.
 
@@ -250,7 +286,7 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
 
     def inputs(posterior):
         return cons.ConstraintInputs(batch.obs, batch.act, batch.mask, jnp.exp(posterior.log_gamma), log_pi_h, mean,
-                                     log_std, batch.features)
+                                     log_std, batch.features, jnp.exp(posterior.log_xi))
 
     fixed, differentiable = inputs(post), inputs(live)
     if cfg.nll_beta:  # the chain Q weighs: the E-step above used the exact one
@@ -367,8 +403,7 @@ def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Ba
         return init_state(cfg, train_ds, key, shape_batch, normalizer, warm)
 
     def score(state: TrainState):
-        ll = marginal_log_likelihood(cfg, state.params, state.normalizer, test)
-        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+        return heldout_score(cfg, state.params, state.normalizer, test)
 
     return loop.Learner(init=init, step=lambda state, batch, key: step(state, batch), score=score,
                         params=lambda state: state.params)

@@ -40,7 +40,7 @@ from spffo_jax import inference
 from spffo_jax.data import Demonstrations
 
 #: The values of Config.init: where restart 0 of each seed starts EM.
-INITS = ("random", "residual_clusters", "linear_hmm")
+INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture")
 #: k-means seeds of each kind of cluster that `linear_hmm` runs EM from.
 LINEAR_HMM_INITS = 4
 
@@ -85,13 +85,63 @@ def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10
     return labels
 
 
-def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0) -> np.ndarray | None:
-    """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random"."""
+def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10) -> np.ndarray | None:
+    """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
+    `window` is piece_mixture's piece length (a fit with Config.min_dwell passes the dwell)."""
     if init not in INITS:
         raise ValueError(f"init: {init!r} is not one of {INITS}")
     if init == "random":
         return None
+    if init == "piece_mixture":
+        return piece_mixture(ds, num_options, seed, window)
     return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
+
+
+def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,
+                  inits: int = LINEAR_HMM_INITS, iters: int = 100, ridge: float = 1e-3) -> np.ndarray:
+    """int [N, T] labels: one option per `window`-step piece (the whole trajectory when window >= T),
+    from a mixture of linear regressions over pieces, a_t ~ N(W_k [s_t, 1], diag var_k) for every
+    step of a piece of option k, fitted by EM from `inits` k-means seeds of `window_clusters`
+    and kept from the one of highest likelihood; 0 on padding.
+
+    The warm start for options that persist (Config.min_dwell): `linear_hmm`'s transitions are
+    a soft prior, and where motion phases explain the actions better it switches at them
+    however sticky it is made (on the cue demos, stay fixed at 0.999: 0.36 of the cue). Here a
+    piece cannot switch, so the only way to explain more is to sort the pieces: on cue, whole
+    trials, 0.98 of the cue from window_clusters' 0.66 (results/README.md)."""
+    mask = np.asarray(ds.mask, bool)
+    _, x, act = _design(ds)
+    n, t = mask.shape
+    piece = (np.arange(n)[:, None] * (t // window + 1) + np.arange(t)[None, :] // window)[mask]
+    _, piece, count = np.unique(piece, return_inverse=True, return_counts=True)
+    xv, yv = x[mask], act[mask]
+    floor = 1e-6 * max(float(yv.var(0).max()), 1e-12)
+    best, best_ll = None, -np.inf
+    for i in range(inits):
+        start = window_clusters(ds, num_options, seed + i, window)[mask]
+        resp = np.zeros((count.size, num_options))
+        resp[piece, start] = 1.0  # a piece's steps share their window cluster
+        for _ in range(iters):
+            piece_ll = np.zeros((count.size, num_options))
+            for j in range(num_options):  # M-step: weighted ridge least squares per option, then each piece's ll
+                w = resp[piece, j]
+                gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(x.shape[-1])
+                coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
+                var = (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
+                np.add.at(piece_ll[:, j], piece, -0.5 * ((yv - xv @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1))
+            log_joint = piece_ll + np.log(resp.mean(0) + 1e-9)
+            ll = float(np.logaddexp.reduce(log_joint, axis=1).sum())
+            new = np.exp(log_joint - log_joint.max(1, keepdims=True))
+            new /= new.sum(1, keepdims=True)
+            converged = np.abs(new - resp).max() < 1e-6
+            resp = new
+            if converged:
+                break
+        if ll > best_ll:
+            best, best_ll = resp.argmax(1), ll
+    out = np.zeros(mask.shape, np.int32)
+    out[mask] = best[piece]
+    return out
 
 
 def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = LINEAR_HMM_INITS, iters: int = 60,

@@ -494,3 +494,75 @@ def test_warm_start_rejects_bad_labels_before_writing(small_ds, small_cfg, tmp_p
     with pytest.raises(ValueError, match="label 3 at trajectory 4, step 3"):
         spffo.fit(small_ds, small_cfg, init_labels=bad, out_dir=tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
+
+
+def test_switch_rate_is_the_posterior_expected_number_of_switches_per_transition():
+    """Brute force over every option path of two tiny chains (one padded): the dwell constraint's
+    rate is E[#{t : o_t != o_{t-1}}] under p(o | tau), over the valid (t-1, t) pairs."""
+    import itertools
+
+    k, t = 2, 4
+    rng = np.random.default_rng(3)
+    mask = np.array([[1, 1, 1, 1], [1, 1, 1, 0]], bool)
+    chains = [(rng.normal(size=k), rng.normal(size=(t, k, k)), rng.normal(size=(t, k))) for _ in range(2)]
+    expected, pairs = 0.0, 0
+    xis = []
+    for (log_init, log_trans, log_emit), m in zip(chains, mask):
+        length = int(m.sum())
+        log_trans = log_trans - jax.scipy.special.logsumexp(log_trans, axis=-1, keepdims=True)
+        log_init = log_init - jax.scipy.special.logsumexp(log_init)
+        weights, switches = [], []
+        for path in itertools.product(range(k), repeat=length):
+            lp = log_init[path[0]] + log_emit[0, path[0]]
+            lp += sum(log_trans[s, path[s - 1], path[s]] + log_emit[s, path[s]] for s in range(1, length))
+            weights.append(np.exp(lp))
+            switches.append(sum(path[s] != path[s - 1] for s in range(1, length)))
+        expected += np.dot(weights, switches) / np.sum(weights)
+        pairs += length - 1
+        post = inference.forward_backward(jnp.asarray(log_init), jnp.asarray(log_trans), jnp.asarray(log_emit),
+                                          jnp.asarray(m))
+        xis.append(np.exp(np.asarray(post.log_xi)))
+    inputs = cons.ConstraintInputs(None, None, jnp.asarray(mask), None, None, None, None, xi=jnp.asarray(np.stack(xis)))
+    np.testing.assert_allclose(float(cons.switch_rate(inputs)), expected / pairs, rtol=1e-5)
+    dwell = cons.min_option_dwell(4.0)
+    assert dwell.needs_posterior_grad
+    np.testing.assert_allclose(float(dwell.fn(inputs)), expected / pairs - 0.25, rtol=1e-5)
+    with pytest.raises(ValueError, match="xi"):
+        cons.switch_rate(inputs._replace(xi=None))
+
+
+def test_dwell_constraint_makes_the_posterior_switch_less_often():
+    """Modes that switch every 5-12 steps: unconstrained EM follows them; with min_dwell = 60 the
+    posterior's switch rate is held near 1/60 (averaged over the last epochs, as for usage)."""
+    ds = synthetic.switching_linear(num_trajectories=16, horizon=60, num_modes=2, seed=4, min_duration=5, max_duration=12)
+    data = spffo.make_batch(ds, np.arange(16))
+    rate = {}
+    for dwell in (None, 60.0):
+        cfg = spffo.Config(restarts=1, num_options=2, hidden_sizes=(16,), batch_size=16, max_epochs=400, eval_every=400,
+                           patience=None, min_usage=None, learning_rate=3e-3, min_dwell=dwell)
+        state = spffo.init_state(cfg, ds, jax.random.PRNGKey(0))
+        state, _ = jax.jit(spffo.make_train_chunk(cfg, 16, 400))(state, data)
+        post = spffo.e_step(cfg, spffo.potentials(cfg, state.params, state.normalizer, data), data.mask)
+        rate[dwell] = float(cons.switch_rate(cons.ConstraintInputs(None, None, data.mask, None, None, None, None,
+                                                                    xi=jnp.exp(post.log_xi))))
+    assert rate[None] > 0.05, rate  # EM follows the modes' switches (about 1 in 8 steps)
+    assert rate[60.0] < 2.0 / 60, rate  # the prior holds them to a few per trajectory
+
+
+def test_heldout_score_penalises_switching_above_the_dwell_prior_only(small_ds, small_cfg, two_epoch_fit):
+    """Without min_dwell the score is the held-out log-likelihood per step; a dwell the model
+    already meets (D = 1) leaves it unchanged; a long one lowers it for the same parameters."""
+    test = spffo.make_batch(small_ds, np.arange(len(small_ds.mask)))
+    params, norm = jax.tree.map(lambda x: x[0], two_epoch_fit.params), two_epoch_fit.normalizer
+    ll = float(jnp.sum(spffo.marginal_log_likelihood(small_cfg, params, norm, test)) / jnp.sum(test.mask))
+    score = {d: float(spffo.heldout_score(dataclasses.replace(small_cfg, min_dwell=d), params, norm, test))
+             for d in (None, 1.0, 1000.0)}
+    np.testing.assert_allclose([score[None], score[1.0]], [ll, ll], rtol=1e-5)
+    assert score[1000.0] < ll - 10.0, score  # a barely trained pi_H switches on ~1 step in 5
+
+
+def test_config_rejects_a_dwell_below_one_step():
+    with pytest.raises(ValueError, match="min_dwell"):
+        spffo.Config(restarts=1, min_dwell=0.5)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        cons.min_option_dwell(0.0)

@@ -323,6 +323,15 @@ def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
         stages.labelled_spffo("ant", None, (0,), None)
 
 
+def test_the_dwell_row_names_the_tasks_it_has_a_prior_for():
+    from experiments import stages
+
+    assert stages.DWELL in stages.METHODS and stages.DWELL in stages.NLL_BETA_ROWS
+    assert stages.DWELL_PRIOR["cue"] > envs.make("cue").episode_length  # the cue holds the whole trial
+    with pytest.raises(SystemExit, match="no dwell prior for patrol .only cue."):
+        stages.dwell_spffo("patrol", None, (0,), None)
+
+
 def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_path):
     """Each invocation keeps its methods' first-seed paths; the figure draws every stored one,
     in METHODS' order, whichever invocation ran it."""

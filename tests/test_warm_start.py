@@ -1,11 +1,14 @@
-"""Specification of spffo_jax.warm_start: k-means, residual and window clusters, and the switching
-linear regression whose options start EM by default."""
+"""Specification of spffo_jax.warm_start: k-means, residual and window clusters, the switching
+linear regression whose options start EM by default, and the piece mixture of the dwell prior."""
+
+from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 
 from spffo_jax import spffo, synthetic, warm_start
+from spffo_jax.data import Demonstrations
 from spffo_jax.metrics import option_recovery
 
 
@@ -138,3 +141,29 @@ def test_linear_hmm_on_too_few_pieces_uses_the_global_residuals():
     ds = synthetic.point_mass(num_trajectories=2, horizon=8, num_modes=3, seed=0, min_duration=2, max_duration=4)
     labels = warm_start.linear_hmm(ds, 3, seed=0)
     assert labels.shape == ds.mask.shape and labels[ds.mask].max() < 3
+
+
+def test_piece_mixture_gives_each_piece_one_option():
+    """The dwell's warm start: one label per `window`-step piece (the whole trajectory when
+    window >= T); 0 on padding."""
+    ds = synthetic.switching_linear(num_trajectories=24, horizon=40, num_modes=3, seed=5, min_length=30)
+    whole = warm_start.labels_for("piece_mixture", ds, 3, seed=0, window=1000)
+    assert all(len(np.unique(whole[n][ds.mask[n]])) == 1 for n in range(24))
+    assert (whole[~ds.mask] == 0).all()
+    tenths = warm_start.piece_mixture(ds, 3, seed=0, window=10)
+    for n in range(24):
+        for start in range(0, 40, 10):
+            assert len(np.unique(tenths[n, start:start + 10][ds.mask[n, start:start + 10]])) <= 1
+
+
+def test_piece_mixture_finds_the_cue_that_its_k_means_start_and_the_linear_hmm_miss():
+    """On the shipped cue demos (the cue changes the action at the junction only) the mixture of
+    linear regressions over whole trials sorts them by the cue; the k-means start it refines,
+    and the switching linear regression (which cuts trials into motion phases), do not."""
+    ds = Demonstrations.load(Path(__file__).resolve().parents[1] / "data" / "demos" / "cue.npz")
+    recovery = {name: option_recovery(labels, ds.mode, ds.mask)["accuracy"] for name, labels in (
+        ("mixture", warm_start.piece_mixture(ds, 3, seed=0, window=1000)),
+        ("kmeans", warm_start.window_clusters(ds, 3, seed=0, window=1000)),
+        ("linear_hmm", warm_start.linear_hmm(ds, 3, seed=0, inits=1)))}
+    assert recovery["mixture"] >= 0.95, recovery
+    assert recovery["kmeans"] < 0.8 and recovery["linear_hmm"] < 0.5, recovery
