@@ -299,7 +299,9 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
             "action); HIPS with its own segmentation. The diagnostic row is SPFFO's model fitted with its options "
             "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`; on cue the cue), acting without "
-            "them as SPFFO does. The per-seed list names the nll_beta of each fit (its training loss weighs each "
+            "them as SPFFO does. The dwell row is SPFFO with a prior on how long the hidden variable lasts "
+            "(`Config.min_dwell`: on cue 1000 steps, no switch within a trial) and the matching warm start "
+            "(`init = \"piece_mixture\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
             "beta_weighted_log_prob`; 0 is maximum likelihood). Epochs and pieces per run are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
