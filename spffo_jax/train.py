@@ -39,7 +39,8 @@ class Args:
     restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
     init: str = cli.arg(_DEFAULTS.init, help="where restart 0 starts EM (the others start at random): "
                                              "linear_hmm (a switching linear regression's options), "
-                                             "residual_clusters, or random (spffo_jax/warm_start.py)",
+                                             "residual_clusters, piece_mixture (one option per piece of "
+                                             "--min-dwell steps), or random (spffo_jax/warm_start.py)",
                         choices=warm_start.INITS)
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
@@ -52,6 +53,8 @@ class Args:
     test_fraction: float = cli.arg(_DEFAULTS.test_fraction, help="held-out fraction of the trajectories")
     min_usage: float = cli.arg(_DEFAULTS.min_usage, help="option-usage constraint epsilon")
     no_usage_constraint: bool = cli.arg(False, help="switch the option-usage constraint off")
+    min_dwell: float | None = cli.arg(help="dwell prior: the posterior's options last at least this many steps "
+                                           "on average (a constraint; default none)", metavar="STEPS")
     inference: str = cli.arg("auto", help="E-step: lax.scan, lax.associative_scan, or by backend",
                              choices=("auto", "sequential", "parallel"))
     resume: bool = cli.arg(False, help="continue from the checkpoints in --out (same settings)")
@@ -78,6 +81,7 @@ def config_from_args(args: Args) -> spffo.Config:
         init=args.init,
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
+        min_dwell=args.min_dwell,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
     )
 

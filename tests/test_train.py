@@ -139,3 +139,14 @@ def test_init_reaches_the_config_and_a_bad_one_is_refused():
     with pytest.raises(cli.UsageExit) as e:
         train.parse_args(["--data", "d.npz", "--out", "o", "--init", "kmeans"])
     assert e.value.code == 2
+
+
+def test_the_dwell_prior_reaches_the_config_and_a_bad_one_is_refused():
+    from spffo_jax import train
+
+    base = ["--data", "d.npz", "--out", "o"]
+    cfg = train.config_from_args(train.parse_args(base + ["--min-dwell", "200", "--init", "piece_mixture"]))
+    assert (cfg.min_dwell, cfg.init) == (200.0, "piece_mixture")
+    assert train.config_from_args(train.parse_args(base)).min_dwell is None
+    with pytest.raises(ValueError, match="min_dwell=0.5"):
+        train.config_from_args(train.parse_args(base + ["--min-dwell", "0.5"]))
