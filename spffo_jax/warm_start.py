@@ -23,6 +23,10 @@ stage it reaches 0.96-0.98 of the true stage where k-means of the residuals gets
 restarts start at random, and the held-out likelihood chooses (loop.run), so a problem whose
 modes are not linear in the state loses nothing but one restart.
 
+`piece_mixture` is the start for options that persist (`Config.min_dwell`): one option per
+piece of the dwell's length, a mixture of linear regressions over pieces rather than an HMM
+over steps, because the HMM switches at motion phases however sticky its transitions are.
+
 The residuals are not rescaled per action dimension: a dimension that only carries noise
 would weigh as much as the one the hidden variable moves, and k-means would split the noise.
 Actions with very different units need scaling by their user first.
