@@ -110,7 +110,8 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
 
     The warm start for options that persist (Config.min_dwell): `linear_hmm`'s transitions are
     a soft prior, and where motion phases explain the actions better it switches at them
-    however sticky it is made (on the cue demos, stay fixed at 0.999: 0.36 of the cue). Here a
+    however sticky it is made (on the cue demos, its stay fixed at 0.999 in a prototype: 0.36 of
+    the cue). Here a
     piece cannot switch, so the only way to explain more is to sort the pieces: on cue, whole
     trials, 0.98 of the cue from window_clusters' 0.66 (results/README.md)."""
     mask = np.asarray(ds.mask, bool)
