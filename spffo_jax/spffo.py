@@ -104,9 +104,8 @@ def fit(
     warm = np.ones(cfg.restarts, bool)
     if init_labels is None and cfg.init != "random":
         say(f"SPFFO: warm start of restart 0 from {cfg.init} labels of the {len(train_idx)} training demos")
-        window = int(cfg.min_dwell) if cfg.min_dwell else 10  # piece_mixture's pieces: the dwell, if one is set
         init_labels = _scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, cfg.split_seed,
-                                                                    window))
+                                                                    cfg.min_dwell))
         warm[1:] = False
     labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)

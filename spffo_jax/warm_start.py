@@ -89,15 +89,16 @@ def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10
     return labels
 
 
-def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10) -> np.ndarray | None:
+def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
+               dwell: float | None = None) -> np.ndarray | None:
     """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
-    `window` is piece_mixture's piece length (a fit with Config.min_dwell passes the dwell)."""
+    `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one."""
     if init not in INITS:
         raise ValueError(f"init: {init!r} is not one of {INITS}")
     if init == "random":
         return None
     if init == "piece_mixture":
-        return piece_mixture(ds, num_options, seed, window)
+        return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10)
     return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
 
 
@@ -114,13 +115,10 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
     the cue). Here a
     piece cannot switch, so the only way to explain more is to sort the pieces: on cue, whole
     trials, 0.98 of the cue from window_clusters' 0.66 (results/README.md)."""
-    mask = np.asarray(ds.mask, bool)
-    _, x, act = _design(ds)
-    n, t = mask.shape
-    piece = (np.arange(n)[:, None] * (t // window + 1) + np.arange(t)[None, :] // window)[mask]
-    _, piece, count = np.unique(piece, return_inverse=True, return_counts=True)
+    mask, x, act = _design(ds)
+    piece, count = _pieces(mask, window)
     xv, yv = x[mask], act[mask]
-    floor = 1e-6 * max(float(yv.var(0).max()), 1e-12)
+    floor = _var_floor(yv)
     best, best_ll = None, -np.inf
     for i in range(inits):
         start = window_clusters(ds, num_options, seed + i, window)[mask]
@@ -128,12 +126,9 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
         resp[piece, start] = 1.0  # a piece's steps share their window cluster
         for _ in range(iters):
             piece_ll = np.zeros((count.size, num_options))
-            for j in range(num_options):  # M-step: weighted ridge least squares per option, then each piece's ll
-                w = resp[piece, j]
-                gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(x.shape[-1])
-                coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
-                var = (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
-                np.add.at(piece_ll[:, j], piece, -0.5 * ((yv - xv @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1))
+            for j in range(num_options):  # M-step of option j's regression, then each piece's log-likelihood
+                coef, var = _weighted_regression(xv, yv, resp[piece, j], ridge, floor)
+                np.add.at(piece_ll[:, j], piece, _log_density(xv, yv, coef, var))
             log_joint = piece_ll + np.log(resp.mean(0) + 1e-9)
             ll = float(np.logaddexp.reduce(log_joint, axis=1).sum())
             new = np.exp(log_joint - log_joint.max(1, keepdims=True))
@@ -176,9 +171,7 @@ def window_clusters(ds: Demonstrations, num_options: int, seed: int = 0, window:
     waypoint held for 40 steps) lands in the residual too, hence both kinds of start."""
     mask = np.asarray(ds.mask, bool)
     obs, act = np.asarray(ds.obs, np.float64)[mask], np.asarray(ds.act, np.float64)[mask]
-    n, t = mask.shape
-    piece = (np.arange(n)[:, None] * (t // window + 1) + np.arange(t)[None, :] // window)[mask]
-    _, piece, count = np.unique(piece, return_inverse=True, return_counts=True)
+    piece, count = _pieces(mask, window)
 
     def piece_mean(v):
         sums = np.zeros((count.size, v.shape[1]))
@@ -209,23 +202,46 @@ def _design(ds):
     return mask, np.concatenate([(obs - valid_obs.mean(0)) / scale, np.ones(obs.shape[:2] + (1,))], axis=-1), act
 
 
+def _pieces(mask, window):
+    """(piece index of every valid step [n_valid], steps per piece): each trajectory cut into
+    `window`-step pieces, numbered over the valid steps in order."""
+    n, t = mask.shape
+    piece = (np.arange(n)[:, None] * (t // window + 1) + np.arange(t)[None, :] // window)[mask]
+    _, piece, count = np.unique(piece, return_inverse=True, return_counts=True)
+    return piece, count
+
+
+def _var_floor(yv):
+    """A deterministic action dimension keeps a finite density."""
+    return 1e-6 * max(float(yv.var(0).max()), 1e-12)
+
+
+def _weighted_regression(xv, yv, w, ridge, floor):
+    """(coef, var): weighted ridge least squares of yv on xv, and the weighted residual variance."""
+    gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(xv.shape[-1])
+    coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
+    return coef, (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
+
+
+def _log_density(x, y, coef, var):
+    """log N(y; x coef, diag var), summed over action dimensions."""
+    return -0.5 * ((y - x @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1)
+
+
 def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
     """(labels, log-likelihood) of EM for the switching linear regression from `labels`."""
     mask, x, act = design
     xv, yv = x[mask], act[mask]
-    floor = 1e-6 * max(float(yv.var(0).max()), 1e-12)  # a deterministic action dimension keeps a finite density
+    floor = _var_floor(yv)
     gamma = np.eye(k)[labels[mask]]
     trans = np.full((k, k), (1 - stay) / max(k - 1, 1)) + np.eye(k) * (stay - (1 - stay) / max(k - 1, 1))
     first = np.full(k, 1.0 / k)
     best_ll, ll = -np.inf, -np.inf
     for _ in range(iters):
         log_emit = np.empty(mask.shape + (k,))
-        for j in range(k):  # M-step of option j's regression: weighted ridge least squares
-            w = gamma[:, j]
-            gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(x.shape[-1])
-            coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
-            var = (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
-            log_emit[..., j] = -0.5 * ((act - x @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1)
+        for j in range(k):  # M-step of option j's regression
+            coef, var = _weighted_regression(xv, yv, gamma[:, j], ridge, floor)
+            log_emit[..., j] = _log_density(x, act, coef, var)
         post = _smooth(jnp.log(jnp.asarray(first, jnp.float32)), jnp.log(jnp.asarray(trans, jnp.float32)),
                        jnp.asarray(np.where(mask[..., None], log_emit, 0.0), jnp.float32), jnp.asarray(mask))
         g = np.exp(np.asarray(post.log_gamma, np.float64))

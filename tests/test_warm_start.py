@@ -147,7 +147,7 @@ def test_piece_mixture_gives_each_piece_one_option():
     """The dwell's warm start: one label per `window`-step piece (the whole trajectory when
     window >= T); 0 on padding."""
     ds = synthetic.switching_linear(num_trajectories=24, horizon=40, num_modes=3, seed=5, min_length=30)
-    whole = warm_start.labels_for("piece_mixture", ds, 3, seed=0, window=1000)
+    whole = warm_start.labels_for("piece_mixture", ds, 3, seed=0, dwell=1000)
     assert all(len(np.unique(whole[n][ds.mask[n]])) == 1 for n in range(24))
     assert (whole[~ds.mask] == 0).all()
     tenths = warm_start.piece_mixture(ds, 3, seed=0, window=10)
