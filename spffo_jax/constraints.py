@@ -82,15 +82,12 @@ def min_option_usage(epsilon: float, step_size: float = 1.0) -> Constraint:
     )
 
 
-def switch_rate(inputs: ConstraintInputs) -> Float[Array, ""]:
+def switch_rate(xi: Float[Array, "B T K K"], mask: Bool[Array, "B T"]) -> Float[Array, ""]:
     """Expected option switches per valid transition: sum_t sum_{i != j} xi_t(i, j) over the
     number of (t-1, t) pairs that are both valid."""
-    if inputs.xi is None:
-        raise ValueError("switch_rate needs the pairwise posterior xi in ConstraintInputs")
-    k = inputs.xi.shape[-1]
-    switches = jnp.sum(inputs.xi * (1.0 - jnp.eye(k, dtype=inputs.xi.dtype)))
-    pairs = jnp.sum(inputs.mask[:, 1:] & inputs.mask[:, :-1])
-    return switches / jnp.maximum(pairs, 1).astype(inputs.xi.dtype)
+    switches = jnp.sum(xi * (1.0 - jnp.eye(xi.shape[-1], dtype=xi.dtype)))
+    pairs = jnp.sum(mask[:, 1:] & mask[:, :-1])
+    return switches / jnp.maximum(pairs, 1).astype(xi.dtype)
 
 
 def min_option_dwell(steps: float, step_size: float = 50.0) -> Constraint:
@@ -106,8 +103,13 @@ def min_option_dwell(steps: float, step_size: float = 50.0) -> Constraint:
     """
     if not steps >= 1.0:
         raise ValueError(f"min_option_dwell: steps must be >= 1, got {steps!r}")
-    return Constraint("option_dwell", lambda inputs: switch_rate(inputs) - 1.0 / steps, step_size=step_size,
-                      needs_posterior_grad=True)
+
+    def fn(inputs: ConstraintInputs):
+        if inputs.xi is None:
+            raise ValueError("option_dwell needs the pairwise posterior xi in ConstraintInputs")
+        return switch_rate(inputs.xi, inputs.mask) - 1.0 / steps
+
+    return Constraint("option_dwell", fn, step_size=step_size, needs_posterior_grad=True)
 
 
 class DualState(NamedTuple):

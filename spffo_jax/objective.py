@@ -258,8 +258,7 @@ def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> 
         return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / num_valid
     post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
     ll = jnp.sum(post.log_likelihood) / num_valid
-    rate = cons.switch_rate(cons.ConstraintInputs(batch.obs, batch.act, batch.mask, None, None, None, None,
-                                                  xi=jnp.exp(post.log_xi)))
+    rate = cons.switch_rate(jnp.exp(post.log_xi), batch.mask)
     return ll - DWELL_PENALTY * jnp.maximum(0.0, cfg.min_dwell * rate - DWELL_SLACK)
 
 

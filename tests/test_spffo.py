@@ -523,12 +523,12 @@ def test_switch_rate_is_the_posterior_expected_number_of_switches_per_transition
                                           jnp.asarray(m))
         xis.append(np.exp(np.asarray(post.log_xi)))
     inputs = cons.ConstraintInputs(None, None, jnp.asarray(mask), None, None, None, None, xi=jnp.asarray(np.stack(xis)))
-    np.testing.assert_allclose(float(cons.switch_rate(inputs)), expected / pairs, rtol=1e-5)
+    np.testing.assert_allclose(float(cons.switch_rate(inputs.xi, inputs.mask)), expected / pairs, rtol=1e-5)
     dwell = cons.min_option_dwell(4.0)
     assert dwell.needs_posterior_grad
     np.testing.assert_allclose(float(dwell.fn(inputs)), expected / pairs - 0.25, rtol=1e-5)
     with pytest.raises(ValueError, match="xi"):
-        cons.switch_rate(inputs._replace(xi=None))
+        dwell.fn(inputs._replace(xi=None))
 
 
 def test_dwell_constraint_makes_the_posterior_switch_less_often():
@@ -543,8 +543,7 @@ def test_dwell_constraint_makes_the_posterior_switch_less_often():
         state = spffo.init_state(cfg, ds, jax.random.PRNGKey(0))
         state, _ = jax.jit(spffo.make_train_chunk(cfg, 16, 400))(state, data)
         post = spffo.e_step(cfg, spffo.potentials(cfg, state.params, state.normalizer, data), data.mask)
-        rate[dwell] = float(cons.switch_rate(cons.ConstraintInputs(None, None, data.mask, None, None, None, None,
-                                                                    xi=jnp.exp(post.log_xi))))
+        rate[dwell] = float(cons.switch_rate(jnp.exp(post.log_xi), data.mask))
     assert rate[None] > 0.05, rate  # EM follows the modes' switches (about 1 in 8 steps)
     assert rate[60.0] < 2.0 / 60, rate  # the prior holds them to a few per trajectory
 
