@@ -133,12 +133,18 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     right options, which separates EM's choice of options from everything after it."""
     if task not in OPTION_LABELS:
         raise SystemExit(f"{LABELLED}: no option labels for {task} (only {', '.join(OPTION_LABELS)})")
+    # one initialisation (_spffo_variant): restarts choose among EM's optima, and with the options given there is none
+    return _spffo_variant(task, data, seeds, opts, dict(label_warmup_steps=spffo.LABELS_THROUGHOUT),
+                          init_labels=OPTION_LABELS[task](data.demos))
+
+
+def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None) -> list[Policy]:
+    """SPFFO fitted as the learners' rows are (one option per stage, the run's epochs, patience,
+    pieces and nll_beta), with one initialisation per seed and `fields` of Config on top."""
     method = methods.get("spffo")
     cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
-                        train_window=opts.option_window, label_warmup_steps=spffo.LABELS_THROUGHOUT,
-                        restarts=1, nll_beta=opts.nll_beta)  # restarts choose among EM's optima; with the options given there is none
-    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
-                        init_labels=OPTION_LABELS[task](data.demos))
+                        train_window=opts.option_window, nll_beta=opts.nll_beta, restarts=1, **fields)
+    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels)
     return _deterministic_policies(method, result, task)
 
 
@@ -147,22 +153,18 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
 #: than a trial's 150). Patrol's next target changes at every visit; it has no row yet.
 DWELL_PRIOR = {"cue": 1000.0}
 DWELL = "SPFFO (dwell prior)"
+DWELL_INIT = "piece_mixture"  # the warm start that honours the prior: one option per piece that long
 
 
 def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     """SPFFO with a dwell prior (Config.min_dwell = DWELL_PRIOR[task]), started from a mixture of
-    linear regressions with one option per piece as long as the dwell (init="piece_mixture": on
-    cue, per trial), one initialisation per seed. One restart: under the prior the held-out likelihood still ranks a fit whose options
-    ignore the cue above one that carries it (results/README.md), so a choice among restarts by
-    it would undo what the prior does."""
+    linear regressions with one option per piece as long as the dwell (DWELL_INIT: on cue, per
+    trial), one initialisation per seed. One restart: under the prior the held-out likelihood
+    still ranks a fit whose options ignore the cue above one that carries it
+    (results/README.md), so a choice among restarts by it would undo what the prior does."""
     if task not in DWELL_PRIOR:
         raise SystemExit(f"{DWELL}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
-    method = methods.get("spffo")
-    cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
-                        train_window=opts.option_window, nll_beta=opts.nll_beta, min_dwell=DWELL_PRIOR[task],
-                        init="piece_mixture", restarts=1)
-    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress)
-    return _deterministic_policies(method, result, task)
+    return _spffo_variant(task, data, seeds, opts, dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT))
 
 
 #: The learners of spffo_jax.methods with a row here.
@@ -217,7 +219,7 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "episodes": opts.episodes, "max_epochs": opts.max_epochs,
                                              "option_window": opts.option_window, "wall_s": wall,
                                              "nll_beta": nll_beta_of(name, opts),
-                                             **({"min_dwell": DWELL_PRIOR[task], "init": "piece_mixture"}
+                                             **({"min_dwell": DWELL_PRIOR[task], "init": DWELL_INIT}
                                                 if name == DWELL else {}),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r in zip(seeds, rates))
@@ -301,7 +303,8 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`; on cue the cue), acting without "
             "them as SPFFO does. The dwell row is SPFFO with a prior on how long the hidden variable lasts "
             "(`Config.min_dwell`: on cue 1000 steps, no switch within a trial) and the matching warm start "
-            "(`init = \"piece_mixture\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). The per-seed list names the nll_beta of each fit (its training loss weighs each "
+            f"(`init = \"{DWELL_INIT}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
+            "The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
             "beta_weighted_log_prob`; 0 is maximum likelihood). Epochs and pieces per run are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
