@@ -69,13 +69,17 @@ def oracle_recovery(ds, test_idx) -> float:
     return option_recovery(np.asarray(path), test.mode, test.mask)["accuracy"]
 
 
-def labelled_recovery(ds, k: int, max_epochs=None) -> float:
-    """Held-out recovery of the SPFFO model fitted on the true mode throughout (no EM, one
-    initialisation): what the model itself can do given the answer, with these few demos."""
+def labelled_fit(ds, k: int, max_epochs=None):
+    """The SPFFO model fitted on the true mode throughout (no EM, one initialisation)."""
     cfg = spffo.Config(num_options=k, restarts=1, init="random", label_warmup_steps=spffo.LABELS_THROUGHOUT,
                        **({} if max_epochs is None else {"max_epochs": max_epochs}))
-    result = spffo.fit(ds, cfg, seeds=[0], progress=False, init_labels=np.where(ds.mask, ds.mode, 0).astype(np.int32))
-    return summary.option_scores(methods.get("spffo"), result, ds)[0]["accuracy"]
+    return spffo.fit(ds, cfg, seeds=[0], progress=False, init_labels=np.where(ds.mask, ds.mode, 0).astype(np.int32))
+
+
+def labelled_recovery(ds, k: int, max_epochs=None) -> float:
+    """Held-out recovery of `labelled_fit`: what the model itself can do given the answer, with
+    these few demos."""
+    return summary.option_scores(methods.get("spffo"), labelled_fit(ds, k, max_epochs), ds)[0]["accuracy"]
 
 
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
