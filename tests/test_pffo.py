@@ -98,3 +98,28 @@ def test_pffo_policy_keeps_its_option_until_it_terminates(pffo_fit, switching):
     obs = jnp.asarray(switching.obs[0, 0], jnp.float32)
     act, carry = policy(params, init_carry(), obs, jax.random.PRNGKey(0))
     assert act.shape == (switching.act_dim,) and 0 <= int(carry.option) < 2
+
+
+def test_pffo_nll_beta_weighs_q_only_and_scores_the_likelihood(switching, pffo_fit):
+    """nll_beta changes the emissions Q weighs, not the chain's transitions; the held-out score
+    early stopping reads stays the exact likelihood of the returned parameters; a bad value is named."""
+    from spffo_jax.models import beta_weighted_log_prob
+
+    params = jax.tree.map(lambda x: x[0], pffo_fit.params)
+    batch = switching.subset(np.arange(4)).to_jax()
+    exact = pffo.chains(pffo_fit.cfg, params, pffo_fit.normalizer, batch)
+    weighted = pffo.chains(pffo_fit.cfg, params, pffo_fit.normalizer, batch, nll_beta=0.5)
+    np.testing.assert_array_equal(np.asarray(exact.log_trans), np.asarray(weighted.log_trans))
+    _, _, _, mean, log_std = pffo._model(pffo_fit.cfg, switching.act_dim).apply(params, pffo_fit.normalizer(batch.obs))
+    by_hand = beta_weighted_log_prob(batch.act[..., None, :], mean, log_std, 0.5)
+    np.testing.assert_allclose(np.asarray(weighted.log_emit), np.concatenate([by_hand, by_hand], -1), rtol=1e-5)
+    assert not np.allclose(np.asarray(weighted.log_emit), np.asarray(exact.log_emit))
+
+    cfg = pffo.Config(num_options=2, hidden_sizes=(32,), max_epochs=20, eval_every=10, patience=None, nll_beta=0.5)
+    result = pffo.fit(switching, cfg, seeds=[0])
+    test = switching.subset(result.test_indices).to_jax()
+    chain = pffo.chains(cfg, jax.tree.map(lambda x: x[0], result.params), result.normalizer, test)
+    ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
+    np.testing.assert_allclose(float(jnp.sum(ll) / jnp.sum(test.mask)), float(result.best_heldout[0]), rtol=1e-4)
+    with pytest.raises(ValueError, match="nll_beta"):
+        pffo.Config(nll_beta=2.0)

@@ -287,7 +287,8 @@ def test_stages_per_seed_list_names_each_fits_nll_beta(tmp_path):
     assert "- BC, patrol: 0.0 (1 seeds, nll_beta 0)" in text and "- BC, patrol_signal: 0.0 (1 seeds, nll_beta 0.5)" in text
     assert "- Expert, patrol_signal: 100.0 (1 seeds)" in text
     opts = types.SimpleNamespace(nll_beta=0.5)
-    assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) is None
+    assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) == 0.5
+    assert stages.nll_beta_of("HIPS", opts) is None
     assert stages.nll_beta_of("Expert", opts) is None
 
 

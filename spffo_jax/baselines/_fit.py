@@ -41,6 +41,20 @@ class TrainConfig:
     train_window: int | None = None  # as SPFFO's Config: train on pieces of this many steps
 
 
+@dataclasses.dataclass(frozen=True)
+class WeightedNLLConfig(TrainConfig):
+    """TrainConfig and ``nll_beta``, for the baselines with Gaussian action heads: the training
+    loss weighs each action dimension's log-density with its own stop-gradient
+    sigma^(2 nll_beta) (``models.beta_weighted_log_prob``; 0 is maximum likelihood, as SPFFO's
+    Config.nll_beta). The held-out score, which early stopping reads, stays the likelihood."""
+
+    nll_beta: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise ValueError(f"Config: invalid nll_beta={self.nll_beta!r} (need 0 <= nll_beta <= 1)")
+
+
 class AdamState(NamedTuple):
     params: Any
     opt_state: Any

@@ -33,17 +33,8 @@ from spffo_jax.models import (
 
 
 @dataclasses.dataclass(frozen=True)
-class Config(_fit.TrainConfig):
-    """The shared training fields (policy (64, 64), Table 3's optimiser), and ``nll_beta``: the
-    training loss weighs each action dimension's log-density with its own stop-gradient
-    sigma^(2 nll_beta) (``models.beta_weighted_log_prob``; 0 is maximum likelihood, as SPFFO's
-    Config.nll_beta). The held-out score, which early stopping reads, stays the likelihood."""
-
-    nll_beta: float = 0.0
-
-    def __post_init__(self):
-        if not 0.0 <= self.nll_beta <= 1.0:
-            raise ValueError(f"Config: invalid nll_beta={self.nll_beta!r} (need 0 <= nll_beta <= 1)")
+class Config(_fit.WeightedNLLConfig):
+    """The shared training fields (policy (64, 64), Table 3's optimiser) and ``nll_beta``."""
 
 
 class GaussianPolicy(nn.Module):

@@ -42,12 +42,16 @@ from spffo_jax.models import (
     MLP,
     ChainPotentials,
     Normalizer,
+    beta_weighted_log_prob,
     gaussian_log_prob,
 )
 
 
 @dataclasses.dataclass(frozen=True)
-class Config(_fit.TrainConfig):
+class Config(_fit.WeightedNLLConfig):
+    """The shared training fields and ``nll_beta`` (weighing Q's pi_L term only: the E-step and
+    the held-out score stay exact, as SPFFO's Config.nll_beta)."""
+
     num_options: int = 4
     continue_bias: float = 2.0  # prior logit against terminating, the analogue of SPFFO's stay_bias
     parallel_inference: bool | None = None  # None: inference.choose_smoother's pick for 2K states and T
@@ -93,10 +97,13 @@ def _model(cfg: Config, act_dim: int) -> OptionsWithTermination:
     return OptionsWithTermination(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.continue_bias)
 
 
-def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch) -> ChainPotentials:
-    """The joint chains of a batch (leading batch axis on every field)."""
+def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch, nll_beta: float = 0.0) -> ChainPotentials:
+    """The joint chains of a batch (leading batch axis on every field); with `nll_beta` > 0 their
+    emissions are the beta-weighted log-densities (models.beta_weighted_log_prob), which Q weighs
+    in the M-step, instead of the exact ones."""
     log_pi_h, log_beta, log_cont, mean, log_std = _model(cfg, batch.act.shape[-1]).apply(params, normalizer(batch.obs))
-    log_emit = gaussian_log_prob(batch.act[..., None, :], mean, log_std)
+    act = batch.act[..., None, :]
+    log_emit = beta_weighted_log_prob(act, mean, log_std, nll_beta) if nll_beta else gaussian_log_prob(act, mean, log_std)
     return jax.vmap(joint_chain)(log_pi_h, log_beta, log_cont, log_emit)
 
 
@@ -139,6 +146,8 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         chain = chains(cfg, params, normalizer, b)
         smoother = jax.vmap(_smoother(cfg, b.mask.shape[-1]))
         post = smoother(*jax.tree.map(jax.lax.stop_gradient, chain), b.mask)  # E-step, no gradient
+        if cfg.nll_beta:  # Q weighs the beta-weighted emissions; the E-step above used the exact ones
+            chain = chains(cfg, params, normalizer, b, cfg.nll_beta)
         q = jax.vmap(expected_log_likelihood)(chain, post)
         return -jnp.sum(q) / jnp.maximum(jnp.sum(b.mask), 1)
 
