@@ -42,6 +42,7 @@ from envs.registry import STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, spffo, summary  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
+from spffo_jax.metrics import option_recovery  # noqa: E402
 
 
 class Data(NamedTuple):
@@ -56,6 +57,7 @@ class Policy(NamedTuple):
     policy_fn: Callable
     params: Any
     init_carry: Callable | None
+    option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
 
 
 def expert(task, data: Data, seeds, opts) -> list[Policy]:
@@ -84,10 +86,17 @@ def oracle(task, data: Data, seeds, opts) -> list[Policy]:
     return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
 
 
-def _deterministic_policies(method, result, task) -> list[Policy]:
-    """One Policy per fitted seed of `result`: the method's deterministic variant in the task's env."""
+def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> list[Policy]:
+    """One Policy per fitted seed of `result`: the method's deterministic variant in the task's env,
+    with, for a method with options, how well its options on the held-out demos match the stage
+    success needs (OPTION_LABELS: the next target, the cue), after matching options to stages."""
     init_carry, policy_fn = method.policies(result)["deterministic"]
-    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
+    test = demos.subset(result.test_indices)
+    match = [None] * len(result.seeds)
+    if method.has_options and task in OPTION_LABELS:
+        match = [option_recovery(np.asarray(method.segment(result, test, i)), OPTION_LABELS[task](test),
+                                 test.mask)["accuracy"] for i in range(len(result.seeds))]
+    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i])
             for i in range(len(result.seeds))]
 
 
@@ -103,7 +112,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
         if _takes_nll_beta(method):
             fields["nll_beta"] = opts.nll_beta
         result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
-        return _deterministic_policies(method, result, task)
+        return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{key} through spffo_jax.methods"
     return fit
@@ -145,12 +154,13 @@ def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None
     cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
                         train_window=opts.option_window, nll_beta=opts.nll_beta, restarts=1, **fields)
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels)
-    return _deterministic_policies(method, result, task)
+    return _deterministic_policies(method, result, task, data.demos)
 
 
 #: The dwell row's prior (Config.min_dwell), per task: how many steps the hidden variable lasts.
 #: On cue the cue holds for the whole trial, so no option may switch within one (1000 steps, more
-#: than a trial's 150). Patrol's next target changes at every visit; it has no row yet.
+#: than a trial's 150). Patrol's next target changes at every visit: a prior of one leg's length
+#: did not help there (results/README.md), so it has no row.
 DWELL_PRIOR = {"cue": 1000.0}
 DWELL = "SPFFO (dwell prior)"
 DWELL_INIT = "piece_mixture"  # the warm start that honours the prior: one option per piece that long
@@ -201,7 +211,7 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
         for name in methods:
             t0 = time.perf_counter()
             policies = METHODS[name](task, data, seeds, opts)
-            rates = []
+            rates, matches = [], [p.option_match for p in policies]
             for seed, policy in zip(seeds, policies):
                 rate, out = evaluate(policy, opts.episodes, seed, trajectory=True)
                 rates.append(rate)
@@ -218,11 +228,11 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                     f.writelines(json.dumps({"task": task, "method": name, "seed": int(seed), "success": float(r),
                                              "episodes": opts.episodes, "max_epochs": opts.max_epochs,
                                              "option_window": opts.option_window, "wall_s": wall,
-                                             "nll_beta": nll_beta_of(name, opts),
+                                             "nll_beta": nll_beta_of(name, opts), "option_match": match,
                                              **({"min_dwell": DWELL_PRIOR[task], "init": DWELL_INIT}
                                                 if name == DWELL else {}),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
-                                 + "\n" for seed, r in zip(seeds, rates))
+                                 + "\n" for seed, r, match in zip(seeds, rates, matches))
     return results, rollouts
 
 
@@ -261,11 +271,14 @@ def read_runs(path: Path) -> dict:
 
 
 def run_settings(path: Path) -> dict:
-    """{(method, task): sorted nll_beta values of its latest lines} (lines before the field: 0.0)."""
-    out = {}
-    for (m, task, _), r in _latest_lines(path).items():
-        out.setdefault((m, task), set()).add(r.get("nll_beta", 0.0 if m != "Expert" else None))
-    return {k: sorted(v, key=lambda b: -1 if b is None else b) for k, v in out.items()}
+    """{(method, task): (sorted nll_beta values of its latest lines (lines before the field: 0.0),
+    their option matches in seed order, where recorded)}."""
+    betas, matches = {}, {}
+    for (m, task, _), r in sorted(_latest_lines(path).items(), key=lambda kv: kv[0][2]):
+        betas.setdefault((m, task), set()).add(r.get("nll_beta", 0.0 if m != "Expert" else None))
+        if r.get("option_match") is not None:
+            matches.setdefault((m, task), []).append(r["option_match"])
+    return {k: (sorted(v, key=lambda b: -1 if b is None else b), matches.get(k, [])) for k, v in betas.items()}
 
 
 def table(results: dict, tasks) -> list[str]:
@@ -281,10 +294,15 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
     settings = settings or {}
 
     def beta(name, t):
-        values = [b for b in settings.get((name, t), []) if b is not None]
+        values = [b for b in settings.get((name, t), ([], []))[0] if b is not None]
         return f", nll_beta {' and '.join(f'{b:g}' for b in values)}" if values else ""
 
-    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates) + f" ({len(rates)} seeds{beta(name, t)})"
+    def match(name, t):
+        values = settings.get((name, t), ([], []))[1]
+        return f"; options match the stage {', '.join(f'{m:.2f}' for m in values)}" if values else ""
+
+    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates)
+                + f" ({len(rates)} seeds{beta(name, t)}{match(name, t)})"
                 for name, per_task in results.items() for t, rates in per_task.items()]
     text = ["# Success on the staged memory tasks", "",
             "Written by `experiments/stages.py` from every run recorded in `stages_runs.jsonl` (one line per "
@@ -306,7 +324,10 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             f"(`init = \"{DWELL_INIT}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
             "The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
-            "beta_weighted_log_prob`; 0 is maximum likelihood). Epochs and pieces per run are in `stages_runs.jsonl`.", "",
+            "beta_weighted_log_prob`; 0 is maximum likelihood) and, for the fits with options run since the field "
+            "was recorded, how well their Viterbi options on the held-out demos match the stage success needs (the "
+            "next target on patrol, the cue on cue; `metrics.option_recovery`, per seed). Epochs and pieces per run "
+            "are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(text))

@@ -9,6 +9,7 @@ a module-scoped cache of its results.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import types
 
 import numpy as np
@@ -280,12 +281,15 @@ def test_stages_per_seed_list_names_each_fits_nll_beta(tmp_path):
 
     lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.0},
              {"task": "patrol_signal", "method": "BC", "seed": 0, "success": 0.0, "nll_beta": 0.5},
-             {"task": "patrol_signal", "method": "Expert", "seed": 0, "success": 1.0, "nll_beta": None}]
+             {"task": "patrol_signal", "method": "Expert", "seed": 0, "success": 1.0, "nll_beta": None},
+             {"task": "cue", "method": "PFFO", "seed": 1, "success": 0.0, "nll_beta": 0.5, "option_match": 0.25},
+             {"task": "cue", "method": "PFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.5}]
     (tmp_path / "stages_runs.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
     assert "- BC, patrol: 0.0 (1 seeds, nll_beta 0)" in text and "- BC, patrol_signal: 0.0 (1 seeds, nll_beta 0.5)" in text
     assert "- Expert, patrol_signal: 100.0 (1 seeds)" in text
+    assert "- PFFO, cue: 0.0, 0.0 (2 seeds, nll_beta 0.5; options match the stage 0.50, 0.25)" in text  # seed order
     opts = types.SimpleNamespace(nll_beta=0.5)
     assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) == 0.5
     assert stages.nll_beta_of("HIPS", opts) is None
@@ -382,3 +386,26 @@ def test_switch_events_count_followed_visits_and_unvisited_switches():
     policy = stages.Policy(None, policy_fn, None, lambda: initial_carry(3))
     counts = patrol_options.switch_events(policy, out, window=10)
     assert counts == {"visits": 2, "followed": 1, "switches": 2, "unvisited": 1}  # the change at 15 is unvisited
+
+
+def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stage():
+    """The options scored are the method's own segmentation of the held-out demos, against the
+    labels success needs: a segmentation that is the next target scores 1, a constant one its
+    share; a method without options records none."""
+    from experiments import stages
+
+    demos = D.Demonstrations.load(Path(stages.REPO_ROOT) / "data" / "demos" / "patrol.npz")
+    test_idx = np.arange(demos.num_trajectories)[-8:]
+    truth = stages.OPTION_LABELS["patrol"](demos)
+    result = types.SimpleNamespace(test_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))})
+
+    def method(has_options):
+        segment = lambda res, ds, i: truth[test_idx] if i == 0 else np.zeros_like(truth[test_idx])  # noqa: E731
+        return types.SimpleNamespace(has_options=has_options, segment=segment,
+                                     policies=lambda res: {"deterministic": (None, None)})
+
+    perfect, constant = stages._deterministic_policies(method(True), result, "patrol", demos)
+    share = np.bincount(truth[test_idx][demos.mask[test_idx]]).max() / demos.mask[test_idx].sum()
+    assert perfect.option_match == 1.0 and constant.option_match == pytest.approx(share)
+    flat = stages._deterministic_policies(method(False), result, "patrol", demos)
+    assert [p.option_match for p in flat] == [None, None]

@@ -103,7 +103,10 @@ def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch, nll_be
     in the M-step, instead of the exact ones."""
     log_pi_h, log_beta, log_cont, mean, log_std = _model(cfg, batch.act.shape[-1]).apply(params, normalizer(batch.obs))
     act = batch.act[..., None, :]
-    log_emit = beta_weighted_log_prob(act, mean, log_std, nll_beta) if nll_beta else gaussian_log_prob(act, mean, log_std)
+    if nll_beta:
+        log_emit = beta_weighted_log_prob(act, mean, log_std, nll_beta)
+    else:
+        log_emit = gaussian_log_prob(act, mean, log_std)
     return jax.vmap(joint_chain)(log_pi_h, log_beta, log_cont, log_emit)
 
 
