@@ -54,18 +54,24 @@ def instance(family: str, k: int, n: int, t: int, seed: int):
     return synthetic.GENERATORS[family](num_trajectories=n, horizon=t, num_modes=k, seed=1000 * seed + 7, **dur)
 
 
-def oracle_recovery(ds, test_idx) -> float:
-    test = ds.subset(test_idx)
-    log_emit = synthetic.oracle_log_emit(test)
+def oracle_schedule(ds) -> tuple[np.ndarray, np.ndarray]:
+    """(log_init [K], log_trans [K, K]), float32: the generator's schedule as a Markov chain, a
+    uniform first mode and a stay of 1 - 1/mean duration, the rest spread over the other modes."""
     prm = ds.meta["params"]
     k = prm["num_modes"]
     stay = 1.0 - 2.0 / (prm["min_duration"] + prm["max_duration"])
     trans = np.full((k, k), (1.0 - stay) / max(k - 1, 1))
     np.fill_diagonal(trans, stay if k > 1 else 1.0)
-    t = test.horizon
-    log_trans = np.broadcast_to(np.log(trans), (t, k, k))
+    return np.full(k, -np.log(k), np.float32), np.log(trans).astype(np.float32)
+
+
+def oracle_recovery(ds, test_idx) -> float:
+    test = ds.subset(test_idx)
+    log_emit = synthetic.oracle_log_emit(test)
+    log_init, log_trans = oracle_schedule(ds)
+    log_trans = np.broadcast_to(log_trans, (test.horizon,) + log_trans.shape)
     path = jax.vmap(inference.viterbi, in_axes=(None, None, 0, 0))(
-        np.full(k, -np.log(k), np.float32), log_trans.astype(np.float32), log_emit.astype(np.float32), test.mask)
+        log_init, log_trans, log_emit.astype(np.float32), test.mask)
     return option_recovery(np.asarray(path), test.mode, test.mask)["accuracy"]
 
 

@@ -55,13 +55,9 @@ def probe(k: int, n: int, seed: int) -> dict:
         path = np.asarray(_viterbi(log_init, log_trans, log_emit, mask))
         return option_recovery(path, test.mode, test.mask)["accuracy"]
 
-    prm = ds.meta["params"]
-    stay = 1.0 - 2.0 / (prm["min_duration"] + prm["max_duration"])
-    trans = np.full((k, k), (1.0 - stay) / max(k - 1, 1))
-    np.fill_diagonal(trans, stay)
-    shape = (test.num_trajectories, test.horizon, k, k)
-    oracle_trans = jnp.broadcast_to(jnp.log(trans).astype(jnp.float32), shape)
-    oracle_init = jnp.full((test.num_trajectories, k), -np.log(k), jnp.float32)
+    log_init, log_trans = bench_recovery.oracle_schedule(ds)
+    oracle_trans = jnp.broadcast_to(log_trans, (test.num_trajectories, test.horizon, k, k))
+    oracle_init = jnp.broadcast_to(log_init, (test.num_trajectories, k))
     oracle_emit = jnp.asarray(synthetic.oracle_log_emit(test), jnp.float32)
     # The heads' log-densities of the motion (u = the first two action entries) and of the command z.
     _, mean, log_std = heads(result.cfg, ds.act_dim, result.member(0), result.normalizer, jnp.asarray(test.obs))
