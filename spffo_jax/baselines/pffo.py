@@ -101,8 +101,16 @@ def chains(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch, nll_be
     """The joint chains of a batch (leading batch axis on every field); with `nll_beta` > 0 their
     emissions are the beta-weighted log-densities (models.beta_weighted_log_prob), which Q weighs
     in the M-step, instead of the exact ones."""
-    log_pi_h, log_beta, log_cont, mean, log_std = _model(cfg, batch.act.shape[-1]).apply(params, normalizer(batch.obs))
-    act = batch.act[..., None, :]
+    return _chains_of(_heads(cfg, params, normalizer, batch), batch.act, nll_beta)
+
+
+def _heads(cfg: Config, params, normalizer: Normalizer, batch: DemoBatch):
+    return _model(cfg, batch.act.shape[-1]).apply(params, normalizer(batch.obs))
+
+
+def _chains_of(heads, act, nll_beta: float = 0.0) -> ChainPotentials:
+    log_pi_h, log_beta, log_cont, mean, log_std = heads
+    act = act[..., None, :]
     if nll_beta:
         log_emit = beta_weighted_log_prob(act, mean, log_std, nll_beta)
     else:
@@ -146,11 +154,12 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     model = _model(cfg, ds.act_dim)
 
     def loss(params, b, key):
-        chain = chains(cfg, params, normalizer, b)
+        heads = _heads(cfg, params, normalizer, b)  # once: the E-step's chain and Q's share them
+        chain = _chains_of(heads, b.act)
         smoother = jax.vmap(_smoother(cfg, b.mask.shape[-1]))
         post = smoother(*jax.tree.map(jax.lax.stop_gradient, chain), b.mask)  # E-step, no gradient
         if cfg.nll_beta:  # Q weighs the beta-weighted emissions; the E-step above used the exact ones
-            chain = chains(cfg, params, normalizer, b, cfg.nll_beta)
+            chain = _chains_of(heads, b.act, cfg.nll_beta)
         q = jax.vmap(expected_log_likelihood)(chain, post)
         return -jnp.sum(q) / jnp.maximum(jnp.sum(b.mask), 1)
 
