@@ -12,7 +12,7 @@ bookkeeping (``envs.pointmass.episode_success``). Every result is appended to
 OUT/stages_runs.jsonl, and OUT/stages.md (one row per method, one column per task, success in
 percent as mean ± std over seeds) is rewritten from all of its lines, so methods can be run
 in separate invocations; each method's first-seed paths are kept in OUT/stages_paths/ and
-``--figure`` draws OUT/stages_paths.png from all of them.
+``--figure`` draws OUT/stages_paths.png from all of them (both in experiments/stages_figure.py).
 
 A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
 seed]``; the learners of spffo_jax.methods enter through ``registry``. The flat policy must do
@@ -43,6 +43,8 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, spffo, summary  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
 from spffo_jax.metrics import option_recovery  # noqa: E402
+
+from experiments import stages_figure  # noqa: E402
 
 
 class Data(NamedTuple):
@@ -218,7 +220,7 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                 if seed == seeds[0]:
                     rollouts[(name, task)] = jax.tree.map(np.asarray, out)
                     if runs_path is not None:
-                        save_paths(runs_path.parent, name, task, rollouts[(name, task)])
+                        stages_figure.save_paths(runs_path.parent, name, task, rollouts[(name, task)])
             results[name][task] = rates
             wall = time.perf_counter() - t0
             log(f"{task:7s} {name:26s} success {100 * np.mean(rates):5.1f} ± {100 * np.std(rates):4.1f} %  "
@@ -333,91 +335,6 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
     path.write_text("\n".join(text))
 
 
-MAX_PATHS = 12
-PATH_INFO = ("stage", "visits", "prefix", "success")  # the env bookkeeping the figure reads, where the task has it
-
-
-def _paths_file(out: Path, name: str, task: str) -> Path:
-    slug = "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
-    return out / "stages_paths" / f"{task}__{slug}.npz"
-
-
-def save_paths(out: Path, name: str, task: str, rollout) -> None:
-    """The first MAX_PATHS episodes of one method's first seed (positions, mask and the env's
-    bookkeeping the figure reads), so that a figure can join methods run in separate invocations."""
-    path = _paths_file(out, name, task)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    keep = {k: np.asarray(rollout.info[k])[:MAX_PATHS] for k in PATH_INFO if k in rollout.info}  # cue counts no visits
-    np.savez_compressed(path, xy=np.asarray(rollout.obs)[:MAX_PATHS, :, :2].astype(np.float32),
-                        mask=np.asarray(rollout.mask)[:MAX_PATHS], **keep)
-
-
-def load_paths(out: Path, tasks) -> dict:
-    """{(method, task): rollout-like namespace} of every method with stored paths, in METHODS' order."""
-    from types import SimpleNamespace
-
-    found = {}
-    for task in tasks:
-        for name in METHODS:
-            path = _paths_file(out, name, task)
-            if path.exists():
-                z = np.load(path)
-                found[(name, task)] = SimpleNamespace(obs=z["xy"], mask=z["mask"], info={k: z[k] for k in PATH_INFO if k in z})
-    return found
-
-
-def figure(path: Path, rollouts: dict, tasks, max_paths: int = MAX_PATHS) -> None:
-    """One row per task, one column per method with stored paths: recorded paths over the maze."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colours = ["tab:blue", "tab:orange", "tab:green"]
-    methods = [m for m in METHODS if any((m, t) in rollouts for t in tasks)]
-    fig, axes = plt.subplots(len(tasks), len(methods), figsize=(3.2 * len(methods), 3.6 * len(tasks)),
-                             squeeze=False)
-    for r, task in enumerate(tasks):
-        env = envs.make(task)
-        maze, cyclic = env.maze, isinstance(env, patrol.Patrol)  # patrol and its variants: targets in a cycle
-        for c, name in enumerate(methods):
-            ax = axes[r, c]
-            if (name, task) not in rollouts:  # no stored paths: say so rather than draw an empty maze
-                ax.text(0.5, 0.5, f"{name}\nno stored paths", ha="center", va="center", fontsize=8, color="0.5",
-                        transform=ax.transAxes)
-                ax.set_axis_off()
-                continue
-            for k, end in enumerate(maze.ends):
-                ax.plot([maze.junction[0], end[0]], [maze.junction[1], end[1]], color="0.85", lw=6, zorder=0)
-                ax.add_patch(plt.Circle(end, 0.1, color=colours[k], alpha=0.25))
-                ax.annotate(("T" if cyclic else "G") + str(k), end + [0.0, 0.13], ha="center")
-            ax.plot([0, 0], [0, maze.junction[1]], color="0.85", lw=6, zorder=0)
-            out = rollouts[(name, task)]
-            stage = out.info["stage"]
-            if cyclic:  # one episode, coloured by the stage it is in
-                xy, m = out.obs[0, :, :2], out.mask[0]
-                for t in range(int(m.sum()) - 1):
-                    ax.plot(xy[t:t + 2, 0], xy[t:t + 2, 1], color=colours[int(stage[0, t])], lw=1)
-                ax.set_title(f"{name}\nvisits {out.info['visits'][0, -1]}, in order {out.info['prefix'][0, -1]}",
-                             fontsize=8)
-            else:  # several trials, each coloured by its cue
-                for e in range(min(max_paths, len(stage))):
-                    n = int(out.mask[e].sum())
-                    ax.plot(out.obs[e, :n, 0], out.obs[e, :n, 1], color=colours[int(stage[e, 0])], lw=0.8)
-                ok = pointmass.episode_success(out.info, out.mask)
-                ax.set_title(f"{name}\n{int(ok.sum())}/{len(ok)} reached the cued goal", fontsize=8)
-            ax.set_aspect("equal")
-            ax.set_xlim(-0.6, 0.6)
-            ax.set_ylim(-0.2, 2.05)
-            ax.set_xticks([])
-            ax.set_yticks([])
-        axes[r, 0].set_ylabel(f"{task} (colour: true stage)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", choices=STAGED_NAMES, default=list(STAGED_NAMES))
@@ -462,9 +379,9 @@ def main(argv=None) -> int:
     everything = read_runs(out / "stages_runs.jsonl")
     write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts, run_settings(out / "stages_runs.jsonl"))
     if opts.figure:
-        paths = load_paths(out, opts.tasks)
+        paths = stages_figure.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows
-        figure(out / "stages_paths.png", paths, drawn)
+        stages_figure.figure(out / "stages_paths.png", paths, drawn, list(METHODS))
     print("\n".join(table(everything, list(STAGED_NAMES))))
     return 0
 

@@ -342,7 +342,7 @@ def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_pat
     in METHODS' order, whichever invocation ran it."""
     from types import SimpleNamespace
 
-    from experiments import stages
+    from experiments import stages, stages_figure
 
     rng = np.random.default_rng(0)
 
@@ -353,15 +353,15 @@ def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_pat
                                info=info)
 
     spffo_run, bc_run = rollout(), rollout()
-    stages.save_paths(tmp_path, "SPFFO", "patrol", spffo_run)  # one invocation
-    stages.save_paths(tmp_path, "BC", "patrol", bc_run)  # another
-    found = stages.load_paths(tmp_path, ["patrol", "cue"])
+    stages_figure.save_paths(tmp_path, "SPFFO", "patrol", spffo_run)  # one invocation
+    stages_figure.save_paths(tmp_path, "BC", "patrol", bc_run)  # another
+    found = stages_figure.load_paths(tmp_path, ["patrol", "cue"], list(stages.METHODS))
     assert list(found) == [("BC", "patrol"), ("SPFFO", "patrol")]
     got = found[("SPFFO", "patrol")]
-    assert got.obs.shape == (stages.MAX_PATHS, 30, 2)  # positions of the first MAX_PATHS episodes only
-    np.testing.assert_allclose(got.obs, spffo_run.obs[:stages.MAX_PATHS, :, :2], rtol=1e-6)
-    np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages.MAX_PATHS])
-    stages.figure(tmp_path / "paths.png", found, ["patrol"])
+    assert got.obs.shape == (stages_figure.MAX_PATHS, 30, 2)  # positions of the first MAX_PATHS episodes only
+    np.testing.assert_allclose(got.obs, spffo_run.obs[:stages_figure.MAX_PATHS, :, :2], rtol=1e-6)
+    np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages_figure.MAX_PATHS])
+    stages_figure.figure(tmp_path / "paths.png", found, ["patrol"], list(stages.METHODS))
     assert (tmp_path / "paths.png").stat().st_size > 10_000
 
 
