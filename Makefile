@@ -76,7 +76,7 @@ bench: ## E-step and EM-step benchmark: results/bench_inference_<cpu,gpu>.{json,
 bench-envs: ## env steps/s of the nine tasks: results/bench_envs_<cpu,gpu>.md
 	$(PY) experiments/bench_envs.py --out results $(BENCH_ARGS)
 
-bench-recovery: ## option recovery of the default fit on generated non-Markov problems: results/recovery.md
+bench-recovery: ## option recovery of the default fit on generated non-Markov problems: results/recovery.{md,png}
 	$(PY) experiments/bench_recovery.py --out results $(BENCH_ARGS)
 
 demos: ## regenerate the demonstrations from data/experts (TASKS="biped ant" for a subset)

@@ -19,7 +19,8 @@ is scored on the held-out demos: recovery accuracy (options matched to modes), N
 log-likelihood, wall time. Goal: >= 0.9 recovery on >= 90% of identifiable instances.
 
 Every finished instance is a line of OUT/recovery_runs.jsonl (with the machine and commit), so a
-killed run resumes where it stopped, and the table is rewritten from all lines each time.
+killed run resumes where it stopped, and the table is rewritten from all lines each time;
+OUT/recovery.png draws each instance's recovery beside its labelled model's, at the end.
 """
 
 from __future__ import annotations
@@ -186,6 +187,51 @@ def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()
     path.write_text("\n".join(md))
 
 
+def figure(rows: list[dict], path: Path) -> None:
+    """The distribution behind the table: one panel per family, one column of dots per cell (K, N,
+    T), each dot an instance's recovery by the default fit (filled: identifiable; open: not), with
+    the labelled model's recovery of the same instance beside it (grey) and the goal's 0.9."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    families = [f for f in FAMILIES if any(r["family"] == f for r in rows)]
+    fig, axes = plt.subplots(1, len(families), figsize=(4.2 * len(families), 3.6), squeeze=False, sharey=True)
+    labelled = set()  # each legend entry once
+
+    def once(name):
+        if name in labelled:
+            return None
+        labelled.add(name)
+        return name
+
+    for ax, fam in zip(axes[0], families):
+        cells = sorted({cell_key(r) for r in rows if r["family"] == fam})
+        for x, cell in enumerate(cells):
+            g = sorted((r for r in rows if cell_key(r) == cell), key=lambda r: r["instance"])
+            dx = np.linspace(-0.12, 0.12, len(g))
+            ok = np.array([r["oracle"] >= IDENTIFIABLE for r in g])
+            rec = np.array([r["recovery"] for r in g])
+            ax.scatter((x + dx)[ok], rec[ok], s=18, color="tab:blue", zorder=3,
+                       label=once("default fit (identifiable)") if ok.any() else None)
+            ax.scatter((x + dx)[~ok], rec[~ok], s=18, facecolors="none", edgecolors="tab:blue", zorder=3,
+                       label=once("default fit (not identifiable)") if (~ok).any() else None)
+            lab = [(x + 0.3 + d, r["labelled"]) for d, r in zip(dx, g) if "labelled" in r]
+            if lab:
+                ax.scatter(*zip(*lab), s=12, marker="s", color="0.6", zorder=2,
+                           label=once("labelled model"))
+        ax.axhline(0.9, color="tab:red", lw=0.8, ls="--")
+        ax.set_xticks(range(len(cells)), [f"K={c[1]}\nN={c[2]}\nT={c[3]}" for c in cells], fontsize=7)
+        ax.set_title(fam, fontsize=9)
+        ax.set_ylim(min(0.3, min(r["recovery"] for r in rows) - 0.05), 1.03)
+    axes[0, 0].set_ylabel("option recovery (held-out)")
+    fig.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.06, 0.25))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def read_rows(path: Path) -> list[dict]:
     """The finished instances; a last line cut by a kill (a timeout mid-write) is skipped and redone."""
     rows = []
@@ -284,6 +330,8 @@ def main(argv=None) -> int:
     if num_shards > 1:
         rows = read_rows(runs_file)
     write([r for r in rows if current(r)], out / "recovery.md", earlier=[r for r in rows if not current(r)])
+    if any(current(r) for r in rows):
+        figure([r for r in rows if current(r)], out / "recovery.png")
     return 0
 
 

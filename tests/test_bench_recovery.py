@@ -1,0 +1,48 @@
+"""The recovery benchmark's report: what its headline counts, and the figure drawn from the same rows."""
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import bench_recovery  # noqa: E402
+
+
+def _row(family, k, instance, recovery, oracle, labelled):
+    return {"family": family, "K": k, "N": 16, "T": 100, "instance": instance, "restarts": 4, "init": "linear_hmm",
+            "warmup": 1000, "oracle": oracle, "recovery": recovery, "labelled": labelled, "wall_s": 10.0,
+            "epochs": 100, "device": "cpu", "commit": "abc1234"}
+
+
+ROWS = [_row("point_mass", 2, 0, 1.00, 1.00, 1.00),
+        _row("point_mass", 2, 1, 0.95, 1.00, 0.99),
+        _row("hidden_stage", 2, 0, 0.80, 0.97, 0.85),  # identifiable by the oracle, the labelled model misses
+        _row("hidden_stage", 2, 1, 0.92, 0.97, 0.93),
+        _row("hidden_stage", 2, 2, 0.50, 0.60, 0.55)]  # not identifiable: counted by neither criterion
+
+
+def test_the_headline_counts_each_criterion_over_its_own_instances(tmp_path):
+    """Oracle criterion: 3 of the 4 identifiable instances reach 0.9; labelled criterion: all 3
+    whose labelled model reaches 0.9 do. The table has one row per cell with both counts."""
+    bench_recovery.write(ROWS, tmp_path / "recovery.md")
+    text = (tmp_path / "recovery.md").read_text()
+    assert "Measured: 3/4 (75%); on the instances whose labelled model reaches 0.9: 3/3 (100%)." in text
+    assert "| hidden_stage | 2 | 16 | 100 | 3 | 2 | 0.740 | 0.500 | 1/2 | 0.847 | 0.777 | 1/1 | 10 |" in text
+    assert "| point_mass | 2 | 16 | 100 | 2 | 2 | 0.975 | 0.950 | 2/2 | 1.000 | 0.995 | 2/2 | 10 |" in text
+
+
+def test_table_only_draws_the_figure_from_the_runs_file_and_fits_nothing(tmp_path):
+    from spffo_jax import spffo, warm_start
+
+    cfg = spffo.Config()  # rows of the default configuration are the table's; an earlier one's are listed apart
+    rows = [dict(r, restarts=cfg.restarts, init=cfg.init, warmup=cfg.label_warmup_steps,
+                 linear_hmm_inits=warm_start.LINEAR_HMM_INITS) for r in ROWS]
+    earlier = dict(ROWS[0], init="random", warmup=200, recovery=0.2)
+    runs = tmp_path / "recovery_runs.jsonl"
+    runs.write_text("".join(json.dumps(r) + "\n" for r in [*rows, earlier]))
+    assert bench_recovery.main(["--out", str(tmp_path), "--table-only"]) == 0
+    text = (tmp_path / "recovery.md").read_text()
+    assert "(5 instances;" in text and "Measured: 3/4 (75%)" in text
+    assert "- restarts 4, init random, warm-up 200: 1 instances" in text
+    assert (tmp_path / "recovery.png").stat().st_size > 10_000
+    assert runs.read_text().count("\n") == len(rows) + 1  # nothing was fitted or appended
