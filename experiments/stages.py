@@ -12,7 +12,7 @@ bookkeeping (``envs.pointmass.episode_success``). Every result is appended to
 OUT/stages_runs.jsonl, and OUT/stages.md (one row per method, one column per task, success in
 percent as mean ± std over seeds) is rewritten from all of its lines, so methods can be run
 in separate invocations; each method's first-seed paths are kept in OUT/stages_paths/ and
-``--figure`` draws OUT/stages_paths.png from all of them (both in experiments/stages_figure.py).
+``--figure`` draws OUT/stages_paths.png from all of them (both in experiments/stages_report.py).
 
 A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
 seed]``; the learners of spffo_jax.methods enter through ``registry``. The flat policy must do
@@ -43,8 +43,9 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax import methods, spffo, summary  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
 from spffo_jax.metrics import option_recovery  # noqa: E402
+from spffo_jax.observability import mode_observability  # noqa: E402
 
-from experiments import stages_figure  # noqa: E402
+from experiments import stages_report  # noqa: E402
 
 
 class Data(NamedTuple):
@@ -60,6 +61,8 @@ class Policy(NamedTuple):
     params: Any
     init_carry: Callable | None
     option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
+    # ... and how well the current observation alone predicts those options (options_observability)
+    option_observability: dict | None = None
 
 
 def expert(task, data: Data, seeds, opts) -> list[Policy]:
@@ -88,18 +91,33 @@ def oracle(task, data: Data, seeds, opts) -> list[Policy]:
     return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
 
 
+def options_observability(method, result, demos: D.Demonstrations, index: int) -> dict:
+    """How well the current observation alone predicts a fit's options: its Viterbi options on
+    every demo as the mode of `observability.mode_observability` (held-out accuracy of a
+    classifier from one observation, against the majority rate). Options near 1 carry what the
+    state already tells, which a flat policy knows too; options that carry the stage sit where
+    the stage does (patrol's next target: 0.47 against a majority of 0.34, its card)."""
+    options = np.asarray(method.segment(result, demos, index))
+    rates = mode_observability(dataclasses.replace(demos, mode=np.where(demos.mask, options, 0)))
+    return {"accuracy": rates["accuracy"], "majority": rates["majority"]}
+
+
 def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> list[Policy]:
     """One Policy per fitted seed of `result`: the method's deterministic variant in the task's env,
     with, for a method with options, how well its options on the held-out demos match the stage
-    success needs (OPTION_LABELS: the next target, the cue), after matching options to stages."""
+    success needs (OPTION_LABELS: the next target, the cue), after matching options to stages,
+    and how well the observation alone predicts them (options_observability)."""
     init_carry, policy_fn = method.policies(result)["deterministic"]
     test = demos.subset(result.test_indices)
-    match = [None] * len(result.seeds)
+    seeds = range(len(result.seeds))
+    match, observability = [None] * len(seeds), [None] * len(seeds)
     if method.has_options and task in OPTION_LABELS:
         match = [option_recovery(np.asarray(method.segment(result, test, i)), OPTION_LABELS[task](test),
-                                 test.mask)["accuracy"] for i in range(len(result.seeds))]
-    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i])
-            for i in range(len(result.seeds))]
+                                 test.mask)["accuracy"] for i in seeds]
+    if method.has_options:
+        observability = [options_observability(method, result, demos, i) for i in seeds]
+    return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
+                   observability[i]) for i in seeds]
 
 
 def registry(key: str) -> Callable[..., list[Policy]]:
@@ -214,13 +232,14 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
             t0 = time.perf_counter()
             policies = METHODS[name](task, data, seeds, opts)
             rates, matches = [], [p.option_match for p in policies]
+            observability = [p.option_observability for p in policies]
             for seed, policy in zip(seeds, policies):
                 rate, out = evaluate(policy, opts.episodes, seed, trajectory=True)
                 rates.append(rate)
                 if seed == seeds[0]:
                     rollouts[(name, task)] = jax.tree.map(np.asarray, out)
                     if runs_path is not None:
-                        stages_figure.save_paths(runs_path.parent, name, task, rollouts[(name, task)])
+                        stages_report.save_paths(runs_path.parent, name, task, rollouts[(name, task)])
             results[name][task] = rates
             wall = time.perf_counter() - t0
             log(f"{task:7s} {name:26s} success {100 * np.mean(rates):5.1f} ± {100 * np.std(rates):4.1f} %  "
@@ -231,10 +250,11 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "episodes": opts.episodes, "max_epochs": opts.max_epochs,
                                              "option_window": opts.option_window, "wall_s": wall,
                                              "nll_beta": nll_beta_of(name, opts), "option_match": match,
+                                             "option_observability": obs,
                                              **({"min_dwell": DWELL_PRIOR[task], "init": DWELL_INIT}
                                                 if name == DWELL else {}),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
-                                 + "\n" for seed, r, match in zip(seeds, rates, matches))
+                                 + "\n" for seed, r, match, obs in zip(seeds, rates, matches, observability))
     return results, rollouts
 
 
@@ -247,92 +267,6 @@ NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL,
 def nll_beta_of(name: str, opts) -> float | None:
     """The nll_beta a row's fit trained with (None: the expert, and learners without the field)."""
     return opts.nll_beta if name in NLL_BETA_ROWS else None
-
-
-def _latest_lines(path: Path) -> dict:
-    """{(method, task, seed): its last line in `path`}: a later line replaces an earlier one."""
-    latest = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                latest[(r["method"], r["task"], r["seed"])] = r
-    return latest
-
-
-def read_runs(path: Path) -> dict:
-    """{method: {task: [success per seed]}} from every line of `path` (a later line for the same
-    (task, method, seed) replaces an earlier one), in METHODS' order."""
-    latest = _latest_lines(path)
-    out = {}
-    for name in METHODS:
-        for (m, task, _), r in sorted(latest.items(), key=lambda kv: kv[0][2]):
-            if m == name:
-                out.setdefault(name, {}).setdefault(task, []).append(r["success"])
-    return out
-
-
-def run_settings(path: Path) -> dict:
-    """{(method, task): (sorted nll_beta values of its latest lines (lines before the field: 0.0),
-    their option matches in seed order, where recorded)}."""
-    betas, matches = {}, {}
-    for (m, task, _), r in sorted(_latest_lines(path).items(), key=lambda kv: kv[0][2]):
-        betas.setdefault((m, task), set()).add(r.get("nll_beta", 0.0 if m != "Expert" else None))
-        if r.get("option_match") is not None:
-            matches.setdefault((m, task), []).append(r["option_match"])
-    return {k: (sorted(v, key=lambda b: -1 if b is None else b), matches.get(k, [])) for k, v in betas.items()}
-
-
-def table(results: dict, tasks) -> list[str]:
-    lines = ["| method | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
-    for name, per_task in results.items():
-        cells = [f"{100 * np.mean(per_task[t]):.1f} ± {100 * np.std(per_task[t]):.1f}" if t in per_task else ""
-                 for t in tasks]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None = None) -> None:
-    settings = settings or {}
-
-    def beta(name, t):
-        values = [b for b in settings.get((name, t), ([], []))[0] if b is not None]
-        return f", nll_beta {' and '.join(f'{b:g}' for b in values)}" if values else ""
-
-    def match(name, t):
-        values = settings.get((name, t), ([], []))[1]
-        return f"; options match the stage {', '.join(f'{m:.2f}' for m in values)}" if values else ""
-
-    per_seed = [f"- {name}, {t}: " + ", ".join(f"{100 * r:.1f}" for r in rates)
-                + f" ({len(rates)} seeds{beta(name, t)}{match(name, t)})"
-                for name, per_task in results.items() for t, rates in per_task.items()]
-    text = ["# Success on the staged memory tasks", "",
-            "Written by `experiments/stages.py` from every run recorded in `stages_runs.jsonl` (one line per "
-            "task, method and seed, with its commit, device and date). Success in percent of the MJX episodes "
-            "of each seed, mean ± std over the seeds listed below. Patrol: the first 4 target visits are each the "
-            "successor in the cycle of the one before (the first visit is free: no history decides it; "
-            "`envs/patrol.py`); cue: the first goal reached is the cued one (`envs/cue.py`); patrol_signal: patrol's "
-            "rule, on patrol with the expert's next target also written in two action entries that move nothing and "
-            "are not observed (`envs/patrol_signal.py`). "
-            "BC sees the observation only; the oracle is the same BC given the true stage as a one-hot, trained on "
-            "the Markov control demos and acting with the env's own stage; the expert's seeds differ only in the "
-            "episodes. BC and the oracle: `spffo_jax.baselines.bc` (policy (64, 64), Adam 3e-4) trained on "
-            f"{opts.train_window or 'whole'}-step pieces. The methods with options (SPFFO, SPFFO plain EM, PFFO) "
-            "have one option per stage (K = 3) and act with their deterministic policy (the filtered option's mean "
-            "action); HIPS with its own segmentation. The diagnostic row is SPFFO's model fitted with its options "
-            "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`; on cue the cue), acting without "
-            "them as SPFFO does. The dwell row is SPFFO with a prior on how long the hidden variable lasts "
-            "(`Config.min_dwell`: on cue 1000 steps, no switch within a trial) and the matching warm start "
-            f"(`init = \"{DWELL_INIT}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
-            "The per-seed list names the nll_beta of each fit (its training loss weighs each "
-            "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
-            "beta_weighted_log_prob`; 0 is maximum likelihood) and, for the fits with options run since the field "
-            "was recorded, how well their Viterbi options on the held-out demos match the stage success needs (the "
-            "next target on patrol, the cue on cue; `metrics.option_recovery`, per seed). Epochs and pieces per run "
-            "are in `stages_runs.jsonl`.", "",
-            *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(text))
 
 
 def main(argv=None) -> int:
@@ -376,13 +310,14 @@ def main(argv=None) -> int:
     if not opts.table_only:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
-    everything = read_runs(out / "stages_runs.jsonl")
-    write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts, run_settings(out / "stages_runs.jsonl"))
+    everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
+    stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
+                                 stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT)
     if opts.figure:
-        paths = stages_figure.load_paths(out, opts.tasks, list(METHODS))
+        paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows
-        stages_figure.figure(out / "stages_paths.png", paths, drawn, list(METHODS))
-    print("\n".join(table(everything, list(STAGED_NAMES))))
+        stages_report.figure(out / "stages_paths.png", paths, drawn, list(METHODS))
+    print("\n".join(stages_report.table(everything, list(STAGED_NAMES))))
     return 0
 
 

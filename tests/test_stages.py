@@ -8,6 +8,7 @@ a module-scoped cache of its results.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 import types
@@ -258,7 +259,7 @@ def test_cards_only_updates_observability_and_nothing_else(tmp_path):
 
 
 def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
-    from experiments import stages
+    from experiments import stages, stages_report
 
     path = tmp_path / "stages_runs.jsonl"
     lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.25},
@@ -267,10 +268,10 @@ def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
              {"task": "cue", "method": "SPFFO", "seed": 3, "success": 1.0},
              {"task": "cue", "method": "Expert", "seed": 0, "success": 1.0}]
     path.write_text("".join(json.dumps(x) + "\n" for x in lines))
-    runs = stages.read_runs(path)
+    runs = stages_report.read_runs(path, list(stages.METHODS))
     assert list(runs) == ["Expert", "BC", "SPFFO"]  # METHODS' order, not the file's
     assert runs["BC"] == {"patrol": [0.5, 0.75]} and runs["SPFFO"] == {"cue": [1.0]}
-    rows = stages.table(runs, ["patrol", "cue"])
+    rows = stages_report.table(runs, ["patrol", "cue"])
     assert rows[0] == "| method | patrol | cue |"
     assert "| BC | 62.5 ± 12.5 |  |" in rows and "| SPFFO |  | 100.0 ± 0.0 |" in rows
 
@@ -283,13 +284,19 @@ def test_stages_per_seed_list_names_each_fits_nll_beta(tmp_path):
              {"task": "patrol_signal", "method": "BC", "seed": 0, "success": 0.0, "nll_beta": 0.5},
              {"task": "patrol_signal", "method": "Expert", "seed": 0, "success": 1.0, "nll_beta": None},
              {"task": "cue", "method": "PFFO", "seed": 1, "success": 0.0, "nll_beta": 0.5, "option_match": 0.25},
-             {"task": "cue", "method": "PFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.5}]
+             {"task": "cue", "method": "PFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.5},
+             {"task": "patrol", "method": "SPFFO", "seed": 1, "success": 0.0, "nll_beta": 0.5, "option_match": 0.4,
+              "option_observability": {"accuracy": 0.85, "majority": 0.4}},
+             {"task": "patrol", "method": "SPFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.3,
+              "option_observability": {"accuracy": 0.95, "majority": 0.5}}]
     (tmp_path / "stages_runs.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
     assert "- BC, patrol: 0.0 (1 seeds, nll_beta 0)" in text and "- BC, patrol_signal: 0.0 (1 seeds, nll_beta 0.5)" in text
     assert "- Expert, patrol_signal: 100.0 (1 seeds)" in text
     assert "- PFFO, cue: 0.0, 0.0 (2 seeds, nll_beta 0.5; options match the stage 0.50, 0.25)" in text  # seed order
+    assert ("- SPFFO, patrol: 0.0, 0.0 (2 seeds, nll_beta 0.5; options match the stage 0.30, 0.40; the observation "
+            "predicts the options at 0.95, 0.85 (majority 0.50, 0.40))") in text
     opts = types.SimpleNamespace(nll_beta=0.5)
     assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) == 0.5
     assert stages.nll_beta_of("HIPS", opts) is None
@@ -309,11 +316,11 @@ def test_stages_table_only_rewrites_the_table_from_the_runs_file_and_fits_nothin
 
 @pytest.mark.slow
 def test_stages_runs_the_expert_end_to_end(tmp_path):
-    from experiments import stages
+    from experiments import stages, stages_report
 
     assert stages.main(["--tasks", "cue", "--methods", "Expert", "--seeds", "0", "--episodes", "2",
                         "--out", str(tmp_path)]) == 0
-    runs = stages.read_runs(tmp_path / "stages_runs.jsonl")
+    runs = stages_report.read_runs(tmp_path / "stages_runs.jsonl", list(stages.METHODS))
     assert runs["Expert"]["cue"] == [1.0]  # the scripted expert reaches the cued goal
     assert "| Expert |" in (tmp_path / "stages.md").read_text()
 
@@ -342,7 +349,7 @@ def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_pat
     in METHODS' order, whichever invocation ran it."""
     from types import SimpleNamespace
 
-    from experiments import stages, stages_figure
+    from experiments import stages, stages_report
 
     rng = np.random.default_rng(0)
 
@@ -353,15 +360,15 @@ def test_stored_paths_join_methods_of_separate_invocations_in_one_figure(tmp_pat
                                info=info)
 
     spffo_run, bc_run = rollout(), rollout()
-    stages_figure.save_paths(tmp_path, "SPFFO", "patrol", spffo_run)  # one invocation
-    stages_figure.save_paths(tmp_path, "BC", "patrol", bc_run)  # another
-    found = stages_figure.load_paths(tmp_path, ["patrol", "cue"], list(stages.METHODS))
+    stages_report.save_paths(tmp_path, "SPFFO", "patrol", spffo_run)  # one invocation
+    stages_report.save_paths(tmp_path, "BC", "patrol", bc_run)  # another
+    found = stages_report.load_paths(tmp_path, ["patrol", "cue"], list(stages.METHODS))
     assert list(found) == [("BC", "patrol"), ("SPFFO", "patrol")]
     got = found[("SPFFO", "patrol")]
-    assert got.obs.shape == (stages_figure.MAX_PATHS, 30, 2)  # positions of the first MAX_PATHS episodes only
-    np.testing.assert_allclose(got.obs, spffo_run.obs[:stages_figure.MAX_PATHS, :, :2], rtol=1e-6)
-    np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages_figure.MAX_PATHS])
-    stages_figure.figure(tmp_path / "paths.png", found, ["patrol"], list(stages.METHODS))
+    assert got.obs.shape == (stages_report.MAX_PATHS, 30, 2)  # positions of the first MAX_PATHS episodes only
+    np.testing.assert_allclose(got.obs, spffo_run.obs[:stages_report.MAX_PATHS, :, :2], rtol=1e-6)
+    np.testing.assert_array_equal(got.info["stage"], spffo_run.info["stage"][:stages_report.MAX_PATHS])
+    stages_report.figure(tmp_path / "paths.png", found, ["patrol"], list(stages.METHODS))
     assert (tmp_path / "paths.png").stat().st_size > 10_000
 
 
@@ -391,8 +398,11 @@ def test_switch_events_count_followed_visits_and_unvisited_switches():
 def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stage():
     """The options scored are the method's own segmentation of the held-out demos, against the
     labels success needs: a segmentation that is the next target scores 1, a constant one its
-    share; a method without options records none."""
+    share; a method without options records none. Beside it, how well one observation predicts
+    the options: the next target's own observability (low: patrol's stage is hidden), and 1 for
+    a constant segmentation, which any classifier predicts."""
     from experiments import stages
+    from spffo_jax.observability import mode_observability
 
     demos = D.Demonstrations.load(Path(stages.REPO_ROOT) / "data" / "demos" / "patrol.npz")
     test_idx = np.arange(demos.num_trajectories)[-8:]
@@ -400,12 +410,18 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     result = types.SimpleNamespace(test_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))})
 
     def method(has_options):
-        segment = lambda res, ds, i: truth[test_idx] if i == 0 else np.zeros_like(truth[test_idx])  # noqa: E731
+        def segment(res, ds, i):  # seed 0 segments any demos as their next target, seed 1 as one option
+            labels = stages.OPTION_LABELS["patrol"](ds)
+            return labels if i == 0 else np.zeros_like(labels)
         return types.SimpleNamespace(has_options=has_options, segment=segment,
                                      policies=lambda res: {"deterministic": (None, None)})
 
     perfect, constant = stages._deterministic_policies(method(True), result, "patrol", demos)
     share = np.bincount(truth[test_idx][demos.mask[test_idx]]).max() / demos.mask[test_idx].sum()
     assert perfect.option_match == 1.0 and constant.option_match == pytest.approx(share)
+    hidden = mode_observability(dataclasses.replace(demos, mode=np.where(demos.mask, truth, 0)))
+    assert perfect.option_observability == {"accuracy": hidden["accuracy"], "majority": hidden["majority"]}
+    assert perfect.option_observability["accuracy"] < hidden["majority"] + 0.2  # the stage stays hidden
+    assert constant.option_observability == {"accuracy": 1.0, "majority": 1.0}
     flat = stages._deterministic_policies(method(False), result, "patrol", demos)
-    assert [p.option_match for p in flat] == [None, None]
+    assert [p.option_match for p in flat] == [None, None] and [p.option_observability for p in flat] == [None, None]
