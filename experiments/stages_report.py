@@ -120,8 +120,11 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
             "beta_weighted_log_prob`; 0 is maximum likelihood) and, for the fits with options run since the field "
             "was recorded, how well their Viterbi options on the held-out demos match the stage success needs (the "
-            "next target on patrol, the cue on cue; `metrics.option_recovery`, per seed). Epochs and pieces per run "
-            "are in `stages_runs.jsonl`.", "",
+            "next target on patrol, the cue on cue; `metrics.option_recovery`, per seed), and how well one "
+            "observation predicts those options (`stages.options_observability`: the held-out accuracy of a "
+            "classifier of the current observation, `observability.mode_observability`, against the majority rate; "
+            "near 1 for options the state already gives away, near the stage's own for options that carry it). "
+            "Epochs and pieces per run are in `stages_runs.jsonl`.", "",
             *table(results, tasks), "", "Per seed:", "", *per_seed, ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(text))
