@@ -91,13 +91,12 @@ def oracle(task, data: Data, seeds, opts) -> list[Policy]:
     return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
 
 
-def options_observability(method, result, demos: D.Demonstrations, index: int) -> dict:
-    """How well the current observation alone predicts a fit's options: its Viterbi options on
-    every demo as the mode of `observability.mode_observability` (held-out accuracy of a
-    classifier from one observation, against the majority rate). Options near 1 carry what the
-    state already tells, which a flat policy knows too; options that carry the stage sit where
-    the stage does (patrol's next target: 0.47 against a majority of 0.34, its card)."""
-    options = np.asarray(method.segment(result, demos, index))
+def options_observability(options: np.ndarray, demos: D.Demonstrations) -> dict:
+    """How well the current observation alone predicts a fit's options [N, T] on every demo: them
+    as the mode of `observability.mode_observability` (held-out accuracy of a classifier from one
+    observation, against the majority rate). Options near 1 carry what the state already tells,
+    which a flat policy knows too; options that carry the stage sit where the stage does
+    (patrol's next target: 0.47 against a majority of 0.34, its card)."""
     rates = mode_observability(dataclasses.replace(demos, mode=np.where(demos.mask, options, 0)))
     return {"accuracy": rates["accuracy"], "majority": rates["majority"]}
 
@@ -106,16 +105,18 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     """One Policy per fitted seed of `result`: the method's deterministic variant in the task's env,
     with, for a method with options, how well its options on the held-out demos match the stage
     success needs (OPTION_LABELS: the next target, the cue), after matching options to stages,
-    and how well the observation alone predicts them (options_observability)."""
+    and how well the observation alone predicts its options on every demo (options_observability).
+    Each seed's demos are segmented once; the held-out rows are taken from that."""
     init_carry, policy_fn = method.policies(result)["deterministic"]
     test = demos.subset(result.test_indices)
     seeds = range(len(result.seeds))
     match, observability = [None] * len(seeds), [None] * len(seeds)
-    if method.has_options and task in OPTION_LABELS:
-        match = [option_recovery(np.asarray(method.segment(result, test, i)), OPTION_LABELS[task](test),
-                                 test.mask)["accuracy"] for i in seeds]
     if method.has_options:
-        observability = [options_observability(method, result, demos, i) for i in seeds]
+        options = [np.asarray(method.segment(result, demos, i)) for i in seeds]
+        observability = [options_observability(o, demos) for o in options]
+        if task in OPTION_LABELS:
+            match = [option_recovery(o[np.asarray(result.test_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
+                     for o in options]
     return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
                    observability[i]) for i in seeds]
 

@@ -73,8 +73,7 @@ def table(results: dict, tasks) -> list[str]:
     return lines
 
 
-def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None = None,
-                   dwell_init: str = "piece_mixture") -> None:
+def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str) -> None:
     settings = settings or {}
 
     none = Settings([], [], [])
