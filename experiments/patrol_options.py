@@ -5,6 +5,7 @@
     .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 8000 # given, then EM
     .venv/bin/python experiments/patrol_options.py --options 9 --hidden 256 256    # more room
     .venv/bin/python experiments/patrol_options.py --task patrol_signal --init linear_hmm  # the default start
+    .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 8000 --min-std 0.3 --nll-beta 0.5
 
 Fits SPFFO (one seed, one initialisation) on data/demos/patrol.npz in 50-step pieces, optionally
 warm-started from option labels (`spffo.fit(init_labels=...)`, `Config.label_warmup_steps`):
@@ -88,6 +89,8 @@ def main(argv=None) -> int:
     p.add_argument("--task", choices=("patrol", "patrol_signal", "cue"), default="patrol")
     p.add_argument("--nll-beta", type=float, default=0.0, help="Config.nll_beta (experiments/stages.py uses 0.5)")
     p.add_argument("--min-dwell", type=float, default=None, help="Config.min_dwell (steps); default none")
+    p.add_argument("--min-std", type=float, default=None, help="Config.min_std, the floor of pi_L's std; default none")
+    p.add_argument("--restarts", type=int, default=1, help="Config.restarts (with --init, restart 0 starts there)")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
     if (a.labels == "none") != (warm == 0):
@@ -95,8 +98,8 @@ def main(argv=None) -> int:
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
     # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
     extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
-    cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=1, max_epochs=a.epochs,
-                       train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, **extra)
+    cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=a.restarts, max_epochs=a.epochs,
+                       train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, min_std=a.min_std, **extra)
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
                        init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
@@ -115,7 +118,7 @@ def main(argv=None) -> int:
                       "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
                       "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
                       "success": success, "deterministic_switches": switches, "episodes": a.episodes,
-                      "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "fit_s": round(fit_s),
+                      "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "min_std": a.min_std, "restarts": a.restarts, "fit_s": round(fit_s),
                       "commit": prov["commit"], "device": prov["device"]}))
     return 0
 

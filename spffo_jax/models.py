@@ -67,12 +67,14 @@ class OptionPolicy(nn.Module):
     `stay_bias` adds a prior for persistence to the logits of o_t = o_{t-1}: without
     termination variables, pi_H alone must express how long an option lasts, and a flat
     initial pi_H makes the first E-steps switch options every step.
+    `log_std_min` is the floor of the log-std (Config.min_std raises it).
     """
 
     num_options: int
     act_dim: int
     hidden_sizes: Sequence[int] = (64, 64)
     stay_bias: float = 2.0
+    log_std_min: float = LOG_STD_MIN
 
     @nn.compact
     def __call__(self, obs):
@@ -83,7 +85,7 @@ class OptionPolicy(nn.Module):
         log_pi_h = jax.nn.log_softmax(logits + stay, axis=-1)
         low = MLP(self.hidden_sizes, 2 * k * self.act_dim, name="low")(obs)
         mean, log_std = jnp.split(low.reshape(obs.shape[:-1] + (k, 2 * self.act_dim)), 2, axis=-1)
-        return log_pi_h, mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return log_pi_h, mean, jnp.clip(log_std, self.log_std_min, LOG_STD_MAX)
 
 
 def gaussian_log_prob(act: Float[Array, "... da"], mean: Float[Array, "... da"], log_std: Float[Array, "... da"]) -> Array:

@@ -27,7 +27,8 @@ from jaxtyping import Array, Float, Int
 
 from spffo_jax import constraints as cons, inference, loop, warm_start
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import ChainPotentials, Normalizer, OptionPolicy, beta_weighted_log_prob, chain_potentials
+from spffo_jax.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy, beta_weighted_log_prob,
+                              chain_potentials)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +94,16 @@ class Config:
     # the held-out score that early stopping and the restarts use is penalised for switching
     # more often than that (heldout_score), and init="piece_mixture" sorts D-step pieces.
     min_dwell: float | None = None
+    # A floor on every pi_L head's std, in action units; None keeps models.LOG_STD_MIN (e^-5).
+    # Why: with a scripted expert the likelihood pays log 2 per step for halving a std that
+    # is already far below any difference that matters, so EM spends its options on motion
+    # phases that fit the mean a little more precisely everywhere rather than on a hidden
+    # stage that changes the action a lot at a few steps. On patrol EM left the next-target
+    # options for phases (held-out 3.46 -> 4.78 per step); with the floor at 0.2-0.3 (the
+    # demos' action std is 0.21-0.29) the next-target options score higher than the options
+    # EM finds, and EM started there keeps them (results/README.md). The whole model uses it:
+    # E-step, M-step, held-out score and the stochastic policy.
+    min_std: float | None = None
 
     def __post_init__(self):
         checks = {
@@ -113,6 +124,7 @@ class Config:
             "init": self.init in warm_start.INITS,
             "nll_beta": 0.0 <= self.nll_beta <= 1.0,
             "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
+            "min_std": self.min_std is None or np.exp(LOG_STD_MIN) <= self.min_std < np.exp(LOG_STD_MAX),
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -154,7 +166,8 @@ class TrainState(NamedTuple):
 
 
 def make_model(cfg: Config, act_dim: int) -> OptionPolicy:
-    return OptionPolicy(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.stay_bias)
+    log_std_min = LOG_STD_MIN if cfg.min_std is None else float(np.log(cfg.min_std))
+    return OptionPolicy(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.stay_bias, log_std_min)
 
 
 def _optimizer(cfg: Config) -> optax.GradientTransformation:

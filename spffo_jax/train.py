@@ -55,6 +55,8 @@ class Args:
     no_usage_constraint: bool = cli.arg(False, help="switch the option-usage constraint off")
     min_dwell: float | None = cli.arg(help="dwell prior: the posterior's options last at least this many steps "
                                            "on average (a constraint; default none)", metavar="STEPS")
+    min_std: float | None = cli.arg(help="floor of every pi_L head's std, in action units (default none: e^-5)",
+                                    metavar="STD")
     inference: str = cli.arg("auto", help="E-step: lax.scan, lax.associative_scan, or by backend",
                              choices=("auto", "sequential", "parallel"))
     resume: bool = cli.arg(False, help="continue from the checkpoints in --out (same settings)")
@@ -82,6 +84,7 @@ def config_from_args(args: Args) -> spffo.Config:
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
         min_dwell=args.min_dwell,
+        min_std=args.min_std,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
     )
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from spffo_jax import features, constraints as cons
-from spffo_jax import inference, spffo, synthetic
+from spffo_jax import inference, models, spffo, synthetic
 from spffo_jax.metrics import option_recovery
 
 
@@ -565,3 +565,32 @@ def test_config_rejects_a_dwell_below_one_step():
         spffo.Config(restarts=1, min_dwell=0.5)
     with pytest.raises(ValueError, match="steps must be >= 1"):
         cons.min_option_dwell(0.0)
+
+
+def test_min_std_floors_every_head_and_the_e_steps_emissions(small_ds, small_cfg, two_epoch_fit):
+    """Config.min_std raises the floor of pi_L's std for the whole model: the heads' log-std is
+    at least log(min_std) everywhere, the means do not move, the E-step's emissions are the
+    floored densities, and None keeps the model bit for bit."""
+    params, norm = jax.tree.map(lambda x: x[0], two_epoch_fit.params), two_epoch_fit.normalizer
+    obs = jnp.asarray(small_ds.obs[:4])
+    _, _, log_std = spffo.heads(small_cfg, small_ds.act_dim, params, norm, obs)
+    floor = float(jnp.exp(jnp.max(log_std))) * 2.0  # above every std of this fit
+    floored = dataclasses.replace(small_cfg, min_std=floor)
+    _, mean_f, log_std_f = spffo.heads(floored, small_ds.act_dim, params, norm, obs)
+    np.testing.assert_allclose(np.asarray(log_std_f), np.log(floor), rtol=1e-6)
+    _, mean, _ = spffo.heads(small_cfg, small_ds.act_dim, params, norm, obs)
+    np.testing.assert_array_equal(np.asarray(mean_f), np.asarray(mean))  # the floor moves no mean
+    none = dataclasses.replace(small_cfg, min_std=None)
+    np.testing.assert_array_equal(np.asarray(spffo.heads(none, small_ds.act_dim, params, norm, obs)[2]),
+                                  np.asarray(log_std))
+    # The E-step's emissions are the floored heads' densities.
+    batch = spffo.make_batch(small_ds, np.arange(4))
+    emit = spffo.potentials(floored, params, norm, batch).log_emit
+    want = models.gaussian_log_prob(batch.act[:, :, None, :], mean, jnp.full_like(log_std, np.log(floor)))
+    np.testing.assert_allclose(np.asarray(emit), np.asarray(want), rtol=1e-5, atol=1e-5)
+
+
+def test_config_rejects_a_std_floor_outside_the_models_range():
+    for bad in (0.0, -0.1, 1e-4, 10.0):
+        with pytest.raises(ValueError, match="min_std"):
+            spffo.Config(restarts=1, min_std=bad)

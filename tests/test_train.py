@@ -150,3 +150,13 @@ def test_the_dwell_prior_reaches_the_config_and_a_bad_one_is_refused():
     assert train.config_from_args(train.parse_args(base)).min_dwell is None
     with pytest.raises(ValueError, match="min_dwell=0.5"):
         train.config_from_args(train.parse_args(base + ["--min-dwell", "0.5"]))
+
+
+def test_the_std_floor_reaches_the_config():
+    from spffo_jax import train
+
+    base = ["--data", "d.npz", "--out", "o"]
+    assert train.config_from_args(train.parse_args(base + ["--min-std", "0.3"])).min_std == 0.3
+    assert train.config_from_args(train.parse_args(base)).min_std is None
+    with pytest.raises(ValueError, match="min_std=0.0"):
+        train.config_from_args(train.parse_args(base + ["--min-std", "0"]))
