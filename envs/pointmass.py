@@ -40,7 +40,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.envs.base import Env, PipelineEnv, State, Wrapper
+from brax.envs.base import PipelineEnv, State, Wrapper
 from brax.io import mjcf
 from etils import epath
 
