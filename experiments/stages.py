@@ -198,6 +198,21 @@ def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     return _spffo_variant(task, data, seeds, opts, dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT))
 
 
+FLOORED = "SPFFO (dwell prior, std floor)"
+FLOOR_STD = 0.3  # m/s, about the demos' action std per dimension (0.2-0.3 on patrol and cue)
+
+
+def floored_spffo(task, data: Data, seeds, opts) -> list[Policy]:
+    """The dwell row with a floor on pi_L's std (Config.min_std = FLOOR_STD). Why: a std below the
+    floor buys nothing, so the likelihood stops paying options for precision on steps where
+    nothing is at stake; on cue, seed 3, the dwell row's options matched the cue at 0.40 (25%),
+    with the floor at 1.00 (100%) (results/README.md)."""
+    if task not in DWELL_PRIOR:
+        raise SystemExit(f"{FLOORED}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
+    return _spffo_variant(task, data, seeds, opts,
+                          dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT, min_std=FLOOR_STD))
+
+
 #: The learners of spffo_jax.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -207,6 +222,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     "Oracle (BC + true stage)": oracle,
     **{methods.get(k).label: registry(k) for k in LEARNERS},
     DWELL: dwell_spffo,
+    FLOORED: floored_spffo,
     LABELLED: labelled_spffo,
 }
 
@@ -253,7 +269,8 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "nll_beta": nll_beta_of(name, opts), "option_match": match,
                                              "option_observability": obs,
                                              **({"min_dwell": DWELL_PRIOR[task], "init": DWELL_INIT}
-                                                if name == DWELL else {}),
+                                                if name in (DWELL, FLOORED) else {}),
+                                             **({"min_std": FLOOR_STD} if name == FLOORED else {}),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r, match, obs in zip(seeds, rates, matches, observability))
     return results, rollouts
@@ -261,7 +278,7 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
 
 #: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic and the learners whose
 #: Config has the field (PFFO and HIPS have none).
-NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL,
+NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL, FLOORED,
                            *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
 
 
