@@ -425,3 +425,15 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     assert constant.option_observability == {"accuracy": 1.0, "majority": 1.0}
     flat = stages._deterministic_policies(method(False), result, "patrol", demos)
     assert [p.option_match for p in flat] == [None, None] and [p.option_observability for p in flat] == [None, None]
+
+
+def test_the_std_floor_row_is_the_dwell_row_with_the_floor(monkeypatch):
+    from experiments import stages
+
+    seen = {}
+    monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields: seen.update(fields))
+    stages.floored_spffo("cue", None, (0,), None)
+    assert seen == {"min_dwell": stages.DWELL_PRIOR["cue"], "init": stages.DWELL_INIT, "min_std": stages.FLOOR_STD}
+    assert stages.FLOORED in stages.METHODS and stages.FLOORED in stages.NLL_BETA_ROWS
+    with pytest.raises(SystemExit, match="no dwell prior for patrol"):
+        stages.floored_spffo("patrol", None, (0,), None)
