@@ -222,11 +222,14 @@ def figure(rows: list[dict], path: Path) -> None:
                 ax.scatter(*zip(*lab), s=12, marker="s", color="0.6", zorder=2,
                            label=once("labelled model"))
         ax.axhline(0.9, color="tab:red", lw=0.8, ls="--")
-        ax.set_xticks(range(len(cells)), [f"K={c[1]}\nN={c[2]}\nT={c[3]}" for c in cells], fontsize=7)
+        # Past ten cells a panel's three-line labels overlap: one rotated line each instead.
+        many = len(cells) > 10
+        ax.set_xticks(range(len(cells)), [(f"K={c[1]} N={c[2]} T={c[3]}" if many else f"K={c[1]}\nN={c[2]}\nT={c[3]}")
+                                          for c in cells], fontsize=6 if many else 7, rotation=90 if many else 0)
         ax.set_title(fam, fontsize=9)
         ax.set_ylim(min(0.3, min(r["recovery"] for r in rows) - 0.05), 1.03)
     axes[0, 0].set_ylabel("option recovery (held-out)")
-    fig.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.06, 0.25))
+    fig.legend(fontsize=7, loc="center left", bbox_to_anchor=(0.06, 0.6))  # the first panel's empty middle
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
