@@ -193,9 +193,7 @@ def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     trial), one initialisation per seed. One restart: under the prior the held-out likelihood
     still ranks a fit whose options ignore the cue above one that carries it
     (results/README.md), so a choice among restarts by it would undo what the prior does."""
-    if task not in DWELL_PRIOR:
-        raise SystemExit(f"{DWELL}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
-    return _spffo_variant(task, data, seeds, opts, dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT))
+    return _spffo_variant(task, data, seeds, opts, dwell_fields(DWELL, task))
 
 
 FLOORED = "SPFFO (dwell prior, std floor)"
@@ -207,10 +205,17 @@ def floored_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     floor buys nothing, so the likelihood stops paying options for precision on steps where
     nothing is at stake; on cue, seed 3, the dwell row's options matched the cue at 0.40 (25%),
     with the floor at 1.00 (100%) (results/README.md)."""
+    return _spffo_variant(task, data, seeds, opts, dwell_fields(FLOORED, task))
+
+
+def dwell_fields(name: str, task: str) -> dict:
+    """The Config fields the dwell rows (DWELL, FLOORED) set on top of SPFFO's, as fitted and as
+    recorded in their run lines; {} for any other row."""
+    if name not in (DWELL, FLOORED):
+        return {}
     if task not in DWELL_PRIOR:
-        raise SystemExit(f"{FLOORED}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
-    return _spffo_variant(task, data, seeds, opts,
-                          dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT, min_std=FLOOR_STD))
+        raise SystemExit(f"{name}: no dwell prior for {task} (only {', '.join(DWELL_PRIOR)})")
+    return dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT, **({"min_std": FLOOR_STD} if name == FLOORED else {}))
 
 
 #: The learners of spffo_jax.methods with a row here.
@@ -268,16 +273,14 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "option_window": opts.option_window, "wall_s": wall,
                                              "nll_beta": nll_beta_of(name, opts), "option_match": match,
                                              "option_observability": obs,
-                                             **({"min_dwell": DWELL_PRIOR[task], "init": DWELL_INIT}
-                                                if name in (DWELL, FLOORED) else {}),
-                                             **({"min_std": FLOOR_STD} if name == FLOORED else {}),
+                                             **dwell_fields(name, task),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r, match, obs in zip(seeds, rates, matches, observability))
     return results, rollouts
 
 
-#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic and the learners whose
-#: Config has the field (PFFO and HIPS have none).
+#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic, the dwell rows and
+#: the learners whose Config has the field (HIPS has none).
 NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL, FLOORED,
                            *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
 
@@ -330,7 +333,8 @@ def main(argv=None) -> int:
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
     everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
     stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
-                                 stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT)
+                                 stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT,
+                                 FLOOR_STD)
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

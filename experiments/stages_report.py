@@ -73,7 +73,8 @@ def table(results: dict, tasks) -> list[str]:
     return lines
 
 
-def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str) -> None:
+def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str,
+                   floor_std: float) -> None:
     settings = settings or {}
 
     none = Settings([], [], [])
@@ -115,7 +116,7 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "them as SPFFO does. The dwell row is SPFFO with a prior on how long the hidden variable lasts "
             "(`Config.min_dwell`: on cue 1000 steps, no switch within a trial) and the matching warm start "
             f"(`init = \"{dwell_init}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
-            "The std-floor row is the dwell row with a floor of 0.3 on pi_L's std (`Config.min_std`, "
+            f"The std-floor row is the dwell row with a floor of {floor_std} on pi_L's std (`Config.min_std`, "
             "`floored_spffo`). "
             "The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
