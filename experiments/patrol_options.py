@@ -118,7 +118,8 @@ def main(argv=None) -> int:
                       "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
                       "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
                       "success": success, "deterministic_switches": switches, "episodes": a.episodes,
-                      "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "min_std": a.min_std, "restarts": a.restarts, "fit_s": round(fit_s),
+                      "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "min_std": a.min_std,
+                      "restarts": a.restarts, "fit_s": round(fit_s),
                       "commit": prov["commit"], "device": prov["device"]}))
     return 0
 
