@@ -319,8 +319,10 @@ def main(argv=None) -> int:
     def current(r):  # the rows of this configuration: the table never mixes two
         return config_of(r) == config
     t0 = time.time()
-    for i, (f, k, n, t, s) in enumerate(todo, 1):
-        if opts.table_only or (i - 1) % num_shards != shard or (f, k, n, t, s, *config) in done:
+    # Shards split what is left, not the whole grid, so a resumed run keeps every shard busy.
+    left = [(i, cell) for i, cell in enumerate(todo, 1) if (*cell, *config) not in done]
+    for j, (i, (f, k, n, t, s)) in enumerate(left):
+        if opts.table_only or j % num_shards != shard:
             continue
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)
