@@ -244,3 +244,20 @@ def next_target_labels(ds) -> np.ndarray:
             label, start = (k + 1) % NUM_TARGETS, t + 1
         out[n, start:length] = label
     return out
+
+
+def memory_spans(xy: np.ndarray, maze: P.Maze = P.Maze(), margin: float = 0.05, hub_radius: float = 0.15) -> list[int]:
+    """Steps a policy must carry the leg across, per trip of a recorded path ``xy[T, 2]``.
+
+    Only an arm shows the leg (beyond J by more than ``margin``, in y); the stem and the hub
+    show none. A span is a stretch off the arms that passes through the hub, between two
+    stretches on them: from leaving the arm of one target to entering the next arm, which is
+    where the leg's choice is seen. A policy whose memory is shorter than a span (a flat one,
+    or HIPS, whose subgoal lasts at most ``max_segment_length`` steps and is drawn from the
+    current state) reaches J knowing nothing of the last target. Stretches that skip the hub
+    (jitter about J's height) are not trips and do not count."""
+    xy = np.asarray(xy, np.float64)
+    on_arm = xy[:, 1] > float(maze.junction[1]) + margin
+    at_hub = np.linalg.norm(xy - np.asarray(maze.hub), axis=-1) < hub_radius
+    arm_steps = np.flatnonzero(on_arm)
+    return [int(b - a - 1) for a, b in zip(arm_steps[:-1], arm_steps[1:]) if b - a > 1 and at_hub[a + 1:b].any()]

@@ -149,6 +149,21 @@ def test_patrol_path_scorer_on_hand_made_paths():
     assert patrol.success_from_path(good, n_required=5)["success"] is False  # only 4 visits
 
 
+def test_patrol_memory_spans_count_the_trips_off_the_arms():
+    m = pointmass.Maze()
+    hub, j, t = m.hub, m.junction, m.ends
+    hop = lambda a, b, n: np.linspace(a, b, n, endpoint=False)  # noqa: E731
+    # Out to T0, back to the hub (30 + 30 samples off the arm, the hub included), out to T2.
+    xy = np.concatenate([hop(hub, j, 30), hop(j, t[0], 10), hop(t[0], j, 10), hop(j, hub, 30), hop(hub, j, 30),
+                         hop(j, t[2], 10), [t[2]]])
+    spans = patrol.memory_spans(xy)
+    # The 60 samples of the stem, down and up again, plus the arms' few samples within J's margin.
+    assert len(spans) == 1 and 60 < spans[0] <= 66
+    # Dipping below J's height without reaching the hub is not a trip.
+    dip = np.concatenate([hop(j, t[0], 10), hop(t[0], j - [0, 0.2], 10), hop(j - [0, 0.2], t[1], 10), [t[1]]])
+    assert patrol.memory_spans(dip) == []
+
+
 def test_cue_shapes_cue_vanishes_expert_succeeds(runs):
     out = runs.get("cue")
     cue_steps = envs.make("cue").cue_steps
