@@ -246,6 +246,14 @@ def read_rows(path: Path) -> list[dict]:
     return rows
 
 
+def shard_of(todo: list[tuple], done: set, config: tuple, shard: int, num_shards: int) -> list[tuple[int, tuple]]:
+    """(1-based grid index, cell) of the instances shard `shard` of `num_shards` runs: every
+    `num_shards`-th of those not yet `done` under `config`. The shards split what is left, not
+    the whole grid, so on a resumed run no shard idles while another has a queue."""
+    left = [(i, cell) for i, cell in enumerate(todo, 1) if (*cell, *config) not in done]
+    return left[shard::num_shards]
+
+
 def warm_start_labels(grid: dict, families, path: Path) -> None:
     """How close each warm start's labels alone (no network, all demos) come to the mode, on
     every instance of `grid`: OUT/recovery_labels.md. Seconds per instance on the CPU."""
@@ -319,11 +327,7 @@ def main(argv=None) -> int:
     def current(r):  # the rows of this configuration: the table never mixes two
         return config_of(r) == config
     t0 = time.time()
-    # Shards split what is left, not the whole grid, so a resumed run keeps every shard busy.
-    left = [(i, cell) for i, cell in enumerate(todo, 1) if (*cell, *config) not in done]
-    for j, (i, (f, k, n, t, s)) in enumerate(left):
-        if opts.table_only or j % num_shards != shard:
-            continue
+    for i, (f, k, n, t, s) in [] if opts.table_only else shard_of(todo, done, config, shard, num_shards):
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)
         with open(runs_file, "a") as fh:

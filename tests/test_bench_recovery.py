@@ -46,3 +46,18 @@ def test_table_only_draws_the_figure_from_the_runs_file_and_fits_nothing(tmp_pat
     assert "- restarts 4, init random, warm-up 200: 1 instances" in text
     assert (tmp_path / "recovery.png").stat().st_size > 10_000
     assert runs.read_text().count("\n") == len(rows) + 1  # nothing was fitted or appended
+
+
+def test_shards_split_the_instances_left_evenly_and_disjointly():
+    """A resumed run: the shards together cover exactly the cells not yet done under this
+    configuration, each once, and no shard gets more than one instance more than another
+    (splitting the whole grid instead left shards idle whose share was done)."""
+    todo = [("point_mass", 2, 16, 100, s) for s in range(10)]
+    config = (4, "linear_hmm", 1000, 4)
+    # Every third cell done, the very ones a split of the whole grid would give shard 0: it would idle.
+    done = {(*todo[s], *config) for s in (0, 3, 6, 9)} | {(*todo[1], 4, "random", 200, 4)}  # another config's
+    shards = [bench_recovery.shard_of(todo, done, config, i, 3) for i in range(3)]
+    got = [i for shard in shards for i, _ in shard]
+    assert sorted(got) == [2, 3, 5, 6, 8, 9]  # 1-based grid indices of the seeds left
+    assert all(cell == todo[i - 1] for shard in shards for i, cell in shard)
+    assert max(map(len, shards)) - min(map(len, shards)) <= 1
