@@ -6,6 +6,8 @@
     .venv/bin/python experiments/patrol_options.py --options 9 --hidden 256 256    # more room
     .venv/bin/python experiments/patrol_options.py --task patrol_signal --init linear_hmm  # the default start
     .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 8000 --min-std 0.3 --nll-beta 0.5
+    .venv/bin/python experiments/patrol_options.py --labels next --warm-steps 3000 --min-std 0.3 --nll-beta 0.5 \
+        --label-noise 0.3                                                          # a start 0.72 of the way
 
 Fits SPFFO (one seed, one initialisation) on data/demos/patrol.npz in 50-step pieces, optionally
 warm-started from option labels (`spffo.fit(init_labels=...)`, `Config.label_warmup_steps`):
@@ -74,6 +76,21 @@ def switch_events(policy: stages.Policy, out, window: int = 10) -> dict:
     return counts
 
 
+def corrupt_segments(labels: np.ndarray, mask: np.ndarray, share: float, seed: int = 123) -> np.ndarray:
+    """int [N, T]: `labels` with each run of one label (between two switches) moved, with
+    probability `share`, to another label drawn uniformly: a start at a known distance from
+    the labels (``--label-noise``), wrong in whole trips as a start that misses the memory is."""
+    out, rng = np.array(labels, copy=True), np.random.default_rng(seed)
+    k = int(labels.max()) + 1
+    for n in range(out.shape[0]):
+        length = int(np.asarray(mask[n]).sum())
+        cuts = np.flatnonzero(np.diff(out[n, :length]) != 0) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, length]):
+            if rng.random() < share:
+                out[n, a:b] = (labels[n, a] + rng.integers(1, k)) % k
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--labels", choices=("none", *LABELS), default="none")
@@ -91,18 +108,26 @@ def main(argv=None) -> int:
     p.add_argument("--min-dwell", type=float, default=None, help="Config.min_dwell (steps); default none")
     p.add_argument("--min-std", type=float, default=None, help="Config.min_std, the floor of pi_L's std; default none")
     p.add_argument("--restarts", type=int, default=1, help="Config.restarts (with --init, restart 0 starts there)")
+    p.add_argument("--label-noise", type=float, default=0.0,
+                   help="move this share of the label runs (trips) to a wrong label before the warm start")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
     if (a.labels == "none") != (warm == 0):
         p.error("--labels and --warm-steps go together: labels need warm-start steps, and steps need labels")
+    if not 0.0 <= a.label_noise <= 1.0 or (a.label_noise and a.labels == "none"):
+        p.error(f"--label-noise {a.label_noise}: a share in [0, 1], and only with --labels")
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
     # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
     extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
     cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=a.restarts, max_epochs=a.epochs,
                        train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, min_std=a.min_std, **extra)
+    labels = None if a.labels == "none" else LABELS[a.labels](ds)
+    agreement = None
+    if a.label_noise:
+        clean, labels = labels, corrupt_segments(labels, ds.mask, a.label_noise)
+        agreement = float((labels == clean)[np.asarray(ds.mask, bool)].mean())
     t0 = time.time()
-    result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False,
-                       init_labels=None if a.labels == "none" else LABELS[a.labels](ds))
+    result = spffo.fit(ds, cfg, seeds=[a.seed], progress=False, init_labels=labels)
     fit_s = time.time() - t0
     method = methods.get("spffo")
     match = summary.option_scores(method, result, ds)[0]["accuracy"]
@@ -119,7 +144,8 @@ def main(argv=None) -> int:
                       "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
                       "success": success, "deterministic_switches": switches, "episodes": a.episodes,
                       "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "min_std": a.min_std,
-                      "restarts": a.restarts, "fit_s": round(fit_s),
+                      "restarts": a.restarts, "label_noise": a.label_noise,
+                      "start_agreement": None if agreement is None else round(agreement, 3), "fit_s": round(fit_s),
                       "commit": prov["commit"], "device": prov["device"]}))
     return 0
 

@@ -410,6 +410,23 @@ def test_switch_events_count_followed_visits_and_unvisited_switches():
     assert counts == {"visits": 2, "followed": 1, "switches": 2, "unvisited": 1}  # the change at 15 is unvisited
 
 
+def test_corrupt_segments_moves_whole_runs_to_another_label_and_spares_padding():
+    from experiments import patrol_options
+
+    labels = np.array([[0] * 4 + [1] * 4 + [2] * 4 + [0] * 4, [2] * 6 + [0] * 6 + [0] * 4])
+    mask = np.ones(labels.shape, bool)
+    mask[1, 12:] = False  # padding: kept as it is
+    np.testing.assert_array_equal(patrol_options.corrupt_segments(labels, mask, 0.0), labels)
+    moved = patrol_options.corrupt_segments(labels, mask, 1.0)
+    assert (moved[mask] != labels[mask]).all() and moved.min() >= 0 and moved.max() <= 2
+    np.testing.assert_array_equal(moved[~mask], labels[~mask])
+    for n in range(2):  # a run moves as one: one label per run of the original
+        for a in range(0, 12, 4 if n == 0 else 6):
+            assert len(set(moved[n, a:a + (4 if n == 0 else 6)])) == 1
+    half = patrol_options.corrupt_segments(labels, mask, 0.5, seed=0)
+    assert 0 < (half[mask] != labels[mask]).mean() < 1
+
+
 def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stage():
     """The options scored are the method's own segmentation of the held-out demos, against the
     labels success needs: a segmentation that is the next target scores 1, a constant one its
