@@ -41,6 +41,9 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax import summary  # noqa: E402
 
 
+STEPS = 3000  # Adam steps: the held-out error still falls at 1500 on patrol (0.0094 there, 0.0083 at 3000)
+
+
 class RecurrentBC(nn.Module):
     """a_t = head(h_{t-1}, s_t); `step` is one time step, `__call__` the scan over a demo."""
 
@@ -110,7 +113,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", choices=("patrol", "cue", "patrol_signal"), default="patrol")
     p.add_argument("--seed", type=int, default=0, help="training seed (initialisation and batches)")
-    p.add_argument("--steps", type=int, default=3000, help="Adam steps")
+    p.add_argument("--steps", type=int, default=STEPS, help="Adam steps")
     p.add_argument("--hidden", type=int, default=64)
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1])

@@ -218,6 +218,23 @@ def dwell_fields(name: str, task: str) -> dict:
     return dict(min_dwell=DWELL_PRIOR[task], init=DWELL_INIT, **({"min_std": FLOOR_STD} if name == FLOORED else {}))
 
 
+RECURRENT = "BC with memory (GRU, reference)"
+
+
+def recurrent_bc_row(task, data: Data, seeds, opts) -> list[Policy]:
+    """BC whose policy carries a GRU state (experiments/recurrent_bc.py, its defaults), on the demos
+    with the stage dropped. Not a learner of the library and not one of the paper's methods: a
+    reference for what a policy that may remember learns from the same demos, without options."""
+    from experiments import recurrent_bc  # it imports this module for the rollout
+
+    policies = []
+    for seed in seeds:
+        model, params, norm, _ = recurrent_bc.fit(data.demos, recurrent_bc.STEPS, seed)
+        init_carry, policy_fn = recurrent_bc.policy(model, norm)
+        policies.append(Policy(envs.make(task), policy_fn, params, init_carry))
+    return policies
+
+
 #: The learners of spffo_jax.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -229,6 +246,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     DWELL: dwell_spffo,
     FLOORED: floored_spffo,
     LABELLED: labelled_spffo,
+    RECURRENT: recurrent_bc_row,
 }
 
 
