@@ -3,8 +3,9 @@
     .venv/bin/python experiments/recurrent_bc.py --task patrol --seed 0
     .venv/bin/python experiments/recurrent_bc.py --task cue --seed 0 --steps 1500 --episodes 16
 
-Not a learner of the library and not a row of `results/stages.md`: a check of what the demos
-allow. It asks whether a policy that may remember, trained on the same demos as BC (the stage
+Not a learner of the library nor one of the paper's methods (in `results/stages.md` it is the
+reference row `BC with memory (GRU, reference)`, `stages.recurrent_bc_row`): a check of what the
+demos allow. It asks whether a policy that may remember, trained on the same demos as BC (the stage
 dropped from the observation), succeeds where BC and SPFFO fail; if it does, the stage can be
 learnt from the demos and what SPFFO lacks is the search for its options, not information.
 
