@@ -42,13 +42,16 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax import summary  # noqa: E402
 
 
-STEPS = 3000  # Adam steps: the held-out error still falls at 1500 on patrol (0.0094 there, 0.0083 at 3000)
+# Adam steps: in a prototype of this model on patrol the held-out error still fell from 1500 steps (0.0082) to 3000
+# (0.0077); this model at 3000: 0.0081-0.0086 over three seeds (results/recurrent_bc_runs.jsonl).
+STEPS = 3000
+HIDDEN = 64  # units of the GRU state
 
 
 class RecurrentBC(nn.Module):
     """a_t = head(h_{t-1}, s_t); `step` is one time step, `__call__` the scan over a demo."""
 
-    hidden: int = 64
+    hidden: int = HIDDEN
     act_dim: int = 2
 
     def setup(self):
@@ -68,7 +71,7 @@ class RecurrentBC(nn.Module):
         return jax.lax.scan(lambda h, s: self.step(h, s), h0, obs)[1]
 
 
-def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = 64, lr: float = 3e-3, batch: int = 32):
+def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: float = 3e-3, batch: int = 32):
     """(model, params, normaliser (mean, std), held-out squared error per step)."""
     obs, act = np.asarray(ds.obs, np.float32), np.asarray(ds.act, np.float32)
     mask = np.asarray(ds.mask, np.float32)
@@ -115,7 +118,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", choices=("patrol", "cue", "patrol_signal"), default="patrol")
     p.add_argument("--seed", type=int, default=0, help="training seed (initialisation and batches)")
     p.add_argument("--steps", type=int, default=STEPS, help="Adam steps")
-    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--hidden", type=int, default=HIDDEN)
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--runs", default=None, help="append the JSON line to this file")

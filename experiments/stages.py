@@ -349,10 +349,12 @@ def main(argv=None) -> int:
     if not opts.table_only:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
+    from experiments import recurrent_bc  # it imports this module for the rollout
+
     everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
     stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
                                  stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT,
-                                 FLOOR_STD)
+                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS))
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

@@ -74,7 +74,8 @@ def table(results: dict, tasks) -> list[str]:
 
 
 def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str,
-                   floor_std: float) -> None:
+                   floor_std: float, gru: tuple[int, int]) -> None:
+    """`gru`: (units, Adam steps) of the GRU reference row, from experiments/recurrent_bc.py."""
     settings = settings or {}
 
     none = Settings([], [], [])
@@ -119,7 +120,7 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             f"The std-floor row is the dwell row with a floor of {floor_std} on pi_L's std (`Config.min_std`, "
             "`floored_spffo`). "
             "The GRU row is a reference, not one of the paper's methods: BC whose policy carries a GRU state "
-            "(64 units, squared error, 3000 Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
+            f"({gru[0]} units, squared error, {gru[1]} Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
             "with the stage dropped, as BC sees them: what a policy that may remember learns without options. "
             "The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
