@@ -112,13 +112,17 @@ def main(argv=None) -> int:
                    help="move this share of the label runs (trips) to a wrong label before the warm start")
     a = p.parse_args(argv)
     warm = spffo.LABELS_THROUGHOUT if a.warm_steps == "all" else int(a.warm_steps)
-    if (a.labels == "none") != (warm == 0):
-        p.error("--labels and --warm-steps go together: labels need warm-start steps, and steps need labels")
+    if a.labels != "none" and warm == 0:
+        p.error("--labels need --warm-steps: the Adam steps the labels hold the posterior")
+    if a.labels == "none" and warm and a.init == "random":
+        p.error("--warm-steps need labels to hold: --labels, or an --init other than random")
     if not 0.0 <= a.label_noise <= 1.0 or (a.label_noise and a.labels == "none"):
         p.error(f"--label-noise {a.label_noise}: a share in [0, 1], and only with --labels")
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
     # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
     extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
+    if a.labels == "none" and warm:  # --init's labels held for --warm-steps instead of the default warm-up
+        extra["label_warmup_steps"] = warm
     cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=a.restarts, max_epochs=a.epochs,
                        train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, min_std=a.min_std, **extra)
     labels = None if a.labels == "none" else LABELS[a.labels](ds)

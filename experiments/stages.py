@@ -193,7 +193,7 @@ def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     trial), one initialisation per seed. One restart: under the prior the held-out likelihood
     still ranks a fit whose options ignore the cue above one that carries it
     (results/README.md), so a choice among restarts by it would undo what the prior does."""
-    return _spffo_variant(task, data, seeds, opts, dwell_fields(DWELL, task))
+    return _spffo_variant(task, data, seeds, opts, variant_fields(DWELL, task))
 
 
 FLOORED = "SPFFO (dwell prior, std floor)"
@@ -205,12 +205,31 @@ def floored_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     floor buys nothing, so the likelihood stops paying options for precision on steps where
     nothing is at stake; on cue, seed 3, the dwell row's options matched the cue at 0.40 (25%),
     with the floor at 1.00 (100%) (results/README.md)."""
-    return _spffo_variant(task, data, seeds, opts, dwell_fields(FLOORED, task))
+    return _spffo_variant(task, data, seeds, opts, variant_fields(FLOORED, task))
 
 
-def dwell_fields(name: str, task: str) -> dict:
-    """The Config fields the dwell rows (DWELL, FLOORED) set on top of SPFFO's, as fitted and as
-    recorded in their run lines; {} for any other row."""
+DECISIONS = "SPFFO (decision-point start, std floor)"
+#: Adam steps the decision-point labels hold the posterior before EM goes on alone: as in the
+#: measurement of how close a start must be (results/README.md), where 3000 steps from labels
+#: that matched the next target at 0.86 ended in 100% success.
+DECISION_WARMUP = 3000
+
+
+def decision_spffo(task, data: Data, seeds, opts) -> list[Policy]:
+    """SPFFO started from hindsight labels (Config.init = "decision_points": each step labelled with
+    the choice its demo makes at its next decision, a place where the demos act differently from
+    the same state), held for DECISION_WARMUP Adam steps, with the std floor (Config.min_std =
+    FLOOR_STD), one initialisation per seed. Why both: with the floor the options that carry the
+    next target score above EM's motion phases, and EM started near them keeps them, but no start
+    that clusters what happens at a step comes near (results/README.md); the next choice does."""
+    return _spffo_variant(task, data, seeds, opts, variant_fields(DECISIONS, task))
+
+
+def variant_fields(name: str, task: str) -> dict:
+    """The Config fields the SPFFO variant rows (DWELL, FLOORED, DECISIONS) set on top of SPFFO's,
+    as fitted and as recorded in their run lines; {} for any other row."""
+    if name == DECISIONS:
+        return dict(init="decision_points", label_warmup_steps=DECISION_WARMUP, min_std=FLOOR_STD)
     if name not in (DWELL, FLOORED):
         return {}
     if task not in DWELL_PRIOR:
@@ -245,6 +264,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     **{methods.get(k).label: registry(k) for k in LEARNERS},
     DWELL: dwell_spffo,
     FLOORED: floored_spffo,
+    DECISIONS: decision_spffo,
     LABELLED: labelled_spffo,
     RECURRENT: recurrent_bc_row,
 }
@@ -291,15 +311,15 @@ def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -
                                              "option_window": opts.option_window, "wall_s": wall,
                                              "nll_beta": nll_beta_of(name, opts), "option_match": match,
                                              "option_observability": obs,
-                                             **dwell_fields(name, task),
+                                             **variant_fields(name, task),
                                              "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
                                  + "\n" for seed, r, match, obs in zip(seeds, rates, matches, observability))
     return results, rollouts
 
 
-#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic, the dwell rows and
+#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic, the SPFFO variant rows and
 #: the learners whose Config has the field (HIPS has none).
-NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL, FLOORED,
+NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL, FLOORED, DECISIONS,
                            *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
 
 
@@ -354,7 +374,7 @@ def main(argv=None) -> int:
     everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
     stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
                                  stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT,
-                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS))
+                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS), DECISION_WARMUP)
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

@@ -44,7 +44,7 @@ from spffo_jax import inference
 from spffo_jax.data import Demonstrations
 
 #: The values of Config.init: where restart 0 of each seed starts EM.
-INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture")
+INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture", "decision_points")
 #: k-means seeds of each kind of cluster that `linear_hmm` runs EM from.
 LINEAR_HMM_INITS = 4
 
@@ -99,7 +99,83 @@ def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
         return None
     if init == "piece_mixture":
         return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10)
+    if init == "decision_points":
+        return decision_points(ds, num_options, seed)
     return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
+
+
+def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
+    """float [N, T]: how much the actions of the `neighbours` nearest steps of *other* demos
+    (in the observation, each dimension scaled by its std) vary: the summed variance of
+    their actions; 0 on padding. A flat policy's uncertainty, model-free: where it is large
+    the demos act differently from the same state, so something the state does not show
+    decides. Steps of the same demo are left out because a demo's own slow steps (a wait)
+    would fill the neighbourhood with one action."""
+    from scipy.spatial import cKDTree  # a dependency (pyproject); only this start needs it
+
+    mask = np.asarray(ds.mask, bool)
+    obs, act = np.asarray(ds.obs, np.float64)[mask], np.asarray(ds.act, np.float64)[mask]
+    traj = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)[mask]
+    if len(np.unique(traj)) < 2:
+        raise ValueError("action_spread: needs at least two demos with valid steps (neighbours come from other demos)")
+    scale = np.where(obs.std(0) > 0, obs.std(0), 1.0)
+    tree = cKDTree(obs / scale)
+    idx = tree.query(obs / scale, k=min(4 * neighbours, len(obs)))[1]
+    use = traj[idx] != traj[:, None]
+    use &= np.cumsum(use, axis=1) <= neighbours
+    count = np.maximum(use.sum(1), 1)[:, None]
+    mean = (act[idx] * use[..., None]).sum(1) / count
+    spread = ((act[idx] - mean[:, None]) ** 2 * use[..., None]).sum((1, 2)) / count[:, 0]
+    out = np.zeros(mask.shape)
+    out[mask] = spread
+    return out
+
+
+def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbours: int = 30,
+                    top: float = 0.99, low: float = 0.2, high: float = 0.45) -> np.ndarray:
+    """int [N, T] labels: each step labelled with the choice the demo makes at its *next*
+    decision; 0 on padding. An option is then what must be remembered until the choice.
+
+    The clearest decisions are the steps whose `action_spread` is above its `top` quantile
+    over all valid steps (so decisions must take at least 1 - `top` of the steps), and the
+    choices are `num_options` k-means clusters of their actions. That quantile's spread S also
+    sets the scale of the rest: a decision is a run of steps whose spread stays above `low` S
+    and peaks above `high` S (a place where the demos, from the same state, act differently),
+    and it takes the cluster nearest its spread-weighted mean action. Fractions of S, not
+    further quantiles, so that demos whose decisions are rare and sharp do not promote noise
+    to decisions. The steps after a demo's last decision take its
+    label (nothing follows to name). Why hindsight: on patrol the choice at the junction
+    names the next target, and the option that carries it must hold from the last visit,
+    far back, on states where nothing differs by target, which is why starts that cluster
+    what happens *at* a step (residuals, windows, linear regimes) never find it."""
+    mask = np.asarray(ds.mask, bool)
+    act = np.asarray(ds.act, np.float64)
+    spread = action_spread(ds, neighbours)
+    tp = np.quantile(spread[mask], top)
+    lo, hi = low * tp, high * tp
+    clear = mask & (spread > tp)
+    if clear.sum() < num_options:
+        raise ValueError(f"decision_points: {int(clear.sum())} steps above the top spread quantile, "
+                         f"fewer than {num_options} options")
+    choice = kmeans(act[clear], num_options, np.random.default_rng(seed))
+    centres = np.stack([act[clear][choice == k].mean(0) for k in range(num_options)])
+    out = np.zeros(mask.shape, np.int32)
+    for n in range(mask.shape[0]):
+        steps = np.flatnonzero(mask[n] & (spread[n] > lo))
+        runs = np.split(steps, np.flatnonzero(np.diff(steps) > 3) + 1) if steps.size else []
+        events = []
+        for r in runs:
+            if spread[n, r].max() < hi:
+                continue
+            w = spread[n, r]
+            mean = (act[n, r] * w[:, None]).sum(0) / w.sum()
+            events.append((r[-1], int(((centres - mean) ** 2).sum(1).argmin())))
+        for end, k in reversed(events):  # backwards: each step takes the next decision's choice
+            out[n, :end + 1] = k
+        if events:
+            out[n, events[-1][0] + 1:] = events[-1][1]
+        out[n, ~mask[n]] = 0
+    return out
 
 
 def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,

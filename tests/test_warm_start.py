@@ -167,3 +167,46 @@ def test_piece_mixture_finds_the_cue_that_its_k_means_start_and_the_linear_hmm_m
         ("linear_hmm", warm_start.linear_hmm(ds, 3, seed=0, inits=1)))}
     assert recovery["mixture"] >= 0.95, recovery
     assert recovery["kmeans"] < 0.8 and recovery["linear_hmm"] < 0.5, recovery
+
+
+def _corridor(num_demos=12, trips=5, trip=100, turn=2, seed=0):
+    """Demos of trips down a corridor x: 0 -> 1 in `trip` steps (obs [x], the same on every
+    trip), whose last `turn` steps turn by the trip's choice (y-action -0.5, 0 or +0.5); the
+    choices cycle from a random first one. The state never shows the choice, so only the turn
+    tells it: int [N, T] choice of each step's trip, and the demos."""
+    rng = np.random.default_rng(seed)
+    x = np.tile(np.arange(trip) / trip, trips)
+    choice = (rng.integers(0, 3, num_demos)[:, None] + np.repeat(np.arange(trips), trip)[None]) % 3
+    act = np.zeros((num_demos, trips * trip, 2))
+    act[..., 0] = 1.0 / trip
+    turning = np.tile(np.arange(trip) >= trip - turn, trips)
+    act[:, turning, 1] = 0.5 * (choice[:, turning] - 1)
+    act += 0.01 * rng.normal(size=act.shape)
+    obs = np.broadcast_to(x[None, :, None], (num_demos, trips * trip, 1)).copy()
+    return Demonstrations.create(obs, act, mode=choice), choice
+
+
+def test_decision_points_label_each_step_with_the_choice_to_come():
+    """Hindsight labels: every step of a trip, most of them on states that say nothing, takes
+    the choice the trip ends with, where the demos act differently from the same state."""
+    ds, choice = _corridor()
+    labels = warm_start.decision_points(ds, 3)
+    assert labels.shape == ds.mask.shape and labels.dtype == np.int32
+    assert option_recovery(labels, choice, ds.mask)["accuracy"] == 1.0
+    # the per-step starts see nothing: the turn is 2 steps in 100, the rest is one motion
+    assert option_recovery(warm_start.residual_clusters(ds, 3), choice, ds.mask)["accuracy"] < 0.5
+
+
+def test_action_spread_is_high_only_where_the_demos_disagree():
+    ds, _ = _corridor(num_demos=6, trips=2)
+    spread = warm_start.action_spread(ds, neighbours=5)
+    turning = np.tile(np.arange(100) >= 98, 2)
+    assert spread[:, turning].min() > 10 * spread[:, ~turning].max()
+
+
+def test_decision_points_name_what_they_cannot_use():
+    ds, _ = _corridor(num_demos=1)
+    with pytest.raises(ValueError, match="at least two demos"):
+        warm_start.decision_points(ds, 3)
+    assert warm_start.labels_for("decision_points", _corridor(num_demos=4)[0], 3).shape == (4, 500)
+    assert spffo.Config(init="decision_points").init == "decision_points"
