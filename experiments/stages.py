@@ -170,10 +170,11 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
 
 def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None) -> list[Policy]:
     """SPFFO fitted as the learners' rows are (one option per stage, the run's epochs, patience,
-    pieces and nll_beta), with one initialisation per seed and `fields` of Config on top."""
+    pieces and nll_beta), with one initialisation per seed and `fields` of Config on top (they
+    may replace any of those)."""
     method = methods.get("spffo")
-    cfg = method.config(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
-                        train_window=opts.option_window, nll_beta=opts.nll_beta, restarts=1, **fields)
+    cfg = method.config(**{**dict(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
+                                  train_window=opts.option_window, nll_beta=opts.nll_beta, restarts=1), **fields})
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels)
     return _deterministic_policies(method, result, task, data.demos)
 
@@ -213,13 +214,21 @@ DECISIONS = "SPFFO (decision-point start, std floor)"
 #: measurement of how close a start must be (results/README.md), where 3000 steps from labels
 #: that matched the next target at 0.86 ended in 100% success.
 DECISION_WARMUP = 3000
+#: The row's pieces (Config.train_window), longer than the other rows' 50 steps: a piece must hold
+#: the visit that sets the option as well as the wait and the stem it is carried over, or its
+#: posterior there is the model's own guess. Patrol's memory spans 39-186 steps (median 66, 98%
+#: within 150; `envs.patrol.memory_spans`). With 50-step pieces, seeds 2 and 3 kept the next target
+#: in their options on the demos (0.95-0.96) but their filter let it leak at the hub (the option
+#: switched with no visit 115-148 times in 32 episodes) and failed in every episode; seed 2 with
+#: 150-step pieces: no such switch, 100% (results/README.md).
+DECISION_WINDOW = 150
 
 
 def decision_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     """SPFFO started from hindsight labels (Config.init = "decision_points": each step labelled with
     the choice its demo makes at its next decision, a place where the demos act differently from
     the same state), held for DECISION_WARMUP Adam steps, with the std floor (Config.min_std =
-    FLOOR_STD), one initialisation per seed. Why both: with the floor the options that carry the
+    FLOOR_STD), on DECISION_WINDOW-step pieces, one initialisation per seed. Why both: with the floor the options that carry the
     next target score above EM's motion phases, and EM started near them keeps them, but no start
     that clusters what happens at a step comes near (results/README.md); the next choice does."""
     return _spffo_variant(task, data, seeds, opts, variant_fields(DECISIONS, task))
@@ -229,7 +238,8 @@ def variant_fields(name: str, task: str) -> dict:
     """The Config fields the SPFFO variant rows (DWELL, FLOORED, DECISIONS) set on top of SPFFO's,
     as fitted and as recorded in their run lines; {} for any other row."""
     if name == DECISIONS:
-        return dict(init="decision_points", label_warmup_steps=DECISION_WARMUP, min_std=FLOOR_STD)
+        return dict(init="decision_points", label_warmup_steps=DECISION_WARMUP, min_std=FLOOR_STD,
+                    train_window=DECISION_WINDOW)
     if name not in (DWELL, FLOORED):
         return {}
     if task not in DWELL_PRIOR:
@@ -374,7 +384,7 @@ def main(argv=None) -> int:
     everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
     stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
                                  stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT,
-                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS), DECISION_WARMUP)
+                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS), (DECISION_WARMUP, DECISION_WINDOW))
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

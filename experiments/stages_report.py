@@ -74,9 +74,10 @@ def table(results: dict, tasks) -> list[str]:
 
 
 def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str,
-                   floor_std: float, gru: tuple[int, int], decision_warmup: int) -> None:
+                   floor_std: float, gru: tuple[int, int], decision: tuple[int, int]) -> None:
     """`gru`: (units, Adam steps) of the GRU reference row, from experiments/recurrent_bc.py;
-    `decision_warmup`: the Adam steps the decision-point row's start holds (stages.DECISION_WARMUP)."""
+    `decision`: (Adam steps its start holds, piece length) of the decision-point row
+    (stages.DECISION_WARMUP, stages.DECISION_WINDOW)."""
     settings = settings or {}
 
     none = Settings([], [], [])
@@ -123,8 +124,9 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "The decision-point row is SPFFO, no dwell prior, with the same floor and a hindsight start "
             "(`init = \"decision_points\"`, `warm_start.decision_points`: each step labelled with the choice its "
             "demo makes at its next decision, a run of steps where the demos act differently from the same state), "
-            f"the labels holding the posterior for the first {decision_warmup} Adam steps, then EM alone; one "
-            "initialisation per seed (`decision_spffo`). "
+            f"the labels holding the posterior for the first {decision[0]} Adam steps, then EM alone; trained on "
+            f"{decision[1]}-step pieces, so that a piece holds both the visit that sets an option and the wait it "
+            "is carried over; one initialisation per seed (`decision_spffo`). "
             "The GRU row is a reference, not one of the paper's methods: BC whose policy carries a GRU state "
             f"({gru[0]} units, squared error, {gru[1]} Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
             "with the stage dropped, as BC sees them: what a policy that may remember learns without options. "

@@ -477,7 +477,8 @@ def test_the_decision_point_row_starts_from_the_next_choice_with_the_floor(monke
     seen = {}
     monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields: seen.update(fields))
     stages.decision_spffo("patrol", None, (0,), None)
-    assert seen == {"init": "decision_points", "label_warmup_steps": stages.DECISION_WARMUP, "min_std": stages.FLOOR_STD}
+    assert seen == {"init": "decision_points", "label_warmup_steps": stages.DECISION_WARMUP, "min_std": stages.FLOOR_STD,
+                    "train_window": stages.DECISION_WINDOW}
     assert "min_dwell" not in seen  # no dwell prior: patrol has none
     assert stages.DECISIONS in stages.METHODS and stages.DECISIONS in stages.NLL_BETA_ROWS
     assert stages.variant_fields(stages.DECISIONS, "cue") == seen and stages.variant_fields("BC", "cue") == {}
