@@ -427,6 +427,16 @@ def test_corrupt_segments_moves_whole_runs_to_another_label_and_spares_padding()
     assert 0 < (half[mask] != labels[mask]).mean() < 1
 
 
+def test_patrol_options_names_warm_steps_without_labels_to_hold(capsys):
+    from experiments import patrol_options
+
+    with pytest.raises(SystemExit):
+        patrol_options.main(["--warm-steps", "3000"])  # the default --init is random: nothing to hold
+    assert "--warm-steps need labels to hold" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        patrol_options.main(["--labels", "next"])
+    assert "--labels need --warm-steps" in capsys.readouterr().err
+
 def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stage():
     """The options scored are the method's own segmentation of the held-out demos, against the
     labels success needs: a segmentation that is the next target scores 1, a constant one its

@@ -210,3 +210,15 @@ def test_decision_points_name_what_they_cannot_use():
         warm_start.decision_points(ds, 3)
     assert warm_start.labels_for("decision_points", _corridor(num_demos=4)[0], 3).shape == (4, 500)
     assert spffo.Config(init="decision_points").init == "decision_points"
+
+
+def test_decision_points_find_patrols_next_target_where_per_step_starts_do_not():
+    """On the shipped patrol demos the next target decides one turn per trip and is carried over
+    the stem and the wait, where nothing shows it: the next-decision labels match it at 0.86
+    (the rule allows 0.90), per-step clusters at chance (results/README.md)."""
+    from envs import patrol
+
+    ds = Demonstrations.load(Path(__file__).resolve().parents[1] / "data" / "demos" / "patrol.npz")
+    target = patrol.next_target_labels(ds)
+    assert option_recovery(warm_start.decision_points(ds, 3), target, ds.mask)["accuracy"] >= 0.84
+    assert option_recovery(warm_start.residual_clusters(ds, 3), target, ds.mask)["accuracy"] < 0.5
