@@ -118,14 +118,17 @@ def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
     traj = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)[mask]
     if len(np.unique(traj)) < 2:
         raise ValueError("action_spread: needs at least two demos with valid steps (neighbours come from other demos)")
-    scale = np.where(obs.std(0) > 0, obs.std(0), 1.0)
-    tree = cKDTree(obs / scale)
-    idx = tree.query(obs / scale, k=min(4 * neighbours, len(obs)))[1]
-    use = traj[idx] != traj[:, None]
-    use &= np.cumsum(use, axis=1) <= neighbours
-    count = np.maximum(use.sum(1), 1)[:, None]
-    mean = (act[idx] * use[..., None]).sum(1) / count
-    spread = ((act[idx] - mean[:, None]) ** 2 * use[..., None]).sum((1, 2)) / count[:, 0]
+    x = obs / np.where(obs.std(0) > 0, obs.std(0), 1.0)
+    tree = cKDTree(x)
+    spread = np.empty(len(x))
+    for start in range(0, len(x), 8192):  # blocks: the neighbours' actions of every step at once would not fit
+        rows = slice(start, start + 8192)
+        idx = tree.query(x[rows], k=min(4 * neighbours, len(x)))[1]  # 4x: room for the own demo's steps
+        use = traj[idx] != traj[rows, None]
+        use &= np.cumsum(use, axis=1) <= neighbours
+        count = np.maximum(use.sum(1), 1)
+        mean = (act[idx] * use[..., None]).sum(1) / count[:, None]
+        spread[rows] = ((act[idx] - mean[:, None]) ** 2 * use[..., None]).sum((1, 2)) / count
     out = np.zeros(mask.shape)
     out[mask] = spread
     return out
@@ -141,13 +144,15 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     choices are `num_options` k-means clusters of their actions. That quantile's spread S also
     sets the scale of the rest: a decision is a run of steps whose spread stays above `low` S
     and peaks above `high` S (a place where the demos, from the same state, act differently),
-    and it takes the cluster nearest its spread-weighted mean action. Fractions of S, not
+    and it takes the cluster nearest its spread-weighted mean action (gaps of up to 3 steps
+    below `low` S do not end a run). Fractions of S, not
     further quantiles, so that demos whose decisions are rare and sharp do not promote noise
     to decisions. The steps after a demo's last decision take its
     label (nothing follows to name). Why hindsight: on patrol the choice at the junction
     names the next target, and the option that carries it must hold from the last visit,
-    far back, on states where nothing differs by target, which is why starts that cluster
-    what happens *at* a step (residuals, windows, linear regimes) never find it."""
+    far back, on states where nothing differs by target, which is why the starts that cluster
+    what happens *at* a step (residuals, windows, linear regimes) matched it at 0.36-0.59 and
+    these labels at 0.86 (results/README.md)."""
     mask = np.asarray(ds.mask, bool)
     act = np.asarray(ds.act, np.float64)
     spread = action_spread(ds, neighbours)
