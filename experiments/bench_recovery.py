@@ -258,7 +258,7 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
     """How close each warm start's labels alone (no network, all demos) come to the mode, on
     every instance of `grid`: OUT/recovery_labels.md. Seconds per instance on the CPU."""
     starts = {"residual_clusters": warm_start.residual_clusters, "window_clusters": warm_start.window_clusters,
-              "linear_hmm": warm_start.linear_hmm}
+              "linear_hmm": warm_start.linear_hmm, "decision_points": warm_start.decision_points}
     rows = []
     for s in range(grid["instances"]):
         for f, k, n, t in itertools.product(families, grid["K"], grid["N"], grid["T"]):
@@ -274,7 +274,8 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
           f"Accuracy of each `warm_start` labelling against the mode on all demos of every instance "
           f"({len(rows)}), before any network; device {prov['device']}, commit {prov['commit']}, {prov['date'][:10]}. "
           "`linear_hmm` (the default `Config.init`) is EM of a switching linear regression started from both "
-          "kinds of clusters.", "",
+          "kinds of clusters. `decision_points` labels each step with its demo's next choice where demos act "
+          "differently from the same state (the start for a rare choice carried over many steps; not a default).", "",
           "| family | K | N | T | instances | " + " | ".join(f"{n} mean (min)" for n in starts) + " | linear_hmm s |",
           "|---|---|---|---|---|" + "---|" * (len(starts) + 1)]
     for key, group in itertools.groupby(sorted(rows, key=cell_key), key=cell_key):
