@@ -228,9 +228,10 @@ def decision_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     """SPFFO started from hindsight labels (Config.init = "decision_points": each step labelled with
     the choice its demo makes at its next decision, a place where the demos act differently from
     the same state), held for DECISION_WARMUP Adam steps, with the std floor (Config.min_std =
-    FLOOR_STD), on DECISION_WINDOW-step pieces, one initialisation per seed. Why both: with the floor the options that carry the
-    next target score above EM's motion phases, and EM started near them keeps them, but no start
-    that clusters what happens at a step comes near (results/README.md); the next choice does."""
+    FLOOR_STD), on DECISION_WINDOW-step pieces, one initialisation per seed. Why the floor and
+    the start: with the floor the options that carry the next target score above EM's motion
+    phases, and EM started near them keeps them, but no start that clusters what happens at a
+    step comes near (results/README.md); the next choice does."""
     return _spffo_variant(task, data, seeds, opts, variant_fields(DECISIONS, task))
 
 
