@@ -40,6 +40,7 @@ import envs  # noqa: E402
 from experiments import stages  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax import summary  # noqa: E402
+from spffo_jax.models import Normalizer  # noqa: E402
 
 
 # Adam steps: in a prototype of this model on patrol the held-out error still fell from 1500 steps (0.0082) to 3000
@@ -72,12 +73,11 @@ class RecurrentBC(nn.Module):
 
 
 def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: float = 3e-3, batch: int = 32):
-    """(model, params, normaliser (mean, std), held-out squared error per step)."""
+    """(model, params, the observation Normalizer, held-out squared error per step)."""
     obs, act = np.asarray(ds.obs, np.float32), np.asarray(ds.act, np.float32)
     mask = np.asarray(ds.mask, np.float32)
-    valid = mask.astype(bool)
-    mean, std = obs[valid].mean(0), obs[valid].std(0) + 1e-6
-    x = (obs - mean) / std
+    norm = Normalizer.fit(obs, ds.mask)
+    x = np.asarray(norm(obs))
     held = np.arange(len(x)) % 5 == 0
     model = RecurrentBC(hidden, act.shape[-1])
     params = model.init(jax.random.PRNGKey(seed), x[0])
@@ -99,15 +99,14 @@ def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: f
         b = rng.choice(train, min(batch, len(train)), replace=False)
         params, state, _ = update(params, state, x[b], act[b], mask[b])
     heldout = float(loss(params, x[held], act[held], mask[held]))
-    return model, params, (mean, std), heldout
+    return model, params, norm, heldout
 
 
-def policy(model: RecurrentBC, norm):
+def policy(model: RecurrentBC, norm: Normalizer):
     """(init_carry, policy_fn) for `envs.rollout`: the trained model stepped once per observation."""
-    mean, std = (jnp.asarray(v) for v in norm)
 
     def policy_fn(params, h, obs, key):
-        h, action = model.apply(params, h, (obs - mean) / std, method=RecurrentBC.step)
+        h, action = model.apply(params, h, norm(obs), method=RecurrentBC.step)
         return jnp.clip(action, -1.0, 1.0), h
 
     return (lambda: jnp.zeros(model.hidden)), policy_fn

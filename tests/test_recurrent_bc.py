@@ -4,13 +4,14 @@ import jax
 import numpy as np
 
 from experiments import recurrent_bc
+from spffo_jax.models import Normalizer
 
 
 def test_the_stepped_policy_reproduces_the_trained_scan_and_remembers():
     model = recurrent_bc.RecurrentBC(hidden=8, act_dim=2)
     obs = jax.random.normal(jax.random.PRNGKey(0), (12, 4))
     params = model.init(jax.random.PRNGKey(1), obs)
-    norm = (np.full(4, 0.5, np.float32), np.full(4, 2.0, np.float32))
+    norm = Normalizer(np.full(4, 0.5, np.float32), np.full(4, 2.0, np.float32))
     scanned = np.clip(np.asarray(model.apply(params, (obs - 0.5) / 2.0)), -1, 1)
     init_carry, policy_fn = recurrent_bc.policy(model, norm)
     h, stepped = init_carry(), []
