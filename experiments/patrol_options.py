@@ -119,9 +119,9 @@ def main(argv=None) -> int:
     if not 0.0 <= a.label_noise <= 1.0 or (a.label_noise and a.labels == "none"):
         p.error(f"--label-noise {a.label_noise}: a share in [0, 1], and only with --labels")
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
-    # Without labels, the warm start of Config.init (if any) keeps the default warm-up.
-    extra = dict(label_warmup_steps=warm) if a.labels != "none" else dict(init=a.init)
-    if a.labels == "none" and warm:  # --init's labels held for --warm-steps instead of the default warm-up
+    # Without labels, Config.init's warm start (if any) holds for --warm-steps, or the default warm-up.
+    extra = dict(init=a.init) if a.labels == "none" else {}
+    if warm:
         extra["label_warmup_steps"] = warm
     cfg = spffo.Config(num_options=a.options, hidden_sizes=tuple(a.hidden), restarts=a.restarts, max_epochs=a.epochs,
                        train_window=a.window or None, nll_beta=a.nll_beta, min_dwell=a.min_dwell, min_std=a.min_std, **extra)

@@ -437,6 +437,7 @@ def test_patrol_options_names_warm_steps_without_labels_to_hold(capsys):
         patrol_options.main(["--labels", "next"])
     assert "--labels need --warm-steps" in capsys.readouterr().err
 
+
 def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stage():
     """The options scored are the method's own segmentation of the held-out demos, against the
     labels success needs: a segmentation that is the next target scores 1, a constant one its
