@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -254,6 +255,39 @@ def shard_of(todo: list[tuple], done: set, config: tuple, shard: int, num_shards
     return left[shard::num_shards]
 
 
+def estimate(rows: list[dict], cell: tuple, device: str, processes: int) -> float:
+    """Expected seconds of one instance of cell (K, N, T) on `device`, `processes` sharing it: the
+    mean fit wall time of that device's rows of the same N and T (any family; every GPU's rows
+    where this one has none), from the nearest K measured, scaled as K**0.75 (the GPU rows give
+    1.3-1.5 per step of K), times 1 + processes / 14. The factor is the call's elapsed time per
+    fit wall time measured with 14 processes on one GPU, about 2: the labelled fit and the
+    compiles come on top of the fit. 0 where nothing of that N and T was measured: try it."""
+    k, n, t = cell
+    same = [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] == device] or \
+        [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] != "cpu" and device != "cpu"]
+    if not same:
+        return 0.0
+    k0 = min({r["K"] for r in same}, key=lambda x: (abs(x - k), -x))
+    wall = float(np.mean([r["wall_s"] for r in same if r["K"] == k0])) * (k / k0) ** 0.75
+    return wall * (1 + processes / 14)
+
+
+def claim_next(order: list[tuple], done: set, config: tuple, claims: Path, seconds_left: float,
+               cost: dict) -> tuple | None:
+    """The first instance of `order` that is not done under `config`, is expected (`cost`) to
+    finish in `seconds_left`, and no other process has claimed: the claim is a file created with
+    O_EXCL in `claims`, atomic between the processes of one call. None when nothing fits."""
+    for item in order:
+        if (*item, *config) in done or cost[item] > seconds_left:
+            continue
+        try:
+            os.close(os.open(claims / "-".join(map(str, item)), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            continue
+        return item
+    return None
+
+
 def warm_start_labels(grid: dict, families, path: Path) -> None:
     """How close each warm start's labels alone (no network, all demos) come to the mode, on
     every instance of `grid`: OUT/recovery_labels.md. Seconds per instance on the CPU."""
@@ -288,6 +322,18 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
                                                         "device": prov["device"]}}) + "\n" for r in rows))
 
 
+def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
+    """(1-based grid index, cell) one at a time, longest expected first, until nothing left fits
+    before the deadline: the order is fixed once, the claims decide which process runs what."""
+    device = summary.provenance()["device"]
+    cost = {item: estimate(rows, item[1:4], device, num_shards) for item in todo}
+    order = sorted(todo, key=lambda item: (-cost[item], todo.index(item)))
+    claims = Path(opts.claims or Path(opts.out) / "claims")
+    claims.mkdir(parents=True, exist_ok=True)
+    while (item := claim_next(order, done, config, claims, opts.deadline - (time.time() - t0), cost)) is not None:
+        yield todo.index(item) + 1, item
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results")
@@ -300,6 +346,11 @@ def main(argv=None) -> int:
     p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
     p.add_argument("--shard", default="0/1", metavar="I/N",
                    help="run every N-th instance from the I-th: N processes share a machine (and one runs file)")
+    p.add_argument("--deadline", type=float, default=None, metavar="SECONDS",
+                   help="start no instance not expected to end SECONDS after this process started (each "
+                        "cell's cost estimated from this device's rows), longest first, each claimed in --claims: "
+                        "the processes of one device call share the instances left instead of a fixed split")
+    p.add_argument("--claims", default=None, help="with --deadline and shards: a directory new to this call")
     p.add_argument("--table-only", action="store_true", help="rewrite recovery.md from the runs file, fit nothing")
     p.add_argument("--labels", action="store_true",
                    help="only score the warm starts' labels against the mode (no network): OUT/recovery_labels.md")
@@ -328,7 +379,11 @@ def main(argv=None) -> int:
     def current(r):  # the rows of this configuration: the table never mixes two
         return config_of(r) == config
     t0 = time.time()
-    for i, (f, k, n, t, s) in [] if opts.table_only else shard_of(todo, done, config, shard, num_shards):
+    if opts.deadline is None or opts.table_only:
+        queue = iter([] if opts.table_only else shard_of(todo, done, config, shard, num_shards))
+    else:
+        queue = deadline_queue(todo, done, config, rows, opts, num_shards, t0)
+    for i, (f, k, n, t, s) in queue:
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         rows.append(row)
         with open(runs_file, "a") as fh:

@@ -3,7 +3,10 @@
 # on the one GPU (tiny fits are latency-bound, so several share it well; their compiles use the
 # host's cores), all appending to OUT/recovery/recovery_runs.jsonl. It starts from the repository's
 # results/recovery_runs.jsonl, so the next call goes on where this one stopped: copy the returned
-# runs file (and recovery.md) over results/.
+# runs file (and recovery.md) over results/. The processes share what is left through claims
+# (bench_recovery --deadline): longest expected first, and none starts what it is not expected to
+# finish before SECONDS, so a call loses no fit to its own timeout. Instances expected to outlast
+# a call with SHARDS processes (K=5 N=256 T=1000 with 14) wait for a call with fewer.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
 set -u
@@ -13,7 +16,7 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 [ -f results/recovery_runs.jsonl ] && cp results/recovery_runs.jsonl "$out/recovery/"
 for ((i = 0; i < shards; i++)); do
   timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" \
-    --shard "$i/$shards" > "$out/recovery/shard$i.log" 2>&1 &
+    --shard "$i/$shards" --deadline $((limit - 15)) --claims "$out/recovery/claims.$$" > "$out/recovery/shard$i.log" 2>&1 &
 done
 wait
 python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --table-only

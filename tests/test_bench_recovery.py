@@ -4,6 +4,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import bench_recovery  # noqa: E402
 
@@ -61,3 +63,29 @@ def test_shards_split_the_instances_left_evenly_and_disjointly():
     assert sorted(got) == [2, 3, 5, 6, 8, 9]  # 1-based grid indices of the seeds left
     assert all(cell == todo[i - 1] for shard in shards for i, cell in shard)
     assert max(map(len, shards)) - min(map(len, shards)) <= 1
+
+
+def test_deadline_claims_share_the_instances_longest_first_and_skip_what_cannot_finish(tmp_path):
+    """Processes of one call claiming from one directory: each instance goes to one of them, the
+    longest expected first; one expected to outlast the time left is left for a later call while
+    a shorter one is taken; done ones are skipped."""
+    config = (4, "linear_hmm", 1000, 4)
+    gpu = "NVIDIA H200"
+    rows = [dict(ROWS[0], K=3, N=256, T=1000, wall_s=200.0, device=gpu),
+            dict(ROWS[0], K=2, N=16, T=1000, wall_s=50.0, device=gpu),
+            dict(ROWS[0], K=2, N=16, T=1000, wall_s=70.0, device="cpu")]  # another device's: not used
+    assert bench_recovery.estimate(rows, (3, 256, 1000), gpu, 14) == pytest.approx(400.0)
+    assert bench_recovery.estimate(rows, (5, 256, 1000), gpu, 14) == pytest.approx(400.0 * (5 / 3) ** 0.75)
+    assert bench_recovery.estimate(rows, (2, 16, 1000), gpu, 7) == pytest.approx(75.0)
+    assert bench_recovery.estimate(rows, (2, 16, 1000), "NVIDIA H100", 14) == pytest.approx(100.0)  # any GPU's
+    assert bench_recovery.estimate(rows, (2, 64, 100), gpu, 14) == 0.0  # nothing known: try it
+    todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
+            ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
+    cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
+    order = sorted(todo, key=lambda item: -cost[item])
+    done = {(*todo[3], *config)}
+    got = [bench_recovery.claim_next(order, done, config, tmp_path, 500.0, cost) for _ in range(4)]
+    # 5 x 256 x 1000 (about 585 s) does not fit in 500 s; 3 x 256 x 1000 comes first, #1 is done.
+    assert got == [todo[2], todo[1], todo[4], None]
+    assert bench_recovery.claim_next(order, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
+    assert bench_recovery.claim_next(order, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
