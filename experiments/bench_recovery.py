@@ -324,7 +324,10 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
 
 def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
     """(1-based grid index, cell) one at a time, longest expected first, until nothing left fits
-    before the deadline: the order is fixed once, the claims decide which process runs what."""
+    before the deadline: the order is fixed once, the claims decide which process runs what.
+    Measured with 14 processes on one H200 (2026-12-22, 510-s calls): 3 and 14 instances
+    finished in two such calls, 7 in one with the fixed split of the grid's order; the largest
+    fits end 350-510 s into a call, so which order packs better was not settled."""
     device = summary.provenance()["device"]
     cost = {item: estimate(rows, item[1:4], device, num_shards) for item in todo}
     order = sorted(todo, key=lambda item: (-cost[item], todo.index(item)))
@@ -384,7 +387,11 @@ def main(argv=None) -> int:
     else:
         queue = deadline_queue(todo, done, config, rows, opts, num_shards, t0)
     for i, (f, k, n, t, s) in queue:
+        start = time.time()
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
+        # The whole instance (generation, labelled fit, oracle, compiles) and how many processes
+        # shared the machine: what a later call's estimate needs, which wall_s (the fit) is not.
+        row.update(elapsed_s=time.time() - start, processes=num_shards)
         rows.append(row)
         with open(runs_file, "a") as fh:
             fh.write(json.dumps(row) + "\n")

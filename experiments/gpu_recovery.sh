@@ -4,8 +4,8 @@
 # host's cores), all appending to OUT/recovery/recovery_runs.jsonl. It starts from the repository's
 # results/recovery_runs.jsonl, so the next call goes on where this one stopped: copy the returned
 # runs file (and recovery.md) over results/. The processes share what is left through claims
-# (bench_recovery --deadline): longest expected first, and none starts what it is not expected to
-# finish before SECONDS, so a call loses no fit to its own timeout. Instances expected to outlast
+# (bench_recovery --deadline), longest expected first, and none starts what it is not expected to
+# finish before SECONDS, so a call loses less to its own timeout. Instances expected to outlast
 # a call with SHARDS processes (K=5 N=256 T=1000 with 14) wait for a call with fewer.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]

@@ -65,9 +65,9 @@ def test_shards_split_the_instances_left_evenly_and_disjointly():
     assert max(map(len, shards)) - min(map(len, shards)) <= 1
 
 
-def test_deadline_claims_share_the_instances_longest_first_and_skip_what_cannot_finish(tmp_path):
-    """Processes of one call claiming from one directory: each instance goes to one of them, the
-    longest expected first; one expected to outlast the time left is left for a later call while
+def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finish(tmp_path):
+    """Processes of one call claiming from one directory: each instance goes to one of them, in
+    the order given (the longest expected first, in the benchmark); one expected to outlast the time left is left for a later call while
     a shorter one is taken; done ones are skipped."""
     config = (4, "linear_hmm", 1000, 4)
     gpu = "NVIDIA H200"
@@ -82,10 +82,9 @@ def test_deadline_claims_share_the_instances_longest_first_and_skip_what_cannot_
     todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
             ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
     cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
-    order = sorted(todo, key=lambda item: -cost[item])
     done = {(*todo[3], *config)}
-    got = [bench_recovery.claim_next(order, done, config, tmp_path, 500.0, cost) for _ in range(4)]
-    # 5 x 256 x 1000 (about 585 s) does not fit in 500 s; 3 x 256 x 1000 comes first, #1 is done.
-    assert got == [todo[2], todo[1], todo[4], None]
-    assert bench_recovery.claim_next(order, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
-    assert bench_recovery.claim_next(order, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
+    got = [bench_recovery.claim_next(todo, done, config, tmp_path, 500.0, cost) for _ in range(4)]
+    # 5 x 256 x 1000 (about 585 s) does not fit in 500 s: the next ones are taken, #1 is done.
+    assert got == [todo[1], todo[2], todo[4], None]
+    assert bench_recovery.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
+    assert bench_recovery.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
