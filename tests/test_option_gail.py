@@ -10,6 +10,7 @@ from brax.envs.base import State
 
 import envs
 from spffo_jax.baselines import option_gail as og
+from spffo_jax.baselines import option_ppo
 from spffo_jax.data import Demonstrations
 
 # ----------------------------------------------------------------------------- a point-mass task
@@ -75,14 +76,14 @@ def test_env_must_match_the_demonstrations():
 def test_running_stats_merge_equals_the_moments_of_all_the_data():
     rng = np.random.default_rng(0)
     first, second, third = (rng.normal(loc=3.0, scale=2.0, size=(n, 4)) for n in (50, 7, 300))
-    stats = og.RunningStats(jnp.asarray(first.mean(0)), jnp.asarray(first.var(0)), jnp.asarray(50.0))
+    stats = option_ppo.RunningStats(jnp.asarray(first.mean(0)), jnp.asarray(first.var(0)), jnp.asarray(50.0))
     stats = stats.update(jnp.asarray(second)).update(jnp.asarray(third))
     every = np.concatenate([first, second, third])
     np.testing.assert_allclose(stats.mean, every.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats.var, every.var(0), rtol=1e-4)
     assert float(stats.count) == 357
     far = jnp.full((4,), 1e6)
-    np.testing.assert_allclose(stats(far), og.OBS_CLIP)  # the reference filter's clamp
+    np.testing.assert_allclose(stats(far), option_ppo.OBS_CLIP)  # the reference filter's clamp
 
 
 def test_gae_matches_the_per_episode_recursion():
@@ -92,7 +93,7 @@ def test_gae_matches_the_per_episode_recursion():
     reward, v_hi, v_lo = (rng.normal(size=(T, E)) for _ in range(3))
     done = rng.random((T, E)) < 0.3
     bootstrap = rng.normal(size=E)
-    adv_hi, adv_lo, ret = (np.asarray(x) for x in og.gae(jnp.asarray(reward), jnp.asarray(done), jnp.asarray(v_hi),
+    adv_hi, adv_lo, ret = (np.asarray(x) for x in option_ppo.gae(jnp.asarray(reward), jnp.asarray(done), jnp.asarray(v_hi),
                                                           jnp.asarray(v_lo), jnp.asarray(bootstrap), gamma, lam))
     for e in range(E):
         a_h = a_l = 0.0
@@ -221,7 +222,7 @@ def test_option_gail_moves_the_policy_to_the_expert(point_mass_fit):
     env, ds, result, evaluated = point_mass_fit
     assert evaluated == [20, 40]
     init_policy, normalizer = og.initial_policy(result.cfg, ds, result.seeds)
-    start_stats = og.RunningStats.from_normalizer(normalizer, 1)
+    start_stats = option_ppo.RunningStats.from_normalizer(normalizer, 1)
     for s in range(len(result.seeds)):
         final = jax.tree.map(lambda x, s=s: x[s], result.params)
         start = {"policy": jax.tree.map(lambda x, s=s: x[s], init_policy), "obs_rms": start_stats}
