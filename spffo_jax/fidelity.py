@@ -165,8 +165,10 @@ def report(task: str, ds, rollout) -> dict | None:
     distances = [k for k in per_seed[0]
                  if k.endswith(("wasserstein", "_l1")) and any(p[k] is not None for p in per_seed)]
     values = {k: [p[k] for p in per_seed if p[k] is not None] for k in distances}
+    # "seeds": how many seeds each mean is over, so a table can say when it is fewer than all.
     return {"per_seed": per_seed, "mean": {k: float(np.mean(v)) for k, v in values.items()},
-            "std": {k: float(np.std(v)) for k, v in values.items()}, "primary": primary(task)}
+            "std": {k: float(np.std(v)) for k, v in values.items()},
+            "seeds": {k: len(v) for k, v in values.items()}, "primary": primary(task)}
 
 
 def primary(task: str) -> str | None:

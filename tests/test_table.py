@@ -205,3 +205,27 @@ def test_a_smaller_run_lends_its_fidelity_and_the_detail_table_names_it(tmp_path
     assert str(runs / "ant" / "bc" / "small") in row
     cell = json.loads((out / cells_lib.CELLS_FILE).read_text())["BC|ant"]
     assert cell["seeds"] == 5 and cell["fidelity_of"]["seeds"] == 2
+
+
+def test_a_fidelity_mean_over_fewer_seeds_than_the_run_says_so(tmp_path):
+    """A seed whose policy fell before finishing a gait phase has no phase distance: the mean is
+    over the other seed, its std 0, and both tables say "1 of 2 seeds" rather than show an
+    agreement that was not measured. Counted from the per-seed list where the run predates the
+    count."""
+    runs = tmp_path / "runs"
+    per_seed = [{"phase_wasserstein": None}, {"phase_wasserstein": 1.8}]
+    _summary(runs, "biped", "DVL", [90.0, 100.0], "fell",
+             fidelity={"per_seed": per_seed, "mean": {"phase_wasserstein": 1.8}, "std": {"phase_wasserstein": 0.0}})
+    _summary(runs, "biped", "BC", [1500.0, 1540.0], "walks",
+             fidelity={"per_seed": [{"phase_wasserstein": 0.7}, {"phase_wasserstein": 0.8}],
+                       "mean": {"phase_wasserstein": 0.75}, "std": {"phase_wasserstein": 0.05},
+                       "seeds": {"phase_wasserstein": 2}})
+    out = tmp_path / "out"
+    assert make_table.main(["--runs", str(runs), "--out", str(out)]) == 0
+    md = (out / "table2.md").read_text()
+    grid = md.split("## Fidelity")[1].split("### Fidelity in detail")[0]
+    assert "| DVL |  |  |  |  | 1.80 ± 0.00 (1 of 2 seeds) |" in grid
+    assert "| BC |  |  |  |  | **0.75 ± 0.05** |" in grid
+    detail = md.split("### Fidelity in detail")[1].split("## Runs")[0]
+    assert "1.80 ± 0.00 (1 of 2 seeds)" in next(x for x in detail.splitlines() if x.startswith("| DVL |"))
+    assert "of 2 seeds" not in next(x for x in detail.splitlines() if x.startswith("| BC |"))

@@ -77,8 +77,8 @@ def cells_from_runs(found: dict) -> dict:
             cell[name] = None if stat is None else {"mean": float(stat["mean"]), "std": float(stat["std"])}
         fid = s.get("fidelity") or {}
         if fid.get("mean"):
-            cell["fidelity"] = {k: {"mean": float(v), "std": float(fid.get("std", {}).get(k, 0.0))}
-                                for k, v in fid["mean"].items()}
+            cell["fidelity"] = {k: {"mean": float(v), "std": float(fid.get("std", {}).get(k, 0.0)),
+                                    "seeds": _seeds_measured(fid, k)} for k, v in fid["mean"].items()}
         # What biped.md and the curve figures need, so that they too survive without the run.
         for key in ("gait", "gait_marginal", "return_marginal", "expert_return", "random_return"):
             if key in s:
@@ -102,6 +102,16 @@ def merge_cells(stored: dict, new: dict) -> dict:
         elif cell.get("fidelity") and not merged[key].get("fidelity"):
             merged[key] = dict(merged[key], fidelity_of=_fidelity_record(cell))
     return merged
+
+
+def _seeds_measured(fid: dict, key: str) -> int | None:
+    """How many seeds a fidelity mean is over: a seed whose policy fell before a gait phase ended,
+    or never switched, has no distance. Runs from before fidelity.report counted them: its
+    per-seed list; None where neither says."""
+    if key in fid.get("seeds", {}):
+        return int(fid["seeds"][key])
+    per_seed = fid.get("per_seed")
+    return sum(p.get(key) is not None for p in per_seed) if per_seed else None
 
 
 def _fidelity_record(cell: dict) -> dict:

@@ -91,7 +91,18 @@ def _fidelity(cell):
     from spffo_jax import fidelity
 
     key, src = fidelity.primary(cell["task"]), fidelity_source(cell)
-    return None if key is None or src is None else src["fidelity"].get(key)
+    stat = None if key is None or src is None else src["fidelity"].get(key)
+    return None if stat is None else dict(stat, of=src["seeds"])
+
+
+def _fid_cell(stat, of=None, digits: int = 2) -> str:
+    """mean ± std, and "(n of N seeds)" where some seeds had no such distance: a mean over one
+    seed has std 0, which alone would read as agreement."""
+    text = _cell(stat, digits)
+    if stat is None or stat.get("seeds") is None:
+        return text
+    of = stat.get("of", of)
+    return text + (f" ({stat['seeds']} of {of} seeds)" if of is not None and stat["seeds"] < of else "")
 
 
 #: The fidelity distances in the order the detail tables show them, with their headers.
@@ -116,7 +127,7 @@ def fidelity_detail(cells: dict) -> list[str]:
                   + " | held-out log-lik. per step | return | run |", "|---" * (len(keys) + 4) + "|"]
         for m, src in rows:
             facts = f"`{src['run']}`, {src['seeds']} seeds x {src['episodes']} episodes, {src['device']}"
-            lines.append(f"| {m} | " + " | ".join(_cell(src["fidelity"].get(k), 2) for k in keys)
+            lines.append(f"| {m} | " + " | ".join(_fid_cell(src["fidelity"].get(k), src["seeds"]) for k in keys)
                          + f" | {_cell(src.get('heldout_ll'), 2)} | {_cell(src.get('return'))} | {facts} |")
         lines.append("")
     return lines or ["No run has measured fidelity yet.", ""]
@@ -154,7 +165,7 @@ def main(argv=None) -> int:
     ret_rows, ret_lines = _grid(by_key, lambda c: c["return"], lambda st: f"{st['mean']:.1f} ± {st['std']:.1f}")
     _, score_lines = _grid(by_key, lambda c: c["normalized_score"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
     _, acc_lines = _grid(by_key, lambda c: c["option_accuracy"], lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}")
-    _, fid_lines = _grid(by_key, _fidelity, lambda st: f"{st['mean']:.2f} ± {st['std']:.2f}", lower_is_better=True)
+    _, fid_lines = _grid(by_key, _fidelity, _fid_cell, lower_is_better=True)
     kept = sorted(k for k, (c, run) in by_key.items() if k not in found or found[k][1] != run)
     sources = [_source_line(m, t, c, (m, t) in kept) for (m, t), (c, _) in sorted(by_key.items())]
     md = ["# Table 2: episode return (mean ± std over seeds)", "",
