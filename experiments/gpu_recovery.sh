@@ -9,6 +9,8 @@
 # a call with SHARDS processes (K=5 N=256 T=1000 with 14) wait for a call with fewer.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
+# e.g. `bash experiments/gpu_recovery.sh $OUT 510 14 full` in a 600-s device call: OUT being the
+# folder that comes back, a call cut short still returns every instance it finished.
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
 mkdir -p "$out/recovery"
