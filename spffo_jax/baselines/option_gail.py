@@ -185,8 +185,8 @@ def _spffo_config(cfg: Config, max_epochs: int = 1) -> spffo.Config:
 # --------------------------------------------------------------------------- networks
 
 
-
 def networks(cfg: Config, act_dim: int) -> Networks:
+    """SPFFO's option policy, the option critic and the discriminator (option_ppo.Networks)."""
     return Networks(spffo.make_model(_spffo_config(cfg), act_dim), MLP(tuple(cfg.hidden_sizes), cfg.num_options),
                     MLP(tuple(cfg.disc_hidden_sizes), 1), cfg.num_options)
 
