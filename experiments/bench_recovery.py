@@ -256,20 +256,30 @@ def shard_of(todo: list[tuple], done: set, config: tuple, shard: int, num_shards
 
 
 def estimate(rows: list[dict], cell: tuple, device: str, processes: int) -> float:
-    """Expected seconds of one instance of cell (K, N, T) on `device`, `processes` sharing it: the
-    mean fit wall time of that device's rows of the same N and T (any family; every GPU's rows
-    where this one has none), from the nearest K measured, scaled as K**0.75 (the GPU rows give
-    1.3-1.5 per step of K), times 1 + processes / 14. The factor is the call's elapsed time per
-    fit wall time measured with 14 processes on one GPU, about 2: the labelled fit and the
-    compiles come on top of the fit. 0 where nothing of that N and T was measured: try it."""
+    """Expected seconds of one instance of cell (K, N, T) on `device`, `processes` sharing it,
+    from that device's rows of the same N and T (any family; every GPU's rows where this one has
+    none), the nearest K measured, scaled as K**0.75 (the GPU rows give 1.3-1.5 per step of K).
+    Rows that timed the whole instance (`elapsed_s`, recorded since 2026-12-22) give it directly,
+    scaled by processes / theirs, as for one time-shared GPU. Older rows have only the fit's
+    wall time: times 1 + processes / 14, the factor being the call's elapsed time per fit wall
+    time measured with 14 processes on one GPU, about 2 (the labelled fit and the compiles come
+    on top of the fit). 0 where nothing of that N and T was measured: try it."""
     k, n, t = cell
     same = [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] == device] or \
         [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] != "cpu" and device != "cpu"]
     if not same:
         return 0.0
-    k0 = min({r["K"] for r in same}, key=lambda x: (abs(x - k), -x))
-    wall = float(np.mean([r["wall_s"] for r in same if r["K"] == k0])) * (k / k0) ** 0.75
-    return wall * (1 + processes / 14)
+    timed = [r for r in same if "elapsed_s" in r]
+
+    def nearest(group):
+        k0 = min({r["K"] for r in group}, key=lambda x: (abs(x - k), -x))
+        return [r for r in group if r["K"] == k0], (k / k0) ** 0.75
+
+    if timed:
+        group, scale = nearest(timed)
+        return float(np.mean([r["elapsed_s"] * processes / r["processes"] for r in group])) * scale
+    group, scale = nearest(same)
+    return float(np.mean([r["wall_s"] for r in group])) * scale * (1 + processes / 14)
 
 
 def claim_next(order: list[tuple], done: set, config: tuple, claims: Path, seconds_left: float,

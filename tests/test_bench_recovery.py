@@ -79,6 +79,10 @@ def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finis
     assert bench_recovery.estimate(rows, (2, 16, 1000), gpu, 7) == pytest.approx(75.0)
     assert bench_recovery.estimate(rows, (2, 16, 1000), "NVIDIA H100", 14) == pytest.approx(100.0)  # any GPU's
     assert bench_recovery.estimate(rows, (2, 64, 100), gpu, 14) == 0.0  # nothing known: try it
+    # A row that timed the whole instance wins over the fit's wall time, scaled by the processes.
+    timed = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=140.0, processes=14)]
+    assert bench_recovery.estimate(timed, (3, 16, 1000), gpu, 7) == pytest.approx(70.0)
+    assert bench_recovery.estimate(timed, (2, 16, 1000), gpu, 14) == pytest.approx(140.0 * (2 / 3) ** 0.75)
     todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
             ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
     cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
