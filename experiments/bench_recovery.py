@@ -340,7 +340,7 @@ def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
     fits end 350-510 s into a call, so which order packs better was not settled."""
     device = summary.provenance()["device"]
     cost = {item: estimate(rows, item[1:4], device, num_shards) for item in todo}
-    order = sorted(todo, key=lambda item: (-cost[item], todo.index(item)))
+    order = sorted(todo, key=lambda item: -cost[item])  # stable: ties keep the grid's order
     claims = Path(opts.claims or Path(opts.out) / "claims")
     claims.mkdir(parents=True, exist_ok=True)
     while (item := claim_next(order, done, config, claims, opts.deadline - (time.time() - t0), cost)) is not None:
@@ -392,8 +392,10 @@ def main(argv=None) -> int:
     def current(r):  # the rows of this configuration: the table never mixes two
         return config_of(r) == config
     t0 = time.time()
-    if opts.deadline is None or opts.table_only:
-        queue = iter([] if opts.table_only else shard_of(todo, done, config, shard, num_shards))
+    if opts.table_only:
+        queue = []
+    elif opts.deadline is None:
+        queue = shard_of(todo, done, config, shard, num_shards)
     else:
         queue = deadline_queue(todo, done, config, rows, opts, num_shards, t0)
     for i, (f, k, n, t, s) in queue:

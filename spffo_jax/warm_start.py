@@ -121,8 +121,9 @@ def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
     x = obs / np.where(obs.std(0) > 0, obs.std(0), 1.0)
     tree = cKDTree(x)
     spread = np.empty(len(x))
-    for start in range(0, len(x), 8192):  # blocks: the neighbours' actions of every step at once would not fit
-        rows = slice(start, start + 8192)
+    block = 8192  # queries at a time: the neighbours' actions of every step at once would not fit
+    for start in range(0, len(x), block):
+        rows = slice(start, start + block)
         idx = tree.query(x[rows], k=min(4 * neighbours, len(x)))[1]  # 4x: room for the own demo's steps
         use = traj[idx] != traj[rows, None]
         use &= np.cumsum(use, axis=1) <= neighbours
