@@ -48,6 +48,9 @@ GRIDS = {
 }
 FAMILIES = tuple(synthetic.GENERATORS)
 IDENTIFIABLE = 0.95
+# How the processes of one call share a GPU: "mps" (the CUDA Multi-Process Service, kernels side by
+# side) or "time-sliced" (the driver's default), as experiments/gpu_recovery.sh found it; "" alone.
+SHARING = os.environ.get("SPFFO_GPU_SHARING", "")
 
 
 def instance(family: str, k: int, n: int, t: int, seed: int):
@@ -255,12 +258,13 @@ def shard_of(todo: list[tuple], done: set, config: tuple, shard: int, num_shards
     return left[shard::num_shards]
 
 
-def estimate(rows: list[dict], cell: tuple, device: str, processes: int) -> float:
+def estimate(rows: list[dict], cell: tuple, device: str, processes: int, sharing: str = "") -> float:
     """Expected seconds of one instance of cell (K, N, T) on `device`, `processes` sharing it,
     from that device's rows of the same N and T (any family; every GPU's rows where this one has
     none), the nearest K measured, scaled as K**0.75 (the GPU rows give 1.3-1.5 per step of K).
-    Rows that timed the whole instance (`elapsed_s`, recorded since 2026-12-22) give it directly,
-    scaled by processes / theirs, as for one time-shared GPU. Older rows have only the fit's
+    Rows that timed the whole instance (`elapsed_s`, recorded since 2026-12-22) with the same
+    `sharing` give it directly, scaled by processes / theirs, as for one time-shared GPU (an upper
+    bound under MPS). Older rows have only the fit's
     wall time: times 1 + processes / 14, the factor being the call's elapsed time per fit wall
     time measured with 14 processes on one GPU, about 2 (the labelled fit and the compiles come
     on top of the fit). 0 where nothing of that N and T was measured: try it."""
@@ -269,7 +273,7 @@ def estimate(rows: list[dict], cell: tuple, device: str, processes: int) -> floa
         [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] != "cpu" and device != "cpu"]
     if not same:
         return 0.0
-    timed = [r for r in same if "elapsed_s" in r]
+    timed = [r for r in same if "elapsed_s" in r and r.get("sharing", "") == sharing]
 
     def nearest(group):
         k0 = min({r["K"] for r in group}, key=lambda x: (abs(x - k), -x))
@@ -339,7 +343,7 @@ def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
     finished in two such calls, 7 in one with the fixed split of the grid's order; the largest
     fits end 350-510 s into a call, so which order packs better was not settled."""
     device = summary.provenance()["device"]
-    cost = {item: estimate(rows, item[1:4], device, num_shards) for item in todo}
+    cost = {item: estimate(rows, item[1:4], device, num_shards, SHARING) for item in todo}
     order = sorted(todo, key=lambda item: -cost[item])  # stable: ties keep the grid's order
     claims = Path(opts.claims or Path(opts.out) / "claims")
     claims.mkdir(parents=True, exist_ok=True)
@@ -402,8 +406,9 @@ def main(argv=None) -> int:
         start = time.time()
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         # The whole instance (generation, labelled fit, oracle, compiles) and how many processes
-        # shared the machine: what a later call's estimate needs, which wall_s (the fit) is not.
-        row.update(elapsed_s=time.time() - start, processes=num_shards)
+        # shared the machine, and how (experiments/gpu_recovery.sh): what a later call's estimate
+        # needs, which wall_s (the fit) is not.
+        row.update(elapsed_s=time.time() - start, processes=num_shards, sharing=SHARING)
         rows.append(row)
         with open(runs_file, "a") as fh:
             fh.write(json.dumps(row) + "\n")

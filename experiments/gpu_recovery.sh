@@ -1,25 +1,51 @@
 #!/usr/bin/env bash
 # One device call's share of `make bench-recovery`: SHARDS processes of experiments/bench_recovery.py
-# on the one GPU (tiny fits are latency-bound, so several share it well; their compiles use the
-# host's cores), all appending to OUT/recovery/recovery_runs.jsonl. It starts from the repository's
+# on the one GPU, all appending to OUT/recovery/recovery_runs.jsonl. It starts from the repository's
 # results/recovery_runs.jsonl, so the next call goes on where this one stopped: copy the returned
 # runs file (and recovery.md) over results/. The processes share what is left through claims
 # (bench_recovery --deadline), longest expected first, and none starts what it is not expected to
-# finish before SECONDS, so a call loses less to its own timeout. Instances expected to outlast
-# a call with SHARDS processes (K=5 N=256 T=1000 with 14) wait for a call with fewer.
-# Usage (on the GPU machine, wheels installed):
+# finish before SECONDS, so a call loses less to its own timeout.
+#
+# The fits are latency-bound (a few small kernels per step), so one process leaves the GPU mostly
+# idle. Without help the driver time-slices the processes' contexts, one at a time; with the CUDA
+# Multi-Process Service (started here as this user's daemon, with its own pipe directory, and quit
+# at the end: no GPU setting changes) their kernels run side by side. MPS=0 skips it; where it does
+# not start or a client cannot reach it, the call goes on time-sliced. Each row names which
+# (`sharing`), since the estimates of later calls depend on it. The processes share one persistent
+# compilation cache, so an instance of a cell that another process has compiled skips its compiles.
+# Only jax, flax, optax and numpy are needed: no wheels.
+# Usage (on the GPU machine):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
-# e.g. `bash experiments/gpu_recovery.sh $OUT 510 14 full` in a 600-s device call: OUT being the
-# folder that comes back, a call cut short still returns every instance it finished.
+# e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 540 14 full` in a 600-s device call:
+# OUT being the folder that comes back, a call cut short still returns every instance it finished.
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
 mkdir -p "$out/recovery"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=${TMPDIR:-/tmp}/spffo-jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
 [ -f results/recovery_runs.jsonl ] && cp results/recovery_runs.jsonl "$out/recovery/"
+export SPFFO_GPU_SHARING=time-sliced
+if [ "${MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
+  export CUDA_MPS_PIPE_DIRECTORY=${TMPDIR:-/tmp}/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=${TMPDIR:-/tmp}/spffo-mps/log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  if nvidia-cuda-mps-control -d && timeout 120 python3 -c \
+      "import jax, jax.numpy as jnp; assert jax.devices()[0].platform == 'gpu'; print(jnp.ones(3).sum())" > /dev/null; then
+    SPFFO_GPU_SHARING=mps
+  else
+    echo quit | nvidia-cuda-mps-control 2> /dev/null
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  fi
+fi
+echo "gpu_recovery: $shards processes, $SPFFO_GPU_SHARING, ${limit} s"
+nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv -l 20 > "$out/recovery/gpu_use.csv" 2>&1 &
+smi=$!
 for ((i = 0; i < shards; i++)); do
   timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" \
     --shard "$i/$shards" --deadline $((limit - 15)) --claims "$out/recovery/claims.$$" > "$out/recovery/shard$i.log" 2>&1 &
 done
-wait
+wait $(jobs -p | grep -vx "$smi")
+kill "$smi" 2> /dev/null
+[ "$SPFFO_GPU_SHARING" = mps ] && echo quit | nvidia-cuda-mps-control
 python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --table-only
 for ((i = 0; i < shards; i++)); do tail -n 3 "$out/recovery/shard$i.log"; done

@@ -83,6 +83,10 @@ def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finis
     timed = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=140.0, processes=14)]
     assert bench_recovery.estimate(timed, (3, 16, 1000), gpu, 7) == pytest.approx(70.0)
     assert bench_recovery.estimate(timed, (2, 16, 1000), gpu, 14) == pytest.approx(140.0 * (2 / 3) ** 0.75)
+    # ... but only one timed under the same sharing of the GPU (MPS or time-sliced).
+    mps = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=40.0, processes=14, sharing="mps")]
+    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7, "mps") == pytest.approx(20.0)
+    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7) == pytest.approx(60.0 * 1.5)  # its fit's wall time
     todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
             ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
     cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
