@@ -87,22 +87,26 @@ def write_biped(cells: dict, path: Path, kept=()) -> bool:
     return True
 
 
+def _fid_stat(src: dict, key: str):
+    """The fidelity distance `key` of a fidelity source, with `of`: how many seeds its run had."""
+    stat = src["fidelity"].get(key)
+    return None if stat is None else dict(stat, of=src["seeds"])
+
+
 def _fidelity(cell):
     from spffo_jax import fidelity
 
     key, src = fidelity.primary(cell["task"]), fidelity_source(cell)
-    stat = None if key is None or src is None else src["fidelity"].get(key)
-    return None if stat is None else dict(stat, of=src["seeds"])
+    return None if key is None or src is None else _fid_stat(src, key)
 
 
-def _fid_cell(stat, of=None, digits: int = 2) -> str:
-    """mean ± std, and "(n of N seeds)" where some seeds had no such distance: a mean over one
-    seed has std 0, which alone would read as agreement."""
+def _fid_cell(stat, digits: int = 2) -> str:
+    """mean ± std (a `_fid_stat`), and "(n of N seeds)" where some seeds had no such distance: a
+    mean over one seed has std 0, which alone would read as agreement."""
     text = _cell(stat, digits)
-    if stat is None or stat.get("seeds") is None:
+    if stat is None or stat.get("seeds") is None or stat["seeds"] >= stat["of"]:
         return text
-    of = stat.get("of", of)
-    return text + (f" ({stat['seeds']} of {of} seeds)" if of is not None and stat["seeds"] < of else "")
+    return text + f" ({stat['seeds']} of {stat['of']} seeds)"
 
 
 #: The fidelity distances in the order the detail tables show them, with their headers.
@@ -127,7 +131,7 @@ def fidelity_detail(cells: dict) -> list[str]:
                   + " | held-out log-lik. per step | return | run |", "|---" * (len(keys) + 4) + "|"]
         for m, src in rows:
             facts = f"`{src['run']}`, {src['seeds']} seeds x {src['episodes']} episodes, {src['device']}"
-            lines.append(f"| {m} | " + " | ".join(_fid_cell(src["fidelity"].get(k), src["seeds"]) for k in keys)
+            lines.append(f"| {m} | " + " | ".join(_fid_cell(_fid_stat(src, k)) for k in keys)
                          + f" | {_cell(src.get('heldout_ll'), 2)} | {_cell(src.get('return'))} | {facts} |")
         lines.append("")
     return lines or ["No run has measured fidelity yet.", ""]
