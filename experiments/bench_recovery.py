@@ -341,7 +341,8 @@ def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
     before the deadline: the order is fixed once, the claims decide which process runs what.
     Measured with 14 processes on one H200 (2026-12-22, 510-s calls): 3 and 14 instances
     finished in two such calls, 7 in one with the fixed split of the grid's order; the largest
-    fits end 350-510 s into a call, so which order packs better was not settled."""
+    fits end 350-510 s into a call, so which order packs better was not settled. With the
+    processes sharing the GPU through MPS (2026-12-23, one H200, 14 processes): 35 in 411 s."""
     device = summary.provenance()["device"]
     cost = {item: estimate(rows, item[1:4], device, num_shards, SHARING) for item in todo}
     order = sorted(todo, key=lambda item: -cost[item])  # stable: ties keep the grid's order
