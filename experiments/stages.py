@@ -383,9 +383,10 @@ def main(argv=None) -> int:
     from experiments import recurrent_bc  # it imports this module for the rollout
 
     everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
+    facts = stages_report.RowFacts(DWELL_INIT, FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS),
+                                   (DECISION_WARMUP, DECISION_WINDOW))
     stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
-                                 stages_report.run_settings(out / "stages_runs.jsonl"), DWELL_INIT,
-                                 FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS), (DECISION_WARMUP, DECISION_WINDOW))
+                                 stages_report.run_settings(out / "stages_runs.jsonl"), facts)
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows

@@ -73,12 +73,17 @@ def table(results: dict, tasks) -> list[str]:
     return lines
 
 
-def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, dwell_init: str,
-                   floor_std: float, gru: tuple[int, int], decision: tuple[int, int]) -> None:
-    """`gru`: (units, Adam steps) of the GRU reference row, from experiments/recurrent_bc.py;
-    `decision`: (Adam steps its start holds, piece length) of the decision-point row
-    (stages.DECISION_WARMUP, stages.DECISION_WINDOW)."""
+class RowFacts(NamedTuple):
+    """What the text of stages.md says of the rows stages.py configures beyond the defaults."""
+    dwell_init: str  # the dwell row's warm start (stages.DWELL_INIT)
+    floor_std: float  # the std-floor rows' floor on pi_L's std (stages.FLOOR_STD)
+    gru: tuple[int, int]  # (units, Adam steps) of the GRU reference row (experiments/recurrent_bc.py)
+    decision: tuple[int, int]  # (Adam steps its start holds, piece length) of the decision-point row
+
+
+def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, facts: RowFacts) -> None:
     settings = settings or {}
+    dwell_init, floor_std, gru, decision = facts
 
     none = Settings([], [], [])
 
