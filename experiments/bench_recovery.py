@@ -263,9 +263,9 @@ def estimate(rows: list[dict], cell: tuple, device: str, processes: int, sharing
     from that device's rows of the same N and T (any family; every GPU's rows where this one has
     none), the nearest K measured, scaled as K**0.75 (the GPU rows give 1.3-1.5 per step of K).
     Rows that timed the whole instance (`elapsed_s`, recorded since 2026-12-22) with the same
-    `sharing` give it directly, scaled by processes / theirs, as for one time-shared GPU (an upper
-    bound under MPS). Older rows have only the fit's
-    wall time: times 1 + processes / 14, the factor being the call's elapsed time per fit wall
+    `sharing` give it directly, scaled by processes / theirs, as for one GPU kept busy (with fewer
+    processes than theirs an underestimate: the compiles do not shrink). Older rows have only the
+    fit's wall time: times 1 + processes / 14, the factor being the call's elapsed time per fit wall
     time measured with 14 processes on one GPU, about 2 (the labelled fit and the compiles come
     on top of the fit). 0 where nothing of that N and T was measured: try it."""
     k, n, t = cell
