@@ -16,7 +16,8 @@
 # Only jax, flax, optax and numpy are needed: no wheels.
 # Usage (on the GPU machine):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
-# e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 540 14 full` in a 600-s device call:
+# e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 565 8 full` in a 600-s device call (with
+# 14 processes the largest cell, K=5 N=256 T=1000, is not expected to finish and is not started):
 # OUT being the folder that comes back, a call cut short still returns every instance it finished.
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
