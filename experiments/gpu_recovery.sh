@@ -6,13 +6,14 @@
 # (bench_recovery --deadline), longest expected first, and none starts what it is not expected to
 # finish before SECONDS, so a call loses less to its own timeout.
 #
-# The fits are latency-bound (a few small kernels per step), so one process leaves the GPU mostly
-# idle. Without help the driver time-slices the processes' contexts, one at a time; with the CUDA
+# The fits are made of small kernels (a few per step), too small for one process to fill the GPU:
+# hence several processes. Without help the driver time-slices the processes' contexts, one at a time; with the CUDA
 # Multi-Process Service (started here as this user's daemon, with its own pipe directory, and quit
 # at the end: no GPU setting changes) their kernels run side by side. MPS=0 skips it; where it does
 # not start or a client cannot reach it, the call goes on time-sliced. Each row names which
 # (`sharing`), since the estimates of later calls depend on it. The processes share one persistent
-# compilation cache, so an instance of a cell that another process has compiled skips its compiles.
+# compilation cache, so an instance of a cell that another process has compiled can skip its
+# compiles (what that saves on the GPU was not measured).
 # Only jax, flax, optax and numpy are needed: no wheels.
 # Usage (on the GPU machine):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
