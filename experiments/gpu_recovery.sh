@@ -7,8 +7,8 @@
 # finish before SECONDS, so a call loses less to its own timeout.
 #
 # The fits are made of small kernels (a few per step), too small for one process to fill the GPU:
-# hence several processes. Without help the driver time-slices the processes' contexts, one at a time; with the CUDA
-# Multi-Process Service (started here as this user's daemon, with its own pipe directory, and quit
+# hence several processes. Without help the driver time-slices the processes' contexts, one at a
+# time; with the CUDA Multi-Process Service (started here as this user's daemon, with its own pipe directory, and quit
 # at the end: no GPU setting changes) their kernels run side by side. MPS=0 skips it; where it does
 # not start or a client cannot reach it, the call goes on time-sliced. Each row names which
 # (`sharing`), since the estimates of later calls depend on it. The processes share one persistent
@@ -24,12 +24,13 @@ set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
 mkdir -p "$out/recovery"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
-export JAX_COMPILATION_CACHE_DIR=${TMPDIR:-/tmp}/spffo-jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+tmp=${TMPDIR:-/tmp}
+export JAX_COMPILATION_CACHE_DIR=$tmp/spffo-jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
 [ -f results/recovery_runs.jsonl ] && cp results/recovery_runs.jsonl "$out/recovery/"
 export SPFFO_GPU_SHARING=time-sliced
 if [ "${MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
-  export CUDA_MPS_PIPE_DIRECTORY=${TMPDIR:-/tmp}/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=${TMPDIR:-/tmp}/spffo-mps/log
+  export CUDA_MPS_PIPE_DIRECTORY=$tmp/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=$tmp/spffo-mps/log
   mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
   if nvidia-cuda-mps-control -d && timeout 120 python3 -c \
       "import jax, jax.numpy as jnp; assert jax.devices()[0].platform == 'gpu'; print(jnp.ones(3).sum())" > /dev/null; then
@@ -42,11 +43,13 @@ fi
 echo "gpu_recovery: $shards processes, $SPFFO_GPU_SHARING, ${limit} s"
 nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv -l 20 > "$out/recovery/gpu_use.csv" 2>&1 &
 smi=$!
+pids=()
 for ((i = 0; i < shards; i++)); do
   timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" \
     --shard "$i/$shards" --deadline $((limit - 15)) --claims "$out/recovery/claims.$$" > "$out/recovery/shard$i.log" 2>&1 &
+  pids+=($!)
 done
-wait $(jobs -p | grep -vx "$smi")
+wait "${pids[@]}"
 kill "$smi" 2> /dev/null
 [ "$SPFFO_GPU_SHARING" = mps ] && echo quit | nvidia-cuda-mps-control
 python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --table-only
