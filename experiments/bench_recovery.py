@@ -267,7 +267,8 @@ def estimate(rows: list[dict], cell: tuple, device: str, processes: int, sharing
     processes than theirs an underestimate: the compiles do not shrink). Older rows have only the
     fit's wall time: times 1 + processes / 14, the factor being the call's elapsed time per fit wall
     time measured with 14 processes on one GPU, about 2 (the labelled fit and the compiles come
-    on top of the fit). 0 where nothing of that N and T was measured: try it."""
+    on top of the fit), from time-sliced rows where there are any. 0 where nothing of that N and T
+    was measured: try it."""
     k, n, t = cell
     same = [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] == device] or \
         [r for r in rows if (r["N"], r["T"]) == (n, t) and r["device"] != "cpu" and device != "cpu"]
@@ -282,7 +283,9 @@ def estimate(rows: list[dict], cell: tuple, device: str, processes: int, sharing
     if timed:
         group, scale = nearest(timed)
         return float(np.mean([r["elapsed_s"] * processes / r["processes"] for r in group])) * scale
-    group, scale = nearest(same)
+    # The factor was measured on time-sliced calls, whose fits run slower than under MPS: their rows
+    # first (untagged rows predate MPS), MPS rows only where nothing else is known.
+    group, scale = nearest([r for r in same if r.get("sharing", "") != "mps"] or same)
     return float(np.mean([r["wall_s"] for r in group])) * scale * (1 + processes / 14)
 
 

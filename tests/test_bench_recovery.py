@@ -86,7 +86,11 @@ def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finis
     # ... but only one timed under the same sharing of the GPU (MPS or time-sliced).
     mps = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=40.0, processes=14, sharing="mps")]
     assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7, "mps") == pytest.approx(20.0)
-    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7) == pytest.approx(60.0 * 1.5)  # its fit's wall time
+    # Untimed under this sharing: the fit's wall time, from time-sliced rows (the factor's), not the MPS row,
+    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7) == pytest.approx(50.0 * 1.5 ** 0.75 * 1.5)
+    # ... which counts only where nothing else is known.
+    only_mps = [{key: v for key, v in mps[-1].items() if key != "elapsed_s"}]
+    assert bench_recovery.estimate(only_mps, (3, 16, 1000), gpu, 7) == pytest.approx(60.0 * 1.5)
     todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
             ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
     cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
