@@ -8,6 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import bench_recovery  # noqa: E402
+import recovery_schedule  # noqa: E402
 
 
 def _row(family, k, instance, recovery, oracle, labelled):
@@ -58,7 +59,7 @@ def test_shards_split_the_instances_left_evenly_and_disjointly():
     config = (4, "linear_hmm", 1000, 4)
     # Every third cell done, the very ones a split of the whole grid would give shard 0: it would idle.
     done = {(*todo[s], *config) for s in (0, 3, 6, 9)} | {(*todo[1], 4, "random", 200, 4)}  # another config's
-    shards = [bench_recovery.shard_of(todo, done, config, i, 3) for i in range(3)]
+    shards = [recovery_schedule.shard_of(todo, done, config, i, 3) for i in range(3)]
     got = [i for shard in shards for i, _ in shard]
     assert sorted(got) == [2, 3, 5, 6, 8, 9]  # 1-based grid indices of the seeds left
     assert all(cell == todo[i - 1] for shard in shards for i, cell in shard)
@@ -74,29 +75,29 @@ def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finis
     rows = [dict(ROWS[0], K=3, N=256, T=1000, wall_s=200.0, device=gpu),
             dict(ROWS[0], K=2, N=16, T=1000, wall_s=50.0, device=gpu),
             dict(ROWS[0], K=2, N=16, T=1000, wall_s=70.0, device="cpu")]  # another device's: not used
-    assert bench_recovery.estimate(rows, (3, 256, 1000), gpu, 14) == pytest.approx(400.0)
-    assert bench_recovery.estimate(rows, (5, 256, 1000), gpu, 14) == pytest.approx(400.0 * (5 / 3) ** 0.75)
-    assert bench_recovery.estimate(rows, (2, 16, 1000), gpu, 7) == pytest.approx(75.0)
-    assert bench_recovery.estimate(rows, (2, 16, 1000), "NVIDIA H100", 14) == pytest.approx(100.0)  # any GPU's
-    assert bench_recovery.estimate(rows, (2, 64, 100), gpu, 14) == 0.0  # nothing known: try it
+    assert recovery_schedule.estimate(rows, (3, 256, 1000), gpu, 14) == pytest.approx(400.0)
+    assert recovery_schedule.estimate(rows, (5, 256, 1000), gpu, 14) == pytest.approx(400.0 * (5 / 3) ** 0.75)
+    assert recovery_schedule.estimate(rows, (2, 16, 1000), gpu, 7) == pytest.approx(75.0)
+    assert recovery_schedule.estimate(rows, (2, 16, 1000), "NVIDIA H100", 14) == pytest.approx(100.0)  # any GPU's
+    assert recovery_schedule.estimate(rows, (2, 64, 100), gpu, 14) == 0.0  # nothing known: try it
     # A row that timed the whole instance wins over the fit's wall time, scaled by the processes.
     timed = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=140.0, processes=14)]
-    assert bench_recovery.estimate(timed, (3, 16, 1000), gpu, 7) == pytest.approx(70.0)
-    assert bench_recovery.estimate(timed, (2, 16, 1000), gpu, 14) == pytest.approx(140.0 * (2 / 3) ** 0.75)
+    assert recovery_schedule.estimate(timed, (3, 16, 1000), gpu, 7) == pytest.approx(70.0)
+    assert recovery_schedule.estimate(timed, (2, 16, 1000), gpu, 14) == pytest.approx(140.0 * (2 / 3) ** 0.75)
     # ... but only one timed under the same sharing of the GPU (MPS or time-sliced).
     mps = [*rows, dict(rows[1], K=3, wall_s=60.0, elapsed_s=40.0, processes=14, sharing="mps")]
-    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7, "mps") == pytest.approx(20.0)
+    assert recovery_schedule.estimate(mps, (3, 16, 1000), gpu, 7, "mps") == pytest.approx(20.0)
     # Untimed under this sharing: the fit's wall time, from time-sliced rows (the factor's), not the MPS row,
-    assert bench_recovery.estimate(mps, (3, 16, 1000), gpu, 7) == pytest.approx(50.0 * 1.5 ** 0.75 * 1.5)
+    assert recovery_schedule.estimate(mps, (3, 16, 1000), gpu, 7) == pytest.approx(50.0 * 1.5 ** 0.75 * 1.5)
     # ... which counts only where nothing else is known.
     only_mps = [{key: v for key, v in mps[-1].items() if key != "elapsed_s"}]
-    assert bench_recovery.estimate(only_mps, (3, 16, 1000), gpu, 7) == pytest.approx(60.0 * 1.5)
+    assert recovery_schedule.estimate(only_mps, (3, 16, 1000), gpu, 7) == pytest.approx(60.0 * 1.5)
     todo = [("point_mass", 5, 256, 1000, 0), ("point_mass", 2, 16, 1000, 0), ("point_mass", 3, 256, 1000, 0),
             ("point_mass", 2, 16, 1000, 1), ("point_mass", 2, 16, 1000, 2)]
-    cost = {item: bench_recovery.estimate(rows, item[1:4], gpu, 14) for item in todo}
+    cost = {item: recovery_schedule.estimate(rows, item[1:4], gpu, 14) for item in todo}
     done = {(*todo[3], *config)}
-    got = [bench_recovery.claim_next(todo, done, config, tmp_path, 500.0, cost) for _ in range(4)]
+    got = [recovery_schedule.claim_next(todo, done, config, tmp_path, 500.0, cost) for _ in range(4)]
     # 5 x 256 x 1000 (about 585 s) does not fit in 500 s: the next ones are taken, #1 is done.
     assert got == [todo[1], todo[2], todo[4], None]
-    assert bench_recovery.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
-    assert bench_recovery.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
+    assert recovery_schedule.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
+    assert recovery_schedule.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
