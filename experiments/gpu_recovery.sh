@@ -17,8 +17,9 @@
 # Only jax, flax, optax and numpy are needed: no wheels.
 # Usage (on the GPU machine):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
-# e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 565 8 full` in a 600-s device call (with
-# 14 processes the largest cell, K=5 N=256 T=1000, is not expected to finish and is not started):
+# e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 560 5 full` in a 600-s device call: 5 of
+# the largest cell, K=5 N=256 T=1000, about 330 s each on one H200 through MPS (8 processes together
+# finished none in 550 s; with 14 the scheduler starts none of that cell and runs the smaller ones);
 # OUT being the folder that comes back, a call cut short still returns every instance it finished.
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
