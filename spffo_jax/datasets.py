@@ -28,7 +28,8 @@ import shutil
 
 import numpy as np
 
-from spffo_jax.data import DataError, Demonstrations, _check_finite, _first, _fmt, atomic_write
+from spffo_jax.data import Demonstrations, atomic_write
+from spffo_jax.validation import DataError, check_finite, first_true, fmt_index
 
 _BLOCK = "spffo_jax"
 _HINT = 'pip install "spffo-jax[minari]"'
@@ -84,15 +85,15 @@ def _mode_values(where: str, name: str, m) -> np.ndarray:
         return m.astype(np.int64)
     if not np.issubdtype(m.dtype, np.integer):
         raise DataError(f"{where}: {name} must hold integers (the hidden mode), got {m.dtype}")
-    i = _first(m < 0)
+    i = first_true(m < 0)
     if i is not None:
-        raise DataError(f"{where}: {name}{_fmt(i)} is {m[i]}; modes must be >= 0")
+        raise DataError(f"{where}: {name}{fmt_index(i)} is {m[i]}; modes must be >= 0")
     return m
 
 
 def _finite(where: str, name: str, x: np.ndarray) -> None:
     try:
-        _check_finite(name, x)
+        check_finite(name, x)
     except DataError as e:
         raise DataError(f"{where}: {e}") from None
 
@@ -287,9 +288,9 @@ def _split(path: str, flat: dict, key: str | None, block: dict | None) -> Demons
     for name in ("terminals", "timeouts"):
         if name in flat:
             x = flat[name]
-            bad = _first(~np.isin(x, (0, 1))) if x.dtype != bool else None
+            bad = first_true(~np.isin(x, (0, 1))) if x.dtype != bool else None
             if bad is not None:
-                raise DataError(f"{path}: {name}{_fmt(bad)} is {x[bad]}; it must be bool (or 0/1)")
+                raise DataError(f"{path}: {name}{fmt_index(bad)} is {x[bad]}; it must be bool (or 0/1)")
             ends |= x.astype(bool)
     pieces = {"obs": obs, "act": act}
     if "rewards" in flat:
