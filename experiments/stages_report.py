@@ -83,7 +83,6 @@ class RowFacts(NamedTuple):
 
 def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None, facts: RowFacts) -> None:
     settings = settings or {}
-    dwell_init, floor_std, gru, decision = facts
 
     none = Settings([], [], [])
 
@@ -123,17 +122,17 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             "given as labels (on patrol the env's next target: `envs.patrol.next_target_labels`; on cue the cue), acting without "
             "them as SPFFO does. The dwell row is SPFFO with a prior on how long the hidden variable lasts "
             "(`Config.min_dwell`: on cue 1000 steps, no switch within a trial) and the matching warm start "
-            f"(`init = \"{dwell_init}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
-            f"The std-floor row is the dwell row with a floor of {floor_std} on pi_L's std (`Config.min_std`, "
+            f"(`init = \"{facts.dwell_init}\"`), one initialisation per seed (`DWELL_PRIOR`, `dwell_spffo`). "
+            f"The std-floor row is the dwell row with a floor of {facts.floor_std} on pi_L's std (`Config.min_std`, "
             "`floored_spffo`). "
             "The decision-point row is SPFFO, no dwell prior, with the same floor and a hindsight start "
             "(`init = \"decision_points\"`, `warm_start.decision_points`: each step labelled with the choice its "
             "demo makes at its next decision, a run of steps where the demos act differently from the same state), "
-            f"the labels holding the posterior for the first {decision[0]} Adam steps, then EM alone; trained on "
-            f"{decision[1]}-step pieces, so that a piece holds both the visit that sets an option and the wait it "
+            f"the labels holding the posterior for the first {facts.decision[0]} Adam steps, then EM alone; trained on "
+            f"{facts.decision[1]}-step pieces, so that a piece holds both the visit that sets an option and the wait it "
             "is carried over; one initialisation per seed (`decision_spffo`). "
             "The GRU row is a reference, not one of the paper's methods: BC whose policy carries a GRU state "
-            f"({gru[0]} units, squared error, {gru[1]} Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
+            f"({facts.gru[0]} units, squared error, {facts.gru[1]} Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
             "with the stage dropped, as BC sees them: what a policy that may remember learns without options. "
             "The per-seed list names the nll_beta of each fit (its training loss weighs each "
             "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
