@@ -75,12 +75,7 @@ def claim_next(order: list[tuple], done: set, config: tuple, claims: Path, secon
 def deadline_queue(todo, done, config, rows, opts, num_shards, t0):
     """(1-based grid index, cell) one at a time, longest expected first, until nothing left fits
     before the deadline: the order is fixed once, the claims decide which process runs what.
-    Measured with 14 processes on one H200 (2026-12-22, 510-s calls): 3 and 14 instances
-    finished in two such calls, 7 in one with the fixed split of the grid's order; the largest
-    fits end 350-510 s into a call, so which order packs better was not settled. With the
-    processes sharing the GPU through MPS (2026-12-23, one H200, 14 processes): 35 in 411 s, then
-    22 in 153 s; on K = 5, N = 256, T = 1000 (estimated at 315 s each from K = 2) 8 processes
-    finished none in 550 s, 5 finished theirs in 324-334 s."""
+    What calls finished this way, and where the estimates missed, is in results/README.md."""
     device = summary.provenance()["device"]
     cost = {item: estimate(rows, item[1:4], device, num_shards, SHARING) for item in todo}
     order = sorted(todo, key=lambda item: -cost[item])  # stable: ties keep the grid's order
