@@ -1,5 +1,5 @@
 """The validator of demonstration data: each check raises a ``DataError`` naming the field and the
-index of the first problem, on valid steps only (padding may hold anything). The policy (what
+index of the first problem; the value checks look at valid steps only (padding may hold anything). The policy (what
 is checked when) is in ``spffo_jax.data``'s docstring; ``spffo_jax.datasets`` uses the same
 checks on what it reads from Minari and HDF5."""
 
