@@ -44,7 +44,7 @@ test-all: ## every test, the slow end-to-end MJX runs included
 DATA = $(if $(filter synthetic,$(TASK)),data/synthetic/switching.npz,data/demos/$(TASK).npz)
 
 data/synthetic/switching.npz:
-	$(PY) -m spffo_jax.synthetic --out $@
+	$(PY) -m spffo_jax.data.synthetic --out $@
 
 train: $(if $(filter synthetic,$(TASK)),$(DATA)) ## fit one seed: SPFFO on the synthetic task by default; TASK=<task> [METHOD=bc] evaluates in MJX
 ifeq ($(TASK),synthetic)

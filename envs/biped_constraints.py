@@ -30,7 +30,7 @@ torque jump puts 7% of the demonstrations' own steps above 400 N (0.8% after the
 E[.] is over valid steps and options with weights gamma; tol = 1e-3 leaves room for float
 noise and for demonstrations that themselves touch a limit. Multipliers start at
 lambda_phys = 0.01 (the value the biped task specifies) and move by projected dual ascent like every
-constraint of the core (spffo_jax/constraints.py); their values and violation rates are
+constraint of the core (spffo_jax/spffo/constraints.py); their values and violation rates are
 logged every epoch in metrics.jsonl.
 """
 
@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import biped, biped_expert
-from spffo_jax.constraints import Constraint, ConstraintInputs
+from spffo_jax.spffo.constraints import Constraint, ConstraintInputs
 
 FOOT_BOX_LOW = np.array([-0.3, -0.15, -0.67])
 FOOT_BOX_HIGH = np.array([0.3, 0.15, -0.59])

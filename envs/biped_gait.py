@@ -4,7 +4,7 @@
     summary = summarize(rec, reference_speed)
     plot(rec, path, episode=0)
 
-Used for the expert (experiments/biped_walk.py) and for learned policies (spffo_jax.experiment
+Used for the expert (experiments/biped_walk.py) and for learned policies (spffo_jax.pipeline.experiment
 on the biped), so both are measured by the same code. A policy is
 `policy_fn(params, carry, obs, key) -> (action, carry)` as in envs/rollout.py; when the carry
 has an `option` field (SPFFO, PFFO) it is recorded too. After a fall an episode is frozen and

@@ -15,7 +15,7 @@ waiting, and on the whole stem the state is the same whatever the leg. That is w
 targets hang off one shared stem rather than each on a spoke of its own (there the
 position would name the leg), and why the expert stops on a fresh random spot (stopping
 erases the arm it came from). Only the arms show the leg; the hub and the stem take most
-of the time, which keeps the leg's observability low (``spffo_jax/observability.py``). The
+of the time, which keeps the leg's observability low (``spffo_jax/evaluation/observability.py``). The
 choice the leg decides is taken at J on the way out, so a flat policy there must guess or
 average (the mean of left, straight and right is straight: it visits T1 every time).
 

@@ -3,7 +3,7 @@
     .venv/bin/python experiments/bench_recovery.py --out results                # the CPU grid
     .venv/bin/python experiments/bench_recovery.py --out results --grid full    # K x N x T x 5 (a GPU job)
 
-Three families of problems (spffo_jax/synthetic.py), each with a known hidden mode:
+Three families of problems (spffo_jax/data/synthetic.py), each with a known hidden mode:
   switching_linear  a first-order point steering to one of K goals (the state is its position)
   point_mass        a second-order point mass (position and velocity observed) steering by
                     acceleration to one of K goals: the state partly gives the goal away
@@ -36,8 +36,12 @@ import numpy as np
 
 import jax
 
-from spffo_jax import inference, methods, spffo, summary, synthetic, warm_start
-from spffo_jax.metrics import option_recovery
+from spffo_jax import inference, spffo
+from spffo_jax.data import synthetic
+from spffo_jax.evaluation import summary
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.pipeline import methods
+from spffo_jax.spffo import warm_start
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from recovery_schedule import SHARING, deadline_queue, shard_of  # noqa: E402

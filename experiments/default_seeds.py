@@ -24,7 +24,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from restarts import PROBLEMS  # noqa: E402
 
-from spffo_jax import methods, spffo, summary, synthetic, warm_start  # noqa: E402
+from spffo_jax import spffo  # noqa: E402
+from spffo_jax.data import synthetic  # noqa: E402
+from spffo_jax.evaluation import summary  # noqa: E402
+from spffo_jax.pipeline import methods  # noqa: E402
+from spffo_jax.spffo import warm_start  # noqa: E402
 
 CRITERION = 0.85
 

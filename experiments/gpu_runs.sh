@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One device call: several `spffo_jax.experiment` runs side by side on the one GPU, each a
+# One device call: several `spffo_jax.pipeline.experiment` runs side by side on the one GPU, each a
 # process of its own with its own --out (run directories under runs/). Each JOB is the
 # experiment's arguments in one string. SPFFO runs checkpoint, so a run stopped by the timeout
 # continues with --resume in the next call when runs/ is carried back. At the end runs/ (the
@@ -16,7 +16,7 @@ i=0
 for job in "$@"; do
   i=$((i + 1))
   # shellcheck disable=SC2086  # JOB is a list of arguments
-  timeout "$limit" python3 -m spffo_jax.experiment --no-progress $job > "$out/logs/job$i.log" 2>&1 &
+  timeout "$limit" python3 -m spffo_jax.pipeline.experiment --no-progress $job > "$out/logs/job$i.log" 2>&1 &
 done
 wait
 echo "wall $(( $(date +%s) - start )) s"

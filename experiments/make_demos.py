@@ -17,7 +17,7 @@ For each task writes, under OUT (default data/demos):
                       reward; staged tasks also their success rates), generator version, seeds,
                       N, T, and two hidden-variable checks: held-out action log-likelihood per
                       step of a Markov BC on the demos and of the same BC given the mode as a
-                      one-hot; and `mode_observability` (spffo_jax/observability.py), how well
+                      one-hot; and `mode_observability` (spffo_jax/evaluation/observability.py), how well
                       the mode is predicted from the current observation alone (also for the
                       Markov control, inside `markov_control`)
 `--cards-only` regenerates no data: it adds the observability check to the cards from the
@@ -49,7 +49,7 @@ import envs  # noqa: E402
 from envs import commands  # noqa: E402
 from envs.registry import ALL_NAMES, STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
-from spffo_jax.observability import mode_observability  # noqa: E402
+from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
@@ -366,7 +366,7 @@ def write_summary(demos_dir: Path, path: Path) -> None:
              "the non-Markov demos, against the same BC given the hidden mode as a one-hot; a positive gap means "
              "the hidden variable carries information about the action that the state does not. Mode from obs: "
              "held-out accuracy of an MLP classifier predicting the hidden mode from the current observation "
-             "alone (`spffo_jax/observability.py`: 80/20 split by trajectory), against the majority-class rate; "
+             "alone (`spffo_jax/evaluation/observability.py`: 80/20 split by trajectory), against the majority-class rate; "
              "near 1, a flat policy already knows the mode.", "",
              "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
              "| Markov BC | BC + mode | gap | mode from obs | majority | MB |",

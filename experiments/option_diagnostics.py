@@ -30,8 +30,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from spffo_jax import spffo, train  # noqa: E402
+from spffo_jax import spffo  # noqa: E402
 from spffo_jax.data import Demonstrations  # noqa: E402
+from spffo_jax.training import train  # noqa: E402
 
 
 def filtered_beliefs(log_pi_h, num_options: int):

@@ -39,8 +39,10 @@ if str(REPO_ROOT) not in sys.path:
 import envs  # noqa: E402
 from envs import patrol  # noqa: E402
 from experiments import stages  # noqa: E402
-from spffo_jax import data as D  # noqa: E402
-from spffo_jax import methods, spffo, summary, warm_start  # noqa: E402
+from spffo_jax import data as D, spffo  # noqa: E402
+from spffo_jax.evaluation import summary  # noqa: E402
+from spffo_jax.pipeline import methods  # noqa: E402
+from spffo_jax.spffo import warm_start  # noqa: E402
 
 LABELS = {"stage": stages.mode_labels, "next": patrol.next_target_labels}
 

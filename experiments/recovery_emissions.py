@@ -34,10 +34,13 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from experiments import bench_recovery  # noqa: E402
-from spffo_jax import inference, policy, summary, synthetic  # noqa: E402
-from spffo_jax.metrics import option_recovery  # noqa: E402
-from spffo_jax.models import gaussian_log_prob  # noqa: E402
-from spffo_jax.objective import heads  # noqa: E402
+from spffo_jax import inference  # noqa: E402
+from spffo_jax.data import synthetic  # noqa: E402
+from spffo_jax.evaluation import summary  # noqa: E402
+from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
+from spffo_jax.spffo import policy  # noqa: E402
+from spffo_jax.spffo.models import gaussian_log_prob  # noqa: E402
+from spffo_jax.spffo.objective import heads  # noqa: E402
 
 #: (K, N, instance seed) of the hidden stage at T = 100: the cells where the goal fails, and N = 64 beside them.
 INSTANCES = ((2, 16, 0), (2, 16, 1), (3, 16, 0), (5, 16, 1), (2, 64, 0), (3, 64, 0))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spffo_jax import summary
+from spffo_jax.evaluation import summary
 
 # How the processes of one call share a GPU: "mps" (the CUDA Multi-Process Service, kernels side by
 # side) or "time-sliced" (the driver's default), as experiments/gpu_recovery.sh found it; "" alone.

@@ -39,8 +39,8 @@ if str(REPO_ROOT) not in sys.path:
 import envs  # noqa: E402
 from experiments import stages  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
-from spffo_jax import summary  # noqa: E402
-from spffo_jax.models import Normalizer  # noqa: E402
+from spffo_jax.evaluation import summary  # noqa: E402
+from spffo_jax.spffo.models import Normalizer  # noqa: E402
 
 
 # Adam steps: in a prototype of this model on patrol the held-out error still fell from 1500 steps (0.0082) to 3000

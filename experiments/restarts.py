@@ -3,7 +3,7 @@
     .venv/bin/python experiments/restarts.py --out results
 
 On problems where EM falls into bad optima (64 demos of up to 200 steps, 3 hidden modes: the
-switching-linear point, the second-order point mass, the hidden stage; spffo_jax/synthetic.py),
+switching-linear point, the second-order point mass, the hidden stage; spffo_jax/data/synthetic.py),
 one program fits S independent initialisations (seeds 0..S-1, one restart each). Every seed's
 held-out recovery and log-likelihood are recorded; a fit with R restarts per seed is then
 simulated exactly by choosing, within each group of R consecutive seeds, the one with the best
@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from spffo_jax import spffo, summary, synthetic
-from spffo_jax.metrics import option_recovery
+from spffo_jax import spffo
+from spffo_jax.data import synthetic
+from spffo_jax.evaluation import summary
+from spffo_jax.evaluation.metrics import option_recovery
 
 PROBLEMS = {
     "switching_linear": dict(num_trajectories=64, horizon=200, num_modes=3, min_length=100),

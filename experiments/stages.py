@@ -15,7 +15,7 @@ in separate invocations; each method's first-seed paths are kept in OUT/stages_p
 ``--figure`` draws OUT/stages_paths.png from all of them (both in experiments/stages_report.py).
 
 A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
-seed]``; the learners of spffo_jax.methods enter through ``registry``. The flat policy must do
+seed]``; the learners of spffo_jax.pipeline.methods enter through ``registry``. The flat policy must do
 visibly worse than the oracle, or the task does not test memory.
 """
 
@@ -39,11 +39,12 @@ if str(REPO_ROOT) not in sys.path:
 import envs  # noqa: E402
 from envs import patrol, pointmass  # noqa: E402
 from envs.registry import STAGED_NAMES  # noqa: E402
-from spffo_jax import data as D  # noqa: E402
-from spffo_jax import methods, spffo, summary  # noqa: E402
+from spffo_jax import data as D, spffo  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
-from spffo_jax.metrics import option_recovery  # noqa: E402
-from spffo_jax.observability import mode_observability  # noqa: E402
+from spffo_jax.evaluation import summary  # noqa: E402
+from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
+from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
+from spffo_jax.pipeline import methods  # noqa: E402
 
 from experiments import stages_report  # noqa: E402
 
@@ -122,7 +123,7 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
 
 
 def registry(key: str) -> Callable[..., list[Policy]]:
-    """A learner of spffo_jax.methods fitted on the demos (stage not in obs), every seed in one
+    """A learner of spffo_jax.pipeline.methods fitted on the demos (stage not in obs), every seed in one
     program; methods with options get one option per stage. Its deterministic policy acts."""
 
     def fit(task, data: Data, seeds, opts) -> list[Policy]:
@@ -135,7 +136,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
         result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
         return _deterministic_policies(method, result, task, data.demos)
 
-    fit.__doc__ = f"{key} through spffo_jax.methods"
+    fit.__doc__ = f"{key} through spffo_jax.pipeline.methods"
     return fit
 
 
@@ -265,7 +266,7 @@ def recurrent_bc_row(task, data: Data, seeds, opts) -> list[Policy]:
     return policies
 
 
-#: The learners of spffo_jax.methods with a row here.
+#: The learners of spffo_jax.pipeline.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
 METHODS: dict[str, Callable[..., list[Policy]]] = {
@@ -355,7 +356,7 @@ def main(argv=None) -> int:
                         "11x fewer than BC's; the smoothed posterior of a piece still sees the arm it visits)")
     p.add_argument("--nll-beta", type=float, default=0.5,
                    help="BC's, the oracle's and SPFFO's training loss weighs each action dimension's log-density by "
-                        "its stop-gradient sigma^(2 beta) (spffo_jax.models.beta_weighted_log_prob); 0: maximum "
+                        "its stop-gradient sigma^(2 beta) (spffo_jax.spffo.models.beta_weighted_log_prob); 0: maximum "
                         "likelihood, under which the policies' std took the error of the expert's turn at the "
                         "junction and their mean did not turn")
     p.add_argument("--progress", action="store_true", help="progress lines of every fit")

@@ -135,7 +135,7 @@ def write_markdown(path: Path, results: dict, tasks, opts, settings: dict | None
             f"({facts.gru[0]} units, squared error, {facts.gru[1]} Adam steps on whole demos; `experiments/recurrent_bc.py`), on the demos "
             "with the stage dropped, as BC sees them: what a policy that may remember learns without options. "
             "The per-seed list names the nll_beta of each fit (its training loss weighs each "
-            "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.models."
+            "action dimension's log-density by its stop-gradient sigma^(2 beta), `spffo_jax.spffo.models."
             "beta_weighted_log_prob`; 0 is maximum likelihood) and, for the fits with options run since the field "
             "was recorded, how well their Viterbi options on the held-out demos match the stage success needs (the "
             "next target on patrol, the cue on cue; `metrics.option_recovery`, per seed), and how well one "

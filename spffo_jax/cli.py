@@ -127,11 +127,11 @@ def parse(cls, argv=None, prog: str | None = None, description: str = ""):
 # --------------------------------------------------------------------------- the `spffo` command
 
 COMMANDS = {
-    "train": ("spffo_jax.train", "fit SPFFO on a demonstrations file (npz, minari:<id>, D4RL-style hdf5)"),
-    "experiment": ("spffo_jax.experiment", "fit any method on a task's demos and evaluate it in the MJX env"),
-    "sweep": ("spffo_jax.sweep", "the same experiment for several methods and seeds, resumable"),
+    "train": ("spffo_jax.training.train", "fit SPFFO on a demonstrations file (npz, minari:<id>, D4RL-style hdf5)"),
+    "experiment": ("spffo_jax.pipeline.experiment", "fit any method on a task's demos and evaluate it in the MJX env"),
+    "sweep": ("spffo_jax.pipeline.sweep", "the same experiment for several methods and seeds, resumable"),
     "table": ("spffo_jax.reporting.tables", "Table 2, the fidelity table, the biped report and the figures"),
-    "demos": ("spffo_jax.demos", "regenerate the demonstration datasets from the experts"),
+    "demos": ("spffo_jax.data.demos", "regenerate the demonstration datasets from the experts"),
 }
 
 

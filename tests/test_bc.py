@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import spffo, synthetic
+from spffo_jax import spffo
 from spffo_jax.baselines import bc
+from spffo_jax.data import synthetic
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_bc_train_window_trains_on_pieces(markov_ds):
 def test_bc_nll_beta_trains_on_the_weighted_loss_and_scores_the_likelihood(markov_ds):
     """The held-out score early stopping reads stays the likelihood of the returned policy,
     whatever the training loss; a bad nll_beta is named."""
-    from spffo_jax.models import Normalizer
+    from spffo_jax.spffo.models import Normalizer
 
     cfg = bc.Config(max_epochs=20, eval_every=10, patience=None, nll_beta=0.5)
     result = bc.fit(markov_ds, cfg, seeds=(0,))

@@ -35,7 +35,8 @@ def test_the_headline_counts_each_criterion_over_its_own_instances(tmp_path):
 
 
 def test_table_only_draws_the_figure_from_the_runs_file_and_fits_nothing(tmp_path):
-    from spffo_jax import spffo, warm_start
+    from spffo_jax import spffo
+    from spffo_jax.spffo import warm_start
 
     cfg = spffo.Config()  # rows of the default configuration are the table's; an earlier one's are listed apart
     rows = [dict(r, restarts=cfg.restarts, init=cfg.init, warmup=cfg.label_warmup_steps,

@@ -9,8 +9,8 @@ import pytest
 
 from envs import biped
 from envs import biped_constraints as bc
-from spffo_jax.constraints import ConstraintInputs
 from spffo_jax.data import Demonstrations
+from spffo_jax.spffo.constraints import ConstraintInputs
 
 
 def _obs(q=None, qd=None):

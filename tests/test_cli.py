@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from spffo_jax import cli, synthetic, train
+from spffo_jax import cli
+from spffo_jax.data import synthetic
+from spffo_jax.training import train
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--options", "2", "--hidden", "8", "--batch-size", "8", "--max-epochs", "4", "--eval-every", "2",

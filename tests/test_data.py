@@ -7,8 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
-from spffo_jax import data as data_mod
-from spffo_jax.data import DataError, Demonstrations, load_or_exit
+from spffo_jax.data import DataError, Demonstrations, demonstrations as data_mod, load_or_exit
 
 N, T, DS, DA = 3, 5, 2, 1
 LENGTHS = (5, 3, 1)

@@ -1,4 +1,4 @@
-"""Specification of spffo_jax.datasets: Minari and D4RL-style HDF5 in and out, and load_any.
+"""Specification of spffo_jax.data.datasets: Minari and D4RL-style HDF5 in and out, and load_any.
 
 Every Minari dataset here is made by the test itself with Minari's own API, under a
 temporary MINARI_DATASETS_PATH; nothing is downloaded.
@@ -10,8 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from spffo_jax import datasets
-from spffo_jax.data import DataError, Demonstrations, load_or_exit
+from spffo_jax.data import DataError, Demonstrations, datasets, load_or_exit
 
 LENGTHS = (5, 2, 4)
 

@@ -10,7 +10,7 @@ import pytest
 
 import envs
 from spffo_jax import data as D
-from spffo_jax import experiment, methods
+from spffo_jax.pipeline import experiment, methods
 
 TASK = "patrol"  # a point mass in MJX: compiles in seconds, unlike the biped
 COMMON = ["--task", TASK, "--max-epochs", "20", "--eval-every", "10", "--eval-every-epochs", "10",
@@ -189,7 +189,7 @@ def test_the_final_evaluation_uses_the_fitted_normaliser(run, demos, tmp_path):
     one the fit computed (model.msgpack of the run holds the fitted one)."""
     from flax import serialization
 
-    from spffo_jax import evaluation
+    from spffo_jax.evaluation import rollouts
 
     ds = D.Demonstrations.load(demos)
     blob = serialization.msgpack_restore((run / "model.msgpack").read_bytes())
@@ -201,7 +201,7 @@ def test_the_final_evaluation_uses_the_fitted_normaliser(run, demos, tmp_path):
         np.testing.assert_allclose(np.asarray(value), np.asarray(blob["normalizer"][name]), rtol=1e-6)
     params = jax.tree.map(jnp.asarray, blob["params"])
     # The run's own evaluator, shapes included: its compiled program comes from the persistent cache.
-    run_eval = evaluation.make_evaluator(envs.make(TASK), m, spec, ds, episodes=2, horizon=15, seed=12345,
+    run_eval = rollouts.make_evaluator(envs.make(TASK), m, spec, ds, episodes=2, horizon=15, seed=12345,
                                          trajectories=True)
     same = run_eval(params, spec.normalizer)["deterministic"].act
     shifted = run_eval(params, spec.normalizer._replace(mean=spec.normalizer.mean + 3.0))["deterministic"].act

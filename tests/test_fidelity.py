@@ -1,4 +1,4 @@
-"""Specifications of spffo_jax/fidelity.py: the closed-loop fidelity metrics.
+"""Specifications of spffo_jax/evaluation/fidelity.py: the closed-loop fidelity metrics.
 
 Everything here runs on hand-made numpy data with known answers (no MJX stepping, no
 compiled env programs), except the observation-layout checks of FORWARD_VELOCITY_INDEX and
@@ -14,8 +14,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from spffo_jax import fidelity
 from spffo_jax.data import Demonstrations
+from spffo_jax.evaluation import fidelity
 
 CHEETAH_SPEEDS = (1.5, 3.0, 5.0)
 CHEETAH_OBS_DIM = 17

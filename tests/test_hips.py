@@ -8,10 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import synthetic
 from spffo_jax.baselines import hips
-from spffo_jax.data import Demonstrations
-from spffo_jax.metrics import option_recovery
+from spffo_jax.data import Demonstrations, synthetic
+from spffo_jax.evaluation.metrics import option_recovery
 
 
 @pytest.mark.parametrize("field,value", [("codebook_size", 0), ("min_segment_length", 11),
@@ -153,7 +152,7 @@ def test_exact_gradient_learns_it_too(switching):
 def test_segment_labels_with_nan_padding_and_one_step_trajectories(fitted, switching):
     test = switching.subset(fitted.test_indices[:4])
     mask = np.arange(test.horizon)[None, :] < np.array([1, 2, 17, test.horizon])[:, None]
-    obs = np.where(mask[..., None], test.obs, np.nan)  # padding may hold anything (data.py)
+    obs = np.where(mask[..., None], test.obs, np.nan)  # padding may hold anything (data/demonstrations.py)
     short = Demonstrations.create(obs, test.act, mask, test.mode, test.reward, test.meta)
     codes, starts = np.asarray(hips.segment(fitted, short)), np.asarray(hips.boundaries(fitted, short))
     assert codes.shape == mask.shape and codes.dtype == np.int32

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import inference
+from spffo_jax.inference import chain as inference
 
 jax.config.update("jax_enable_x64", False)
 

@@ -1,4 +1,4 @@
-"""The one host loop (spffo_jax/loop.py) on toy learners that compile in a second: epochs and
+"""The one host loop (spffo_jax/training/loop.py) on toy learners that compile in a second: epochs and
 chunks, a key per step, restarts and their choice, early stopping, checkpoints and resume."""
 
 import json
@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import loop
+from spffo_jax.training import loop
 
 DATA = jnp.arange(12.0)[:, None]  # 12 "trajectories" of one number each
 
@@ -144,7 +144,7 @@ def test_restart_inputs_reach_that_restart_of_every_seed():
 def test_checkpoints_keep_zero_size_arrays(tmp_path):
     """An MJX env state holds zero-size arrays (`act` where no actuator has an activation), which
     orbax refuses to write: the checkpointer stores and restores them by their template."""
-    from spffo_jax import checkpoint
+    from spffo_jax.training import checkpoint
 
     tree = {"w": jnp.arange(6.0).reshape(2, 3), "act": jnp.zeros((4, 0)), "step": jnp.asarray(7, jnp.int32)}
     ckpt = checkpoint.Checkpointer(tmp_path / "ckpt")

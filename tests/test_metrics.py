@@ -1,4 +1,4 @@
-"""Specification of spffo_jax.metrics.option_recovery."""
+"""Specification of spffo_jax.evaluation.metrics.option_recovery."""
 
 import itertools
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from spffo_jax.metrics import contingency_table, option_recovery
+from spffo_jax.evaluation.metrics import contingency_table, option_recovery
 
 
 def test_permuted_labels_are_perfect():

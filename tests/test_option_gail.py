@@ -145,7 +145,7 @@ def swimmer():
     mask = np.arange(10)[None] < lengths[:, None]
     obs = rng.normal(size=(6, 10, env.observation_size)).astype(np.float32)
     act = rng.uniform(-1, 1, size=(6, 10, env.action_size)).astype(np.float32)
-    obs[~mask], act[~mask] = np.nan, np.nan  # padding may hold anything (data.py)
+    obs[~mask], act[~mask] = np.nan, np.nan  # padding may hold anything (data/demonstrations.py)
     return env, Demonstrations.create(obs, act, mask)
 
 

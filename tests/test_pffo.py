@@ -7,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import inference, synthetic
+from spffo_jax import inference
 from spffo_jax.baselines import bc, pffo
-from spffo_jax.metrics import option_recovery
+from spffo_jax.data import synthetic
+from spffo_jax.evaluation.metrics import option_recovery
 
 
 def _random_heads(key, T, K):
@@ -103,7 +104,7 @@ def test_pffo_policy_keeps_its_option_until_it_terminates(pffo_fit, switching):
 def test_pffo_nll_beta_weighs_q_only_and_scores_the_likelihood(switching, pffo_fit):
     """nll_beta changes the emissions Q weighs, not the chain's transitions; the held-out score
     early stopping reads stays the exact likelihood of the returned parameters; a bad value is named."""
-    from spffo_jax.models import beta_weighted_log_prob
+    from spffo_jax.spffo.models import beta_weighted_log_prob
 
     params = jax.tree.map(lambda x: x[0], pffo_fit.params)
     batch = switching.subset(np.arange(4)).to_jax()

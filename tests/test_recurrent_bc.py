@@ -4,7 +4,7 @@ import jax
 import numpy as np
 
 from experiments import recurrent_bc
-from spffo_jax.models import Normalizer
+from spffo_jax.spffo.models import Normalizer
 
 
 def test_the_stepped_policy_reproduces_the_trained_scan_and_remembers():
@@ -28,7 +28,7 @@ def test_the_stepped_policy_reproduces_the_trained_scan_and_remembers():
 
 
 def test_fit_lowers_the_held_out_error_on_a_tiny_dataset():
-    from spffo_jax import synthetic
+    from spffo_jax.data import synthetic
 
     ds = synthetic.switching_linear(num_trajectories=10, horizon=40, num_modes=2, seed=0)
     _, _, _, err_short = recurrent_bc.fit(ds, steps=1, seed=0, hidden=8, batch=4)

@@ -8,7 +8,8 @@ import textwrap
 
 SCRIPT = textwrap.dedent("""
     import json, jax, numpy as np
-    from spffo_jax import spffo, synthetic
+    from spffo_jax import spffo
+    from spffo_jax.data import synthetic
     ds = synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=2, seed=0)
     cfg = spffo.Config(restarts=1, num_options=2, hidden_sizes=(16,), max_epochs=20, eval_every=10, patience=None)
     sharded = spffo.fit(ds, cfg, seeds=[0, 1, 2, 3], progress=False)

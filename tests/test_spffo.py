@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import features, constraints as cons
-from spffo_jax import inference, models, spffo, synthetic
-from spffo_jax.metrics import option_recovery
+from spffo_jax import inference, spffo
+from spffo_jax.data import synthetic
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.spffo import constraints as cons, features, models
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +72,7 @@ def test_beta_weighted_log_prob_keeps_the_likelihoods_optimum_and_reweights_the_
     """beta = 0 is the log-density, value and gradient; for every beta the std's gradient
     vanishes where the likelihood's does (sigma = |a - mu|); beta = 1 gives the mean the
     gradient of squared error, whatever sigma; in between, (a - mu) sigma^(2 beta - 2)."""
-    from spffo_jax.models import beta_weighted_log_prob, gaussian_log_prob
+    from spffo_jax.spffo.models import beta_weighted_log_prob, gaussian_log_prob
 
     act, mean, log_std = jnp.array([0.3, -1.0]), jnp.array([0.1, 0.5]), jnp.log(jnp.array([0.05, 2.0]))
     np.testing.assert_allclose(beta_weighted_log_prob(act, mean, log_std, 0.0), gaussian_log_prob(act, mean, log_std))
@@ -412,7 +413,7 @@ def test_only_constraints_that_ask_for_it_are_differentiated_through_the_e_step(
     """With the usage constraint on (it needs the posterior's gradient), a task constraint that
     reads the posterior without asking for it sees the fixed posterior: no gradient through
     forward-backward reaches theta from it. The usage constraint's does."""
-    from spffo_jax import objective
+    from spffo_jax.spffo import objective
 
     reads_gamma = cons.Constraint("reads_gamma", lambda x: jnp.sum(x.gamma[..., 0] * x.mask) / jnp.sum(x.mask))
     cfg = spffo.Config(**{**small_cfg.__dict__, "task_constraints": (reads_gamma,)})
@@ -434,7 +435,7 @@ def test_only_constraints_that_ask_for_it_are_differentiated_through_the_e_step(
 def test_the_usage_constraint_gradient_is_finite_on_padded_demos(small_ds, small_cfg):
     """The usage constraint is differentiated through forward-backward; padded steps (small_ds
     has trajectories of 10-30 steps) and exact zeros must not make that gradient NaN."""
-    from spffo_jax import objective
+    from spffo_jax.spffo import objective
 
     assert not small_ds.mask.all()  # padding present
     cfg = spffo.Config(**{**small_cfg.__dict__, "min_usage": 0.2})

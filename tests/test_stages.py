@@ -21,7 +21,7 @@ from envs import cue, patrol, pointmass
 from envs.registry import ALL_NAMES, NAMES, STAGED_NAMES
 from experiments import make_demos
 from spffo_jax import data as D
-from spffo_jax.observability import mode_observability
+from spffo_jax.evaluation.observability import mode_observability
 
 EPISODES = 4
 HORIZON = {"patrol": 500, "cue": 150, "patrol_signal": 500}
@@ -395,7 +395,7 @@ def test_switch_events_count_followed_visits_and_unvisited_switches():
     import jax.numpy as jnp
 
     from experiments import patrol_options, stages
-    from spffo_jax.policy import PolicyCarry, initial_carry
+    from spffo_jax.spffo.policy import PolicyCarry, initial_carry
 
     def policy_fn(params, carry, obs, key):  # the option is written in the observation
         return obs, PolicyCarry(obs[0].astype(jnp.int32), carry.log_belief)
@@ -445,7 +445,7 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     the options: the next target's own observability (low: patrol's stage is hidden), and 1 for
     a constant segmentation, which any classifier predicts."""
     from experiments import stages
-    from spffo_jax.observability import mode_observability
+    from spffo_jax.evaluation.observability import mode_observability
 
     demos = D.Demonstrations.load(Path(stages.REPO_ROOT) / "data" / "demos" / "patrol.npz")
     test_idx = np.arange(demos.num_trajectories)[-8:]

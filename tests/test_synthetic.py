@@ -1,4 +1,4 @@
-"""Specification of spffo_jax.synthetic: the switching linear system and its CLI."""
+"""Specification of spffo_jax.data.synthetic: the switching linear system and its CLI."""
 
 import subprocess
 import sys
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from spffo_jax.data import Demonstrations
-from spffo_jax.metrics import option_recovery
-from spffo_jax.synthetic import goals, main, markov_control, switching_linear
+from spffo_jax.data.synthetic import goals, main, markov_control, switching_linear
+from spffo_jax.evaluation.metrics import option_recovery
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(num_trajectories=48, horizon=120)
@@ -61,7 +61,7 @@ def test_shapes_dtypes_and_meta(demos):
     assert demos.mask.all()  # no min_length: every trajectory is full
     assert set(np.unique(demos.mode)) == {0, 1, 2, 3}
     m = demos.meta
-    assert m["generator"] == "spffo_jax.synthetic.switching_linear" and m["seed"] == 0
+    assert m["generator"] == "spffo_jax.data.synthetic.switching_linear" and m["seed"] == 0
     assert m["params"]["num_modes"] == 4 and m["params"]["max_duration"] == 30
     assert m["markov"] is False and len(m["goals"]) == 4
     returns = demos.reward.sum(axis=1)
@@ -161,7 +161,7 @@ def test_bad_parameters(kwargs):
 
 def test_cli_writes_a_loadable_file(tmp_path):
     out = tmp_path / "data" / "synthetic" / "switching.npz"
-    cmd = [sys.executable, "-m", "spffo_jax.synthetic", "--out", str(out), "--num-trajectories", "8", "--horizon", "30"]
+    cmd = [sys.executable, "-m", "spffo_jax.data.synthetic", "--out", str(out), "--num-trajectories", "8", "--horizon", "30"]
     proc = subprocess.run(cmd + ["--seed", "3"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     d = Demonstrations.load(out)

@@ -1,4 +1,4 @@
-"""Specification of spffo_jax.synthetic's point_mass and hidden_stage generators, GENERATORS and
+"""Specification of spffo_jax.data.synthetic's point_mass and hidden_stage generators, GENERATORS and
 oracle_log_emit (tests/test_synthetic.py covers switching_linear itself)."""
 
 import inspect
@@ -8,11 +8,11 @@ import jax
 import numpy as np
 import pytest
 
-from spffo_jax import inference, synthetic
-from spffo_jax.data import Demonstrations
-from spffo_jax.metrics import option_recovery
-from spffo_jax.observability import mode_observability
-from spffo_jax.synthetic import GENERATORS, hidden_stage, oracle_log_emit, point_mass, switching_linear
+from spffo_jax import inference
+from spffo_jax.data import Demonstrations, synthetic
+from spffo_jax.data.synthetic import GENERATORS, hidden_stage, oracle_log_emit, point_mass, switching_linear
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.evaluation.observability import mode_observability
 
 SMALL = dict(num_trajectories=48, horizon=120)
 NEW = {"point_mass": point_mass, "hidden_stage": hidden_stage}
@@ -321,7 +321,7 @@ def test_meta_reproduces_the_dataset(name):
     # not the defaults, so that a parameter missing from meta['params'] shows
     d = gen(num_trajectories=6, horizon=50, num_modes=2, seed=11, min_duration=5, max_duration=9, min_length=25)
     meta = d.meta
-    assert meta["generator"] == f"spffo_jax.synthetic.{name}" and meta["seed"] == 11
+    assert meta["generator"] == f"spffo_jax.data.synthetic.{name}" and meta["seed"] == 11
     prm = meta["params"]
     # every keyword of the generator but the seed is recorded
     assert set(prm) == set(inspect.signature(gen).parameters) - {"seed"}

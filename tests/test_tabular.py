@@ -1,4 +1,4 @@
-"""Tests of spffo_jax.tabular: sampling, E-step wiring, closed-form M-step, EM and recovery.
+"""Tests of spffo_jax.spffo.tabular: sampling, E-step wiring, closed-form M-step, EM and recovery.
 
 Every reference here is computed independently in float64 NumPy (path enumeration, explicit
 loops over n and t), never with the code under test. Compiled programs are shared through
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax import tabular as tb
+from spffo_jax.spffo import tabular as tb
 
 # ----------------------------------------------------------------------------------------
 # The option chain: S = 4 states in a row, actions {0: left, 1: right}, K = 2 options

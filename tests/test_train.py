@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from spffo_jax import synthetic
+from spffo_jax.data import synthetic
 
-CLI = [sys.executable, "-m", "spffo_jax.train"]
+CLI = [sys.executable, "-m", "spffo_jax.training.train"]
 COMMON = ["--options", "3", "--hidden", "16", "--batch-size", "8", "--eval-every", "5", "--no-progress", "--restarts", "1"]
 
 
@@ -79,8 +79,9 @@ def test_outputs_and_summary(data_file, tmp_path):
     for key in ("loss", "q", "log_likelihood", "usage", "multiplier/option_usage", "heldout_ll"):
         assert key in row, key
     # load_model gives back the fitted model: its held-out likelihood is the one the run reported.
-    from spffo_jax import spffo, train
+    from spffo_jax import spffo
     from spffo_jax.data import Demonstrations
+    from spffo_jax.training import train
 
     model = train.load_model(out)
     test = Demonstrations.load(data_file).subset(model.test_indices)
@@ -129,7 +130,7 @@ def test_bad_settings_exit_2(data_file, tmp_path):
 
 
 def test_init_reaches_the_config_and_a_bad_one_is_refused():
-    from spffo_jax import train
+    from spffo_jax.training import train
 
     args = train.parse_args(["--data", "d.npz", "--out", "o", "--init", "residual_clusters"])
     assert train.config_from_args(args).init == "residual_clusters"
@@ -142,7 +143,7 @@ def test_init_reaches_the_config_and_a_bad_one_is_refused():
 
 
 def test_the_dwell_prior_reaches_the_config_and_a_bad_one_is_refused():
-    from spffo_jax import train
+    from spffo_jax.training import train
 
     base = ["--data", "d.npz", "--out", "o"]
     cfg = train.config_from_args(train.parse_args(base + ["--min-dwell", "200", "--init", "piece_mixture"]))
@@ -153,7 +154,7 @@ def test_the_dwell_prior_reaches_the_config_and_a_bad_one_is_refused():
 
 
 def test_the_std_floor_reaches_the_config():
-    from spffo_jax import train
+    from spffo_jax.training import train
 
     base = ["--data", "d.npz", "--out", "o"]
     assert train.config_from_args(train.parse_args(base + ["--min-std", "0.3"])).min_std == 0.3

@@ -1,4 +1,4 @@
-"""Specification of spffo_jax.warm_start: k-means, residual and window clusters, the switching
+"""Specification of spffo_jax.spffo.warm_start: k-means, residual and window clusters, the switching
 linear regression whose options start EM by default, and the piece mixture of the dwell prior."""
 
 from pathlib import Path
@@ -7,9 +7,10 @@ import jax
 import numpy as np
 import pytest
 
-from spffo_jax import spffo, synthetic, warm_start
-from spffo_jax.data import Demonstrations
-from spffo_jax.metrics import option_recovery
+from spffo_jax import spffo
+from spffo_jax.data import Demonstrations, synthetic
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.spffo import warm_start
 
 
 def test_kmeans_finds_separated_clusters_up_to_their_names():

@@ -57,7 +57,7 @@ def load_inference():
     """spffo_jax.inference's E-steps by candidate name, or None where the module is not there.
     A name whose function this checkout lacks (an older one) is left out."""
     try:
-        from spffo_jax import inference
+        from spffo_jax.inference import chain as inference
     except ImportError as err:
         log(f"spffo_jax.inference not available: {err}")
         return None

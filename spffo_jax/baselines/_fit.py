@@ -1,5 +1,5 @@
 """What the offline baselines share: Table 3's optimiser on a per-batch loss, as a learner of
-the one host loop (spffo_jax/loop.py: chunks, held-out early stopping, restarts, checkpoints).
+the one host loop (spffo_jax/training/loop.py: chunks, held-out early stopping, restarts, checkpoints).
 
 Each baseline supplies its model's `init(key) -> params`, `loss(params, batch, key)` (per
 valid step; `key` is the step's own PRNG key) and `heldout(params) -> log-likelihood per valid
@@ -16,10 +16,10 @@ import jax
 import numpy as np
 import optax
 
-from spffo_jax import loop
 from spffo_jax.data import DemoBatch, Demonstrations
-from spffo_jax.models import Normalizer
-from spffo_jax.result import FitResult, from_loop
+from spffo_jax.spffo.models import Normalizer
+from spffo_jax.training import loop
+from spffo_jax.training.result import FitResult, from_loop
 
 
 @dataclasses.dataclass(frozen=True)

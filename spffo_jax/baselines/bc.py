@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 
 from spffo_jax.baselines import _fit
-from spffo_jax.result import FitResult
 from spffo_jax.data import DemoBatch, Demonstrations
-from spffo_jax.models import (
+from spffo_jax.training.result import FitResult
+from spffo_jax.spffo.models import (
     LOG_STD_MAX,
     LOG_STD_MIN,
     MLP,

@@ -68,11 +68,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
 from spffo_jax.baselines.iswbc import UnionBatch, masked_mean, union_batch
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import MLP, gaussian_log_prob
+from spffo_jax.spffo.models import MLP, gaussian_log_prob
+from spffo_jax.training.result import FitResult
 
 
 @dataclasses.dataclass(frozen=True)

@@ -104,10 +104,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy
 from spffo_jax.data import DemoBatch, Demonstrations
-from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.spffo.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.training.result import FitResult
 
 _NEG = -1e9  # masked logit: finite, so an all-masked row gives zeros, not NaN gradients
 
@@ -396,7 +396,7 @@ def _smooth_l1(x):
 
 def _inputs(normalizer: Normalizer, b: DemoBatch):
     """Normalised observations and actions [B, T, .], zero on padding: padding may hold NaN
-    (data.py), and every candidate segment touches padded steps before it is masked."""
+    (data/demonstrations.py), and every candidate segment touches padded steps before it is masked."""
     valid = b.mask[..., None]
     return jnp.where(valid, normalizer(b.obs), 0.0), jnp.where(valid, b.act, 0.0)
 

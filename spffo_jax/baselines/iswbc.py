@@ -50,10 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.result import FitResult
 from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
 from spffo_jax.data import DemoBatch, Demonstrations
-from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.spffo.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.training.result import FitResult
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +124,7 @@ def union_batch(ds: Demonstrations, supplementary: Demonstrations, test_fraction
     mask = np.concatenate([pad(p.mask) for p in parts])
     expert = np.concatenate([np.ones(parts[0].num_trajectories, bool), np.zeros(parts[1].num_trajectories, bool)])
     terminal = np.concatenate([(p.lengths < p.horizon) & early_end_is_terminal for p in parts])
-    # Padded steps may hold anything (data.py); zero them so no nan reaches a masked product.
+    # Padded steps may hold anything (data/demonstrations.py); zero them so no nan reaches a masked product.
     obs, act = np.where(mask[..., None], obs, np.float32(0)), np.where(mask[..., None], act, np.float32(0))
     train = UnionBatch(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(mask), jnp.asarray(expert),
                        jnp.asarray(terminal), jnp.arange(len(expert), dtype=jnp.int32))

@@ -108,12 +108,13 @@ import numpy as np
 import optax
 from jaxtyping import Array, Int
 
-from spffo_jax import inference, loop, spffo
+from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
-from spffo_jax.result import FitResult, from_loop
-from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.baselines.option_ppo import EnvCarry, Networks, RunningStats, adam, ppo_batch, ppo_update, rollout
-from spffo_jax.models import MLP, Normalizer
+from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.spffo.models import MLP, Normalizer
+from spffo_jax.training import loop
+from spffo_jax.training.result import FitResult, from_loop
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from spffo_jax.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.spffo.models import MLP, Normalizer, gaussian_log_prob
 
 if TYPE_CHECKING:
     from spffo_jax.baselines.option_gail import Config

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import envs
-from spffo_jax import methods
+from spffo_jax.pipeline import methods
 
 TASKS: tuple[str, ...] = envs.NAMES
 METHODS: tuple[str, ...] = tuple(m.label for m in methods.METHODS.values())

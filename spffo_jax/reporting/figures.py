@@ -11,7 +11,7 @@ the runs here (the SPFFO biped run's metrics.jsonl and pictures), and writes, un
   fig3_biped_curves.png   the biped: return (every method with a curve), held-out log-likelihood
                           per step and the Table 1 constraint violation rates (SPFFO, from its
                           run's metrics.jsonl; left as it was where that cell's run is elsewhere)
-  fig4_biped_walk.png     a copy of the SPFFO biped run's filmstrip and gait plots (spffo_jax.experiment)
+  fig4_biped_walk.png     a copy of the SPFFO biped run's filmstrip and gait plots (spffo_jax.pipeline.experiment)
   biped_walk.gif          a copy of its animation of seed 0's first episode (stick figures)
   fig_options_<task>.png  a copy of the SPFFO run's options.png (Viterbi options against the
                           hidden mode on held-out demos), for every task with an SPFFO run

@@ -94,7 +94,7 @@ def _fid_stat(src: dict, key: str):
 
 
 def _fidelity(cell):
-    from spffo_jax import fidelity
+    from spffo_jax.evaluation import fidelity
 
     key, src = fidelity.primary(cell["task"]), fidelity_source(cell)
     return None if key is None or src is None else _fid_stat(src, key)
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
           *ret_lines, "",
           "## Normalised score (R - R_random) / (R_expert - R_random)", "", *score_lines, "",
           "## Option recovery: accuracy against the hidden mode (held-out demos)", "", *acc_lines, "",
-          "## Fidelity to the demonstrations (lower is closer; spffo_jax/fidelity.py)", "",
+          "## Fidelity to the demonstrations (lower is closer; spffo_jax/evaluation/fidelity.py)", "",
           "What the return cannot see: how the closed-loop behaviour's distribution matches the demos'. "
           "Speed-command tasks: 1-D Wasserstein distance between the forward-speed distributions (m/s); "
           "staged tasks: between the rest-dwell distributions (steps); the biped: between the gait-phase "

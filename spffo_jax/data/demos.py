@@ -10,7 +10,7 @@ import runpy
 import sys
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "make_demos.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "experiments" / "make_demos.py"
 
 
 def main(argv=None) -> int:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.data import Demonstrations
-from spffo_jax.result import FitResult
+from spffo_jax.training.result import FitResult
 
 
 def over_seeds(values) -> dict:

@@ -2,10 +2,10 @@
 
 The method's public face. Its pieces live where the data flows:
 
-    objective.py   the E-step and the Lagrangian M-step + dual ascent in one train step
-    features.py    what constraints precompute of the demos (kept beside the checkpoints)
-    loop.py        the host loop every learner shares (chunks, early stopping, restarts, resume)
-    policy.py      posteriors, segmentations and the hierarchical policy of a fitted model
+    objective.py       the E-step and the Lagrangian M-step + dual ascent in one train step
+    features.py        what constraints precompute of the demos (kept beside the checkpoints)
+    training/loop.py   the host loop every learner shares (chunks, early stopping, restarts, resume)
+    policy.py          posteriors, segmentations and the hierarchical policy of a fitted model
 
 `fit` composes them: the demos' training split (cut into pieces with `train_window`) is the
 data, the train step the learner, the held-out split the score that early stopping and the
@@ -23,10 +23,10 @@ from typing import Any, Callable, Sequence
 import jax
 import numpy as np
 
-from spffo_jax import features, loop, warm_start
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
-from spffo_jax.objective import (  # noqa: F401  (the train step's public names)
+from spffo_jax.spffo import features, warm_start
+from spffo_jax.spffo.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
+from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public names)
     LABELS_THROUGHOUT,
     Batch,
     Config,
@@ -47,7 +47,7 @@ from spffo_jax.objective import (  # noqa: F401  (the train step's public names)
     potentials,
     with_features,
 )
-from spffo_jax.policy import (  # noqa: F401
+from spffo_jax.spffo.policy import (  # noqa: F401
     PolicyCarry,
     choose_option,
     initial_carry,
@@ -56,7 +56,8 @@ from spffo_jax.policy import (  # noqa: F401
     posterior,
     segment,
 )
-from spffo_jax.result import FitResult, from_loop
+from spffo_jax.training import loop
+from spffo_jax.training.result import FitResult, from_loop
 
 METHOD = "spffo"
 

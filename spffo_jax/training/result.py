@@ -13,8 +13,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from spffo_jax import loop
-from spffo_jax.models import Normalizer
+from spffo_jax.spffo.models import Normalizer
+from spffo_jax.training import loop
 
 
 class FitResult(NamedTuple):

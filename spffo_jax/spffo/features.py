@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from spffo_jax import constraints as cons
 from spffo_jax.data import Demonstrations
-from spffo_jax.objective import Batch, make_batch, with_features
+from spffo_jax.spffo import constraints as cons
+from spffo_jax.spffo.objective import Batch, make_batch, with_features
 
 
 def _is_dict_of_arrays(tree) -> bool:

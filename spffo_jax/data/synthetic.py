@@ -22,7 +22,7 @@ recoverable from (s, a) by an option model with K = M options.
 Trajectories shorter than the horizon (``min_length``) are padded with zeros in every
 field, mask False. Arrays are float32 (obs, act, reward), int32 (mode), bool (mask).
 
-CLI: ``python -m spffo_jax.synthetic --out data/synthetic/switching.npz``.
+CLI: ``python -m spffo_jax.data.synthetic --out data/synthetic/switching.npz``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import sys
 
 import numpy as np
 
-from spffo_jax.data import Demonstrations
+from spffo_jax.data.demonstrations import Demonstrations
 
 # Weight of the action cost in the reward: small, so the reward mostly measures tracking.
 _ACTION_COST = 0.1
@@ -146,7 +146,7 @@ def switching_linear(
     returns = reward.sum(axis=1)
     meta = {
         "task": "switching_linear" if num_modes > 1 else "markov_control",
-        "generator": "spffo_jax.synthetic.switching_linear",
+        "generator": "spffo_jax.data.synthetic.switching_linear",
         "seed": int(seed),
         "params": params,
         "markov": num_modes == 1,
@@ -216,7 +216,7 @@ def point_mass(num_trajectories: int = 64, horizon: int = 200, num_modes: int = 
         v = v + dt * a
         p = p + dt * v
     reward = -((g[mode] - obs[..., :2]) ** 2).sum(-1) - _ACTION_COST * (act**2).sum(-1)
-    meta = {"task": "point_mass", "generator": "spffo_jax.synthetic.point_mass", "seed": int(seed), "params": params,
+    meta = {"task": "point_mass", "generator": "spffo_jax.data.synthetic.point_mass", "seed": int(seed), "params": params,
             "goals": g.tolist(), "observation": "(p_t, v_t) (the goal is hidden)"}
     return _finish(obs, act, mode, reward, _lengths(rng, n, horizon, min_length), meta)
 
@@ -262,7 +262,7 @@ def hidden_stage(num_trajectories: int = 64, horizon: int = 200, num_modes: int 
         reward[:, t] = -((w - p) ** 2).sum(-1) - _ACTION_COST * (u**2).sum(-1)  # tracking the wander point
         v = v + dt * u
         p = p + dt * v
-    meta = {"task": "hidden_stage", "generator": "spffo_jax.synthetic.hidden_stage", "seed": int(seed),
+    meta = {"task": "hidden_stage", "generator": "spffo_jax.data.synthetic.hidden_stage", "seed": int(seed),
             "params": params, "observation": "(p_t, v_t, w_t) (the stage is hidden and independent of the state)"}
     return _finish(obs, act, mode, reward, _lengths(rng, n, horizon, min_length), meta)
 
@@ -277,7 +277,7 @@ def oracle_log_emit(ds: Demonstrations) -> np.ndarray:
     name = str(meta.get("generator", "")).rsplit(".", 1)[-1]
     if name not in GENERATORS or "params" not in meta:
         raise ValueError(f"no oracle for generator {meta.get('generator')!r}: the dataset must come from "
-                         f"spffo_jax.synthetic ({', '.join(GENERATORS)}) with its params in meta")
+                         f"spffo_jax.data.synthetic ({', '.join(GENERATORS)}) with its params in meta")
     prm = meta["params"]
     obs, act = np.asarray(ds.obs, float), np.asarray(ds.act, float)
     m = prm["num_modes"]
@@ -308,7 +308,7 @@ def markov_control(num_trajectories: int = 256, horizon: int = 200, obs_dim: int
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m spffo_jax.synthetic",
+        prog="python -m spffo_jax.data.synthetic",
         description="Write a synthetic switching-linear demonstration dataset (.npz) with a hidden mode.",
     )
     parser.add_argument("--out", required=True, help="output .npz path (parent dirs are created)")

@@ -18,11 +18,11 @@ import jax
 import numpy as np
 
 from spffo_jax.data import Demonstrations
-from spffo_jax.evaluation import over_seeds
-from spffo_jax.metrics import option_recovery
-from spffo_jax.result import FitResult
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.evaluation.rollouts import over_seeds
+from spffo_jax.training.result import FitResult
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @functools.lru_cache(maxsize=1)

@@ -1,5 +1,5 @@
 """Demonstration datasets: one container and one file format, checked by one validator
-(``spffo_jax.validation``).
+(``spffo_jax.data.validation``).
 
 A dataset holds N padded trajectories of horizon T:
 
@@ -26,7 +26,7 @@ Validation policy
 
 File format: a single ``.npz`` (``numpy.savez``, no pickles) with one array per field
 that is not None, plus ``meta_json``, the metadata as a JSON string. Minari datasets and
-D4RL-style HDF5 files are read and written by ``spffo_jax.datasets`` (an optional extra);
+D4RL-style HDF5 files are read and written by ``spffo_jax.data.datasets`` (an optional extra);
 ``datasets.load_any`` takes any of the three from one ``--data`` string.
 """
 
@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from spffo_jax.validation import DataError, coerce_mask, validate
+from spffo_jax.data.validation import DataError, coerce_mask, validate
 
 __all__ = ["DataError", "DemoBatch", "Demonstrations", "atomic_write", "load_or_exit"]
 
@@ -263,7 +263,7 @@ class Demonstrations:
         except DataError as e:
             raise DataError(f"{path}: {e}") from None
 
-    # Other formats (optional extras) live in spffo_jax.datasets, documented there.
+    # Other formats (optional extras) live in spffo_jax.data.datasets, documented there.
     @classmethod
     def from_minari(cls, dataset, mode_key: str | None = None) -> "Demonstrations":
         return _datasets().from_minari(dataset, mode_key)
@@ -283,7 +283,7 @@ _FORMATS = "a .npz with obs, act, mask and meta_json; load_any also reads 'minar
 
 
 def _datasets():
-    from spffo_jax import datasets  # lazy: it imports this module, and needs the optional extras
+    from spffo_jax.data import datasets  # lazy: it imports this module, and needs the optional extras
 
     return datasets
 

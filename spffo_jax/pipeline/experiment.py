@@ -10,7 +10,7 @@ option recovery, fidelity to the demos, and on the biped the gait report) -> wri
 
 Writes OUT (default runs/<task>/<method>[-k<K>]/<timestamp>/): config.json, metrics.jsonl,
 checkpoints/ (orbax; --resume continues a killed run with the same settings), eval.jsonl
-(returns every --eval-every-epochs), model.msgpack, summary.json (summary.py's schema plus the
+(returns every --eval-every-epochs), model.msgpack, summary.json (evaluation/summary.py's schema plus the
 evaluation), eval.png, and for SPFFO curves.png and options.png.
 """
 
@@ -26,10 +26,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from spffo_jax import cli, evaluation, fidelity, methods, summary as summary_lib
+from spffo_jax import cli
 from spffo_jax.data import DataError, Demonstrations
+from spffo_jax.evaluation import fidelity, rollouts, summary as summary_lib
+from spffo_jax.pipeline import methods
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 # On the biped a pi_L head acting one step off its option makes the robot fall: with plain EM its
 # error there is larger than the zero action's (experiments/option_diagnostics.py), and the
 # filtered option is off on about 1% of steps, at the switches. eps = 0.5 cut that error about
@@ -257,7 +259,7 @@ def fit(plan: Plan, evaluator, log):
     rows: list[dict] = []
     eval_path = plan.out / "eval.jsonl"
     if plan.args.resume and eval_path.exists():  # keep what the checkpoint covers, as the loop does for metrics
-        from spffo_jax import checkpoint
+        from spffo_jax.training import checkpoint
 
         ckpt = checkpoint.Checkpointer(str(plan.out / "checkpoints"))
         upto = ckpt.latest() or 0
@@ -308,7 +310,7 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
     random_r = plan.card.get("random_return_mean")
     for name, r in final.items():
         per_seed = np.asarray(r.returns).mean(1)
-        s[f"return_{name}"] = {**evaluation.over_seeds(per_seed), "episodes_per_seed": plan.episodes}
+        s[f"return_{name}"] = {**rollouts.over_seeds(per_seed), "episodes_per_seed": plan.episodes}
         if expert_r is not None and random_r is not None and expert_r != random_r:
             score = (per_seed - random_r) / (expert_r - random_r)
             s[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
@@ -317,16 +319,16 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
             from envs import pointmass
 
             done = pointmass.episode_success(info, r.mask)
-            s[f"success_{name}"] = {**evaluation.over_seeds(done.mean(-1)), "episodes_per_seed": plan.episodes}
+            s[f"success_{name}"] = {**rollouts.over_seeds(done.mean(-1)), "episodes_per_seed": plan.episodes}
     s["fidelity"] = fidelity.report(plan.args.task, plan.ds, final["deterministic"])
     if plan.args.task == "biped" and (plan.args.gait_episodes is None or plan.args.gait_episodes > 0):
         gait_episodes = plan.args.gait_episodes or (16 if jax.default_backend() == "cpu" else 64)
         policies = plan.method.policies(result)
         label = s["method"]
-        s["gait"] = evaluation.gait_report(plan.env, policies["deterministic"], result.params, plan.ds, plan.out,
+        s["gait"] = rollouts.gait_report(plan.env, policies["deterministic"], result.params, plan.ds, plan.out,
                                            label, gait_episodes, plan.horizon, log=log)
         if "marginal" in policies:
-            s["gait_marginal"] = evaluation.gait_report(plan.env, policies["marginal"], result.params, plan.ds,
+            s["gait_marginal"] = rollouts.gait_report(plan.env, policies["marginal"], result.params, plan.ds,
                                                         plan.out, label, gait_episodes, plan.horizon,
                                                         variant="marginal", log=log)
     s.update(task=plan.args.task, expert_return=expert_r, random_return=random_r, eval_horizon=plan.horizon,
@@ -338,7 +340,7 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
 def write(plan: Plan, result, s: dict, rows: list[dict], start: float) -> None:
     from flax import serialization
 
-    from spffo_jax import train as train_cli
+    from spffo_jax.training import train as train_cli
 
     s["wall_time_s"] = time.time() - start
     (plan.out / "summary.json").write_text(json.dumps(s, indent=2))
@@ -399,7 +401,7 @@ def main(argv=None) -> int:
             config_path.write_text(json.dumps(saved, indent=2))
     spec = plan.method.spec(plan.ds, plan.cfg, plan.supplementary)
     # One compiled program for every evaluation, trajectories included (the fidelity metrics need them).
-    evaluator = evaluation.make_evaluator(plan.env, plan.method, spec, plan.ds, plan.episodes, plan.horizon, seed=12345,
+    evaluator = rollouts.make_evaluator(plan.env, plan.method, spec, plan.ds, plan.episodes, plan.horizon, seed=12345,
                                           trajectories=True)
     result, rows = fit(plan, evaluator, log)
     s = evaluate(plan, result, evaluator, log)
@@ -409,7 +411,7 @@ def main(argv=None) -> int:
 
 
 def _tensorboard(plan: Plan):
-    from spffo_jax import tensorboard
+    from spffo_jax.training import tensorboard
 
     return tensorboard.Writer(plan.out / "tensorboard")
 

@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.inference import Posterior, forward_backward
-from spffo_jax.metrics import option_recovery
 
 Array = jax.Array
 # Signature of forward_backward (or forward_backward_parallel), for one trajectory:

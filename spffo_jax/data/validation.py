@@ -1,6 +1,6 @@
 """The validator of demonstration data: each check raises a ``DataError`` naming the field and the
 index of the first problem; the value checks look at valid steps only (padding may hold anything). The policy (what
-is checked when) is in ``spffo_jax.data``'s docstring; ``spffo_jax.datasets`` uses the same
+is checked when) is in ``spffo_jax.data.demonstrations``'s docstring; ``spffo_jax.data.datasets`` uses the same
 checks on what it reads from Minari and HDF5."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from spffo_jax.data import Demonstrations
+    from spffo_jax.data.demonstrations import Demonstrations
 
 
 class DataError(ValueError):
@@ -58,7 +58,7 @@ def check_finite(name: str, x: np.ndarray, mask: np.ndarray | None = None) -> No
 
 
 def validate(d: Demonstrations) -> None:
-    """Raise DataError on the first problem of ``d`` (the policy is in ``spffo_jax.data``'s docstring)."""
+    """Raise DataError on the first problem of ``d`` (the policy is in ``spffo_jax.data.demonstrations``'s docstring)."""
     # Structure first, so that the value checks below can index safely.
     fields = [("obs", d.obs, 3), ("act", d.act, 3), ("mask", d.mask, 2)]
     fields += [(n, x, 2) for n, x in (("mode", d.mode), ("reward", d.reward)) if x is not None]

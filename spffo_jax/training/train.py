@@ -1,6 +1,6 @@
 """Command line: fit SPFFO on a demonstrations file, many seeds in one compiled program.
 
-    python -m spffo_jax.train --data FILE --options K --seeds 0 1 2 --max-epochs N --out DIR
+    python -m spffo_jax.training.train --data FILE --options K --seeds 0 1 2 --max-epochs N --out DIR
 
 Writes to DIR: config.json, metrics.jsonl (one row per seed and epoch: loss, Q, train and
 held-out log-likelihood, multipliers, option usage), checkpoints/ (orbax; --resume continues
@@ -21,9 +21,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spffo_jax import cli, datasets, methods, spffo, summary as summary_lib, warm_start
-from spffo_jax.data import DataError, Demonstrations
-from spffo_jax.metrics import option_recovery
+from spffo_jax import cli, spffo
+from spffo_jax.data import DataError, Demonstrations, datasets
+from spffo_jax.evaluation import summary as summary_lib
+from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.pipeline import methods
+from spffo_jax.spffo import warm_start
 
 _DEFAULTS = spffo.Config()
 
@@ -40,7 +43,7 @@ class Args:
     init: str = cli.arg(_DEFAULTS.init, help="where restart 0 starts EM (the others start at random): "
                                              "linear_hmm (a switching linear regression's options), "
                                              "residual_clusters, piece_mixture (one option per piece of "
-                                             "--min-dwell steps), or random (spffo_jax/warm_start.py)",
+                                             "--min-dwell steps), or random (spffo_jax/spffo/warm_start.py)",
                         choices=warm_start.INITS)
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
@@ -95,7 +98,7 @@ def _fail(message: str) -> int:
 
 
 def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
-    """summary.json of a fit (spffo_jax/summary.py's schema)."""
+    """summary.json of a fit (spffo_jax/evaluation/summary.py's schema)."""
     return summary_lib.fit_summary(methods.get("spffo"), result, ds)
 
 
@@ -172,14 +175,14 @@ def save_model(result: spffo.FitResult, path: str) -> None:
 
 def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
     """The fitted model of a run directory (config.json and model.msgpack, as written by this
-    CLI or by spffo_jax.experiment): every seed's best parameters and the normaliser, for
+    CLI or by spffo_jax.pipeline.experiment): every seed's best parameters and the normaliser, for
     make_policy, posterior, segment and log_likelihood. History and timings are not restored;
     test_indices are the split the run held out (recomputed from its config and data)."""
     import dataclasses
 
     from flax import serialization
 
-    from spffo_jax.models import Normalizer
+    from spffo_jax.spffo.models import Normalizer
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
@@ -244,7 +247,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     tb = None
     if args.tensorboard:
-        from spffo_jax import tensorboard
+        from spffo_jax.training import tensorboard
 
         tb = tensorboard.Writer(os.path.join(args.out, "tensorboard"))
     result = spffo.fit(ds, cfg, seeds=args.seeds, out_dir=args.out, resume=args.resume,

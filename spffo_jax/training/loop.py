@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from spffo_jax import checkpoint
+from spffo_jax.training import checkpoint
 
 
 class Learner(NamedTuple):

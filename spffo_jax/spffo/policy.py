@@ -1,6 +1,6 @@
 """Using a fitted SPFFO model: option posteriors, segmentations, and the hierarchical policy.
 
-`posterior`, `log_likelihood` and `segment` run the exact inference of inference.py on the
+`posterior`, `log_likelihood` and `segment` run the exact inference of inference/chain.py on the
 option chain the fitted heads give each trajectory; `make_policy` turns the heads into a
 policy for jitted, vmapped rollouts (envs.rollout): an option from pi_H, then an action
 from pi_L. `choose_option` is shared with the other option learners (PFFO, Option-GAIL).
@@ -17,9 +17,9 @@ from jaxtyping import Array, Float, Int
 
 from spffo_jax import inference
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import ChainPotentials
-from spffo_jax.objective import heads, make_batch, potentials
-from spffo_jax.result import FitResult
+from spffo_jax.spffo.models import ChainPotentials
+from spffo_jax.spffo.objective import heads, make_batch, potentials
+from spffo_jax.training.result import FitResult
 
 
 def _chains(result: FitResult, ds: Demonstrations, index: int) -> tuple[ChainPotentials, Array]:

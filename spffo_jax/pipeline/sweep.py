@@ -16,9 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-from spffo_jax import cli, methods
+from spffo_jax import cli
+from spffo_jax.pipeline import methods
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 ABLATION_K = (1, 2, 8)
 
 
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     except cli.UsageExit as e:
         return e.code
     jobs = plan(args, extra)
-    from spffo_jax import experiment
+    from spffo_jax.pipeline import experiment
 
     for i, (task, key, k, run_argv) in enumerate(jobs, 1):
         out = Path(run_argv[run_argv.index("--out") + 1])

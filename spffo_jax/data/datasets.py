@@ -28,8 +28,8 @@ import shutil
 
 import numpy as np
 
-from spffo_jax.data import Demonstrations, atomic_write
-from spffo_jax.validation import DataError, check_finite, first_true, fmt_index
+from spffo_jax.data.demonstrations import Demonstrations, atomic_write
+from spffo_jax.data.validation import DataError, check_finite, first_true, fmt_index
 
 _BLOCK = "spffo_jax"
 _HINT = 'pip install "spffo-jax[minari]"'

@@ -23,8 +23,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import Normalizer
-from spffo_jax.result import FitResult
+from spffo_jax.spffo.models import Normalizer
+from spffo_jax.training.result import FitResult
 
 
 @dataclasses.dataclass(frozen=True)

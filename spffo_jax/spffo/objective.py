@@ -10,7 +10,7 @@ One train step (`make_train_step`) on a batch of trajectories:
                  + sum_o gamma_0(o) log pi_H(o | s_0, start),
            n the number of valid steps in the batch.
   dual     lambda_j <- max(0, lambda_j + eta_j c_j)   (constraints.py).
-`learner(cfg, ...)` packs the step for the host loop (loop.py), which runs epochs of it under
+`learner(cfg, ...)` packs the step for the host loop (training/loop.py), which runs epochs of it under
 `lax.scan` with seeds and restarts as one vmap axis; `spffo.fit` composes the two.
 """
 
@@ -25,10 +25,12 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int
 
-from spffo_jax import constraints as cons, inference, loop, warm_start
+from spffo_jax import inference
 from spffo_jax.data import Demonstrations
-from spffo_jax.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy, beta_weighted_log_prob,
-                              chain_potentials)
+from spffo_jax.spffo import constraints as cons, warm_start
+from spffo_jax.spffo.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy,
+                                    beta_weighted_log_prob, chain_potentials)
+from spffo_jax.training import loop
 
 
 @dataclasses.dataclass(frozen=True)

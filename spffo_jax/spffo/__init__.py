@@ -1,0 +1,36 @@
+"""SPFFO: the method (api.py: `fit`, `Config`, ... as ``spffo.fit``) and its pieces: the
+chain's potentials (models.py), where EM starts (warm_start.py), the E-step and the
+Lagrangian M-step (objective.py, constraints.py, features.py), the fitted model's policy
+(policy.py) and the tabular model (tabular.py).
+
+``from spffo_jax import spffo`` gives the public API of api.py, loaded on first use: importing
+a piece (``spffo_jax.spffo.models``) does not load the rest.
+"""
+
+import importlib
+
+_EXPORTS = frozenset({
+    # api.py
+    "METHOD", "fit", "normalizer_for", "spec",
+    # re-exported by api.py: the train step's public names (objective.py)
+    "LABELS_THROUGHOUT", "Batch", "Config", "TrainState", "constraint_set", "e_step", "expected_log_likelihood",
+    "heads", "heldout_score", "init_state", "label_posterior", "learner", "make_batch", "make_model",
+    "make_train_chunk", "make_train_step", "marginal_log_likelihood", "potentials", "with_features",
+    # policy.py
+    "PolicyCarry", "choose_option", "initial_carry", "log_likelihood", "make_policy", "posterior", "segment",
+    # models.py, the data container and the fit's result
+    "ChainPotentials", "Normalizer", "Demonstrations", "FitResult", "from_loop",
+})
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.api"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | _EXPORTS)
