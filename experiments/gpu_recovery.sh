@@ -24,23 +24,10 @@
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
 mkdir -p "$out/recovery"
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
-tmp=${TMPDIR:-/tmp}
-export JAX_COMPILATION_CACHE_DIR=$tmp/spffo-jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
-  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
+# shellcheck source=experiments/gpu_share.sh
+. "$(dirname "$0")/gpu_share.sh"
 [ -f results/recovery_runs.jsonl ] && cp results/recovery_runs.jsonl "$out/recovery/"
-export SPFFO_GPU_SHARING=time-sliced
-if [ "${MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
-  export CUDA_MPS_PIPE_DIRECTORY=$tmp/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=$tmp/spffo-mps/log
-  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
-  if nvidia-cuda-mps-control -d && timeout 120 python3 -c \
-      "import jax, jax.numpy as jnp; assert jax.devices()[0].platform == 'gpu'; print(jnp.ones(3).sum())" > /dev/null; then
-    SPFFO_GPU_SHARING=mps
-  else
-    echo quit | nvidia-cuda-mps-control 2> /dev/null
-    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
-  fi
-fi
+gpu_share_start
 echo "gpu_recovery: $shards processes, $SPFFO_GPU_SHARING, ${limit} s"
 nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv -l 20 > "$out/recovery/gpu_use.csv" 2>&1 &
 smi=$!
@@ -52,6 +39,6 @@ for ((i = 0; i < shards; i++)); do
 done
 wait "${pids[@]}"
 kill "$smi" 2> /dev/null
-[ "$SPFFO_GPU_SHARING" = mps ] && echo quit | nvidia-cuda-mps-control
+gpu_share_stop
 python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --table-only
 for ((i = 0; i < shards; i++)); do tail -n 3 "$out/recovery/shard$i.log"; done

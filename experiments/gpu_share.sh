@@ -1,0 +1,35 @@
+# Sourced by the gpu_*.sh scripts: how several processes share the one GPU of a device call.
+#
+# Without help the driver time-slices the processes' contexts, one at a time; with the CUDA
+# Multi-Process Service their kernels run side by side (measured on 2026-12-24: six PPO expert
+# runs stepped about 3-4x as many env steps/s in all through MPS as time-sliced). The daemon is
+# started as this user, with its own pipe directory, and quit by gpu_share_stop: no GPU setting
+# changes. MPS=0 skips it; where it does not start or a client cannot reach it, the call goes on
+# time-sliced. SPFFO_GPU_SHARING says which, for the rows and cards that record it.
+#
+# The processes also share one persistent compilation cache (JAX_COMPILATION_CACHE_DIR, by
+# default .jax_cache/ in the repository, which stays on a warm machine between calls), so a
+# process whose program another has compiled, now or in an earlier call, skips the compile.
+tmp=${TMPDIR:-/tmp}
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache} \
+  JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
+export SPFFO_GPU_SHARING=time-sliced
+
+gpu_share_start() {
+  [ "${MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null || return 0
+  export CUDA_MPS_PIPE_DIRECTORY=$tmp/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=$tmp/spffo-mps/log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  if nvidia-cuda-mps-control -d && timeout 120 python3 -c \
+      "import jax, jax.numpy as jnp; assert jax.devices()[0].platform == 'gpu'; print(jnp.ones(3).sum())" > /dev/null; then
+    SPFFO_GPU_SHARING=mps
+  else
+    echo quit | nvidia-cuda-mps-control 2> /dev/null
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  fi
+}
+
+gpu_share_stop() {
+  [ "$SPFFO_GPU_SHARING" = mps ] && echo quit | nvidia-cuda-mps-control
+  return 0
+}
