@@ -1,4 +1,4 @@
-"""Saved PPO experts: load one as a ``policy_fn`` for ``envs.rollout``.
+"""Saved experts (Brax PPO or SAC): load one as a ``policy_fn`` for ``envs.rollout``.
 
 An expert is two files under ``data/experts/``: ``<task>.msgpack`` (the running-statistics
 normaliser and the policy network's parameters, flax msgpack) and ``<task>.json`` (the
@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.sac import networks as sac_networks
 
 EXPERTS_DIR = Path(__file__).resolve().parents[1] / "data" / "experts"
 
@@ -38,6 +39,16 @@ def make_networks(observation_size: int, action_size: int, policy_hidden: tuple[
     )
 
 
+def make_sac_networks(observation_size: int, action_size: int, hidden: tuple[int, ...]):
+    """Brax's SAC networks (policy and Q), as ``experiments/train_experts.py --trainer sac`` trains them."""
+    return sac_networks.make_sac_networks(
+        observation_size,
+        action_size,
+        preprocess_observations_fn=running_statistics.normalize,
+        hidden_layer_sizes=tuple(hidden),
+    )
+
+
 def params_template(networks, observation_size: int, key=None):
     """Pytree with the saved parameters' structure: (normaliser state, policy params)."""
     key = jax.random.PRNGKey(0) if key is None else key
@@ -49,8 +60,8 @@ def to_bytes(normalizer_params, policy_params) -> bytes:
     return flax.serialization.to_bytes((normalizer_params, policy_params))
 
 
-def _policy_fns(networks):
-    make_policy = ppo_networks.make_inference_fn(networks)
+def _policy_fns(networks, trainer: str = "ppo"):
+    make_policy = (sac_networks if trainer == "sac" else ppo_networks).make_inference_fn(networks)
 
     def policy_fn(params, carry, obs, key):
         return make_policy(params, deterministic=True)(obs, key)[0], carry
@@ -72,8 +83,10 @@ def load(task: str, directory: str | Path = EXPERTS_DIR) -> Expert:
         )
     card = json.loads(card_path.read_text())
     net = card["network"]
-    networks = make_networks(net["observation_size"], net["action_size"], net["policy_hidden"])
+    trainer = card.get("trainer", "ppo")
+    make = make_sac_networks if trainer == "sac" else make_networks
+    networks = make(net["observation_size"], net["action_size"], net["policy_hidden"])
     template = params_template(networks, net["observation_size"])
     params = flax.serialization.from_bytes(template, params_path.read_bytes())
-    policy_fn, sample_fn = _policy_fns(networks)
+    policy_fn, sample_fn = _policy_fns(networks, trainer)
     return Expert(task, params, policy_fn, sample_fn, card)

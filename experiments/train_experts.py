@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -30,6 +31,9 @@ import numpy as np  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+
+import envs  # noqa: E402
+from envs import commands, experts  # noqa: E402
 
 NOTEBOOK = "Brax training notebook (google/brax notebooks/training.ipynb), its train_fn table"
 
@@ -70,12 +74,37 @@ CONFIGS: dict[str, PPOConfig] = {
                          source="ours (not in the notebook)"),
 }
 
-#: The notebook's plot ranges (y-axis max) per task: what a full reference training reaches.
-REFERENCE_RETURN = {"ant": 8000, "halfcheetah": 8000, "hopper": 2500, "humanoid": 13000,
-                    "humanoidstandup": 75000, "walker2d": 5000, "pusher": 0}
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Brax's SAC (``brax.training.agents.sac.train``); the fields are its keyword arguments."""
+
+    num_timesteps: int
+    num_envs: int
+    batch_size: int
+    grad_updates_per_step: int
+    discounting: float
+    learning_rate: float
+    reward_scaling: float
+    num_evals: int = 20
+    normalize_observations: bool = True
+    episode_length: int = 1000
+    num_eval_envs: int = 128
+    min_replay_size: int = 8192
+    max_replay_size: int = 1_048_576
+    policy_hidden: tuple[int, ...] = (256, 256)  # Brax's default SAC networks
+    source: str = NOTEBOOK
+
+
+#: The notebook's SAC settings for the two tasks it trains with SAC (its seed 1 aside).
+SAC_CONFIGS: dict[str, SACConfig] = {
+    "hopper": SACConfig(6_553_600, 128, 512, 64, 0.997, 6e-4, 30.0),
+    "walker2d": SACConfig(7_864_320, 128, 128, 32, 0.997, 6e-4, 5.0),
+}
 
 TINY = dict(num_timesteps=2_000, num_envs=4, batch_size=4, num_minibatches=2, num_updates_per_batch=1,
             unroll_length=5, num_evals=2, episode_length=50, num_eval_envs=4)
+TINY_SAC = dict(num_timesteps=1_024, num_envs=4, batch_size=8, grad_updates_per_step=1, num_evals=2,
+                episode_length=50, num_eval_envs=4, min_replay_size=64, max_replay_size=4096, policy_hidden=(8, 8))
 
 
 def install_jax_compat() -> None:
@@ -128,13 +157,108 @@ def flax_from_bytes(template, data: bytes):
 def _load_resume(path: Path, networks, observation_size: int):
     import flax.serialization
 
-    from envs import experts
-
     normalizer, policy = experts.params_template(networks, observation_size)
     value = networks.value_network.init(jax.random.PRNGKey(0))
     template = {"env_steps": np.int64(0), "params": (normalizer, policy, value)}
     state = flax.serialization.from_bytes(template, path.read_bytes())
     return int(state["env_steps"]), state["params"]
+
+
+def _open_card(task: str, out: Path, trainer: str, cfg, seed: int, resume: bool, env, log):
+    """(card, its new piece, env steps done, the previous card or None) for a run of ``trainer``.
+
+    The piece is None when the previous card has all of ``cfg.num_timesteps`` already.
+
+    ``resume`` continues the card in ``out`` when it was trained with the same trainer and
+    ``num_envs`` (another ``num_envs`` is refused: the run's batches would change); a card of
+    another trainer is left to be replaced, since its networks cannot be continued.
+    """
+    card_path = out / f"{task}.json"
+    previous = json.loads(card_path.read_text()) if resume and card_path.exists() else None
+    if previous is not None and previous.get("trainer", "ppo") != trainer:
+        log(f"[{task}] {card_path.name} was trained with {previous.get('trainer', 'ppo')}; "
+            f"starting a {trainer} run from scratch (its files are replaced at the first evaluation)")
+        previous = None
+    if previous is not None and previous.get(trainer, {}).get("num_envs") != cfg.num_envs:
+        raise SystemExit(f"--resume: {card_path} was trained with num_envs={previous[trainer]['num_envs']}, "
+                         f"not {cfg.num_envs}; resume with the same settings or start a new --out")
+    done = int(previous.get("env_steps", 0)) if previous else 0
+    if previous is not None and done >= cfg.num_timesteps:
+        log(f"[{task}] already trained {done} of {cfg.num_timesteps} env steps; nothing to do")
+        return previous, None, done, previous
+    if previous is not None and "pieces" not in previous:
+        previous["pieces"] = [{"index": 0, "env_steps_start": 0, "env_steps_end": done,
+                               "wall_s": previous.get("wall_s", 0.0), "device": previous.get("device")}]
+    index = len(previous["pieces"]) if previous else 0
+    piece = {"index": index, "env_steps_start": done, "device": jax.devices()[0].device_kind,
+             "jax": jax.__version__, "seed": seed + index,
+             "gpu_sharing": os.environ.get("SPFFO_GPU_SHARING", "none")}
+    card = previous or {
+        "task": task,
+        "trainer": trainer,
+        "mechanism": commands.describe(task),
+        trainer: {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("source", "policy_hidden")},
+        f"{trainer}_source": cfg.source,
+        "seed": seed,
+        "device": jax.devices()[0].device_kind,
+        "jax": jax.__version__,
+        "network": {"observation_size": int(env.observation_size), "action_size": int(env.action_size),
+                    "policy_hidden": list(cfg.policy_hidden)},
+        "evals": [],
+        "pieces": [],
+        "env_steps": 0,
+        "complete": False,
+    }
+    # The notebook's plot ranges were once stored here as a "reference_return": the top of a
+    # training plot's y axis, not a result of any run, so it is dropped.
+    card.pop("reference_return", None)
+    card.pop("reference_source", None)
+    card[trainer]["num_timesteps"] = cfg.num_timesteps
+    card["complete"] = False
+    card["pieces"].append(piece)
+    return card, piece, done, previous
+
+
+class _CardWriter:
+    """Writes the card atomically after each evaluation and appends the evaluation rows."""
+
+    def __init__(self, card: dict, piece: dict, path: Path, done: int, task: str, log):
+        self.card, self.piece, self.path, self.done, self.task, self.log = card, piece, path, done, task, log
+        self.start = time.perf_counter()
+        self.wall_before = sum(p.get("wall_s", 0.0) for p in card["pieces"][:-1])
+
+    def write(self):
+        self.piece["wall_s"] = round(time.perf_counter() - self.start, 1)
+        self.card["wall_s"] = round(self.wall_before + self.piece["wall_s"], 1)  # over all pieces
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.card, indent=2) + "\n")
+        os.replace(tmp, self.path)
+
+    def saved(self, step: int):
+        self.card["env_steps"] = self.piece["env_steps_end"] = self.done + int(step)
+        self.write()
+
+    def progress(self, step, metrics):
+        if step == 0 and self.done > 0:
+            return  # a resumed piece's step-0 evaluation repeats the last one of the previous piece
+        row = {"env_steps": self.done + int(step),
+               "wall_s": round(self.wall_before + time.perf_counter() - self.start, 1)}
+        for key in ("eval/episode_reward", "eval/episode_reward_std", "eval/episode_task_reward",
+                    "eval/avg_episode_length"):
+            if key in metrics:
+                row[key.split("/", 1)[1]] = _scalar(metrics[key])
+        if "training/sps" in metrics:
+            row["sps"] = _scalar(metrics["training/sps"])
+        if "first_eval_wall_s" not in self.piece:
+            self.piece["first_eval_wall_s"] = round(time.perf_counter() - self.start, 1)  # compile + first eval
+        self.card["evals"].append(row)
+        self.write()
+        self.log(f"[{self.task}] {row}")
+
+    def finish(self):
+        self.card["complete"] = True
+        self.write()
+        return self.card
 
 
 def train(task: str, out: Path, cfg: PPOConfig, seed: int = 0, log=print, resume: bool = False) -> dict:
@@ -147,125 +271,147 @@ def train(task: str, out: Path, cfg: PPOConfig, seed: int = 0, log=print, resume
     the steps still missing from ``cfg.num_timesteps``. Brax restores no optimiser state,
     so Adam's moments start again at zero in each piece; the card lists every piece.
     """
+    if isinstance(cfg, SACConfig):
+        return train_sac(task, out, cfg, seed=seed, log=log, resume=resume)
     install_jax_compat()
     from brax.training.agents.ppo import train as ppo
-
-    import envs
-    from envs import commands, experts
 
     env = commands.training_env(task, envs.make(task))
     networks = experts.make_networks(env.observation_size, env.action_size, cfg.policy_hidden)
     out.mkdir(parents=True, exist_ok=True)
-    card_path, params_path, resume_path = out / f"{task}.json", out / f"{task}.msgpack", _resume_path(out, task)
-    start = time.perf_counter()
-    done, restore, restore_value = 0, None, True
-    previous = json.loads(card_path.read_text()) if resume and card_path.exists() else None
-    if resume and previous is not None and resume_path.exists():
+    params_path, resume_path = out / f"{task}.msgpack", _resume_path(out, task)
+    card, piece, done, previous = _open_card(task, out, "ppo", cfg, seed, resume, env, log)
+    if piece is None:
+        return card
+    restore, restore_value = None, True
+    if previous is not None and resume_path.exists():
         done, restore = _load_resume(resume_path, networks, env.observation_size)
-        if previous.get("ppo", {}).get("num_envs") != cfg.num_envs:
-            raise SystemExit(f"--resume: {card_path} was trained with num_envs={previous['ppo']['num_envs']}, "
-                             f"not {cfg.num_envs}; resume with the same settings or start a new --out")
-    elif resume and previous is not None and params_path.exists() and previous.get("env_steps"):
+    elif previous is not None and params_path.exists() and done:
         # An expert saved before resume files existed: its normaliser and policy go on, the
         # value network starts afresh (Brax's restore_value_fn=False).
-        done = int(previous["env_steps"])
         normalizer, policy = flax_from_bytes(experts.params_template(networks, env.observation_size),
                                              params_path.read_bytes())
         restore, restore_value = (normalizer, policy, None), False
         log(f"[{task}] continuing {params_path.name} at {done} env steps with a new value network")
-    elif resume:
-        log(f"[{task}] nothing to resume in {out} (no {resume_path.name}); starting from scratch")
-        previous = None
-    if previous is not None and done >= cfg.num_timesteps:
-        log(f"[{task}] already trained {done} of {cfg.num_timesteps} env steps; nothing to do")
-        return previous
-    if previous is not None and "pieces" not in previous:
-        previous["pieces"] = [{"index": 0, "env_steps_start": 0, "env_steps_end": previous.get("env_steps", 0),
-                               "wall_s": previous.get("wall_s", 0.0), "device": previous.get("device")}]
-    piece = {"index": len(previous["pieces"]) if previous else 0, "env_steps_start": done,
-             "device": jax.devices()[0].device_kind, "jax": jax.__version__, "seed": seed + (len(previous["pieces"]) if previous else 0)}
-    card = previous or {
-        "task": task,
-        "mechanism": commands.describe(task),
-        "ppo": {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("source", "policy_hidden")},
-        "ppo_source": cfg.source,
-        "reference_return": REFERENCE_RETURN.get(task),
-        "reference_source": f"{NOTEBOOK}: plot range (y max) of the task's training curve",
-        "seed": seed,
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "network": {"observation_size": int(env.observation_size), "action_size": int(env.action_size),
-                    "policy_hidden": list(cfg.policy_hidden)},
-        "evals": [],
-        "pieces": [],
-        "env_steps": 0,
-        "complete": False,
-    }
-    card["ppo"]["num_timesteps"] = cfg.num_timesteps
-    card["complete"] = False
-    card.setdefault("pieces", [])
-    card["pieces"].append(piece)
-    wall_before = sum(p.get("wall_s", 0.0) for p in card["pieces"][:-1])
-
-    def write_card():
-        piece["wall_s"] = round(time.perf_counter() - start, 1)
-        card["wall_s"] = round(wall_before + piece["wall_s"], 1)  # over all pieces
-        tmp = card_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(card, indent=2) + "\n")
-        os.replace(tmp, card_path)
-
-    def progress(step, metrics):
-        if step == 0 and done > 0:
-            return  # a resumed piece's step-0 evaluation repeats the last one of the previous piece
-        row = {"env_steps": done + int(step), "wall_s": round(wall_before + time.perf_counter() - start, 1)}
-        for key in ("eval/episode_reward", "eval/episode_reward_std", "eval/episode_task_reward", "eval/avg_episode_length"):
-            if key in metrics:
-                row[key.split("/", 1)[1]] = _scalar(metrics[key])
-        if "training/sps" in metrics:
-            row["sps"] = _scalar(metrics["training/sps"])
-        if "first_eval_wall_s" not in piece:
-            piece["first_eval_wall_s"] = round(time.perf_counter() - start, 1)  # compile + first evaluation
-        card["evals"].append(row)
-        write_card()
-        log(f"[{task}] {row}")
+    elif resume and previous is None:
+        log(f"[{task}] nothing to resume in {out}; starting from scratch")
+    piece["env_steps_start"] = done
+    writer = _CardWriter(card, piece, out / f"{task}.json", done, task, log)
 
     def save_params(step, make_policy, params):
         if step == 0 and done > 0:
             return
         params_path.write_bytes(experts.to_bytes(params[0], params[1]))
         _save_resume(resume_path, done + int(step), params)
-        card["env_steps"] = piece["env_steps_end"] = done + int(step)
-        write_card()
+        writer.saved(step)
 
-    remaining = cfg.num_timesteps - done
-    # Evaluations keep their spacing across pieces: a piece of a third of the steps gets a third of the
-    # intervals between them (Brax's num_evals counts the one at step 0 too).
-    num_evals = 1 + max(1, round((cfg.num_evals - 1) * remaining / cfg.num_timesteps))
-    kwargs = {k: getattr(cfg, k) for k in ("num_envs", "batch_size", "num_minibatches",
-                                           "num_updates_per_batch", "unroll_length", "discounting",
-                                           "learning_rate", "entropy_cost", "reward_scaling",
-                                           "normalize_observations", "episode_length", "num_eval_envs")}
     ppo.train(
         environment=env,
-        num_timesteps=remaining,
-        num_evals=num_evals,
+        num_timesteps=cfg.num_timesteps - done,
+        num_evals=_piece_evals(cfg, done),
         action_repeat=1,
         seed=piece["seed"],
         network_factory=lambda obs_size, act_size, preprocess_observations_fn: networks,
-        progress_fn=progress,
+        progress_fn=writer.progress,
         policy_params_fn=save_params,
         restore_params=restore,
         restore_value_fn=restore_value,
-        **kwargs,
+        **_kwargs(cfg, ("num_envs", "batch_size", "num_minibatches", "num_updates_per_batch", "unroll_length",
+                        "entropy_cost")),
     )
-    card["complete"] = True
-    write_card()
-    return card
+    return writer.finish()
+
+
+def _piece_evals(cfg, done: int) -> int:
+    """Evaluations keep their spacing across pieces: a piece of a third of the steps gets a third of
+    the intervals between them (Brax's num_evals counts the one at step 0 too)."""
+    return 1 + max(1, round((cfg.num_evals - 1) * (cfg.num_timesteps - done) / cfg.num_timesteps))
+
+
+def _kwargs(cfg, own: tuple[str, ...]) -> dict:
+    shared = ("discounting", "learning_rate", "reward_scaling", "normalize_observations", "episode_length",
+              "num_eval_envs")
+    return {k: getattr(cfg, k) for k in own + shared}
+
+
+def train_sac(task: str, out: Path, cfg: SACConfig, seed: int = 0, log=print, resume: bool = False) -> dict:
+    """Brax's SAC for ``task``, writing the same files and card as ``train``.
+
+    Brax's SAC saves (normaliser, policy) with orbax at each evaluation (``checkpoint_logdir``)
+    and restores only those two (``restore_checkpoint_path``): its Q networks, optimisers and
+    replay buffer start afresh in a resumed piece, which then refills the buffer first. So a
+    piece should run to its end where it can, and a resumed one is only a warm start.
+    ``OUT/<task>.sac/`` keeps the latest orbax checkpoint for that.
+    """
+    import shutil
+
+    install_jax_compat()
+    from brax.training import checkpoint as brax_checkpoint
+    from brax.training.agents.sac import train as sac
+
+    env = commands.training_env(task, envs.make(task))
+    out.mkdir(parents=True, exist_ok=True)
+    params_path, ckpt_dir = out / f"{task}.msgpack", out / f"{task}.sac"
+    card, piece, done, previous = _open_card(task, out, "sac", cfg, seed, resume, env, log)
+    if piece is None:
+        return card
+    latest = sorted(ckpt_dir.glob("[0-9]" * 12)) if previous is not None and ckpt_dir.exists() else []
+    if previous is not None and not latest:
+        log(f"[{task}] no checkpoint in {ckpt_dir}; starting from scratch")
+        card, piece, done, previous = _open_card(task, out, "sac", cfg, seed, False, env, log)
+    piece["env_steps_start"] = done
+    writer = _CardWriter(card, piece, out / f"{task}.json", done, task, log)
+    staging = out / f"{task}.sac.new"
+    shutil.rmtree(staging, ignore_errors=True)
+
+    def progress(step, metrics):
+        if step > 0:  # Brax saved this evaluation's (normaliser, policy) just before calling here
+            params = brax_checkpoint.load(staging / f"{int(step):012d}")
+            params_path.write_bytes(experts.to_bytes(params[0], params[1]))
+            shutil.rmtree(ckpt_dir, ignore_errors=True)
+            shutil.copytree(staging / f"{int(step):012d}", ckpt_dir / f"{done + int(step):012d}")
+            for old in sorted(staging.glob("[0-9]" * 12))[:-1]:
+                shutil.rmtree(old)
+            writer.saved(step)
+        writer.progress(step, metrics)
+
+    if latest:
+        # Brax 0.14.2's SAC puts the restored arrays into its pmapped state without the device
+        # axis, and its first evaluation then fails (numpy arrays have no addressable_shards): so
+        # the loader it calls gives them replicated, as its own state is.
+        from brax.training.agents.sac import checkpoint as sac_checkpoint
+
+        devices = jax.local_devices()[:1]
+        monkey = getattr(sac_checkpoint, "load")
+        sac_checkpoint.load = lambda path: jax.device_put_replicated(brax_checkpoint.load(path), devices)
+    sac.train(
+        environment=env,
+        num_timesteps=cfg.num_timesteps - done,
+        num_evals=_piece_evals(cfg, done),
+        action_repeat=1,
+        seed=piece["seed"],
+        network_factory=functools.partial(sac_networks_factory, hidden=cfg.policy_hidden),
+        progress_fn=progress,
+        checkpoint_logdir=str(staging.resolve()),
+        restore_checkpoint_path=str(latest[-1].resolve()) if latest else None,
+        max_devices_per_host=1,
+        **_kwargs(cfg, ("num_envs", "batch_size", "grad_updates_per_step", "min_replay_size", "max_replay_size")),
+    )
+    if latest:
+        sac_checkpoint.load = monkey
+    shutil.rmtree(staging, ignore_errors=True)
+    return writer.finish()
+
+
+def sac_networks_factory(observation_size, action_size, preprocess_observations_fn, hidden=(256, 256)):
+    return experts.make_sac_networks(observation_size, action_size, hidden)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", required=True, choices=sorted(CONFIGS))
+    p.add_argument("--trainer", choices=("ppo", "sac"), default="ppo",
+                   help=f"Brax's PPO, or its SAC with the notebook's settings ({', '.join(sorted(SAC_CONFIGS))})")
     p.add_argument("--out", default=str(REPO_ROOT / "data" / "experts"))
     p.add_argument("--timesteps", type=int, default=None, help="override the config's num_timesteps")
     p.add_argument("--num-evals", type=int, default=None)
@@ -274,14 +420,21 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true",
                    help="continue from OUT/<task>.resume.msgpack (the last evaluation of an earlier, cut run)")
     opts = p.parse_args(argv)
-    cfg = CONFIGS[opts.task]
-    if opts.tiny:
-        cfg = dataclasses.replace(cfg, **TINY)
+    if opts.trainer == "sac":
+        if opts.task not in SAC_CONFIGS:
+            p.error(f"--trainer sac has settings for {', '.join(sorted(SAC_CONFIGS))} only, not {opts.task}")
+        cfg = SAC_CONFIGS[opts.task]
+        cfg = dataclasses.replace(cfg, **TINY_SAC) if opts.tiny else cfg
+    else:
+        cfg = CONFIGS[opts.task]
+        cfg = dataclasses.replace(cfg, **TINY) if opts.tiny else cfg
     if opts.timesteps is not None:
         if opts.timesteps < 1:
             p.error("--timesteps must be positive")
         cfg = dataclasses.replace(cfg, num_timesteps=opts.timesteps)
     if opts.num_evals is not None:
+        if opts.num_evals < 2:
+            p.error("--num-evals must be at least 2 (the one at step 0 and one after training)")
         cfg = dataclasses.replace(cfg, num_evals=opts.num_evals)
     card = train(opts.task, Path(opts.out), cfg, seed=opts.seed, resume=opts.resume)
     last = card["evals"][-1] if card["evals"] else {}

@@ -102,3 +102,21 @@ def _networks(directory):
     card = json.loads((directory / "swimmer.json").read_text())["network"]
     nets = experts.make_networks(card["observation_size"], card["action_size"], card["policy_hidden"])
     return nets, card["observation_size"]
+
+
+@pytest.mark.slow
+def test_sac_expert_trains_resumes_and_loads(tmp_path):
+    """Brax's real SAC, tiny: a cut piece continues from its orbax checkpoint (Brax restores the
+    normaliser and policy; the loader shim gives them the device axis), and the card adds up."""
+    cfg = dataclasses.replace(train_experts.SAC_CONFIGS["hopper"], **train_experts.TINY_SAC)
+    first = train_experts.train("hopper", tmp_path, cfg, log=lambda *_: None)
+    assert first["trainer"] == "sac" and first["env_steps"] >= cfg.num_timesteps
+    saved = experts.load("hopper", tmp_path)
+    card = train_experts.train("hopper", tmp_path, dataclasses.replace(cfg, num_timesteps=2 * cfg.num_timesteps),
+                               resume=True, log=lambda *_: None)
+    assert [p["env_steps_start"] for p in card["pieces"]] == [0, first["env_steps"]]
+    assert card["env_steps"] >= 2 * cfg.num_timesteps and card["complete"]
+    assert len(list((tmp_path / "hopper.sac").iterdir())) == 1  # the latest checkpoint only
+    again = experts.load("hopper", tmp_path)
+    moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()), saved.params[1], again.params[1])
+    assert max(jax.tree.leaves(moved)) > 0  # the second piece trained the policy on
