@@ -79,8 +79,8 @@ bench-envs: ## env steps/s of the nine tasks: results/bench_envs_<cpu,gpu>.md
 bench-recovery: ## option recovery of the default fit on generated non-Markov problems: results/recovery.{md,png}
 	$(PY) experiments/bench_recovery.py --out results $(BENCH_ARGS)
 
-demos: ## regenerate the demonstrations from data/experts (TASKS="biped ant" for a subset)
-	$(SPFFO) demos $(if $(TASKS),--tasks $(TASKS))
+demos: ## make the datasets of every task with an expert (TASKS="biped ant" for a subset; MISSING=1 only those not on this machine)
+	$(SPFFO) demos $(if $(TASKS),--tasks $(TASKS)) $(if $(MISSING),--missing)
 
 stages: ## the staged memory tasks: success of every method (results/stages.md)
 	$(PY) experiments/stages.py $(ARGS)

@@ -50,6 +50,8 @@ from envs import commands  # noqa: E402
 from envs.registry import ALL_NAMES, STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
+from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests call it here)
+    _print_observability, _same_settings, record_checksum, update_cards, write_summary)
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
@@ -62,6 +64,12 @@ DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 50
 def _compact(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, np.float32)
     return x.astype(np.float16) if np.all(np.abs(x) < 6e4) else x
+
+
+def to_dataset(traj: dict, meta: dict) -> D.Demonstrations:
+    """The stored form of a generator's trajectories (what the card's checksums are of)."""
+    return D.Demonstrations.create(_compact(traj["obs"]), _compact(traj["act"]), traj["mask"],
+                                   traj["mode"].astype(np.int8), traj["reward"].astype(np.float32), meta)
 
 
 def ppo_trajectories(task: str, num: int, horizon: int, seed: int, markov: bool, experts_dir) -> dict:
@@ -223,85 +231,94 @@ def _mechanism(task: str) -> str:
     return commands.describe(task)
 
 
+#: Table 2 tasks whose datasets the repository ships; the others' cards are committed and their
+#: .npz files regenerated on the machine that needs them (`make demos TASKS=...`): nine tasks'
+#: demos, Markov controls and supplementary sets do not fit the repository's 20 MB.
+SHIPPED = ("biped",) + STAGED_NAMES
+#: Tasks whose ISW-BC and DVL baselines read a supplementary set (experiments/make_supplementary.py).
+SUPPLEMENTARY = tuple(envs.NAMES)
+
+
 def make_task(task: str, opts) -> dict:
+    from tqdm import tqdm
+
     start = time.perf_counter()
     num, horizon = opts.num or DEFAULT_SIZE.get(task, (25, 0))[0], opts.horizon or DEFAULT_SIZE.get(task, (0, 1000))[1]
+    card_path = Path(opts.out) / f"{task}.json"
     card = {"task": task, "mechanism": _mechanism(task), "generator": "experiments/make_demos.py",
-            "generator_version": GENERATOR_VERSION, "seed": opts.seed, "N": num, "T": horizon}
-    for markov in (False, True):
+            "generator_version": GENERATOR_VERSION, "seed": opts.seed, "N": num, "T": horizon,
+            "shipped": task in SHIPPED}
+    if task == "biped":
+        card["dart_noise"] = opts.biped_noise
+    elif task in STAGED_NAMES:
+        card["dart_noise"] = opts.staged_noise
+    previous = _same_settings(json.loads(card_path.read_text()) if card_path.exists() else None, card)
+    supp = task in SUPPLEMENTARY and not opts.no_supplementary
+    phases = ["demos", "markov_control"] + (["supplementary"] if supp else []) + ["random"]
+    bar = tqdm(phases, desc=task, unit="phase", disable=not opts.progress)
+    for phase in bar:
+        bar.set_postfix_str(phase)
+        if phase == "supplementary":
+            from experiments import make_supplementary  # imports this module's helpers: imported here, not at the top
+
+            sopts = argparse.Namespace(num=num, horizon=horizon, noise_std=0.3, noisy_fraction=0.5, seed=2000,
+                                       out=opts.out, experts=opts.experts)
+            sds = make_supplementary.make_task(task, sopts)
+            card["supplementary"] = {"file": f"{task}_supp.npz", "generator": "experiments/make_supplementary.py",
+                                     "seed": sopts.seed, "noise_std": sopts.noise_std,
+                                     "noisy_fraction": sopts.noisy_fraction, "kinds": sds.meta["kinds"]}
+            record_checksum(card["supplementary"], sds, (previous or {}).get("supplementary"), f"{task}_supp")
+            continue
+        if phase == "random":
+            mean, std, success = random_return(task, 16, horizon, opts.seed)
+            card["random_return_mean"], card["random_return_std"] = mean, std
+            if success is not None:
+                card["random_success"] = success
+            continue
+        markov = phase == "markov_control"
         seed = opts.seed + (1000 if markov else 0)
         if task == "biped":
             traj = biped_trajectories(num, horizon, seed, markov, opts.biped_noise)
             card["expert"] = "envs/biped_expert.py (model-based gait-clock controller, default ExpertParams)"
-            card["dart_noise"] = opts.biped_noise
         elif task in STAGED_NAMES:
             traj = staged_trajectories(task, num, horizon, seed, markov, opts.staged_noise)
             card["expert"] = f"envs/{task}.py (scripted, reads the true stage; executed with DART noise)"
-            card["dart_noise"] = opts.staged_noise
         else:
             traj = ppo_trajectories(task, num, horizon, seed, markov, opts.experts)
-            card["expert"] = f"data/experts/{task}.msgpack (Brax PPO; card data/experts/{task}.json), deterministic"
+            expert_card = json.loads((Path(opts.experts) / f"{task}.json").read_text())
+            trainer = expert_card.get("trainer", "ppo").upper()
+            card["expert"] = (f"data/experts/{task}.msgpack (Brax {trainer}, {expert_card.get('env_steps')} env steps; "
+                              f"card data/experts/{task}.json), deterministic")
+            card["expert_passes_bars"] = expert_card.get("bars", {}).get("pass")
         returns = (traj["reward"] * traj["mask"]).sum(1)
         name = f"{task}_markov" if markov else task
         meta = {"task": task, "markov_control": markov, "generator_version": GENERATOR_VERSION, "seed": seed,
                 "mechanism": card["mechanism"], "expert_return_mean": float(returns.mean()),
                 "expert_return_std": float(returns.std())}
-        ds = D.Demonstrations.create(_compact(traj["obs"]), _compact(traj["act"]), traj["mask"],
-                                     traj["mode"].astype(np.int8), traj["reward"].astype(np.float32), meta)
+        ds = to_dataset(traj, meta)
         path = Path(opts.out) / f"{name}.npz"
         ds.save(path, compress=True)
-        key = "markov_control" if markov else "demos"
-        card[key] = {"file": path.name, "expert_return_mean": meta["expert_return_mean"],
-                     "expert_return_std": meta["expert_return_std"], "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
-                     "mean_length": float(ds.lengths.mean()), "bytes": path.stat().st_size,
-                     "mode_values": sorted(int(v) for v in np.unique(ds.mode[ds.mask]))}
+        card[phase] = {"file": path.name, "expert_return_mean": meta["expert_return_mean"],
+                       "expert_return_std": meta["expert_return_std"], "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
+                       "mean_length": float(ds.lengths.mean()), "bytes": path.stat().st_size,
+                       "mode_values": sorted(int(v) for v in np.unique(ds.mode[ds.mask]))}
+        record_checksum(card[phase], ds, (previous or {}).get(phase), name)
         if "success" in traj:
-            card[key]["expert_success"] = float(traj["success"].mean())
-        card[key]["mode_observability"] = mode_observability(ds, seed=opts.seed)
+            card[phase]["expert_success"] = float(traj["success"].mean())
+        card[phase]["mode_observability"] = mode_observability(ds, seed=opts.seed)
         if not markov:
-            card["mode_observability"] = card[key].pop("mode_observability")
+            card["mode_observability"] = card[phase].pop("mode_observability")
         if not markov and opts.bc_epochs > 0:
             card["hidden_variable_check"] = bc_check(ds.subset(np.arange(ds.num_trajectories)), opts.bc_epochs, opts.seed)
-        print(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
-              f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB", flush=True)
-    mean, std, success = random_return(task, 16, horizon, opts.seed)
-    card["random_return_mean"], card["random_return_std"] = mean, std
-    if success is not None:
-        card["random_success"] = success
+        bar.write(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
+                  f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB")
     card["wall_s"] = time.perf_counter() - start
-    (Path(opts.out) / f"{task}.json").write_text(json.dumps(card, indent=2) + "\n")
+    card_path.write_text(json.dumps(card, indent=2) + "\n")
     _print_observability(task, card["mode_observability"])
     if "hidden_variable_check" in card:
         print(f"  {task}: held-out log-lik/step, Markov BC {card['hidden_variable_check']['markov_bc_heldout_loglik']:.3f}"
               f" vs BC given the mode {card['hidden_variable_check']['bc_with_mode_heldout_loglik']:.3f}", flush=True)
     return card
-
-
-def _print_observability(task: str, obs: dict) -> None:
-    print(f"  {task}: mode from the current obs, held-out accuracy {obs['accuracy']:.3f} vs majority "
-          f"{obs['majority']:.3f}", flush=True)
-
-
-def update_cards(demos_dir: Path, tasks=None, seed: int = 0) -> list[str]:
-    """Add (or refresh) ``mode_observability`` in the cards of demos_dir from their saved .npz,
-    without regenerating anything: the demos' check at the card's top level, the Markov
-    control's inside ``markov_control``. Only those fields change. Returns the tasks updated."""
-    done = []
-    for card_path in sorted(Path(demos_dir).glob("*.json")):
-        card = json.loads(card_path.read_text())
-        if tasks and card["task"] not in tasks:
-            continue
-        for key in ("demos", "markov_control"):
-            ds = D.Demonstrations.load(Path(demos_dir) / card[key]["file"])
-            obs = mode_observability(ds, seed=int(card.get("seed", seed)))
-            if key == "demos":
-                card["mode_observability"] = obs
-                _print_observability(card["task"], obs)
-            else:
-                card[key]["mode_observability"] = obs
-        card_path.write_text(json.dumps(card, indent=2) + "\n")
-        done.append(card["task"])
-    return done
 
 
 def main(argv=None) -> int:
@@ -319,6 +336,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--experts", default=str(REPO_ROOT / "data" / "experts"))
     p.add_argument("--bc-epochs", type=int, default=1500, help="epochs of the hidden-variable BC check (0: skip)")
+    p.add_argument("--missing", action="store_true",
+                   help="only the tasks (of --tasks, default all) whose datasets are not in --out: the datasets the "
+                        "repository does not ship, made on the machine that needs them")
+    p.add_argument("--no-supplementary", action="store_true",
+                   help="skip the supplementary sets of the Table 2 tasks (ISW-BC and DVL read them)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     p.add_argument("--cards-only", action="store_true",
                    help="regenerate nothing: add the mode-observability check to the existing cards in --out "
                         "(of --tasks, default all) from their .npz, then rewrite the summary")
@@ -339,53 +362,23 @@ def main(argv=None) -> int:
     missing = [t for t in tasks if t not in scripted and not (Path(opts.experts) / f"{t}.msgpack").exists()]
     if missing:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")
+    if opts.missing:
+        tasks = [t for t in tasks if not all((Path(opts.out) / f).exists() for f in dataset_files(t))]
     for task in tasks:
         make_task(task, opts)
     _summary(opts)
     return 0
 
 
+def dataset_files(task: str) -> list[str]:
+    """The .npz files `make demos` writes for a task."""
+    files = [f"{task}.npz", f"{task}_markov.npz"]
+    return files + ([f"{task}_supp.npz"] if task in SUPPLEMENTARY else [])
+
+
 def _summary(opts) -> None:
     if Path(opts.out).resolve() == (REPO_ROOT / "data" / "demos").resolve():
         write_summary(Path(opts.out), REPO_ROOT / "results" / "demos.md")
-
-
-def write_summary(demos_dir: Path, path: Path) -> None:
-    """results/demos.md: one row per dataset card in demos_dir. Notes written below the
-    table by hand (anything after its last row) are kept."""
-    notes = []
-    if path.exists():
-        old = path.read_text().splitlines()
-        rows = [i for i, line in enumerate(old) if line.startswith("|")]
-        notes = old[rows[-1] + 1:] if rows else []
-    lines = ["# Demonstration datasets (data/demos)", "",
-             "Written by `experiments/make_demos.py` from the cards `data/demos/<task>.json`. Returns use the "
-             "task's own reward over the recorded steps (1000 unless the demonstrator fell; the staged tasks "
-             "have their own horizons and sparse rewards, and their expert success is in `results/stages.md`). "
-             "Hidden-variable check: held-out action log-likelihood per step of a Markov BC (SPFFO with K=1) on "
-             "the non-Markov demos, against the same BC given the hidden mode as a one-hot; a positive gap means "
-             "the hidden variable carries information about the action that the state does not. Mode from obs: "
-             "held-out accuracy of an MLP classifier predicting the hidden mode from the current observation "
-             "alone (`spffo_jax/evaluation/observability.py`: 80/20 split by trajectory), against the majority-class rate; "
-             "near 1, a flat policy already knows the mode.", "",
-             "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
-             "| Markov BC | BC + mode | gap | mode from obs | majority | MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for card_path in sorted(demos_dir.glob("*.json")):
-        c = json.loads(card_path.read_text())
-        d, m, h = c["demos"], c["markov_control"], c.get("hidden_variable_check", {})
-        o = c.get("mode_observability", {})
-        fmt = lambda k: f"{h[k]:.2f}" if k in h else ""  # noqa: E731
-        ofmt = lambda k: f"{o[k]:.3f}" if k in o else ""  # noqa: E731
-        lines.append(
-            f"| {c['task']} | {c['mechanism'].split(':')[0]} | {c['N']} x {c['T']} | "
-            f"{d['expert_return_mean']:.1f} ± {d['expert_return_std']:.1f} | "
-            f"{m['expert_return_mean']:.1f} ± {m['expert_return_std']:.1f} | "
-            f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
-            f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {ofmt('accuracy')} | {ofmt('majority')} | "
-            f"{(d['bytes'] + m['bytes']) / 1e6:.1f} |")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines + notes) + "\n")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ for path in (REPO_ROOT, REPO_ROOT / "experiments"):
     if str(path) not in sys.path:
         sys.path.insert(0, str(path))
 
-from make_demos import BIPED_PHASE_BINS, _compact
+from make_demos import BIPED_PHASE_BINS, to_dataset
 
 import envs
 from envs import commands
@@ -154,8 +154,7 @@ def make_task(task: str, opts) -> D.Demonstrations:
                        else f"data/experts/{task}.msgpack (Brax PPO), deterministic"),
             "mechanism": commands.describe(task), "noise_std": opts.noise_std,
             "trajectory_kind": kinds, "kinds": stats}
-    ds = D.Demonstrations.create(_compact(traj["obs"]), _compact(traj["act"]), traj["mask"],
-                                 traj["mode"].astype(np.int8), traj["reward"].astype(np.float32), meta)
+    ds = to_dataset(traj, meta)
     path = Path(opts.out) / f"{task}_supp.npz"
     ds.save(path, compress=True)
     summary = ", ".join(f"{k} {v['num']}: return {v['return_mean']:.1f} ± {v['return_std']:.1f}, "

@@ -123,3 +123,4 @@ def test_biped_noise_is_executed_but_not_recorded():
     executed_minus_label = noisy["obs"][:, 1:, prev] - noisy["act"][:, :-1]
     assert 0.02 < executed_minus_label.std() < 0.08  # the noise, clipped at the action bounds
     np.testing.assert_array_equal(noisy["obs"][:, 0], clean["obs"][:, 0])  # same resets
+

@@ -1,0 +1,118 @@
+"""The datasets' cards (checksums per backend, observability checks) and results/demos.md, for
+experiments/make_demos.py."""
+
+from __future__ import annotations
+
+import datetime
+import json
+from pathlib import Path
+
+import jax
+
+from spffo_jax import data as D
+from spffo_jax.evaluation.observability import mode_observability
+
+
+def backend() -> str:
+    """The machine kind a checksum belongs to: MJX on CPU and GPU need not agree bit for bit."""
+    return "gpu" if jax.default_backend() in ("gpu", "cuda", "rocm") else jax.default_backend()
+
+
+def record_checksum(entry: dict, ds: D.Demonstrations, previous: dict | None, name: str) -> None:
+    """entry["checksum"] = the written file's ``ds.checksum()`` (what runs on it are keyed by), and
+    entry["regenerated"][backend] = the same, beside the other backends' regenerations kept from
+    the previous card of the same settings. MJX on another backend, and on another CPU model or
+    JAX release, need not agree bit for bit (the shipped patrol demos of 2026-12-20 differ from a
+    regeneration of 2026-12-24 in 13 float16 values, the chaotic biped's everywhere), so a
+    regeneration is checked against its own backend's entry; a change there is said loudly."""
+    regenerated = dict((previous or {}).get("regenerated", {}))
+    mine, old = ds.checksum(), regenerated.get(backend(), {}).get("checksum")
+    if old is not None and old != mine:
+        print(f"  warning: {name} regenerated on {backend()} with checksum {mine}, the card had {old}: "
+              "the expert, the settings, the software or the machine changed", flush=True)
+    regenerated[backend()] = {"checksum": mine, "jax": jax.__version__, "date": datetime.date.today().isoformat()}
+    entry["checksum"], entry["regenerated"] = mine, regenerated
+
+
+def _same_settings(previous: dict | None, card: dict) -> dict | None:
+    keys = ("generator_version", "seed", "N", "T", "dart_noise")
+    if previous and all(previous.get(k) == card.get(k) for k in keys):
+        return previous
+    return None
+
+
+def _print_observability(task: str, obs: dict) -> None:
+    print(f"  {task}: mode from the current obs, held-out accuracy {obs['accuracy']:.3f} vs majority "
+          f"{obs['majority']:.3f}", flush=True)
+
+
+def update_cards(demos_dir: Path, tasks=None, seed: int = 0) -> list[str]:
+    """Add (or refresh) ``mode_observability`` in the cards of demos_dir from their saved .npz,
+    without regenerating anything: the demos' check at the card's top level, the Markov
+    control's inside ``markov_control``. Only those fields change. Returns the tasks updated."""
+    done = []
+    for card_path in sorted(Path(demos_dir).glob("*.json")):
+        card = json.loads(card_path.read_text())
+        if tasks and card["task"] not in tasks:
+            continue
+        for key in ("demos", "markov_control"):
+            ds = D.Demonstrations.load(Path(demos_dir) / card[key]["file"])
+            obs = mode_observability(ds, seed=int(card.get("seed", seed)))
+            if key == "demos":
+                card["mode_observability"] = obs
+                _print_observability(card["task"], obs)
+            else:
+                card[key]["mode_observability"] = obs
+        card_path.write_text(json.dumps(card, indent=2) + "\n")
+        done.append(card["task"])
+    return done
+
+
+def _bars(card: dict) -> str:
+    passed = card.get("expert_passes_bars")
+    return "" if "expert_passes_bars" not in card else {True: "pass", False: "**below**", None: "not measured"}[passed]
+
+
+def write_summary(demos_dir: Path, path: Path) -> None:
+    """results/demos.md: one row per dataset card in demos_dir. Notes written below the
+    table by hand (anything after its last row) are kept."""
+    notes = []
+    if path.exists():
+        old = path.read_text().splitlines()
+        rows = [i for i, line in enumerate(old) if line.startswith("|")]
+        notes = old[rows[-1] + 1:] if rows else []
+    lines = ["# Demonstration datasets (data/demos)", "",
+             "Written by `experiments/make_demos.py` from the cards `data/demos/<task>.json`. Returns use the "
+             "task's own reward over the recorded steps (1000 unless the demonstrator fell; the staged tasks "
+             "have their own horizons and sparse rewards, and their expert success is in `results/stages.md`). "
+             "Hidden-variable check: held-out action log-likelihood per step of a Markov BC (SPFFO with K=1) on "
+             "the non-Markov demos, against the same BC given the hidden mode as a one-hot; a positive gap means "
+             "the hidden variable carries information about the action that the state does not. Mode from obs: "
+             "held-out accuracy of an MLP classifier predicting the hidden mode from the current observation "
+             "alone (`spffo_jax/evaluation/observability.py`: 80/20 split by trajectory), against the majority-class rate; "
+             "near 1, a flat policy already knows the mode.", "",
+             "Expert bars: whether the expert passed its bars (`experiments/expert_bars.py`, on its card) when "
+             "the demos were made. Shipped: the .npz files are in the repository; the others are made by "
+             "`make demos TASKS=<task>` on the machine that needs them. Checksum: of the demos' arrays "
+             "(`Demonstrations.checksum`); the card also keeps each backend's regeneration (cpu, gpu), which need "
+             "not agree bit for bit. Returns are mean ± std over trajectories "
+             "(population std, ddof 0).", "",
+             "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
+             "| Markov BC | BC + mode | gap | mode from obs | majority | MB | expert bars | shipped | checksum |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for card_path in sorted(demos_dir.glob("*.json")):
+        c = json.loads(card_path.read_text())
+        d, m, h = c["demos"], c["markov_control"], c.get("hidden_variable_check", {})
+        o = c.get("mode_observability", {})
+        fmt = lambda k: f"{h[k]:.2f}" if k in h else ""  # noqa: E731
+        ofmt = lambda k: f"{o[k]:.3f}" if k in o else ""  # noqa: E731
+        lines.append(
+            f"| {c['task']} | {c['mechanism'].split(':')[0]} | {c['N']} x {c['T']} | "
+            f"{d['expert_return_mean']:.1f} ± {d['expert_return_std']:.1f} | "
+            f"{m['expert_return_mean']:.1f} ± {m['expert_return_std']:.1f} | "
+            f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
+            f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {ofmt('accuracy')} | {ofmt('majority')} | "
+            f"{(d['bytes'] + m['bytes']) / 1e6:.1f} | {_bars(c)} | {'yes' if c.get('shipped', True) else 'no'} | "
+            f"{d.get('checksum', '')} |")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines + notes) + "\n")
