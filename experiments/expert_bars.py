@@ -1,0 +1,157 @@
+"""The bars an expert must pass before its demonstrations make a Table 2 column, measured on its card.
+
+    python experiments/expert_bars.py --tasks hopper ant       # writes card["bars"] in data/experts/
+    python experiments/expert_bars.py --tasks swimmer --episodes 16 --experts /tmp/experts  # a quick look
+
+- **No fall** (the tasks that end on a fall: hopper, walker2d, ant, humanoid): at least 95% of
+  128 evaluation episodes run the full 1000 steps.
+- **Command tracking** (the six speed-command tasks): for each commanded speed, the mean forward
+  speed over the steps under that command is within 20% of it. Their reward is our own
+  (``envs.commands.SpeedCommand``), so no public return applies to it.
+- **The plain task's return** (pusher, humanoidstandup: a hidden work/rest stage, no command):
+  mean and std over the episodes, beside a public run's number for that task and trainer where
+  one is known (``PUBLIC_RETURN``, with its source), or a statement that none is.
+
+The episodes run as the expert was trained, in ``commands.training_env`` (the command switching
+on its semi-Markov schedule, in the expert's observation), with the deterministic action, so the
+bars measure the policy that draws the demonstrations. The first ``SETTLE`` steps after each
+switch (and after the reset) are left out of the tracking means: the robot is still changing
+speed there, and the demos' settled gait is what the bar is about.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+import envs  # noqa: E402
+from envs import commands, experts  # noqa: E402
+from spffo_jax.evaluation.summary import provenance  # noqa: E402
+
+FALL_TASKS = ("hopper", "walker2d", "ant", "humanoid")
+NO_FALL = 0.95
+TRACKING = 0.20
+SETTLE = 50
+EPISODES = 128
+#: Public returns of the plain tasks, where one is known for the same MJX task and trainer:
+#: (return, source). None where we know of no stored number (the Brax training notebook shows
+#: curves only).
+PUBLIC_RETURN: dict[str, tuple[float, str] | None] = {"pusher": None, "humanoidstandup": None}
+
+
+def steps_since_switch(command: np.ndarray) -> np.ndarray:
+    """[E, T] steps since the command last changed (0 at the reset and at each switch)."""
+    switched = np.ones(command.shape, bool)
+    switched[:, 1:] = command[:, 1:] != command[:, :-1]
+    index = np.broadcast_to(np.arange(command.shape[1]), command.shape)
+    last = np.maximum.accumulate(np.where(switched, index, 0), axis=1)
+    return index - last
+
+
+def tracking(velocity: np.ndarray, command: np.ndarray, mask: np.ndarray, speeds, settle: int = SETTLE) -> dict:
+    """Per commanded speed: the mean forward speed over its settled, live steps and the bar."""
+    settled = mask & (steps_since_switch(command) >= settle)
+    rows = {}
+    for s in speeds:
+        sel = settled & np.isclose(command, s)
+        n = int(sel.sum())
+        mean = float(velocity[sel].mean()) if n else float("nan")
+        rel = abs(mean - s) / s if n else float("nan")
+        rows[f"{s:g}"] = {"mean_speed": round(mean, 4), "relative_error": round(rel, 4), "steps": n,
+                          "pass": bool(n and rel <= TRACKING)}
+    return rows
+
+
+def measure(task: str, experts_dir: Path, episodes: int = EPISODES, seed: int = 0) -> dict:
+    """The bars of ``task``'s expert, measured in ``episodes`` episodes of 1000 steps."""
+    expert = experts.load(task, experts_dir)
+    env = commands.training_env(task, envs.make(task))
+    length = envs.registry.EPISODE_LENGTH
+    out = envs.rollout(env, expert.policy_fn, expert.params, jax.random.PRNGKey(seed), episodes, length,
+                       return_trajectory=True)
+    lengths, mask = np.asarray(out.lengths), np.asarray(out.mask)
+    task_return = (np.asarray(out.info.get("task_reward", out.reward)) * mask).sum(1)
+    bars = {"episodes": episodes, "seed": seed, "episode_length": length, "env_steps": expert.card.get("env_steps"),
+            "trainer": expert.card.get("trainer", "ppo"),
+            "task_return": {"mean": round(float(task_return.mean()), 1), "std": round(float(task_return.std()), 1),
+                            "std_convention": "population (ddof 0) over episodes"},
+            "mean_length": round(float(lengths.mean()), 1),
+            "full_length_fraction": round(float((lengths == length).mean()), 4)}
+    checks = []
+    if task in FALL_TASKS:
+        bars["no_fall"] = {"bar": f">= {NO_FALL:.0%} of episodes run {length} steps",
+                           "pass": bars["full_length_fraction"] >= NO_FALL}
+        checks.append(bars["no_fall"]["pass"])
+    if task in commands.SPEEDS:
+        rows = tracking(np.asarray(out.info["x_velocity"]), np.asarray(out.info["command_speed"]), mask,
+                        commands.SPEEDS[task])
+        bars["tracking"] = {"bar": f"mean forward speed within {TRACKING:.0%} of each commanded speed "
+                                   f"(steps {SETTLE} or more after a switch)", "per_command": rows,
+                            "pass": all(r["pass"] for r in rows.values())}
+        checks.append(bars["tracking"]["pass"])
+    if task in commands.STAGED:
+        public = PUBLIC_RETURN.get(task)
+        bars["public_return"] = ({"return": public[0], "source": public[1]} if public else
+                                 "no public number known for this MJX task and trainer")
+    bars["pass"] = bool(checks) and all(checks)
+    bars["measured"] = {**provenance(), "date": datetime.date.today().isoformat()}
+    return bars
+
+
+def write_bars(task: str, experts_dir: Path, bars: dict) -> None:
+    """card["bars"] = bars, the card rewritten atomically."""
+    path = experts_dir / f"{task}.json"
+    card = json.loads(path.read_text())
+    card["bars"] = bars
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def summary_line(task: str, bars: dict) -> str:
+    parts = [f"{task}: {'PASS' if bars['pass'] else 'below its bar'}", f"full-length {bars['full_length_fraction']:.0%}",
+             f"return {bars['task_return']['mean']:.0f} ± {bars['task_return']['std']:.0f}"]
+    for s, r in bars.get("tracking", {}).get("per_command", {}).items():
+        parts.append(f"v@{s}={r['mean_speed']:.2f}")
+    return ", ".join(parts)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", required=True)
+    p.add_argument("--experts", default=str(experts.EXPERTS_DIR))
+    p.add_argument("--episodes", type=int, default=EPISODES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-write", action="store_true", help="print the bars without writing the cards")
+    opts = p.parse_args(argv)
+    known = sorted(set(commands.SPEEDS) | set(commands.STAGED))
+    bad = [t for t in opts.tasks if t not in known]
+    if bad:
+        p.error(f"no expert bars for {', '.join(bad)}; tasks with PPO/SAC experts: {', '.join(known)}")
+    if opts.episodes < 1:
+        p.error("--episodes must be positive")
+    directory = Path(opts.experts)
+    missing = [t for t in opts.tasks if not (directory / f"{t}.json").exists()]
+    if missing:
+        p.error(f"no expert card in {directory} for {', '.join(missing)}")
+    for task in opts.tasks:
+        bars = measure(task, directory, opts.episodes, opts.seed)
+        if not opts.no_write:
+            write_bars(task, directory, bars)
+        print(summary_line(task, bars), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

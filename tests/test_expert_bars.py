@@ -1,0 +1,40 @@
+"""The experts' bars on hand-made rollouts: which steps count for command tracking, and the verdict."""
+
+import numpy as np
+
+from experiments import expert_bars as B
+
+
+def test_steps_since_switch_restarts_at_each_change():
+    cmd = np.array([[1.0, 1.0, 1.0, 2.0, 2.0, 1.0]])
+    np.testing.assert_array_equal(B.steps_since_switch(cmd), [[0, 1, 2, 0, 1, 0]])
+
+
+def _episode(speeds, segment, settle_error=0.0, scale=1.0):
+    """Commands held for `segment` steps in turn; the robot at scale * command, except for
+    `settle_error` added in the first B.SETTLE steps of each segment."""
+    cmd = np.repeat(np.asarray(speeds, float), segment)[None]
+    vel = scale * cmd.copy()
+    vel[B.steps_since_switch(cmd) < B.SETTLE] += settle_error
+    return vel, cmd, np.ones_like(cmd, bool)
+
+
+def test_tracking_passes_within_twenty_percent_and_ignores_the_settling_steps():
+    vel, cmd, mask = _episode((0.5, 1.0, 1.5), 200, settle_error=-5.0, scale=1.15)
+    rows = B.tracking(vel, cmd, mask, (0.5, 1.0, 1.5))
+    assert all(r["pass"] for r in rows.values())
+    assert rows["1"]["steps"] == 200 - B.SETTLE and abs(rows["1"]["relative_error"] - 0.15) < 1e-6
+
+
+def test_tracking_fails_beyond_twenty_percent_or_without_steps():
+    vel, cmd, mask = _episode((0.5, 1.0), 200, scale=0.75)
+    assert not any(r["pass"] for r in B.tracking(vel, cmd, mask, (0.5, 1.0)).values())
+    rows = B.tracking(*_episode((0.5,), 200), (0.5, 2.0))  # 2.0 never commanded
+    assert rows["0.5"]["pass"] and not rows["2"]["pass"] and rows["2"]["steps"] == 0
+
+
+def test_dead_steps_do_not_count():
+    vel, cmd, mask = _episode((1.0,), 300)
+    vel[:, 150:] = 0.0  # fallen and frozen after step 150
+    mask[:, 150:] = False
+    assert B.tracking(vel, cmd, mask, (1.0,))["1"]["pass"]
