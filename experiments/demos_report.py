@@ -68,11 +68,6 @@ def update_cards(demos_dir: Path, tasks=None, seed: int = 0) -> list[str]:
     return done
 
 
-def _bars(card: dict) -> str:
-    passed = card.get("expert_passes_bars")
-    return "" if "expert_passes_bars" not in card else {True: "pass", False: "**below**", None: "not measured"}[passed]
-
-
 def write_summary(demos_dir: Path, path: Path) -> None:
     """results/demos.md: one row per dataset card in demos_dir. Notes written below the
     table by hand (anything after its last row) are kept."""
@@ -112,7 +107,7 @@ def write_summary(demos_dir: Path, path: Path) -> None:
             f"{m['expert_return_mean']:.1f} ± {m['expert_return_std']:.1f} | "
             f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
             f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {ofmt('accuracy')} | {ofmt('majority')} | "
-            f"{(d['bytes'] + m['bytes']) / 1e6:.1f} | {_bars(c)} | {'yes' if c.get('shipped', True) else 'no'} | "
+            f"{(d['bytes'] + m['bytes']) / 1e6:.1f} | {c.get('expert_bars', '')} | {'yes' if c.get('shipped', True) else 'no'} | "
             f"{d.get('checksum', '')} |")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines + notes) + "\n")

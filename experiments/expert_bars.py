@@ -104,7 +104,7 @@ def measure(task: str, experts_dir: Path, episodes: int = EPISODES, seed: int = 
         public = PUBLIC_RETURN.get(task)
         bars["public_return"] = ({"return": public[0], "source": public[1]} if public else
                                  "no public number known for this MJX task and trainer")
-    bars["pass"] = bool(checks) and all(checks)
+    bars["pass"] = all(checks) if checks else None  # None: no bar applies (the return is reported)
     bars["measured"] = {**provenance(), "date": datetime.date.today().isoformat()}
     return bars
 
@@ -119,8 +119,15 @@ def write_bars(task: str, experts_dir: Path, bars: dict) -> None:
     os.replace(tmp, path)
 
 
+def verdict(bars: dict | None) -> str:
+    """'pass', 'below its bar', 'no bar' (a plain task's return, reported) or 'not measured'."""
+    if not bars:
+        return "not measured"
+    return {True: "pass", False: "below its bar", None: "no bar"}[bars["pass"]]
+
+
 def summary_line(task: str, bars: dict) -> str:
-    parts = [f"{task}: {'PASS' if bars['pass'] else 'below its bar'}", f"full-length {bars['full_length_fraction']:.0%}",
+    parts = [f"{task}: {verdict(bars)}", f"full-length {bars['full_length_fraction']:.0%}",
              f"return {bars['task_return']['mean']:.0f} ± {bars['task_return']['std']:.0f}"]
     for s, r in bars.get("tracking", {}).get("per_command", {}).items():
         parts.append(f"v@{s}={r['mean_speed']:.2f}")

@@ -50,6 +50,7 @@ from envs import commands  # noqa: E402
 from envs.registry import ALL_NAMES, STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
+from experiments import expert_bars  # noqa: E402
 from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests call it here)
     _print_observability, _same_settings, record_checksum, update_cards, write_summary)
 
@@ -289,7 +290,7 @@ def make_task(task: str, opts) -> dict:
             trainer = expert_card.get("trainer", "ppo").upper()
             card["expert"] = (f"data/experts/{task}.msgpack (Brax {trainer}, {expert_card.get('env_steps')} env steps; "
                               f"card data/experts/{task}.json), deterministic")
-            card["expert_passes_bars"] = expert_card.get("bars", {}).get("pass")
+            card["expert_bars"] = expert_bars.verdict(expert_card.get("bars"))
         returns = (traj["reward"] * traj["mask"]).sum(1)
         name = f"{task}_markov" if markov else task
         meta = {"task": task, "markov_control": markov, "generator_version": GENERATOR_VERSION, "seed": seed,
