@@ -56,9 +56,11 @@ from spffo_jax.spffo.policy import (  # noqa: F401
     posterior,
     segment,
 )
+from spffo_jax.spffo.saved import load_model  # noqa: F401  (re-exported: a saved run read back)
 from spffo_jax.training import loop
 from spffo_jax.training.result import FitResult, from_loop
 
+#: The method's key in the registry of learners (spffo_jax.pipeline.methods).
 METHOD = "spffo"
 
 
