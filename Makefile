@@ -17,17 +17,17 @@ SWEEP_SEEDS ?= 5
 TASKS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all train sweep sweep-all table bench bench-envs bench-recovery demos stages clean
+.PHONY: help install test test-all train sweep sweep-all table docs bench bench-envs bench-recovery demos stages clean
 
 help: ## this list
 	@echo "spffo-jax: make <target> [VAR=value ...]"
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | awk -F'\t' '{printf "  %-15s %s\n", $$1, $$2}'
 	@echo "Variables: TASK=$(TASK) METHOD=$(METHOD) METHODS=$(METHODS) SEEDS=$(SEEDS) OPTIONS=$(OPTIONS) EPOCHS=$(EPOCHS) RUNS=$(RUNS) ARGS='$(ARGS)'"
 
-install: ## create .venv and install the package with its pinned dependencies (and the test extras)
+install: ## create .venv and install the package with its pinned dependencies (and the test and docs extras)
 	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -e ".[test,docs]"
 
 # Two workers, each test module on one (its module-scoped compiled functions are shared
 # there): XLA compiles on one thread, so two halve the wall time on 2 cores.
@@ -70,6 +70,10 @@ sweep-all: ## every task with demos x every method x SWEEP_SEEDS, plus SPFFO wit
 table: ## results/table2.{md,csv}, the fidelity table, results/biped.md and the figures from runs/
 	$(SPFFO) table --runs $(RUNS) --out results
 
+# One page (about 160 kB, not committed): spffo_jax.spffo's public names, Demonstrations included.
+docs: ## the API page from the docstrings (pdoc): docs/api/spffo_jax/spffo.html
+	$(PY) -m pdoc -d markdown --no-search --no-show-source -o docs/api spffo_jax.spffo
+
 bench: ## E-step and EM-step benchmark: results/bench_inference_<cpu,gpu>.{json,md}
 	$(PY) experiments/bench_inference.py --out results $(BENCH_ARGS)
 
@@ -85,5 +89,5 @@ demos: ## make the datasets of every task with an expert (TASKS="biped ant" for 
 stages: ## the staged memory tasks: success of every method (results/stages.md)
 	$(PY) experiments/stages.py $(ARGS)
 
-clean: ## remove runs/ and caches
-	rm -rf runs .pytest_cache .jax_cache
+clean: ## remove runs/, caches and the built API page
+	rm -rf runs .pytest_cache .jax_cache docs/api

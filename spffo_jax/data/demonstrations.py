@@ -98,18 +98,22 @@ class Demonstrations:
     # ------------------------------------------------------------------- properties
     @property
     def num_trajectories(self) -> int:
+        """N: the number of trajectories."""
         return int(self.obs.shape[0])
 
     @property
     def horizon(self) -> int:
+        """T: the padded length of every trajectory."""
         return int(self.obs.shape[1])
 
     @property
     def obs_dim(self) -> int:
+        """The size of one observation."""
         return int(self.obs.shape[2])
 
     @property
     def act_dim(self) -> int:
+        """The size of one action."""
         return int(self.act.shape[2])
 
     @property
@@ -281,16 +285,23 @@ class Demonstrations:
     # Other formats (optional extras) live in spffo_jax.data.datasets, documented there.
     @classmethod
     def from_minari(cls, dataset, mode_key: str | None = None) -> "Demonstrations":
+        """A Minari dataset (an id under MINARI_DATASETS_PATH, or a loaded one) read as demonstrations;
+        `mode_key` names the per-step info holding a hidden mode (datasets.from_minari)."""
         return _datasets().from_minari(dataset, mode_key)
 
     @classmethod
     def from_hdf5(cls, path: str | os.PathLike, mode_key: str | None = None) -> "Demonstrations":
+        """A D4RL-style HDF5 file (flat observations, actions, terminals, optional timeouts,
+        rewards and infos/<mode_key>) cut into episodes (datasets.from_hdf5)."""
         return _datasets().from_hdf5(path, mode_key)
 
     def to_minari(self, dataset_id: str, mode_key: str = "mode", **create_kwargs):  # -> minari.MinariDataset
+        """Write these demonstrations as the local Minari dataset `dataset_id`, the mode as
+        infos/<mode_key>; returns the MinariDataset (datasets.to_minari)."""
         return _datasets().to_minari(self, dataset_id, mode_key, **create_kwargs)
 
     def to_hdf5(self, path: str | os.PathLike, mode_key: str = "mode") -> None:
+        """Write a D4RL-style HDF5 file that `from_hdf5` reads back (datasets.to_hdf5)."""
         _datasets().to_hdf5(self, path, mode_key)
 
 

@@ -154,6 +154,8 @@ class Batch(NamedTuple):
 
 
 class TrainState(NamedTuple):
+    """One member's (seed x restart) training state, carried between train steps."""
+
     params: Any
     opt_state: Any
     duals: cons.DualState
@@ -169,6 +171,7 @@ class TrainState(NamedTuple):
 
 
 def make_model(cfg: Config, act_dim: int) -> OptionPolicy:
+    """The network of pi_H and pi_L (models.OptionPolicy) that `cfg` describes."""
     log_std_min = LOG_STD_MIN if cfg.min_std is None else float(np.log(cfg.min_std))
     return OptionPolicy(cfg.num_options, act_dim, tuple(cfg.hidden_sizes), cfg.stay_bias, log_std_min)
 
@@ -178,6 +181,7 @@ def _optimizer(cfg: Config) -> optax.GradientTransformation:
 
 
 def constraint_set(cfg: Config) -> tuple[cons.Constraint, ...]:
+    """The M-step's constraints under `cfg`: option usage and dwell where set, then the task's."""
     usage = () if cfg.min_usage is None else (cons.min_option_usage(cfg.min_usage, cfg.usage_step_size),)
     dwell = () if cfg.min_dwell is None else (cons.min_option_dwell(cfg.min_dwell),)
     return usage + dwell + tuple(cfg.task_constraints)

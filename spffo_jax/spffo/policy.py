@@ -58,6 +58,8 @@ def segment(result: FitResult, ds: Demonstrations, index: int = 0) -> Int[Array,
 
 
 class PolicyCarry(NamedTuple):
+    """What the hierarchical policy carries from one step to the next."""
+
     option: Int[Array, ""]  # o_{t-1}; K (the start symbol) before the first step
     log_belief: Float[Array, "K1"]  # log P(o_{t-1} | s_{0:t-1}) under pi_H; one-hot on K at the start
 

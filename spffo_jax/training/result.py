@@ -18,6 +18,9 @@ from spffo_jax.training import loop
 
 
 class FitResult(NamedTuple):
+    """What a fit returns (and `spffo.load_model` reads back): each seed's chosen parameters
+    with a leading seed axis, and what using them needs (config, normaliser, sizes, split)."""
+
     method: str  # the method's registry key ("spffo", "bc", ...)
     cfg: Any  # the method's Config
     seeds: tuple[int, ...]
