@@ -17,7 +17,7 @@ SWEEP_SEEDS ?= 5
 TASKS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all train sweep sweep-all table docs bench bench-envs bench-recovery demos stages clean
+.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos stages clean
 
 help: ## this list
 	@echo "spffo-jax: make <target> [VAR=value ...]"
@@ -69,6 +69,9 @@ sweep-all: ## every task with demos x every method x SWEEP_SEEDS, plus SPFFO wit
 
 table: ## results/table2.{md,csv}, the fidelity table, results/biped.md and the figures from runs/
 	$(SPFFO) table --runs $(RUNS) --out results
+
+readme-table: ## README.md's results table and speed lines, regenerated from the files in results/ they cite
+	$(PY) experiments/readme_table.py --readme README.md
 
 # One page (about 160 kB, not committed): spffo_jax.spffo's public names, Demonstrations included.
 docs: ## the API page from the docstrings (pdoc): docs/api/spffo_jax/spffo.html
