@@ -108,7 +108,7 @@ def biped_walk(results: Path) -> tuple:
     r = table(results / "biped.md", columns=("fall-free", "speed / expert")).row(DEFAULT)
     gait = json.loads((results / "table2_cells.json").read_text())[f"{DEFAULT}|biped"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
-    return (f"biped walking, SPFFO with the three Table 1 constraints ({r['seeds x episodes']} episodes of "
+    return (f"biped walking, SPFFO with the Table 1 constraints ({r['seeds x episodes']} episodes of "
             f"{gait['seconds']:g} s)",
             f"fall-free {r['fall-free']}, speed {r['speed / expert']} of the expert's; Table 1 kept on "
             f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps per seed",
@@ -190,26 +190,29 @@ def _fraction(cell: str) -> tuple:
 
 
 def recovery_benchmark(results: Path) -> tuple:
-    column = ">= 0.9 (identifiable)"
-    t = table(results / "recovery.md", columns=(column,))
+    t = table(results / "recovery.md", columns=("family", "K", "N", "T"))
+    (column,) = [c for c in t.header if c.endswith("(identifiable)")]  # ">= 0.9 (identifiable)"
+    goal = re.search(r"Goal: (>= [\d.]+) recovery on (>= \d+%)", (results / "recovery.md").read_text())
     rows = [dict(zip(t.header, r)) for r in t.rows]
     got = [_fraction(r[column]) for r in rows]
     passed, total = sum(a for a, _ in got), sum(b for _, b in got)
     w = min(rows, key=lambda r: (lambda a, b: a / b if b else 1.0)(*_fraction(r[column])))
     return ("the default fit's options on generated non-Markov problems",
-            f">= 0.9 on {passed}/{total} identifiable instances ({round(100 * passed / total)}%; goal 90%); "
+            f"{column.split(' (')[0]} on {passed}/{total} identifiable instances ({round(100 * passed / total)}%"
+            f"{f'; goal {goal.group(2)}' if goal else ''}); "
             f"worst cell {w['family']} K={w['K']} N={w['N']} T={w['T']}: {w[column]}",
             _files("recovery.md"))
 
 
 def restarts(results: Path) -> tuple:
-    t = table(results / "restarts.md", columns=("problem", "R", "fits >= 0.9"))
+    t = table(results / "restarts.md", columns=("problem", "R", "recovery min"))
+    passed = [c for c in t.header if c.startswith("fits >=")][-1]  # the strictest threshold
     one = {r[0]: dict(zip(t.header, r)) for r in t.rows if r[1] == "1"}
     d = table(results / "default_seeds.md", columns=("recovery per seed",)).rows[0]
     d = dict(zip(table(results / "default_seeds.md", columns=("recovery per seed",)).header, d))
     return ("bad EM optima: one random start per fit",
-            f"switching_linear {one['switching_linear']['fits >= 0.9']} fits >= 0.9 (worst "
-            f"{one['switching_linear']['recovery min']}), hidden_stage {one['hidden_stage']['fits >= 0.9']}; "
+            f"switching_linear {one['switching_linear'][passed]} {passed} (worst "
+            f"{one['switching_linear']['recovery min']}), hidden_stage {one['hidden_stage'][passed]}; "
             f"the default (warm start, {d['restarts']} restarts): {d['recovery per seed']} on {d['problem']}",
             _files("restarts.md", "default_seeds.md"))
 
