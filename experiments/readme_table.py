@@ -108,7 +108,8 @@ def biped_walk(results: Path) -> tuple:
     r = table(results / "biped.md", columns=("fall-free", "speed / expert")).row(DEFAULT)
     gait = json.loads((results / "table2_cells.json").read_text())[f"{DEFAULT}|biped"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
-    return (f"biped walking, SPFFO with the Table 1 constraints ({r['seeds x episodes']} episodes of "
+    seeds, episodes = r["seeds x episodes"].split(" x ")
+    return (f"biped walking, SPFFO with the Table 1 constraints ({seeds} seeds x {episodes} episodes of "
             f"{gait['seconds']:g} s)",
             f"fall-free {r['fall-free']}, speed {r['speed / expert']} of the expert's; Table 1 kept on "
             f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps per seed",
@@ -137,7 +138,7 @@ def recovery_per_task(results: Path) -> tuple:
         col = {m: c for m, c in t.column(task).items() if c}
         lead = max(col, key=lambda m: mean(col[m]))
         parts.append(f"{task} {lead} {col[lead]}" + ("" if lead == DEFAULT else f" (SPFFO {col[DEFAULT]})"))
-    return "options against the hidden mode (held-out accuracy): first", "; ".join(parts), _files("table2.md")
+    return "options against the hidden mode (held-out accuracy), best per task", "; ".join(parts), _files("table2.md")
 
 
 def fidelity(results: Path) -> tuple:
@@ -197,7 +198,7 @@ def recovery_benchmark(results: Path) -> tuple:
     got = [_fraction(r[column]) for r in rows]
     passed, total = sum(a for a, _ in got), sum(b for _, b in got)
     w = min(rows, key=lambda r: (lambda a, b: a / b if b else 1.0)(*_fraction(r[column])))
-    return ("the default fit's options on generated non-Markov problems",
+    return ("option recovery of the default fit on generated non-Markov problems",
             f"{column.split(' (')[0]} on {passed}/{total} identifiable instances ({round(100 * passed / total)}%"
             f"{f'; goal {goal.group(2)}' if goal else ''}); "
             f"worst cell {w['family']} K={w['K']} N={w['N']} T={w['T']}: {w[column]}",
