@@ -38,3 +38,20 @@ def test_dead_steps_do_not_count():
     vel[:, 150:] = 0.0  # fallen and frozen after step 150
     mask[:, 150:] = False
     assert B.tracking(vel, cmd, mask, (1.0,))["1"]["pass"]
+
+
+def test_report_rows_say_the_verdict_and_the_measured_throughput(tmp_path):
+    import json
+
+    card = {"task": "hopper", "trainer": "sac", "env_steps": 500_000, "sac": {"num_timesteps": 1_000_000},
+            "pieces": [{"env_steps_start": 0, "env_steps_end": 500_000, "wall_s": 300.0, "first_eval_wall_s": 100.0,
+                        "device": "NVIDIA H200", "gpu_sharing": "mps"}],
+            "bars": {"pass": False, "full_length_fraction": 0.9, "task_return": {"mean": 10.0, "std": 1.0},
+                     "tracking": {"per_command": {"1": {"mean_speed": 0.5}}}, "measured": {"date": "d", "device": "cpu"}}}
+    (tmp_path / "hopper.json").write_text(json.dumps(card))
+    (tmp_path / "pusher.json").write_text(json.dumps({"task": "pusher", "env_steps": 10, "pieces": []}))
+    B.write_report(tmp_path, tmp_path / "experts.md")
+    rows = {line.split(" | ")[0][2:]: line for line in (tmp_path / "experts.md").read_text().splitlines()
+            if line.startswith("| hopper") or line.startswith("| pusher")}
+    assert "0.50M of 1.00M | below its bar | 90% | 1: 0.50 | 10 ± 1 | d cpu | 2k (NVIDIA H200, mps)" in rows["hopper"]
+    assert "not measured" in rows["pusher"]
