@@ -35,6 +35,13 @@ def test_help_shows_every_default_and_the_choices(capsys):
     assert "sequential" in text  # --inference's choices
 
 
+def test_sweep_plans_its_runs(capsys):
+    """`spffo sweep` imports and plans (its Args once named the methods module by a field's name)."""
+    assert cli.main(["sweep", "--task", "ant", "--methods", "spffo,bc", "--seeds", "2", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "[1/2] SPFFO on ant -> runs/ant/spffo/sweep-2seeds (dry run)" in out and "[2/2] BC on ant" in out
+
+
 def test_make_help_is_the_default_goal():
     out = subprocess.run(["make", "-s"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0

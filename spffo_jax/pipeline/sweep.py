@@ -18,6 +18,7 @@ from pathlib import Path
 
 from spffo_jax import cli
 from spffo_jax.pipeline import methods
+from spffo_jax.pipeline.methods import DEFAULT_OPTIONS
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 ABLATION_K = (1, 2, 8)
@@ -34,7 +35,8 @@ class Args:
     task: str | None = cli.arg(help="the task (or --all)", choices=_tasks())
     methods: str = cli.arg("spffo", help=f"comma-separated methods ({','.join(methods.METHODS)})")
     seeds: int = cli.arg(5, help="seeds 0..SEEDS-1, fitted at once")
-    options: int = cli.arg(methods.DEFAULT_OPTIONS, help="number of options K (methods with options)")
+    # The module's name, not the field `methods` above it in this class body.
+    options: int = cli.arg(DEFAULT_OPTIONS, help="number of options K (methods with options)")
     max_epochs: int = cli.arg(3000, help="training epochs")
     runs: str = cli.arg("runs", help="where run directories go", metavar="DIR")
     data_dir: str = cli.arg(str(REPO_ROOT / "data" / "demos"), help="where <task>.npz demos are", metavar="DIR")
