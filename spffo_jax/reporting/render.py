@@ -1,0 +1,96 @@
+"""What every report prints of the run store's cells (store.py): mean ± std, the marks of a
+cell that is not the spec's size, the row-definition table a report opens with, and the lines
+for the rows no cell uses."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from spffo_jax.reporting.store import DDOF, Cell, Selection, canonical, differences
+
+STD_NOTE = f"± is the population standard deviation over seeds (ddof {DDOF})"
+
+
+def describe(settings: dict) -> str:
+    """"max_epochs 3000, init random": settings as a row-definition table shows them."""
+    return ", ".join(f"{k} {_short(v)}" for k, v in settings.items()) or "the defaults"
+
+
+def _short(v) -> str:
+    if isinstance(v, list):
+        return "[" + ", ".join(map(_short, v)) + "]" if v else "none"
+    return "none" if v is None else str(v)
+
+
+def fmt(stat: dict | None, digits: int = 1, scale: float = 1.0) -> str:
+    """"mean ± std" of a stat, "" for None."""
+    if stat is None:
+        return ""
+    return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['std']:.{digits}f}"
+
+
+def marked(sel: Selection, text: str) -> str:
+    """A cell's text with its seeds x episodes where these are not the spec's (like with like:
+    a smaller cell is shown, never silently mixed in)."""
+    return text if not text or sel.complete else f"{text} ({sel.size})"
+
+
+def definitions(spec: dict, table_cells: list[Cell], method_label: Callable[[str], str] = str) -> list[str]:
+    """The row-definition table a report opens with: row, method, the settings that differ from
+    the method's defaults (per column where columns differ), and the seeds x episodes required."""
+    lines = ["| row | method | settings that differ from the method's defaults |", "|---|---|---|"]
+    for r in spec["rows"]:
+        mine = [c for c in table_cells if c.row == r["row"]]
+        texts = {}
+        for c in mine:
+            texts.setdefault(describe(c.overrides), []).append(c.column)
+        if len(texts) == 1:
+            text = next(iter(texts))
+        else:
+            text = "; ".join(f"{', '.join(cols)}: {t}" for t, cols in texts.items())
+        lines.append(f"| {r['row']} | {method_label(r['method'])} | {text} |")
+    need = [] if spec.get("seeds") is None else [f"seeds {_span(spec['seeds'])}"]
+    if spec.get("episodes") is not None:
+        need.append(f"{spec['episodes']} evaluation episodes per seed")
+    if need:
+        lines += ["", f"Every cell needs {' x '.join(need)}; a cell with other seeds or episodes is shown with its "
+                  "own seeds x episodes in parentheses. " + STD_NOTE + "."]
+    return lines
+
+
+def _span(seeds) -> str:
+    seeds = list(seeds)
+    return f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2 else \
+        ", ".join(map(str, seeds))
+
+
+def provenance(rows: list[dict]) -> str:
+    """"commit abc1234, cpu, 2026-12-21" of one or more rows (each distinct value once)."""
+    def once(name):
+        return sorted({str(r.get(name)) if r.get(name) is not None else "not recorded" for r in rows})
+    return (f"commit {', '.join(once('commit'))}; {', '.join(once('device'))}; "
+            f"{', '.join(sorted({str(r['date'])[:10] for r in rows}))}")
+
+
+def others(rows: list[dict], table_cells: list[Cell], label: Callable[[dict], str]) -> list[str]:
+    """One line per row no cell uses: what it ran, its size and provenance, and how its settings
+    differ from the nearest cell of its method and task (the spec's settings in parentheses)."""
+    lines = []
+    for r in rows:
+        near = [c for c in table_cells if (c.method, c.task) == (r["method"], r["task"])]
+        size = f"{len(r['seeds'])} seeds" + ("" if r.get("episodes") is None else f" x {r['episodes']} episodes")
+        why = ""
+        if near:
+            filled = canonical({**near[0].defaults, **r["settings"]})
+            best = min(near, key=lambda c: (len(differences(filled, c.settings)), c.episodes != r.get("episodes")))
+            diff = differences(filled, best.settings)
+            unknown = sorted(f for f, h in r.get("data", {}).items() if h is None)
+            data = bool(unknown) or canonical(r.get("data", {})) != best.data
+            why = "; ".join(filter(None, [
+                ", ".join(f"{k} {_short(v)} ({_short(best.settings.get(k))})" for k, v in diff.items()),
+                (f"{', '.join(unknown)} of unknown checksum" if unknown else "other demos") if data else "",
+                "" if diff or data else "seeds or episodes the table does not count"]))
+            name = f"{best.table}'s {best.row}" if best.table else best.row
+            why = f": differs from {name} in {why}" if diff or data else f": {why}"
+        lines.append(f"- {label(r)}, {size} ({provenance([r])}){why}")
+    return lines
