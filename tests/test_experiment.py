@@ -63,6 +63,18 @@ def test_summary_has_returns_scores_recovery_and_provenance(run):
     assert all(x in (0.0, 0.5, 1.0) for x in sr["per_seed"])
 
 
+def test_the_run_names_its_demos_and_is_one_row_of_the_run_store(run, demos):
+    from spffo_jax.reporting import cells, store
+
+    s = json.loads((run / "summary.json").read_text())
+    assert s["data_sha256"] == D.checksums(demos) and len(s["normalized_score_deterministic"]["per_seed"]) == 2
+    row = store.validate(cells.row_from_run(run))
+    assert (row["method"], row["task"], row["seeds"], row["episodes"]) == ("spffo", TASK, [0, 1], 2)
+    assert row["settings"]["max_epochs"] == 20 and row["settings"]["restarts"] == 1 and row["data"] == s["data_sha256"]
+    assert row["values"]["return"] == s["return_deterministic"]["per_seed"]
+    assert row["values"]["success"] == s["success_deterministic"]["per_seed"] and row["commit"] == s["commit"]
+
+
 def test_evaluations_between_chunks_and_files(run):
     rows = [json.loads(line) for line in (run / "eval.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [10, 20]

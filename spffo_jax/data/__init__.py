@@ -12,6 +12,7 @@ _EXPORTS = {
     "DemoBatch": "demonstrations",
     "Demonstrations": "demonstrations",
     "atomic_write": "demonstrations",
+    "checksums": "demonstrations",
     "load_or_exit": "demonstrations",
     "DataError": "validation",
     "coerce_mask": "validation",

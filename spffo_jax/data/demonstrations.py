@@ -342,3 +342,21 @@ def atomic_write(path: str | os.PathLike, write) -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def checksums(*paths: str | os.PathLike) -> dict[str, str | None]:
+    """{file name: sha256 hex} of the dataset files a result was made from (None for one that is
+    not there): what the run store keys a result's data by (spffo_jax/reporting/store.py)."""
+    import hashlib
+
+    out = {}
+    for path in paths:
+        h = None
+        if os.path.exists(path):
+            digest = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    digest.update(block)
+            h = digest.hexdigest()
+        out[os.path.basename(path)] = h
+    return out

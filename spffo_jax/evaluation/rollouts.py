@@ -25,6 +25,11 @@ def over_seeds(values) -> dict:
     return {"mean": float(values.mean()), "std": float(values.std()), "per_seed": values.tolist()}
 
 
+def normalized_score(returns, expert_return: float, random_return: float) -> np.ndarray:
+    """(R - R_random) / (R_expert - R_random) of each return: Table 2's normalised score."""
+    return (np.asarray(returns, dtype=float) - random_return) / (expert_return - random_return)
+
+
 def action_range(ds: Demonstrations) -> tuple[jax.Array, jax.Array]:
     return (jnp.asarray(ds.act[ds.mask].min(0), jnp.float32), jnp.asarray(ds.act[ds.mask].max(0), jnp.float32))
 

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from spffo_jax import cli
-from spffo_jax.data import DataError, Demonstrations
+from spffo_jax.data import DataError, Demonstrations, checksums
 from spffo_jax.evaluation import fidelity, rollouts, summary as summary_lib
 from spffo_jax.pipeline import methods
 
@@ -105,6 +105,7 @@ class Plan:
     horizon: int
     eval_every_epochs: int
     settings: dict  # what config.json stores and a resume must match
+    checksums: dict  # {file name: sha256} of the demos (and supplementary demos) read: the result's data
 
 
 def default_eval_episodes() -> int:
@@ -197,9 +198,10 @@ def resolve(args: Args) -> Plan:
         raise UsageError(f"{data} holds demos of {ds.meta['task']!r}, not {args.task!r}")
     card_path = data.with_name(f"{args.task}.json")
     card = json.loads(card_path.read_text()) if card_path.exists() else {}
-    supplementary = None
+    supplementary, files = None, [data]
     if method.supplementary:
         supp_path = Path(args.supplementary or data.with_name(f"{args.task}_supp.npz"))
+        files.append(supp_path)
         try:
             supplementary = Demonstrations.load(supp_path)
         except DataError as e:
@@ -223,7 +225,7 @@ def resolve(args: Args) -> Plan:
                 "horizon": horizon}
     _check_run_dir(out, args.resume, settings)
     return Plan(args, method, cfg, ds, data, supplementary, card, out, env, episodes, horizon, eval_every_epochs,
-                settings)
+                settings, checksums(*files))
 
 
 def _check_run_dir(out: Path, resume: bool, settings: dict) -> None:
@@ -312,8 +314,8 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
         per_seed = np.asarray(r.returns).mean(1)
         s[f"return_{name}"] = {**rollouts.over_seeds(per_seed), "episodes_per_seed": plan.episodes}
         if expert_r is not None and random_r is not None and expert_r != random_r:
-            score = (per_seed - random_r) / (expert_r - random_r)
-            s[f"normalized_score_{name}"] = {"mean": float(score.mean()), "std": float(score.std())}
+            score = rollouts.normalized_score(per_seed, expert_r, random_r)
+            s[f"normalized_score_{name}"] = rollouts.over_seeds(score)
         info = getattr(r, "info", None) or {}
         if "success" in info:  # the staged tasks: the episode met its goal at some valid step
             from envs import pointmass
@@ -332,6 +334,7 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
                                                         plan.out, label, gait_episodes, plan.horizon,
                                                         variant="marginal", log=log)
     s.update(task=plan.args.task, expert_return=expert_r, random_return=random_r, eval_horizon=plan.horizon,
+             data_sha256=plan.checksums,
              option_decoder_eval=("the most likely option of the filtered chain (deterministic)"
                                   if plan.method.has_options else None))
     return s
