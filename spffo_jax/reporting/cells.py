@@ -1,38 +1,86 @@
-"""The cells of Table 2 and its companion tables: one per (method, task), from the runs' summaries.
+"""Table 2's and the fidelity table's rows and specs: every `spffo experiment` run, one store.
 
-`collect` finds every runs/<task>/<method>/**/summary.json written by `spffo experiment`;
-per (method, task) the run with the most seeds counts (the latest among equals). A cell keeps
-the statistics of every table, the biped's gait report, the return curve and its provenance
-(run directory, device, commit, option decoder, source), and the cells are stored in
-results/table2_cells.json, so a table rebuilt on a checkout without the runs keeps them.
+`row_from_run(run)` turns a run directory (its summary.json and config.json) into a row of
+the run store (store.py); `spffo table` adds the rows of the runs under --runs that are not
+stored yet to results/table2_runs.jsonl, so a table rebuilt on a checkout without the runs
+keeps them. The cells come from two specs:
+
+    TABLE2    the sweep (`spffo sweep --seeds 5`, 3000 epochs, 64 evaluation episodes per seed)
+    FIDELITY  the two-seed runs of `spffo experiment --seeds 0 1` with its defaults (1000
+              epochs, 8 evaluation episodes per seed on the CPU)
+
+A cell's settings are `spffo experiment`'s on that task (`defaults`, the same resolution a run
+makes: the biped's pieces, head smoothing and Table 1 constraints included) with the spec's and
+the row's settings on top, and its data the checksums of the shipped demos; a run with other
+settings or other demos is another row, never the cell.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
 import numpy as np
 
 import envs
-from spffo_jax.pipeline import methods
+from spffo_jax.pipeline import methods, sweep
 
 TASKS: tuple[str, ...] = envs.NAMES
 METHODS: tuple[str, ...] = tuple(m.label for m in methods.METHODS.values())
+STORE_FILE = "table2_runs.jsonl"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEMOS = REPO_ROOT / "data" / "demos"
+
+#: The rows every spec here has: each method at its defaults, then SPFFO at the sweep's other K.
+ROWS = [{"row": m.label, "method": m.key} for m in methods.METHODS.values()] + \
+    [{"row": methods.get("spffo").name(k), "method": "spffo", "settings": {"num_options": k}} for k in sweep.ABLATION_K]
+TABLE2 = {"title": "Table 2", "rows": ROWS, "columns": list(TASKS), "seeds": list(range(5)),
+          # `spffo sweep`'s epochs; the GPU sweeps pass --eval-episodes 64 (results/timing.md)
+          "settings": {"max_epochs": sweep.Args().max_epochs}, "episodes": 64}
+FIDELITY = {"title": "fidelity", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1], "settings": {}, "episodes": 8}
+
+#: How the evaluation picks an option, for runs whose summary does not say (runs made since
+#: commit 6f720c3, 2026-12-12: the most likely option of the filtered chain).
+FILTERED = "the most likely option of the filtered chain (deterministic)"
+#: The summary.json names of a seed's held-out log-likelihood per step, newest first: read
+#: defensively, as summaries of several commits live in one store.
+HELDOUT_KEYS = ("heldout_log_likelihood_per_step",)
+TEST_KEYS = ("test_log_likelihood_per_step",)
 
 
-def collect(runs: Path) -> dict:
-    """{(method, task): summary} keeping the run with most seeds, then the latest."""
-    best: dict = {}
-    for path in sorted(runs.glob("*/*/**/summary.json")):
-        s = json.loads(path.read_text())
-        if "return_deterministic" not in s or s.get("task") not in TASKS:
-            continue
-        key = (s.get("method", "SPFFO"), s["task"])
-        rank = (len(s["return_deterministic"]["per_seed"]), path.stat().st_mtime)
-        if key not in best or rank >= best[key][0]:
-            best[key] = (rank, s, str(path.parent))
-    return {k: (s, where) for k, (_, s, where) in best.items()}
+@functools.lru_cache(maxsize=None)
+def _defaults(method: str, task: str) -> str:
+    from spffo_jax.pipeline import experiment
+
+    cfg = experiment.method_config(methods.get(method), experiment.Args(task=task, method=method))
+    card = DEMOS / f"{task}.json"
+    horizon = json.loads(card.read_text()).get("T") if card.exists() else None
+    return json.dumps({**experiment.config_json(cfg), "horizon": horizon})
+
+
+def defaults(method: str, task: str) -> dict:
+    """The settings `spffo experiment --task TASK --method METHOD` runs with: its Config (as
+    config.json stores it) and the evaluation horizon (the demos' length)."""
+    return json.loads(_defaults(method, task))
+
+
+def data_of(method: str, task: str) -> dict:
+    """{file: sha256} of the demos a run of `method` on `task` reads (and the supplementary ones)."""
+    from spffo_jax.data import checksums
+
+    files = [DEMOS / f"{task}.npz"] + ([DEMOS / f"{task}_supp.npz"] if methods.get(method).supplementary else [])
+    return checksums(*files)
+
+
+def row_label(row: dict) -> str:
+    """A stored row as Table 2 names it: "SPFFO K=8 on ant"."""
+    method = methods.get(row["method"])
+    return f"{method.name(row['settings'].get('num_options'))} on {row['task']}"
+
+
+def _first(d: dict, names):
+    return next((d[n] for n in names if d.get(n) is not None), None)
 
 
 def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -48,81 +96,65 @@ def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
             np.array([r["deterministic_return_per_seed"] for r in rows], dtype=float))
 
 
-# The cells of every table, kept across machines: runs/ is not committed, so a table rebuilt on a
-# fresh checkout would otherwise lose every cell whose run lives elsewhere.
-CELLS_FILE = "table2_cells.json"
-CELL_METRICS = {"return": "return_deterministic", "normalized_score": "normalized_score_deterministic",
-                "option_accuracy": "option_accuracy", "heldout_ll": "heldout_log_likelihood_per_step"}
+def row_from_run(run: Path) -> dict | None:
+    """The store row of one `spffo experiment` run directory; None for a directory without the
+    evaluation (a bare `spffo train`) or without config.json (whose settings nobody knows)."""
+    from spffo_jax.evaluation.rollouts import normalized_score
+
+    s = json.loads((run / "summary.json").read_text())
+    if "return_deterministic" not in s or not (run / "config.json").exists():
+        return None
+    c = json.loads((run / "config.json").read_text())
+    seeds = [int(x) for x in s.get("seeds") or c["seeds"]]
+    per = s.get("per_seed") or [{} for _ in seeds]
+    values = {"return": s["return_deterministic"]["per_seed"]}
+    for variant in ("marginal", "stochastic"):
+        if (s.get(f"return_{variant}") or {}).get("per_seed") is not None:
+            values[f"return_{variant}"] = s[f"return_{variant}"]["per_seed"]
+    score = (s.get("normalized_score_deterministic") or {}).get("per_seed")
+    if score is None and None not in (s.get("expert_return"), s.get("random_return")):
+        score = normalized_score(values["return"], s["expert_return"], s["random_return"])
+    if score is not None:
+        values["normalized_score"] = [float(x) for x in score]
+    for name, names in (("option_accuracy", ("option_accuracy",)), ("heldout_ll", HELDOUT_KEYS),
+                        ("test_ll", TEST_KEYS)):
+        got = [_first(p, names) for p in per]
+        if any(v is not None for v in got):
+            values[name] = got
+    if (s.get("success_deterministic") or {}).get("per_seed") is not None:
+        values["success"] = s["success_deterministic"]["per_seed"]
+    fid = s.get("fidelity") or {}
+    for name in (fid.get("mean") or {}) if fid.get("per_seed") else ():
+        values[f"fidelity/{name}"] = [p.get(name) for p in fid["per_seed"]]
+    has_options = methods.get(c["method"]).has_options
+    extra = {k: s[k] for k in ("gait", "gait_marginal", "expert_return", "random_return") if s.get(k) is not None}
+    extra["decoder"] = s.get("option_decoder_eval", FILTERED if has_options else None)
+    curve = load_eval(run)
+    if curve is not None:
+        extra["curve"] = {"epochs": curve[0].tolist(), "per_seed": curve[1].tolist()}
+    data = s.get("data_sha256") or {Path(c["data"]).name: None}  # runs before it was recorded: unknown
+    return {"method": c["method"], "task": s["task"], "settings": {**c["config"], "horizon": c.get("horizon")},
+            "data": data, "episodes": c.get("eval_episodes") or s["return_deterministic"].get("episodes_per_seed"),
+            "seeds": seeds, "values": values, "commit": s.get("commit"), "device": s.get("device", "?"),
+            "date": s.get("date") or "not recorded", "run": str(run), "provenance": "measured",
+            "source": f"run {run} (summary.json, config.json)", "extra": extra}
 
 
-#: How the evaluation picks an option, for cells whose summary does not say (runs made since
-#: commit 6f720c3, 2026-12-12: the most likely option of the filtered chain).
-FILTERED = "the most likely option of the filtered chain (deterministic)"
+def collect(runs: Path) -> list[dict]:
+    """The rows of every runs/<task>/<method>/**/ run with an evaluation, in path order."""
+    found = (row_from_run(p.parent) for p in sorted(Path(runs).glob("*/*/**/summary.json")))
+    return [r for r in found if r is not None]
 
 
-def cells_from_runs(found: dict) -> dict:
-    """{"method|task": cell} from collect()'s summaries; a cell holds the tables' statistics
-    ({"mean", "std"} or None), the number of seeds, episodes per seed, and its provenance: the
-    run directory, device, commit, the option decoder of the evaluation and `source`."""
-    out = {}
-    for (method, task), (s, where) in found.items():
-        r = s["return_deterministic"]
-        has_options = (methods.by_label(method) or methods.get("spffo")).has_options
-        cell = {"method": method, "task": task, "seeds": len(r["per_seed"]), "episodes": r.get("episodes_per_seed"),
-                "device": s.get("device", "?"), "run": where, "commit": s.get("commit"),
-                "decoder": s.get("option_decoder_eval", FILTERED if has_options else None),
-                "source": f"run {where} (summary.json)"}
-        for name, key in CELL_METRICS.items():
-            stat = s.get(key)
-            cell[name] = None if stat is None else {"mean": float(stat["mean"]), "std": float(stat["std"])}
-        fid = s.get("fidelity") or {}
-        if fid.get("mean"):
-            cell["fidelity"] = {k: {"mean": float(v), "std": float(fid.get("std", {}).get(k, 0.0)),
-                                    "seeds": _seeds_measured(fid, k)} for k, v in fid["mean"].items()}
-        # What biped.md and the curve figures need, so that they too survive without the run.
-        for key in ("gait", "gait_marginal", "return_marginal", "expert_return", "random_return"):
-            if key in s:
-                cell[key] = s[key]
-        curve = load_eval(Path(where))
-        if curve is not None:
-            cell["curve"] = {"epochs": curve[0].tolist(), "per_seed": curve[1].tolist()}
-        out[f"{method}|{task}"] = cell
-    return out
+def add_new(store_path: Path, stored: list[dict], found: list[dict]) -> list[dict]:
+    """Append to the store the rows of `found` it lacks (a run is stored once per date, so
+    `make table` can be rerun; a resumed run's new summary is a new row); returns all rows."""
+    from spffo_jax.reporting import store
 
-
-def merge_cells(stored: dict, new: dict) -> dict:
-    """A run found now replaces the stored cell unless that one has more seeds (collect's rule).
-    A run with fewer seeds that measured fidelity where the stored cell did not (it predates the
-    metric) lends the cell its fidelity and held-out score under `fidelity_of`, naming that run:
-    the fidelity table then shows the smaller run, and Table 2 keeps the larger one's return."""
-    merged = dict(stored)
-    for key, cell in new.items():
-        if key not in merged or cell["seeds"] >= merged[key]["seeds"]:
-            merged[key] = cell
-        elif cell.get("fidelity") and not merged[key].get("fidelity"):
-            merged[key] = dict(merged[key], fidelity_of=_fidelity_record(cell))
-    return merged
-
-
-def _seeds_measured(fid: dict, key: str) -> int | None:
-    """How many seeds a fidelity mean is over: a seed whose policy fell before a gait phase ended,
-    or never switched, has no distance. Runs from before fidelity.report counted them: its
-    per-seed list; None where neither says."""
-    if key in fid.get("seeds", {}):
-        return int(fid["seeds"][key])
-    per_seed = fid.get("per_seed")
-    return sum(p.get(key) is not None for p in per_seed) if per_seed else None
-
-
-def _fidelity_record(cell: dict) -> dict:
-    """A cell's fidelity numbers with the run, held-out score and return they go with."""
-    return {**{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
-            "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")}
-
-
-def fidelity_source(cell: dict) -> dict | None:
-    """The cell's fidelity numbers with the run they come from: its own, or the smaller run's it
-    was lent (merge_cells); None where no run of the cell measured fidelity."""
-    return _fidelity_record(cell) if cell.get("fidelity") else cell.get("fidelity_of")
-
-
+    have = {(r.get("run"), r["date"]) for r in stored}
+    rows = list(stored)
+    for r in found:
+        if (r["run"], r["date"]) not in have:
+            rows.append(store.add(store_path, r))
+            have.add((r["run"], r["date"]))
+    return rows

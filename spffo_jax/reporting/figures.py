@@ -2,9 +2,9 @@
 
 Drawn by `spffo table` (`make table`, tables.py) after the tables.
 
-Draws from the cells of cells.py (per (method, task) the run with the most seeds, then the
-latest; a cell stores its run's return curve, so it survives a machine without the run) and from
-the runs here (the SPFFO biped run's metrics.jsonl and pictures), and writes, under OUT:
+Draws from Table 2's cells (tables.py: a stored row keeps its run's return curve, so it survives
+a machine without the run) and from the runs here (the SPFFO biped run's metrics.jsonl and
+pictures), and writes, under OUT:
   fig2_curves.png         one panel per task that has runs: deterministic-policy return against
                           EM/training epoch, mean over seeds with a band of +-1 std, per method;
                           dashed lines at the expert's and a random policy's return
@@ -132,36 +132,35 @@ def fig3(cells: dict, spffo_run: Path | None, path: Path, title: str = "Biped: t
     return True
 
 
-def write_all(found: dict, out: Path, cells: dict, kept=()) -> list[str]:
-    """Every figure that the cells (cells.cells_from_runs merged with the stored ones) and the
-    runs here in `found` (cells.collect) allow; returns what was written. `kept` names the
-    (method, task) cells whose run is not here. Where one of them has no stored curve (cells
-    written before cells stored curves), redrawing fig2 would drop its line, so fig2 stays as it
-    was. fig3 is redrawn unless the SPFFO biped cell is kept (its likelihood and violation panels
-    need the run), naming the biped methods whose curve is missing."""
+def write_all(cells: dict, here: dict, out: Path) -> list[str]:
+    """Every figure the Table 2 cells allow: `cells` ({"row|task": {"method", "task", "curve",
+    "expert_return", "random_return"}}, tables._figure_cells) and `here` ({(row, task): run
+    directory} of the cells whose run is on this machine); returns what was written. Where a cell
+    has no stored curve (rows migrated from a table that kept none), redrawing fig2 would drop
+    its line, so fig2 stays as it was. fig3 is redrawn where the SPFFO biped run is here (its
+    likelihood and violation panels need it), naming the biped methods whose curve is missing."""
     import matplotlib
 
     matplotlib.use("Agg")
-    blind = {k for k in kept if "curve" not in cells[f"{k[0]}|{k[1]}"]}
+    blind = {k for k, c in cells.items() if "curve" not in c}
     wrote = []
     if blind:
-        print(f"fig2_curves.png left as it was: {len(blind)} kept cells have no stored curve")
+        print(f"fig2_curves.png left as it was: {len(blind)} cells have no stored curve")
     elif tasks := fig2(cells, out / "fig2_curves.png"):
         wrote.append(f"fig2_curves.png ({', '.join(tasks)})")
-    spffo_run = Path(found[("SPFFO", "biped")][1]) if ("SPFFO", "biped") in found else None
-    if ("SPFFO", "biped") not in kept:
-        missing = sorted(m for m, t in blind if t == "biped")
+    spffo_run = here.get(("SPFFO", "biped"))
+    if spffo_run is not None:
+        missing = sorted(k.split("|")[0] for k in blind if k.endswith("|biped"))
         note = f" (no stored return curve: {', '.join(missing)})" if missing else ""
         if fig3(cells, spffo_run, out / "fig3_biped_curves.png", title="Biped: training curves" + note):
             wrote.append("fig3_biped_curves.png" + note)
-    else:
-        print("fig3_biped_curves.png left as it was: the SPFFO biped run is not here")
-    if spffo_run is not None:
         for name in ("fig4_biped_walk.png", "biped_walk.gif"):
             if (spffo_run / name).exists():
                 shutil.copyfile(spffo_run / name, out / name)
                 wrote.append(name)
-    for (method, task), (_, where) in sorted(found.items()):
+    else:
+        print("fig3_biped_curves.png left as it was: the SPFFO biped run is not here")
+    for (method, task), where in sorted(here.items()):
         src = Path(where) / "options.png"
         if method == "SPFFO" and src.exists():
             shutil.copyfile(src, out / f"fig_options_{task}.png")

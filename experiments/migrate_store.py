@@ -1,0 +1,229 @@
+"""One-off (2026-12-24): the stores of the results tables before the run store, as its rows.
+
+    .venv/bin/python experiments/migrate_store.py table2 stages recovery restarts
+
+Reads each old store as commit BASE holds it (`git show BASE:results/...`), so the migration
+can be rerun after the files it replaces are gone, and writes results/<family>_runs.jsonl in
+the run store's format (spffo_jax/reporting/store.py). What the old stores did not record is
+read from git, never assumed:
+
+- settings: the rows recorded a few; every other setting is the default of the commit the row
+  names (its Config read from that commit's source), and a field that commit did not have yet
+  takes the behaviour before it: one initialisation (`restarts` 1), a random start (`init`
+  "random"); the rest (nll_beta 0, no dwell prior, no std floor, a warm-up that a random
+  start without labels never uses) are today's defaults, which do what no field did;
+- data: the sha256 of the demos file in that commit's tree;
+- provenance: a row whose commit the old store lacks says so (commit null) and names the
+  commit that stored it; typed-in numbers are not carried, only where they came from.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+BASE = "df09f06"  # the last commit with the old stores
+RESULTS = REPO_ROOT / "results"
+#: A Config field absent at a row's commit: what the fit did before the field existed.
+BEFORE = {"restarts": 1, "init": "random"}
+CONFIG_FILES = {"spffo": ("spffo_jax/spffo/objective.py", "spffo_jax/objective.py", "spffo_jax/spffo.py"),
+                **{m: (f"spffo_jax/baselines/{m}.py",) for m in ("bc", "pffo", "hips", "iswbc", "dvl")}}
+CONFIG_FILES["spffo_plain"] = CONFIG_FILES["spffo"]
+
+
+def git(*args: str) -> bytes:
+    return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, check=True).stdout
+
+
+def old(path: str) -> str:
+    """A file as commit BASE holds it."""
+    return git("show", f"{BASE}:{path}").decode()
+
+
+def base(commit: str | None) -> str | None:
+    return None if commit is None else commit.split("+")[0]
+
+
+@functools.lru_cache(maxsize=None)
+def commit_date(commit: str) -> str:
+    return git("log", "-1", "--format=%cI", base(commit)).decode().strip()
+
+
+@functools.lru_cache(maxsize=None)
+def blob_sha(commit: str, path: str) -> str | None:
+    """sha256 of `path` in `commit`'s tree (None where it has no such file)."""
+    try:
+        return hashlib.sha256(git("show", f"{base(commit)}:{path}")).hexdigest()
+    except subprocess.CalledProcessError:
+        return None
+
+
+def data_at(commit: str, *files: str) -> dict:
+    return {Path(f).name: blob_sha(commit, f) for f in files}
+
+
+def _class_defaults(src: str, name: str) -> tuple[dict, list[str]]:
+    """({field: default} of class `name` in `src`, its base classes), by ast (nothing imported)."""
+    for node in ast.parse(src).body:
+        if isinstance(node, ast.ClassDef) and node.name == name:
+            fields = {b.target.id: ast.literal_eval(b.value) for b in node.body
+                      if isinstance(b, ast.AnnAssign) and b.value is not None and _literal(b.value)}
+            return fields, [ast.unparse(x).split(".")[-1] for x in node.bases]
+    return {}, []
+
+
+def _literal(node) -> bool:
+    try:
+        ast.literal_eval(node)
+        return True
+    except ValueError:
+        return False
+
+
+@functools.lru_cache(maxsize=None)
+def _config_at(commit: str, method: str) -> str:
+    for path in CONFIG_FILES[method]:
+        try:
+            src = git("show", f"{base(commit)}:{path}").decode()
+        except subprocess.CalledProcessError:
+            continue
+        fields, bases = _class_defaults(src, "Config")
+        if not fields and not bases:
+            continue
+        if bases and bases[0] != "object":  # the baselines' shared fields (baselines/_fit.py)
+            fit = git("show", f"{base(commit)}:spffo_jax/baselines/_fit.py").decode()
+            for name in reversed(bases):
+                while name:
+                    more, up = _class_defaults(fit, name)
+                    fields = {**more, **fields}
+                    name = up[0] if up else None
+        return json.dumps(fields)
+    raise SystemExit(f"no Config of {method} at {commit}")
+
+
+def config_at(commit: str, method: str) -> dict:
+    """{field: default} of `method`'s Config at `commit` (literal defaults; tuples as lists)."""
+    return json.loads(_config_at(commit, method))
+
+
+def settings_at(commit: str, method: str, today: dict, explicit: set, recorded: dict) -> dict:
+    """A row's complete settings: today's for the fields the run's code set explicitly (its
+    flags, which `explicit` names) and those the commit lacks a literal for, the commit's defaults
+    for the others, BEFORE (or today's default) for a field the commit did not have, and the
+    `recorded` values on top."""
+    then = config_at(commit, method)
+    out = dict(today)
+    for name, value in today.items():
+        if name in explicit or name in recorded:
+            continue
+        if name in then:
+            out[name] = then[name]
+        elif name in BEFORE:
+            out[name] = BEFORE[name]
+    return {**out, **recorded}
+
+
+# --------------------------------------------------------------------------- Table 2
+
+
+#: What `spffo experiment` sets in every method's Config from its flags and the task
+#: (experiment.method_config; unchanged since commit 9ae8d77, the oldest stored row's).
+EXPERIMENT_SETS = {"max_epochs", "patience", "eval_every", "num_options", "train_window", "task_constraints",
+                   "min_usage", "head_smoothing", "hidden_sizes", "horizon"}
+# The dates of the sweeps the old store kept without one (results/README.md, Table 2).
+SWEEP_EPOCHS = 3000  # `spffo sweep`'s default, which these sweeps ran with (results/timing.md)
+
+
+def table2() -> list[dict]:
+    from spffo_jax.pipeline import methods
+    from spffo_jax.reporting import cells as cells_lib
+
+    rows = []
+    for name, cell in json.loads(old("results/table2_cells.json")).items():
+        method = methods.by_label(cell["method"])
+        k = int(cell["method"].split(" K=")[1]) if " K=" in cell["method"] else methods.DEFAULT_OPTIONS
+        options = {"num_options": k} if method.has_options else {}
+        task = cell["task"]
+        files = [f"data/demos/{task}.npz"] + ([f"data/demos/{task}_supp.npz"] if method.supplementary else [])
+        today = cells_lib.defaults(method.key, task)
+        source = cell.get("source", "")
+        extra = {key: cell[key] for key in ("gait", "gait_marginal", "expert_return", "random_return", "curve", "decoder")
+                 if cell.get(key) is not None}
+        summary = _summary(cell)
+        if source.startswith("typed in"):
+            code = "a85e3cb"  # the ant sweep's code (results/timing.md); a4284e1 typed its numbers in
+            rows.append({"method": method.key, "task": task, "settings": {"max_epochs": SWEEP_EPOCHS, **options},
+                         "data": {}, "episodes": cell["episodes"], "seeds": list(range(cell["seeds"])), "values": {},
+                         "commit": code, "device": cell["device"], "date": "2026-12-12", "run": cell["run"],
+                         "provenance": "typed_in",
+                         "source": source + "; its numbers are in `git show a4284e1:results/table2.md`, not in this "
+                                            "store" + (f" (options: {cell['decoder']})" if cell.get("decoder") else "")})
+        elif "stored by make table at commit" in source:
+            stored = source.split("stored by make table at commit ")[1].split(";")[0]
+            rows.append(_measured(method.key, task, cell, stored, today, {"max_epochs": SWEEP_EPOCHS, **options}, files,
+                                  list(range(cell["seeds"])), summary, extra, commit=None,
+                                  source=source + f"; the run did not record its commit: settings and demos are those "
+                                                  f"of commit {stored}, which stored the cell ({SWEEP_EPOCHS} epochs, "
+                                                  "`spffo sweep`'s), its date that commit's"))
+        else:  # a run of the two-seed fidelity rows, whose cell kept its commit
+            rows.append(_measured(method.key, task, cell, cell["commit"], today, options, files,
+                                  list(range(cell["seeds"])), summary, extra, commit=cell["commit"],
+                                  source=source + "; settings: `spffo experiment`'s defaults at its commit (read from "
+                                                  "git), its date that commit's: the old store kept neither"))
+        lent = cell.get("fidelity_of")
+        if lent:  # a smaller run the old store lent this cell its fidelity from: a row of its own
+            rows.append(_measured(method.key, task, lent, lent["commit"], today, options, files,
+                                  list(range(lent["seeds"])), _summary(lent), {}, commit=lent["commit"],
+                                  source=lent["source"] + "; settings: `spffo experiment`'s defaults at its commit "
+                                                          "(read from git), its date that commit's"))
+    return rows
+
+
+def _summary(cell: dict) -> dict:
+    """The {"mean", "std"} an old cell kept of each statistic (it kept no per-seed values)."""
+    out = {name: cell[name] for name in ("return", "normalized_score", "option_accuracy", "heldout_ll")
+           if cell.get(name) is not None}
+    if cell.get("return_marginal"):
+        out["return_marginal"] = {k: cell["return_marginal"][k] for k in ("mean", "std")}
+    for dist, stat in (cell.get("fidelity") or {}).items():
+        out[f"fidelity/{dist}"] = {"mean": stat["mean"], "std": stat["std"],
+                                   **({"n": stat["seeds"]} if stat.get("seeds") is not None else {})}
+    return out
+
+
+def _measured(method, task, cell, at, today, recorded, files, seeds, summary, extra, commit, source) -> dict:
+    return {"method": method, "task": task, "settings": settings_at(at, method, today, EXPERIMENT_SETS, recorded),
+            "data": data_at(at, *files), "episodes": cell["episodes"], "seeds": seeds, "values": {},
+            "summary": summary, "commit": commit, "device": cell["device"], "date": commit_date(at), "run": cell["run"],
+            "provenance": "measured", "source": source, "extra": extra}
+
+
+FAMILIES = {"table2": (table2, "table2_runs.jsonl")}
+
+
+def main(argv=None) -> int:
+    from spffo_jax.reporting import store
+
+    names = list(sys.argv[1:] if argv is None else argv) or list(FAMILIES)
+    for name in names:
+        make, file = FAMILIES[name]
+        rows = make()
+        path = RESULTS / file
+        path.unlink(missing_ok=True)
+        for row in rows:
+            store.add(path, row)
+        print(f"{name}: {len(rows)} rows -> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
