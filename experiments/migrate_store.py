@@ -26,6 +26,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -117,13 +118,17 @@ def config_at(commit: str, method: str) -> dict:
 
 def settings_at(commit: str, method: str, today: dict, explicit: set, recorded: dict) -> dict:
     """A row's complete settings: today's for the fields the run's code set explicitly (its
-    flags, which `explicit` names) and those the commit lacks a literal for, the commit's defaults
+    flags, which `explicit` names), those the method pins (Method.fixed) and those the commit
+    lacks a literal for, the commit's defaults
     for the others, BEFORE (or today's default) for a field the commit did not have, and the
     `recorded` values on top."""
+    from spffo_jax.pipeline import methods
+
     then = config_at(commit, method)
+    fixed = set(methods.get(method).fixed)  # what defines the method (plain EM: no constraints)
     out = dict(today)
     for name, value in today.items():
-        if name in explicit or name in recorded:
+        if name in explicit or name in recorded or name in fixed:
             continue
         if name in then:
             out[name] = then[name]
@@ -207,7 +212,62 @@ def _measured(method, task, cell, at, today, recorded, files, seeds, summary, ex
             "provenance": "measured", "source": source, "extra": extra}
 
 
-FAMILIES = {"table2": (table2, "table2_runs.jsonl")}
+# --------------------------------------------------------------------------- the staged tasks
+
+
+#: What experiments/stages.py sets in a row's Config from its options (stages.bc_config,
+#: learner_config, variant_config); the CLI defaults of every commit the lines name: patience 300,
+#: BC's pieces 50 steps (neither recorded in a line).
+STAGES_SETS = {"max_epochs", "patience", "train_window", "num_options", "nll_beta"}
+STAGES_UNRECORDED = {"patience": 300, "train_window": 50}
+VARIANT_KEYS = ("min_dwell", "init", "min_std", "label_warmup_steps", "train_window")
+
+
+def stages() -> list[dict]:
+    from experiments import stages as st
+    from experiments import stages_store
+
+    lines = [json.loads(x) for x in old("results/stages_runs.jsonl").splitlines() if x.strip()]
+    groups: dict = {}
+    for n, line in enumerate(lines, 1):  # one invocation's (task, method): one commit and date
+        key = (line["task"], line["method"], line["commit"], line["date"], line["episodes"], line["max_epochs"],
+               line["option_window"], line.get("nll_beta", "absent"), *(line.get(k) for k in VARIANT_KEYS))
+        groups.setdefault(key, []).append((n, line))
+    rows = []
+    for group in groups.values():
+        n0, first = group[0]
+        name, task, commit = first["method"], first["task"], first["commit"]
+        beta = first.get("nll_beta")
+        opts = SimpleNamespace(max_epochs=first["max_epochs"], option_window=first["option_window"],
+                               nll_beta=0.0 if beta is None else beta, **STAGES_UNRECORDED)  # before the field: 0
+        variant = {k: first[k] for k in VARIANT_KEYS if k in first} if name in (st.DWELL, st.FLOORED, st.DECISIONS) \
+            else None
+        today = stages_store.row_settings(name, task, opts, variant)
+        key = "bc" if name in ("BC", st.ORACLE) else stages_store.LEARNER_ROWS.get(name) or \
+            ("spffo" if name in (st.LABELLED, st.DWELL, st.FLOORED, st.DECISIONS) else None)
+        explicit = STAGES_SETS | ({"restarts", *variant_fields_of(st, name, task, variant)} if key == "spffo" and
+                                  name not in stages_store.LEARNER_ROWS else set())
+        settings = settings_at(commit, key, today, explicit, {}) if key else today
+        data = {} if name == "Expert" else data_at(commit, f"data/demos/{task}{'_markov' if name == st.ORACLE else ''}.npz")
+        values = {"success": [line["success"] for _, line in group]}
+        for field in ("option_match", "option_observability"):
+            if any(line.get(field) is not None for _, line in group):
+                values[field] = [line.get(field) for _, line in group]
+        rows.append({"method": name, "task": task, "settings": settings, "data": data, "episodes": first["episodes"],
+                     "seeds": [line["seed"] for _, line in group], "values": values, "commit": commit,
+                     "device": first["device"], "date": first["date"], "run": "experiments/stages.py",
+                     "provenance": "measured", "extra": {"wall_s": first["wall_s"]},
+                     "source": f"results/stages_runs.jsonl of commit {BASE}, lines {n0}-{group[-1][0]}; patience and "
+                               "BC's pieces the CLI's defaults (300, 50), the rest of the Config its commit's defaults "
+                               "(read from git), the demos that commit's"})
+    return rows
+
+
+def variant_fields_of(st, name: str, task: str, variant: dict | None) -> dict:
+    return st.variant_fields(name, task) if variant is None else variant
+
+
+FAMILIES = {"table2": (table2, "table2_runs.jsonl"), "stages": (stages, "stages_runs.jsonl")}
 
 
 def main(argv=None) -> int:

@@ -8,11 +8,10 @@ For each task of envs.registry.STAGED_NAMES it reads data/demos/<task>.npz (the 
 from obs) and <task>_markov.npz (the stage appended as a one-hot), builds one policy per seed
 with each chosen method of METHODS, rolls it out in the MJX env (``envs.rollout``: episodes
 vmapped, one jitted program per policy and env) and scores success with the env's own
-bookkeeping (``envs.pointmass.episode_success``). Every result is appended to
-OUT/stages_runs.jsonl, and OUT/stages.md (one row per method, one column per task, success in
-percent as mean ± std over seeds) is rewritten from all of its lines, so methods can be run
-in separate invocations; each method's first-seed paths are kept in OUT/stages_paths/ and
-``--figure`` draws OUT/stages_paths.png from all of them (both in experiments/stages_report.py).
+bookkeeping (``envs.pointmass.episode_success``). Every (task, method) is a row of the run store
+OUT/stages_runs.jsonl, of whose rows OUT/stages.md shows those of its cells' settings
+(stages_spec.SPEC), so methods can be run in separate invocations; first-seed paths go to
+OUT/stages_paths/, which ``--figure`` draws (both in experiments/stages_report.py).
 
 A method is one entry of METHODS: a function ``(task, Data, seeds, opts) -> [Policy per
 seed]``; the learners of spffo_jax.pipeline.methods enter through ``registry``. The flat policy must do
@@ -23,7 +22,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import functools
 import sys
 import time
 from pathlib import Path
@@ -41,7 +40,6 @@ from envs import patrol, pointmass  # noqa: E402
 from envs.registry import STAGED_NAMES  # noqa: E402
 from spffo_jax import data as D, spffo  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
-from spffo_jax.evaluation import summary  # noqa: E402
 from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from spffo_jax.pipeline import methods  # noqa: E402
@@ -73,10 +71,22 @@ def expert(task, data: Data, seeds, opts) -> list[Policy]:
     return [Policy(env, policy_fn, params, init_carry) for _ in seeds]
 
 
+ORACLE = "Oracle (BC + true stage)"
+
+
+@functools.lru_cache(maxsize=None)
+def num_stages(task: str) -> int:
+    return envs.make(task).num_stages
+
+
+def bc_config(opts) -> bc.Config:
+    """The Config of BC and the oracle (their pieces: --train-window)."""
+    return bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window,
+                     nll_beta=opts.nll_beta)
+
+
 def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
-    cfg = bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window,
-                    nll_beta=opts.nll_beta)
-    result = bc.fit(ds, cfg, seeds=seeds)
+    result = bc.fit(ds, bc_config(opts), seeds=seeds)
     _, init_carry, policy_fn = bc.make_policy(result)
     return [Policy(env, policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
             for i in range(len(seeds))]
@@ -128,16 +138,23 @@ def registry(key: str) -> Callable[..., list[Policy]]:
 
     def fit(task, data: Data, seeds, opts) -> list[Policy]:
         method = methods.get(key)
-        fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window)
-        if method.has_options:
-            fields["num_options"] = envs.make(task).num_stages
-        if _takes_nll_beta(method):
-            fields["nll_beta"] = opts.nll_beta
-        result = method.fit(data.demos, method.config(**fields), seeds=seeds, progress=opts.progress)
+        result = method.fit(data.demos, learner_config(key, task, opts), seeds=seeds, progress=opts.progress)
         return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{key} through spffo_jax.pipeline.methods"
     return fit
+
+
+def learner_config(key: str, task: str, opts):
+    """The Config of a learner's row: one option per stage, the run's epochs, patience, pieces
+    (--option-window) and nll_beta where its Config has the field."""
+    method = methods.get(key)
+    fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window)
+    if method.has_options:
+        fields["num_options"] = num_stages(task)
+    if _takes_nll_beta(method):
+        fields["nll_beta"] = opts.nll_beta
+    return method.config(**fields)
 
 
 def _takes_nll_beta(method) -> bool:
@@ -165,7 +182,7 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     if task not in OPTION_LABELS:
         raise SystemExit(f"{LABELLED}: no option labels for {task} (only {', '.join(OPTION_LABELS)})")
     # one initialisation (_spffo_variant): restarts choose among EM's optima, and with the options given there is none
-    return _spffo_variant(task, data, seeds, opts, dict(label_warmup_steps=spffo.LABELS_THROUGHOUT),
+    return _spffo_variant(task, data, seeds, opts, variant_fields(LABELLED, task),
                           init_labels=OPTION_LABELS[task](data.demos))
 
 
@@ -174,10 +191,16 @@ def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None
     pieces and nll_beta), with one initialisation per seed and `fields` of Config on top (they
     may replace any of those)."""
     method = methods.get("spffo")
-    cfg = method.config(**{**dict(num_options=envs.make(task).num_stages, max_epochs=opts.max_epochs, patience=opts.patience,
-                                  train_window=opts.option_window, nll_beta=opts.nll_beta, restarts=1), **fields})
-    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels)
+    result = method.fit(data.demos, variant_config(task, opts, fields), seeds=seeds, progress=opts.progress,
+                        init_labels=init_labels)
     return _deterministic_policies(method, result, task, data.demos)
+
+
+def variant_config(task: str, opts, fields: dict):
+    """SPFFO's Config as the learners' rows have it, one initialisation, `fields` on top."""
+    return methods.get("spffo").config(**{**dict(num_options=num_stages(task), max_epochs=opts.max_epochs,
+                                                 patience=opts.patience, train_window=opts.option_window,
+                                                 nll_beta=opts.nll_beta, restarts=1), **fields})
 
 
 #: The dwell row's prior (Config.min_dwell), per task: how many steps the hidden variable lasts.
@@ -237,8 +260,10 @@ def decision_spffo(task, data: Data, seeds, opts) -> list[Policy]:
 
 
 def variant_fields(name: str, task: str) -> dict:
-    """The Config fields the SPFFO variant rows (DWELL, FLOORED, DECISIONS) set on top of SPFFO's,
-    as fitted and as recorded in their run lines; {} for any other row."""
+    """The Config fields the SPFFO variant rows (LABELLED, DWELL, FLOORED, DECISIONS) set on top
+    of SPFFO's; {} for any other row."""
+    if name == LABELLED:
+        return dict(label_warmup_steps=spffo.LABELS_THROUGHOUT)
     if name == DECISIONS:
         return dict(init="decision_points", label_warmup_steps=DECISION_WARMUP, min_std=FLOOR_STD,
                     train_window=DECISION_WINDOW)
@@ -272,7 +297,7 @@ LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 METHODS: dict[str, Callable[..., list[Policy]]] = {
     "Expert": expert,
     "BC": flat_bc,
-    "Oracle (BC + true stage)": oracle,
+    ORACLE: oracle,
     **{methods.get(k).label: registry(k) for k in LEARNERS},
     DWELL: dwell_spffo,
     FLOORED: floored_spffo,
@@ -290,71 +315,25 @@ def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False)
     return (rate, out) if trajectory else rate
 
 
-def run(tasks, methods, seeds, opts, log=print, runs_path: Path | None = None) -> tuple[dict, dict]:
-    """{method: {task: [success per seed]}}, and {(method, task): rollout of the first seed} for
-    the figure. With `runs_path`, every (task, method) result is appended there as it finishes
-    (one JSON line per seed, with the commit), so a cut run keeps what it measured."""
-    results = {m: {} for m in methods}
-    rollouts = {}
-    prov = summary.provenance()
-    for task in tasks:
-        data = Data(D.Demonstrations.load(Path(opts.data) / f"{task}.npz"),
-                    D.Demonstrations.load(Path(opts.data) / f"{task}_markov.npz"))
-        for name in methods:
-            t0 = time.perf_counter()
-            policies = METHODS[name](task, data, seeds, opts)
-            rates, matches = [], [p.option_match for p in policies]
-            observability = [p.option_observability for p in policies]
-            for seed, policy in zip(seeds, policies):
-                rate, out = evaluate(policy, opts.episodes, seed, trajectory=True)
-                rates.append(rate)
-                if seed == seeds[0]:
-                    rollouts[(name, task)] = jax.tree.map(np.asarray, out)
-                    if runs_path is not None:
-                        stages_report.save_paths(runs_path.parent, name, task, rollouts[(name, task)])
-            results[name][task] = rates
-            wall = time.perf_counter() - t0
-            log(f"{task:7s} {name:26s} success {100 * np.mean(rates):5.1f} ± {100 * np.std(rates):4.1f} %  "
-                f"{wall:5.0f} s", flush=True)
-            if runs_path is not None:
-                with open(runs_path, "a") as f:
-                    f.writelines(json.dumps({"task": task, "method": name, "seed": int(seed), "success": float(r),
-                                             "episodes": opts.episodes, "max_epochs": opts.max_epochs,
-                                             "option_window": opts.option_window, "wall_s": wall,
-                                             "nll_beta": nll_beta_of(name, opts), "option_match": match,
-                                             "option_observability": obs,
-                                             **variant_fields(name, task),
-                                             "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
-                                 + "\n" for seed, r, match, obs in zip(seeds, rates, matches, observability))
-    return results, rollouts
-
-
-#: The rows whose fits train with --nll-beta: BC, the oracle, the diagnostic, the SPFFO variant rows and
-#: the learners whose Config has the field (HIPS has none).
-NLL_BETA_ROWS = frozenset({"BC", "Oracle (BC + true stage)", LABELLED, DWELL, FLOORED, DECISIONS,
-                           *(methods.get(k).label for k in LEARNERS if _takes_nll_beta(methods.get(k)))})
-
-
-def nll_beta_of(name: str, opts) -> float | None:
-    """The nll_beta a row's fit trained with (None: the expert, and learners without the field)."""
-    return opts.nll_beta if name in NLL_BETA_ROWS else None
-
-
 def main(argv=None) -> int:
+    from experiments.stages_store import SPEC, TASK_OPTIONS, run, table_cells
+
+    opts_default = SPEC["settings"]
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="+", choices=STAGED_NAMES, default=list(STAGED_NAMES))
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--episodes", type=int, default=64, help="evaluation episodes per seed")
-    p.add_argument("--max-epochs", type=int, default=1500)
-    p.add_argument("--patience", type=int, default=300)
-    p.add_argument("--train-window", type=int, default=50,
+    p.add_argument("--seeds", nargs="+", type=int, default=SPEC["seeds"])
+    p.add_argument("--episodes", type=int, default=SPEC["episodes"], help="evaluation episodes per seed")
+    p.add_argument("--max-epochs", type=int, default=opts_default["max_epochs"])
+    p.add_argument("--patience", type=int, default=opts_default["patience"])
+    p.add_argument("--train-window", type=int, default=opts_default["train_window"],
                    help="BC trains on pieces of this many steps (more, smaller batches per epoch); 0: whole")
-    p.add_argument("--option-window", type=int, default=50,
-                   help="the methods with options train on pieces of this many steps, as BC does; 0: whole "
-                        "trajectories (on patrol's 76 x 500 training steps an epoch is then one Adam step of 64, "
-                        "11x fewer than BC's; the smoothed posterior of a piece still sees the arm it visits)")
-    p.add_argument("--nll-beta", type=float, default=0.5,
+    p.add_argument("--option-window", type=int, default=None,
+                   help=f"the methods with options train on pieces of this many steps, as BC does (default: "
+                        f"{opts_default['option_window']}; on cue {TASK_OPTIONS['cue']['option_window']}, a whole "
+                        "trial); 0: whole trajectories (on patrol's 76 x 500 training steps an epoch is then one Adam "
+                        "step of 64, 11x fewer than BC's; the smoothed posterior of a piece still sees the arm it visits)")
+    p.add_argument("--nll-beta", type=float, default=opts_default["nll_beta"],
                    help="BC's, the oracle's and SPFFO's training loss weighs each action dimension's log-density by "
                         "its stop-gradient sigma^(2 beta) (spffo_jax.spffo.models.beta_weighted_log_prob); 0: maximum "
                         "likelihood, under which the policies' std took the error of the expert's turn at the "
@@ -370,7 +349,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(REPO_ROOT / "results"))
     opts = p.parse_args(argv)
     opts.train_window = opts.train_window or None
-    opts.option_window = opts.option_window or None
     missing = [f"{t}{s}.npz" for t in opts.tasks for s in ("", "_markov") if not (Path(opts.data) / f"{t}{s}.npz").exists()]
     if missing and not opts.table_only:
         p.error(f"missing in {opts.data}: {', '.join(missing)}; make them with experiments/make_demos.py --tasks "
@@ -381,18 +359,15 @@ def main(argv=None) -> int:
     if not opts.table_only:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
-    from experiments import recurrent_bc  # it imports this module for the rollout
+    from spffo_jax.reporting import store
 
-    everything = stages_report.read_runs(out / "stages_runs.jsonl", list(METHODS))
-    facts = stages_report.RowFacts(DWELL_INIT, FLOOR_STD, (recurrent_bc.HIDDEN, recurrent_bc.STEPS),
-                                   (DECISION_WARMUP, DECISION_WINDOW))
-    stages_report.write_markdown(out / "stages.md", everything, list(STAGED_NAMES), opts,
-                                 stages_report.run_settings(out / "stages_runs.jsonl"), facts)
+    rows = store.read(out / "stages_runs.jsonl")
+    lines = stages_report.write_markdown(out / "stages.md", SPEC, table_cells(opts.data), rows)
     if opts.figure:
         paths = stages_report.load_paths(out, opts.tasks, list(METHODS))
         drawn = [t for t in opts.tasks if any(task == t for _, task in paths)]  # no empty rows
         stages_report.figure(out / "stages_paths.png", paths, drawn, list(METHODS))
-    print("\n".join(stages_report.table(everything, list(STAGED_NAMES))))
+    print("\n".join(lines))
     return 0
 
 

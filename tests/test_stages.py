@@ -273,71 +273,110 @@ def test_cards_only_updates_observability_and_nothing_else(tmp_path):
     assert new == card
 
 
-def test_stages_table_is_rebuilt_from_every_recorded_run(tmp_path):
-    from experiments import stages, stages_report
-
-    path = tmp_path / "stages_runs.jsonl"
-    lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.25},
-             {"task": "patrol", "method": "BC", "seed": 1, "success": 0.75},
-             {"task": "patrol", "method": "BC", "seed": 0, "success": 0.5},  # a rerun of seed 0 replaces it
-             {"task": "cue", "method": "SPFFO", "seed": 3, "success": 1.0},
-             {"task": "cue", "method": "Expert", "seed": 0, "success": 1.0}]
-    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
-    runs = stages_report.read_runs(path, list(stages.METHODS))
-    assert list(runs) == ["Expert", "BC", "SPFFO"]  # METHODS' order, not the file's
-    assert runs["BC"] == {"patrol": [0.5, 0.75]} and runs["SPFFO"] == {"cue": [1.0]}
-    rows = stages_report.table(runs, ["patrol", "cue"])
-    assert rows[0] == "| method | patrol | cue |"
-    assert "| BC | 62.5 ± 12.5 |  |" in rows and "| SPFFO |  | 100.0 ± 0.0 |" in rows
+PROV = {"commit": "abc1234", "device": "cpu", "date": "2026-12-24T00:00:00+00:00"}
 
 
-def test_stages_per_seed_list_names_each_fits_nll_beta(tmp_path):
-    """Lines written before the field trained by maximum likelihood (0); the expert fits nothing."""
+def _stage_row(name, task, seeds, success, episodes=32, **options):
+    """A row of the run store as stages.run writes it, with the table's options (`options` on top)."""
+    from experiments import stages, stages_store
+
+    extra = {k: options.pop(k) for k in ("option_match", "option_observability") if k in options}
+    opts = types.SimpleNamespace(**{**stages_store.SPEC["settings"], **stages_store.TASK_OPTIONS.get(task, {}),
+                                    **options, "data": str(stages.REPO_ROOT / "data" / "demos"), "episodes": episodes})
+    return stages_store.store_row(name, task, opts, seeds, {"success": success, **extra}, 1.0, PROV)
+
+
+def _write(path, rows):
+    from spffo_jax.reporting import store
+
+    for r in rows:
+        store.add(path, r)
+
+
+def test_stages_table_is_rebuilt_from_the_rows_of_its_settings(tmp_path):
     from experiments import stages
 
-    lines = [{"task": "patrol", "method": "BC", "seed": 0, "success": 0.0},
-             {"task": "patrol_signal", "method": "BC", "seed": 0, "success": 0.0, "nll_beta": 0.5},
-             {"task": "patrol_signal", "method": "Expert", "seed": 0, "success": 1.0, "nll_beta": None},
-             {"task": "cue", "method": "PFFO", "seed": 1, "success": 0.0, "nll_beta": 0.5, "option_match": 0.25},
-             {"task": "cue", "method": "PFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.5},
-             {"task": "patrol", "method": "SPFFO", "seed": 1, "success": 0.0, "nll_beta": 0.5, "option_match": 0.4,
-              "option_observability": {"accuracy": 0.85, "majority": 0.4}},
-             {"task": "patrol", "method": "SPFFO", "seed": 0, "success": 0.0, "nll_beta": 0.5, "option_match": 0.3,
-              "option_observability": {"accuracy": 0.95, "majority": 0.5}}]
-    (tmp_path / "stages_runs.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    _write(tmp_path / "stages_runs.jsonl", [
+        _stage_row("BC", "patrol", [0, 1], [0.25, 0.75]),
+        _stage_row("BC", "patrol", [0], [0.5]),  # a rerun of seed 0 with the same settings replaces it
+        _stage_row("SPFFO", "cue", [3], [1.0]),
+        _stage_row("Expert", "cue", [0, 1, 2, 3, 4], [1.0] * 5)])
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
-    assert "- BC, patrol: 0.0 (1 seeds, nll_beta 0)" in text and "- BC, patrol_signal: 0.0 (1 seeds, nll_beta 0.5)" in text
-    assert "- Expert, patrol_signal: 100.0 (1 seeds)" in text
-    assert "- PFFO, cue: 0.0, 0.0 (2 seeds, nll_beta 0.5; options match the stage 0.50, 0.25)" in text  # seed order
-    assert ("- SPFFO, patrol: 0.0, 0.0 (2 seeds, nll_beta 0.5; options match the stage 0.30, 0.40; the observation "
-            "predicts the options at 0.95, 0.85 (majority 0.50, 0.40))") in text
-    opts = types.SimpleNamespace(nll_beta=0.5)
-    assert stages.nll_beta_of("SPFFO", opts) == 0.5 and stages.nll_beta_of("PFFO", opts) == 0.5
-    assert stages.nll_beta_of("HIPS", opts) is None
-    assert stages.nll_beta_of("Expert", opts) is None
+    assert text.startswith("# Success on the staged memory tasks\n\n| row | method | settings that differ")
+    assert "| BC | BC | max_epochs 1500, nll_beta 0.5, train_window 50 |" in text
+    assert "cue: max_epochs 1500, nll_beta 0.5, train_window 150" in text  # cue's pieces: whole trials
+    table = text.split("| method | patrol | cue | patrol_signal |")[1].split("\n\n")[0]
+    assert [x.split(" | ")[0] for x in table.splitlines()[2:]] == ["| Expert", "| BC", "| SPFFO"]  # METHODS' order
+    assert "| BC | 62.5 ± 12.5 (2 x 32) |  |  |" in table and "| SPFFO |  | 100.0 ± 0.0 (1 x 32) |  |" in table
+    assert "| Expert |  | 100.0 ± 0.0 |  |" in table  # the spec's 5 seeds x 32 episodes: not marked
 
 
-def test_stages_table_only_rewrites_the_table_from_the_runs_file_and_fits_nothing(tmp_path):
+def test_a_stages_row_with_other_settings_leaves_the_table_unchanged(tmp_path):
     from experiments import stages
 
-    line = {"task": "patrol_signal", "method": "SPFFO", "seed": 2, "success": 1.0}
-    (tmp_path / "stages_runs.jsonl").write_text(json.dumps(line) + "\n")
-    assert stages.main(["--table-only", "--data", str(tmp_path / "no-demos"), "--out", str(tmp_path)]) == 0
+    path = tmp_path / "stages_runs.jsonl"
+    _write(path, [_stage_row("BC", "cue", [0, 1, 2, 3, 4], [0.5] * 5)])
+    assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
+    before = (tmp_path / "stages.md").read_text()
+    _write(path, [_stage_row("BC", "cue", [0, 1, 2, 3, 4], [0.0] * 5, max_epochs=20),  # a smoke run, later
+                  _stage_row("BC", "cue", [0, 1, 2, 3, 4], [0.0] * 5, episodes=4)])
+    assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
+    after = (tmp_path / "stages.md").read_text()
+    assert after.split("Other rows")[0] == before.split("Other rows")[0] and "| BC |  | 50.0 ± 0.0 |  |" in after
+    others = after.split("Other rows")[1]
+    assert "differs from stages.md's BC in max_epochs 20 (1500)" in others and "5 seeds x 4 episodes" in others
+
+
+def test_stages_per_seed_list_names_each_fits_nll_beta_and_options(tmp_path):
+    from experiments import stages
+
+    _write(tmp_path / "stages_runs.jsonl", [
+        _stage_row("BC", "patrol_signal", [0], [0.0]),
+        _stage_row("Expert", "patrol_signal", [0], [1.0]),
+        _stage_row("PFFO", "cue", [1], [0.0], option_match=[0.25]),
+        _stage_row("PFFO", "cue", [0], [0.0], option_match=[0.5]),
+        _stage_row("SPFFO", "patrol", [1, 0], [0.0, 0.0], option_match=[0.4, 0.3],
+                   option_observability=[{"accuracy": 0.85, "majority": 0.4}, {"accuracy": 0.95, "majority": 0.5}])])
+    assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
-    assert "| method | patrol | cue | patrol_signal |" in text and "| SPFFO |  |  | 100.0 ± 0.0 |" in text
+    assert "- BC, patrol_signal: 0.0 (1 seeds x 32 episodes, nll_beta 0.5)" in text
+    assert "- Expert, patrol_signal: 100.0 (1 seeds x 32 episodes)" in text  # the expert fits nothing
+    assert "- PFFO, cue: 0.0, 0.0 (2 seeds x 32 episodes, nll_beta 0.5; options match the stage 0.50, 0.25)" in text
+    assert ("- SPFFO, patrol: 0.0, 0.0 (2 seeds x 32 episodes, nll_beta 0.5; options match the stage 0.30, 0.40; "
+            "the observation predicts the options at 0.95, 0.85 (majority 0.50, 0.40))") in text  # seed order
+
+
+def test_stages_table_only_fits_nothing(tmp_path):
+    from experiments import stages
+
+    _write(tmp_path / "stages_runs.jsonl", [_stage_row("SPFFO", "patrol_signal", [2], [1.0])])
+    assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "stages.md").read_text()
+    assert "| method | patrol | cue | patrol_signal |" in text and "| SPFFO |  |  | 100.0 ± 0.0 (1 x 32) |" in text
     assert not (tmp_path / "stages_paths").exists()  # nothing was rolled out
 
 
 @pytest.mark.slow
 def test_stages_runs_the_expert_end_to_end(tmp_path):
-    from experiments import stages, stages_report
+    from experiments import stages
+    from spffo_jax.reporting import store
 
     assert stages.main(["--tasks", "cue", "--methods", "Expert", "--seeds", "0", "--episodes", "2",
                         "--out", str(tmp_path)]) == 0
-    runs = stages_report.read_runs(tmp_path / "stages_runs.jsonl", list(stages.METHODS))
-    assert runs["Expert"]["cue"] == [1.0]  # the scripted expert reaches the cued goal
-    assert "| Expert |" in (tmp_path / "stages.md").read_text()
+    row, = store.read(tmp_path / "stages_runs.jsonl")
+    assert row["values"]["success"] == [1.0] and row["episodes"] == 2  # the scripted expert reaches the cued goal
+    assert "| Expert |  | 100.0 ± 0.0 (1 x 2) |  |" in (tmp_path / "stages.md").read_text()
+
+
+def test_every_fit_row_records_its_nll_beta_and_the_expert_none():
+    from experiments import stages, stages_store
+
+    opts = types.SimpleNamespace(**stages_store.SPEC["settings"])
+    for name in ("BC", stages.ORACLE, "SPFFO", "PFFO", stages.LABELLED, stages.DECISIONS):
+        assert stages_store.row_settings(name, "patrol", opts)["nll_beta"] == 0.5, name
+    assert "nll_beta" not in stages_store.row_settings("HIPS", "patrol", opts)  # its Config has no such field
+    assert stages_store.row_settings("Expert", "patrol", opts) == {}
 
 
 def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
@@ -353,7 +392,7 @@ def test_the_labelled_diagnostic_names_the_tasks_it_has_labels_for():
 def test_the_dwell_row_names_the_tasks_it_has_a_prior_for():
     from experiments import stages
 
-    assert stages.DWELL in stages.METHODS and stages.DWELL in stages.NLL_BETA_ROWS
+    assert stages.DWELL in stages.METHODS
     assert stages.DWELL_PRIOR["cue"] > envs.make("cue").episode_length  # the cue holds the whole trial
     with pytest.raises(SystemExit, match="no dwell prior for patrol .only cue."):
         stages.dwell_spffo("patrol", None, (0,), None)
@@ -477,7 +516,7 @@ def test_the_std_floor_row_is_the_dwell_row_with_the_floor(monkeypatch):
     monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields: seen.update(fields))
     stages.floored_spffo("cue", None, (0,), None)
     assert seen == {"min_dwell": stages.DWELL_PRIOR["cue"], "init": stages.DWELL_INIT, "min_std": stages.FLOOR_STD}
-    assert stages.FLOORED in stages.METHODS and stages.FLOORED in stages.NLL_BETA_ROWS
+    assert stages.FLOORED in stages.METHODS
     with pytest.raises(SystemExit, match="no dwell prior for patrol"):
         stages.floored_spffo("patrol", None, (0,), None)
 
@@ -491,5 +530,5 @@ def test_the_decision_point_row_starts_from_the_next_choice_with_the_floor(monke
     assert seen == {"init": "decision_points", "label_warmup_steps": stages.DECISION_WARMUP, "min_std": stages.FLOOR_STD,
                     "train_window": stages.DECISION_WINDOW}
     assert "min_dwell" not in seen  # no dwell prior: patrol has none
-    assert stages.DECISIONS in stages.METHODS and stages.DECISIONS in stages.NLL_BETA_ROWS
+    assert stages.DECISIONS in stages.METHODS
     assert stages.variant_fields(stages.DECISIONS, "cue") == seen and stages.variant_fields("BC", "cue") == {}

@@ -38,7 +38,7 @@ ROWS = [{"row": m.label, "method": m.key} for m in methods.METHODS.values()] + \
 TABLE2 = {"title": "Table 2", "rows": ROWS, "columns": list(TASKS), "seeds": list(range(5)),
           # `spffo sweep`'s epochs; the GPU sweeps pass --eval-episodes 64 (results/timing.md)
           "settings": {"max_epochs": sweep.Args().max_epochs}, "episodes": 64}
-FIDELITY = {"title": "fidelity", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1], "settings": {}, "episodes": 8}
+FIDELITY = {"title": "the fidelity table", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1], "settings": {}, "episodes": 8}
 
 #: How the evaluation picks an option, for runs whose summary does not say (runs made since
 #: commit 6f720c3, 2026-12-12: the most likely option of the filtered chain).

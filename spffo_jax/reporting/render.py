@@ -89,6 +89,8 @@ def others(rows: list[dict], table_cells: list[Cell], label: Callable[[dict], st
             why = "; ".join(filter(None, [
                 ", ".join(f"{k} {_short(v)} ({_short(best.settings.get(k))})" for k, v in diff.items()),
                 (f"{', '.join(unknown)} of unknown checksum" if unknown else "other demos") if data else "",
+                "" if diff or data else "its seeds measured again by a later row of the same settings"
+                if r.get("episodes") == best.episodes and set(r["seeds"]) <= set(best.seeds or r["seeds"]) else
                 "" if diff or data else "seeds or episodes the table does not count"]))
             name = f"{best.table}'s {best.row}" if best.table else best.row
             why = f": differs from {name} in {why}" if diff or data else f": {why}"
