@@ -18,8 +18,9 @@ fit (`spffo.Config(num_options=K)`, every other field at its default: restarts i
 is scored on the held-out demos: recovery accuracy (options matched to modes), NMI, held-out
 log-likelihood, wall time. Goal: >= 0.9 recovery on >= 90% of identifiable instances.
 
-Every finished instance is a line of OUT/recovery_runs.jsonl (with the machine and commit), so a
-killed run resumes where it stopped, and the table is rewritten from all lines each time;
+Every finished instance is a row of the run store OUT/recovery_runs.jsonl (its fit's settings,
+machine, commit and date), so a killed run resumes where it stopped; the table is rewritten
+from the rows of the default fit (SPEC) each time, every other fit listed apart, and
 OUT/recovery.png draws each instance's recovery beside its labelled model's, at the end.
 """
 
@@ -41,6 +42,7 @@ from spffo_jax.data import synthetic
 from spffo_jax.evaluation import summary
 from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.pipeline import methods
+from spffo_jax.reporting import render, store
 from spffo_jax.spffo import warm_start
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -96,29 +98,67 @@ def labelled_recovery(ds, k: int, max_epochs=None) -> float:
     return summary.option_scores(methods.get("spffo"), labelled_fit(ds, k, max_epochs), ds)[0]["accuracy"]
 
 
+def fit_config(k: int, restarts=None, max_epochs=None, init=None) -> spffo.Config:
+    """The fit of an instance: the default Config with K options, the CLI's overrides on top."""
+    given = {"restarts": restarts, "max_epochs": max_epochs, "init": init}
+    return spffo.Config(num_options=k, **{f: v for f, v in given.items() if v is not None})
+
+
+def fit_settings(cfg) -> dict:
+    """What a row's fit was, as the run store keys it: every Config field and linear_hmm's number
+    of k-means starts (a constant of the code that changes what the default start is)."""
+    return {**cfg.to_json(), "linear_hmm_inits": warm_start.LINEAR_HMM_INITS}
+
+
+def store_row(family: str, n: int, t: int, seed: int, settings: dict, values: dict, prov: dict, extra=None) -> dict:
+    """The run store's row of one instance: its grid point (N, T; K is num_options) and fit in the
+    settings, the instance seed, one value of each measurement."""
+    return {"method": "spffo", "task": family, "settings": {**settings, "N": n, "T": t}, "data": {}, "episodes": None,
+            "seeds": [seed], "values": {name: [v] for name, v in values.items()}, "commit": prov["commit"],
+            "device": prov["device"], "date": prov["date"], "run": "experiments/bench_recovery.py",
+            "provenance": "measured", "extra": extra or {}}
+
+
+def flat(row: dict) -> dict:
+    """A row as the tables, the figure and the schedule read it: one instance's grid point, fit and
+    measurements at the top level."""
+    s = row["settings"]
+    return {"family": row["task"], "K": s["num_options"], "N": s["N"], "T": s["T"], "instance": row["seeds"][0],
+            "restarts": s["restarts"], "init": s["init"], "warmup": s["label_warmup_steps"],
+            **{name: v[0] for name, v in row["values"].items()}, "device": row["device"], "commit": row["commit"],
+            **row.get("extra", {})}
+
+
+def fit_key(settings: dict) -> str:
+    """The fit settings of a row, without its grid point: what `done` and the schedule compare."""
+    return json.dumps(store.canonical({k: v for k, v in settings.items() if k not in ("num_options", "N", "T")}))
+
+
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
     ds = instance(family, k, n, t, seed)
-    fields = {"num_options": k}
-    if init is not None:
-        fields["init"] = init
-    if restarts is not None:
-        fields["restarts"] = restarts
-    if max_epochs is not None:
-        fields["max_epochs"] = max_epochs
-    cfg = spffo.Config(**fields)
+    cfg = fit_config(k, restarts, max_epochs, init)
     test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     wall = time.time() - t0
     rec = summary.option_scores(methods.get("spffo"), result, ds)[0]
-    return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
-            "warmup": cfg.label_warmup_steps, "labelled": labelled_recovery(ds, k, max_epochs),
-            "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
-            "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
-            "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
-            "chosen_restart": int(result.chosen_restart[0]),
-            "restart_heldout": [float(x) for x in result.restart_heldout[0]], "wall_s": wall,
-            "device": summary.provenance()["device"], "commit": summary.commit()}
+    values = {"labelled": labelled_recovery(ds, k, max_epochs), "oracle": oracle_recovery(ds, test_idx),
+              "recovery": rec["accuracy"], "nmi": rec["nmi"], "heldout_ll": float(result.best_heldout[0]),
+              "epochs": int(result.epochs_run), "chosen_restart": int(result.chosen_restart[0]),
+              "restart_heldout": [float(x) for x in result.restart_heldout[0]], "wall_s": wall}
+    return store_row(family, n, t, seed, fit_settings(cfg), values, summary.provenance())
+
+
+#: The table of recovery.md (store.py's spec): the default fit with K options on every instance of
+#: the full grid; rows of any other fit, or of other grid points, are listed apart.
+SPEC = {"title": "recovery.md", "settings": {}, "seeds": list(range(GRIDS["full"]["instances"])), "episodes": None,
+        "rows": [{"row": f, "method": "spffo", "task": f} for f in FAMILIES],
+        "columns": [{"column": f"K={k} N={n} T={t}", "task": None, "settings": {"num_options": k, "N": n, "T": t}}
+                    for k, n, t in itertools.product(GRIDS["full"]["K"], GRIDS["full"]["N"], GRIDS["full"]["T"])]}
+
+
+def table_cells() -> list:
+    return store.cells(SPEC, lambda method, task: fit_settings(spffo.Config()))
 
 
 def cell_key(r: dict) -> tuple:
@@ -145,40 +185,40 @@ def table(rows: list[dict]) -> list[str]:
     return lines
 
 
-def config_of(r: dict) -> tuple:
-    """What a row's fit was: restarts, init, label warm-up and linear_hmm's seeds (rows from
-    before a field existed had the value of their day: random init, 200 warm-up steps)."""
-    return r["restarts"], r.get("init", "random"), r.get("warmup", 200), r.get("linear_hmm_inits")
-
-
 def others(rows: list[dict]) -> list[str]:
-    """One line per earlier configuration in the runs file: the history the table replaced."""
+    """One line per other fit among the store's rows no cell uses (store rows): how it differs
+    from the default fit, its instances and commits, and its count against the goal."""
+    default = fit_settings(spffo.Config())
     lines = []
-    for cfg in sorted({config_of(r) for r in rows}, key=str):
-        g = [r for r in rows if config_of(r) == cfg]
-        ok = [r for r in g if r["oracle"] >= IDENTIFIABLE]
-        good = sum(r["recovery"] >= 0.9 for r in ok)
-        lines.append(f"- restarts {cfg[0]}, init {cfg[1]}, warm-up {cfg[2]}" + (f", {cfg[3]} k-means seeds" if cfg[3] else "")
-                     + f": {len(g)} instances (commit {', '.join(sorted({str(r['commit']) for r in g}))}), "
-                     f">= 0.9 on {good}/{len(ok)} identifiable")
+    for key in sorted({fit_key(r["settings"]) for r in rows}):
+        g = [r for r in rows if fit_key(r["settings"]) == key]
+        fl = [flat(r) for r in g]
+        ok = [r for r in fl if r["oracle"] >= IDENTIFIABLE]
+        diff = store.differences({k: v for k, v in g[0]["settings"].items() if k not in ("num_options", "N", "T")},
+                                 default)
+        lines.append(f"- {render.describe(diff)}: {len(g)} instances ({render.provenance(g)}), "
+                     f">= 0.9 on {sum(r['recovery'] >= 0.9 for r in ok)}/{len(ok)} identifiable")
     return lines
 
 
 def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()) -> None:
+    """recovery.md from the instances of the table (flat rows) and the store rows no cell uses."""
     ok = [r for r in rows if r["oracle"] >= IDENTIFIABLE]
     good = sum(r["recovery"] >= 0.9 for r in ok)
     frac = good / len(ok) if ok else float("nan")
-    devices = sorted({r["device"] for r in rows})
-    commits = sorted({str(r["commit"]) for r in rows})
-    restarts = sorted({r["restarts"] for r in rows})
-    inits = sorted({r.get("init", "random") for r in rows})
-    warmups = sorted({r.get("warmup", 200) for r in rows})
     fit_ok = [r for r in rows if r.get("labelled", 0.0) >= 0.9]
     fit_good = sum(r["recovery"] >= 0.9 for r in fit_ok)
+    default = spffo.Config()
     md = ["# Option recovery of the default SPFFO fit (`make bench-recovery`)", "",
-          f"Written by `experiments/bench_recovery.py` from `recovery_runs.jsonl` ({len(rows)} instances; "
-          f"device {', '.join(devices)}; commit {', '.join(commits)}; restarts per seed {restarts}; "
-          f"init {', '.join(inits)} for restart 0, random for the others; label warm-up {warmups} steps). "
+          "| row | method | settings that differ from the method's defaults |", "|---|---|---|",
+          "| every (family, K, N, T) | SPFFO | num_options K (the generator's modes) |", "",
+          f"Every cell needs instances {render.span(SPEC['seeds'])} (the instance seed; N demos of T steps); "
+          f"every other setting is the default: {default.restarts} restarts per seed, init {default.init} for "
+          f"restart 0 (with {warm_start.LINEAR_HMM_INITS} k-means starts) and random for the others, label warm-up "
+          f"{default.label_warmup_steps} steps, at most {default.max_epochs} epochs.", "",
+          f"Written by `experiments/bench_recovery.py` from the rows of `recovery_runs.jsonl` of these settings "
+          f"({len(rows)} instances; device {', '.join(sorted({r['device'] for r in rows}))}; commit "
+          f"{', '.join(sorted({str(r['commit']) for r in rows}))}). "
           "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes. "
           f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column). "
           "Labelled: the SPFFO model fitted on the true mode throughout (no EM), decoded the same way: what the "
@@ -190,7 +230,8 @@ def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()
     if note:
         md += [note, ""]
     if earlier:
-        md += ["Earlier configurations in `recovery_runs.jsonl` (not in the table above):", "", *others(earlier), ""]
+        md += ["Other fits in `recovery_runs.jsonl` (not in the table above), by how they differ from the default:", "",
+               *others(earlier), ""]
     path.write_text("\n".join(md))
 
 
@@ -240,17 +281,6 @@ def figure(rows: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def read_rows(path: Path) -> list[dict]:
-    """The finished instances; a last line cut by a kill (a timeout mid-write) is skipped and redone."""
-    rows = []
-    for line in path.read_text().splitlines() if path.exists() else []:
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            print(f"{path}: skipping an unfinished line ({len(line)} characters)", file=sys.stderr)
-    return rows
 
 
 def warm_start_labels(grid: dict, families, path: Path) -> None:
@@ -319,45 +349,46 @@ def main(argv=None) -> int:
         warm_start_labels(GRIDS[opts.grid], opts.families, out / "recovery_labels.md")
         return 0
     runs_file = Path(opts.runs_file or out / "recovery_runs.jsonl")
-    rows = read_rows(runs_file)
-    done = {(*cell_key(r), r["instance"], *config_of(r)) for r in rows}
+    rows = store.read(runs_file)
+    done = {(*cell_key(flat(r)), r["seeds"][0], fit_key(r["settings"])) for r in rows}
     grid = GRIDS[opts.grid]
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
             for n in grid["N"] for t in grid["T"]]
-    default = spffo.Config()
-    config = (opts.restarts or default.restarts, opts.init or default.init, default.label_warmup_steps,
-              warm_start.LINEAR_HMM_INITS)
-
-    def current(r):  # the rows of this configuration: the table never mixes two
-        return config_of(r) == config
+    config = (fit_key(fit_settings(fit_config(2, opts.restarts, opts.max_epochs, opts.init))),)  # K is the cell's
     t0 = time.time()
     if opts.table_only:
         queue = []
     elif opts.deadline is None:
         queue = shard_of(todo, done, config, shard, num_shards)
     else:
-        queue = deadline_queue(todo, done, config, rows, opts, num_shards, t0)
+        queue = deadline_queue(todo, done, config, [flat(r) for r in rows], opts, num_shards, t0)
     for i, (f, k, n, t, s) in queue:
         start = time.time()
         row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
         # The whole instance (generation, labelled fit, oracle, compiles) and how many processes
         # shared the machine, and how (experiments/gpu_recovery.sh): what a later call's estimate
         # needs, which wall_s (the fit) is not.
-        row.update(elapsed_s=time.time() - start, processes=num_shards, sharing=SHARING)
-        rows.append(row)
-        with open(runs_file, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
-        print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {row['recovery']:.3f} "
-              f"(oracle {row['oracle']:.3f}), {row['epochs']} epochs, {row['wall_s']:.0f} s", flush=True)
+        row["values"]["elapsed_s"] = [time.time() - start]
+        row["extra"].update(processes=num_shards, sharing=SHARING)
+        rows.append(store.add(runs_file, row))
+        r = flat(row)
+        print(f"[{i}/{len(todo)}, {time.time() - t0:.0f} s] {f} K={k} N={n} T={t} #{s}: recovery {r['recovery']:.3f} "
+              f"(oracle {r['oracle']:.3f}), {r['epochs']} epochs, {r['wall_s']:.0f} s", flush=True)
         if num_shards == 1:  # shards share the runs file but not their rows: the last table is written apart
-            write([r for r in rows if current(r)], out / "recovery.md", earlier=[r for r in rows if not current(r)])
-    if num_shards > 1:
-        rows = read_rows(runs_file)
-    write([r for r in rows if current(r)], out / "recovery.md", earlier=[r for r in rows if not current(r)])
-    if any(current(r) for r in rows):
-        figure([r for r in rows if current(r)], out / "recovery.png")
+            report(rows, out)
+    report(store.read(runs_file) if num_shards > 1 else rows, out)
     return 0
+
+
+def report(rows: list[dict], out: Path) -> None:
+    """recovery.md and recovery.png from the store's rows: the table's cells (SPEC: the default
+    fit on the full grid), then every other fit apart; the table never mixes two."""
+    sel = store.select_all(rows, table_cells())
+    mine = [flat(r) for s in sel.values() for r in s.members.values()]
+    write(mine, out / "recovery.md", earlier=store.unmatched(rows, sel.values()))
+    if mine:
+        figure(mine, out / "recovery.png")
 
 
 if __name__ == "__main__":

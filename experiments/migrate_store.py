@@ -267,7 +267,42 @@ def variant_fields_of(st, name: str, task: str, variant: dict | None) -> dict:
     return st.variant_fields(name, task) if variant is None else variant
 
 
-FAMILIES = {"table2": (table2, "table2_runs.jsonl"), "stages": (stages, "stages_runs.jsonl")}
+# --------------------------------------------------------------------------- the recovery benchmark
+
+
+RECOVERY_VALUES = ("labelled", "oracle", "recovery", "nmi", "heldout_ll", "epochs", "chosen_restart", "restart_heldout",
+                   "wall_s", "elapsed_s")
+
+
+def recovery() -> list[dict]:
+    """Each old line (one instance) as a row. Its fit: what the line recorded (restarts, init,
+    warm-up, linear_hmm's k-means starts) and its commit's Config defaults for the rest (max_epochs
+    3000 at every commit named; no line ran a shorter fit: the fewest epochs any ran is 680)."""
+    sys.path.insert(0, str(REPO_ROOT / "experiments"))
+    import bench_recovery
+    from spffo_jax.spffo import Config
+
+    rows = []
+    lines = [json.loads(x) for x in old("results/recovery_runs.jsonl").splitlines() if x.strip()]
+    for n, line in enumerate(lines, 1):
+        recorded = {"num_options": line["K"], "restarts": line["restarts"], **({"init": line["init"]} if "init" in line
+                                                                                else {}),
+                    **({"label_warmup_steps": line["warmup"]} if "warmup" in line else {})}
+        today = bench_recovery.fit_settings(Config(num_options=line["K"]))
+        settings = {**settings_at(line["commit"], "spffo", today, set(), recorded),
+                    "linear_hmm_inits": line.get("linear_hmm_inits")}  # not recorded before the warm start: none
+        prov = {"commit": line["commit"], "device": line["device"], "date": commit_date(line["commit"])}
+        extra = {k: line[k] for k in ("processes", "sharing") if k in line}
+        row = bench_recovery.store_row(line["family"], line["N"], line["T"], line["instance"], settings,
+                                       {k: line[k] for k in RECOVERY_VALUES if k in line}, prov, extra)
+        row["source"] = (f"results/recovery_runs.jsonl of commit {BASE}, line {n}; the fields it did not record are "
+                         "its commit's Config defaults (read from git), its date that commit's")
+        rows.append(row)
+    return rows
+
+
+FAMILIES = {"table2": (table2, "table2_runs.jsonl"), "stages": (stages, "stages_runs.jsonl"),
+            "recovery": (recovery, "recovery_runs.jsonl")}
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,5 @@
 """The recovery benchmark's report: what its headline counts, and the figure drawn from the same rows."""
 
-import json
 import sys
 from pathlib import Path
 
@@ -34,22 +33,59 @@ def test_the_headline_counts_each_criterion_over_its_own_instances(tmp_path):
     assert "| point_mass | 2 | 16 | 100 | 2 | 2 | 0.975 | 0.950 | 2/2 | 1.000 | 0.995 | 2/2 | 10 |" in text
 
 
-def test_table_only_draws_the_figure_from_the_runs_file_and_fits_nothing(tmp_path):
+def _store_rows(rows, **fit):
+    """The flat rows as the run store holds them: the default fit with K options, `fit` on top."""
     from spffo_jax import spffo
-    from spffo_jax.spffo import warm_start
 
-    cfg = spffo.Config()  # rows of the default configuration are the table's; an earlier one's are listed apart
-    rows = [dict(r, restarts=cfg.restarts, init=cfg.init, warmup=cfg.label_warmup_steps,
-                 linear_hmm_inits=warm_start.LINEAR_HMM_INITS) for r in ROWS]
-    earlier = dict(ROWS[0], init="random", warmup=200, recovery=0.2)
+    prov = {"commit": "abc1234", "device": "cpu", "date": "2026-12-24T00:00:00+00:00"}
+    out = []
+    for r in rows:
+        settings = bench_recovery.fit_settings(spffo.Config(num_options=r["K"], **fit))
+        values = {k: r[k] for k in ("oracle", "recovery", "labelled", "wall_s", "epochs")}
+        out.append(bench_recovery.store_row(r["family"], r["N"], r["T"], r["instance"], settings, values, prov))
+    return out
+
+
+def test_table_only_draws_the_figure_from_the_runs_file_and_fits_nothing(tmp_path):
+    from spffo_jax.reporting import store
+
     runs = tmp_path / "recovery_runs.jsonl"
-    runs.write_text("".join(json.dumps(r) + "\n" for r in [*rows, earlier]))
+    # rows of the default fit are the table's; another fit's (a random start) are listed apart
+    for r in _store_rows(ROWS) + _store_rows([dict(ROWS[0], recovery=0.2)], init="random", label_warmup_steps=200):
+        store.add(runs, r)
     assert bench_recovery.main(["--out", str(tmp_path), "--table-only"]) == 0
     text = (tmp_path / "recovery.md").read_text()
+    assert text.startswith("# Option recovery of the default SPFFO fit (`make bench-recovery`)\n\n| row | method |")
     assert "(5 instances;" in text and "Measured: 3/4 (75%)" in text
-    assert "- restarts 4, init random, warm-up 200: 1 instances" in text
+    assert "- init random, label_warmup_steps 200: 1 instances (commit abc1234; cpu; 2026-12-24)" in text
     assert (tmp_path / "recovery.png").stat().st_size > 10_000
-    assert runs.read_text().count("\n") == len(rows) + 1  # nothing was fitted or appended
+    assert len(store.read(runs)) == len(ROWS) + 1  # nothing was fitted or appended
+
+
+def test_a_shorter_fit_leaves_the_recovery_table_unchanged(tmp_path):
+    """A smoke run of --max-epochs 20 on the same instances: another fit, never the table's."""
+    from spffo_jax.reporting import store
+
+    runs = tmp_path / "recovery_runs.jsonl"
+    for r in _store_rows(ROWS):
+        store.add(runs, r)
+    assert bench_recovery.main(["--out", str(tmp_path), "--table-only"]) == 0
+    before = (tmp_path / "recovery.md").read_text()
+    for r in _store_rows([dict(x, recovery=0.0) for x in ROWS], max_epochs=20):
+        store.add(runs, r)
+    assert bench_recovery.main(["--out", str(tmp_path), "--table-only"]) == 0
+    after = (tmp_path / "recovery.md").read_text()
+    assert after.startswith(before.rstrip("\n")) and "Measured: 3/4 (75%)" in after
+    assert "- max_epochs 20: 5 instances" in after.split("Other fits")[1]
+    # ... and a resumed run counts those instances as not done under the default fit
+    done = {(*bench_recovery.cell_key(bench_recovery.flat(r)), r["seeds"][0], bench_recovery.fit_key(r["settings"]))
+            for r in store.read(runs)}
+    from spffo_jax import spffo
+
+    default = (bench_recovery.fit_key(bench_recovery.fit_settings(spffo.Config(num_options=2))),)
+    short = (bench_recovery.fit_key(bench_recovery.fit_settings(spffo.Config(num_options=2, max_epochs=20))),)
+    cell = ("point_mass", 2, 16, 100, 0)
+    assert (*cell, *default) in done and (*cell, *short) in done and default != short
 
 
 def test_shards_split_the_instances_left_evenly_and_disjointly():

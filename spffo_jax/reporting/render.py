@@ -49,7 +49,7 @@ def definitions(spec: dict, table_cells: list[Cell], method_label: Callable[[str
         else:
             text = "; ".join(f"{', '.join(cols)}: {t}" for t, cols in texts.items())
         lines.append(f"| {r['row']} | {method_label(r['method'])} | {text} |")
-    need = [] if spec.get("seeds") is None else [f"seeds {_span(spec['seeds'])}"]
+    need = [] if spec.get("seeds") is None else [f"seeds {span(spec['seeds'])}"]
     if spec.get("episodes") is not None:
         need.append(f"{spec['episodes']} evaluation episodes per seed")
     if need:
@@ -58,7 +58,7 @@ def definitions(spec: dict, table_cells: list[Cell], method_label: Callable[[str
     return lines
 
 
-def _span(seeds) -> str:
+def span(seeds) -> str:
     seeds = list(seeds)
     return f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2 else \
         ", ".join(map(str, seeds))
