@@ -301,8 +301,61 @@ def recovery() -> list[dict]:
     return rows
 
 
+# --------------------------------------------------------------------------- restarts
+
+
+#: The probe's rows named no commit or device: restarts.md of the commit that stored them
+#: (879c475, 2026-12-16) names its writer's, commit 7ab834b+dirty on the CPU.
+PROBE_COMMIT, PROBE_DEVICE = "7ab834b+dirty", "cpu"
+RESTARTS_SETS = {"num_options", "max_epochs", "restarts", "patience"}
+
+
+def restarts() -> list[dict]:
+    sys.path.insert(0, str(REPO_ROOT / "experiments"))
+    import restarts as probe
+
+    lines = [json.loads(x) for x in old("results/restarts_runs.jsonl").splitlines() if x.strip()]
+    rows = []
+    for family, data_seed in dict.fromkeys((x["family"], x["data_seed"]) for x in lines):
+        mine = sorted((x for x in lines if (x["family"], x["data_seed"]) == (family, data_seed)), key=lambda x: x["init"])
+        today = probe.fit_settings(family, data_seed, probe.probe_config(1500))  # restarts.md: 1500 epochs at most
+        rows.append({"method": "spffo", "task": family, "settings": settings_at(PROBE_COMMIT, "spffo", today,
+                                                                                 RESTARTS_SETS, {}),
+                     "data": {}, "episodes": None, "seeds": [x["init"] for x in mine],
+                     "values": {k: [x[k] for x in mine] for k in ("recovery", "heldout_ll", "epochs", "heldout_by")},
+                     "commit": PROBE_COMMIT, "device": PROBE_DEVICE, "date": commit_date(PROBE_COMMIT),
+                     "run": "experiments/restarts.py", "provenance": "measured",
+                     "extra": {"wall_s_all_members": mine[0]["wall_s_all_members"]},
+                     "source": f"results/restarts_runs.jsonl of commit {BASE}; commit and device from the header of "
+                               "restarts.md of commit 879c475, which stored the lines; the date that commit's; the "
+                               "Config its commit's defaults (read from git: no warm start yet, so init random)"})
+    return rows
+
+
+def restarts_timing() -> list[dict]:
+    sys.path.insert(0, str(REPO_ROOT / "experiments"))
+    import restarts as probe
+
+    rows = []
+    for line in (json.loads(x) for x in old("results/restarts_timing.jsonl").splitlines() if x.strip()):
+        today = probe.fit_settings("switching_linear", 0, probe.timing_config(line["members"], line["epochs"]))
+        row = {"method": "spffo", "task": "switching_linear",
+               "settings": settings_at(line["commit"], "spffo", today, RESTARTS_SETS, {}), "data": {},
+               "episodes": None, "seeds": [0], "values": {"wall_s": [line["wall_s"]]}, "commit": line["commit"],
+               "device": line["device"], "date": line["date"], "run": "experiments/restarts.py --timing-only",
+               "provenance": "measured", "extra": {k: line[k] for k in ("backend", "jax")}}
+        if "source" in line:  # copied by hand from a table, rounded: not carried as measured
+            row.update(values={}, provenance="typed_in",
+                       source=f"the {line['device']} times of commit {line['commit']} were copied by hand from "
+                              "restarts.md (rounded to 1 s) and that run's own lines were not kept: they are in "
+                              "`git show 879c475:results/restarts.md`")
+        rows.append(row)
+    return rows
+
+
 FAMILIES = {"table2": (table2, "table2_runs.jsonl"), "stages": (stages, "stages_runs.jsonl"),
-            "recovery": (recovery, "recovery_runs.jsonl")}
+            "recovery": (recovery, "recovery_runs.jsonl"), "restarts": (restarts, "restarts_runs.jsonl"),
+            "restarts_timing": (restarts_timing, "restarts_timing.jsonl")}
 
 
 def main(argv=None) -> int:
