@@ -317,6 +317,7 @@ def warm_start_labels(grid: dict, families, path: Path) -> None:
                                                         "device": prov["device"]}}) + "\n" for r in rows))
 
 
+@store.one_line_errors
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results")

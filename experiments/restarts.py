@@ -157,6 +157,7 @@ def timing_lines(rows: list[dict]) -> list[str]:
     return md
 
 
+@store.one_line_errors
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results")

@@ -43,6 +43,7 @@ from spffo_jax.baselines import bc  # noqa: E402
 from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from spffo_jax.pipeline import methods  # noqa: E402
+from spffo_jax.reporting import store  # noqa: E402
 
 from experiments import stages_report  # noqa: E402
 
@@ -315,6 +316,7 @@ def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False)
     return (rate, out) if trajectory else rate
 
 
+@store.one_line_errors
 def main(argv=None) -> int:
     from experiments.stages_store import SPEC, TASK_OPTIONS, run, table_cells
 
@@ -359,8 +361,6 @@ def main(argv=None) -> int:
     if not opts.table_only:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")
-    from spffo_jax.reporting import store
-
     rows = store.read(out / "stages_runs.jsonl")
     lines = stages_report.write_markdown(out / "stages.md", SPEC, table_cells(opts.data), rows)
     if opts.figure:

@@ -199,3 +199,12 @@ def test_a_fidelity_mean_over_fewer_seeds_than_the_run_says_so(tmp_path):
     bc = next(x for x in detail.splitlines() if x.startswith("| BC |"))
     assert "1.80 ± 0.00 (1 of 2 seeds)" in next(x for x in detail.splitlines() if x.startswith("| DVL |"))
     assert "of 2 seeds" not in bc and "1520.0 ± 20.0" in bc and "2 seeds x 8 episodes" in bc
+
+
+def test_a_corrupt_row_stops_the_table_with_one_line_naming_file_and_line(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / cells_lib.STORE_FILE).write_text('{"method": "bc"}\n')
+    assert make_table.main(["--runs", str(tmp_path / "none"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"StoreError: {out / cells_lib.STORE_FILE} line 1: no 'task'"]

@@ -65,7 +65,7 @@ def span(seeds) -> str:
 
 
 def provenance(rows: list[dict]) -> str:
-    """"commit abc1234, cpu, 2026-12-21" of one or more rows (each distinct value once)."""
+    """"commit abc1234; cpu; 2026-12-21" of one or more rows (each distinct value once)."""
     def once(name):
         return sorted({str(r.get(name)) if r.get(name) is not None else "not recorded" for r in rows})
     return (f"commit {', '.join(once('commit'))}; {', '.join(once('device'))}; "
@@ -73,26 +73,30 @@ def provenance(rows: list[dict]) -> str:
 
 
 def others(rows: list[dict], table_cells: list[Cell], label: Callable[[dict], str]) -> list[str]:
-    """One line per row no cell uses: what it ran, its size and provenance, and how its settings
-    differ from the nearest cell of its method and task (the spec's settings in parentheses)."""
+    """One line per row no cell uses: what it ran, its size and provenance, and why no cell uses
+    it: how its settings differ from the nearest cell of its method and task (the cell's value in
+    parentheses), its demos, or seeds a later row measured again."""
     lines = []
     for r in rows:
         near = [c for c in table_cells if (c.method, c.task) == (r["method"], r["task"])]
         size = f"{len(r['seeds'])} seeds" + ("" if r.get("episodes") is None else f" x {r['episodes']} episodes")
-        why = ""
-        if near:
-            filled = canonical({**near[0].defaults, **r["settings"]})
-            best = min(near, key=lambda c: (len(differences(filled, c.settings)), c.episodes != r.get("episodes")))
-            diff = differences(filled, best.settings)
-            unknown = sorted(f for f, h in r.get("data", {}).items() if h is None)
-            data = bool(unknown) or canonical(r.get("data", {})) != best.data
-            why = "; ".join(filter(None, [
-                ", ".join(f"{k} {_short(v)} ({_short(best.settings.get(k))})" for k, v in diff.items()),
-                (f"{', '.join(unknown)} of unknown checksum" if unknown else "other demos") if data else "",
-                "" if diff or data else "its seeds measured again by a later row of the same settings"
-                if r.get("episodes") == best.episodes and set(r["seeds"]) <= set(best.seeds or r["seeds"]) else
-                "" if diff or data else "seeds or episodes the table does not count"]))
-            name = f"{best.table}'s {best.row}" if best.table else best.row
-            why = f": differs from {name} in {why}" if diff or data else f": {why}"
-        lines.append(f"- {label(r)}, {size} ({provenance([r])}){why}")
+        lines.append(f"- {label(r)}, {size} ({provenance([r])})" + (_why(r, near) if near else ""))
     return lines
+
+
+def _why(row: dict, near: list[Cell]) -> str:
+    filled = canonical({**near[0].defaults, **row["settings"]})
+    best = min(near, key=lambda c: (len(differences(filled, c.settings)), c.episodes != row.get("episodes")))
+    diff = differences(filled, best.settings)
+    parts = [", ".join(f"{k} {_short(v)} ({_short(best.settings.get(k))})" for k, v in diff.items())] if diff else []
+    unknown = sorted(f for f, h in row.get("data", {}).items() if h is None)
+    if unknown:
+        parts.append(f"{', '.join(unknown)} of unknown checksum")
+    elif canonical(row.get("data", {})) != best.data:
+        parts.append("other demos")
+    if parts:
+        name = f"{best.table}'s {best.row}" if best.table else best.row
+        return f": differs from {name} in {'; '.join(parts)}"
+    if row.get("episodes") == best.episodes and set(row["seeds"]) <= set(best.seeds or row["seeds"]):
+        return ": its seeds measured again by a later row of the same settings"
+    return ": seeds or episodes the table does not count"

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import functools
 import json
 import sys
 from pathlib import Path
@@ -56,6 +57,18 @@ REQUIRED = {"method": str, "task": str, "settings": dict, "seeds": list, "values
             "provenance": str}
 OPTIONAL = {"data": dict, "episodes": (int, type(None)), "run": (str, type(None)), "source": str, "extra": dict,
             "summary": dict}
+
+
+def one_line_errors(main: Callable) -> Callable:
+    """A command's main that answers a StoreError with its one line and exit code 2, not a traceback."""
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except StoreError as e:
+            print(f"StoreError: {e}", file=sys.stderr)
+            return 2
+    return wrapped
 
 
 def validate(row) -> dict:

@@ -196,6 +196,7 @@ def _figure_cells(sel: dict, rows: list[str]) -> tuple[dict, dict]:
     return cells, here
 
 
+@store.one_line_errors
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="spffo table", description=__doc__.splitlines()[0])
     p.add_argument("--runs", default="runs")
