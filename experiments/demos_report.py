@@ -18,18 +18,20 @@ def backend() -> str:
     return "gpu" if jax.default_backend() in ("gpu", "cuda", "rocm") else jax.default_backend()
 
 
-def record_checksum(entry: dict, ds: D.Demonstrations, previous: dict | None, name: str) -> None:
-    """entry["checksum"] = the written file's ``ds.checksum()`` (what runs on it are keyed by), and
+def record_checksum(entry: dict, path: Path, previous: dict | None) -> None:
+    """entry["checksum"] = the sha256 of the file just written (``data.checksums``: what the run
+    store keys a result's demos by, so a Table 2 cell names the dataset this card describes), and
     entry["regenerated"][backend] = the same, beside the other backends' regenerations kept from
     the previous card of the same settings. MJX on another backend, and on another CPU model or
     JAX release, need not agree bit for bit (the shipped patrol demos of 2026-12-20 differ from a
     regeneration of 2026-12-24 in 13 float16 values, the chaotic biped's everywhere), so a
     regeneration is checked against its own backend's entry; a change there is said loudly."""
     regenerated = dict((previous or {}).get("regenerated", {}))
-    mine, old = ds.checksum(), regenerated.get(backend(), {}).get("checksum")
+    mine = D.checksums(path)[Path(path).name]
+    old = regenerated.get(backend(), {}).get("checksum")
     if old is not None and old != mine:
-        print(f"  warning: {name} regenerated on {backend()} with checksum {mine}, the card had {old}: "
-              "the expert, the settings, the software or the machine changed", flush=True)
+        print(f"  warning: {Path(path).name} regenerated on {backend()} with checksum {mine[:16]}, the card had "
+              f"{old[:16]}: the expert, the settings, the software or the machine changed", flush=True)
     regenerated[backend()] = {"checksum": mine, "jax": jax.__version__, "date": datetime.date.today().isoformat()}
     entry["checksum"], entry["regenerated"] = mine, regenerated
 
@@ -88,9 +90,9 @@ def write_summary(demos_dir: Path, path: Path) -> None:
              "near 1, a flat policy already knows the mode.", "",
              "Expert bars: whether the expert passed its bars (`experiments/expert_bars.py`, on its card) when "
              "the demos were made. Shipped: the .npz files are in the repository; the others are made by "
-             "`make demos TASKS=<task>` on the machine that needs them. Checksum: of the demos' arrays "
-             "(`Demonstrations.checksum`); the card also keeps each backend's regeneration (cpu, gpu), which need "
-             "not agree bit for bit. Returns are mean ± std over trajectories "
+             "`make demos TASKS=<task>` on the machine that needs them. Checksum: the demos file's sha256 (first 12 "
+             "digits), what Table 2's cells name their data by; the card also keeps each backend's regeneration "
+             "(cpu, gpu), which need not agree bit for bit. Returns are mean ± std over trajectories "
              "(population std, ddof 0).", "",
              "| task | mechanism | N x T | expert return (demos) | expert return (Markov control) | random return "
              "| Markov BC | BC + mode | gap | mode from obs | majority | MB | expert bars | shipped | checksum |",
@@ -108,6 +110,6 @@ def write_summary(demos_dir: Path, path: Path) -> None:
             f"{c['random_return_mean']:.1f} ± {c['random_return_std']:.1f} | {fmt('markov_bc_heldout_loglik')} | "
             f"{fmt('bc_with_mode_heldout_loglik')} | {fmt('gap_per_step')} | {ofmt('accuracy')} | {ofmt('majority')} | "
             f"{(d['bytes'] + m['bytes']) / 1e6:.1f} | {c.get('expert_bars', '')} | {'yes' if c.get('shipped', True) else 'no'} | "
-            f"{d.get('checksum', '')} |")
+            f"{d.get('checksum', '')[:12]} |")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines + notes) + "\n")

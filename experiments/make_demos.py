@@ -67,8 +67,16 @@ def _compact(x: np.ndarray) -> np.ndarray:
     return x.astype(np.float16) if np.all(np.abs(x) < 6e4) else x
 
 
+def demo_meta(task: str, markov: bool, seed: int, traj: dict) -> dict:
+    """The meta of a demos file (or its Markov control), as `make demos` writes it."""
+    returns = (traj["reward"] * traj["mask"]).sum(1)
+    return {"task": task, "markov_control": markov, "generator_version": GENERATOR_VERSION, "seed": seed,
+            "mechanism": _mechanism(task), "expert_return_mean": float(returns.mean()),
+            "expert_return_std": float(returns.std())}
+
+
 def to_dataset(traj: dict, meta: dict) -> D.Demonstrations:
-    """The stored form of a generator's trajectories (what the card's checksums are of)."""
+    """The stored form of a generator's trajectories."""
     return D.Demonstrations.create(_compact(traj["obs"]), _compact(traj["act"]), traj["mask"],
                                    traj["mode"].astype(np.int8), traj["reward"].astype(np.float32), meta)
 
@@ -268,7 +276,7 @@ def make_task(task: str, opts) -> dict:
             card["supplementary"] = {"file": f"{task}_supp.npz", "generator": "experiments/make_supplementary.py",
                                      "seed": sopts.seed, "noise_std": sopts.noise_std,
                                      "noisy_fraction": sopts.noisy_fraction, "kinds": sds.meta["kinds"]}
-            record_checksum(card["supplementary"], sds, (previous or {}).get("supplementary"), f"{task}_supp")
+            record_checksum(card["supplementary"], Path(opts.out) / f"{task}_supp.npz", (previous or {}).get("supplementary"))
             continue
         if phase == "random":
             mean, std, success = random_return(task, 16, horizon, opts.seed)
@@ -291,11 +299,8 @@ def make_task(task: str, opts) -> dict:
             card["expert"] = (f"data/experts/{task}.msgpack (Brax {trainer}, {expert_card.get('env_steps')} env steps; "
                               f"card data/experts/{task}.json), deterministic")
             card["expert_bars"] = expert_bars.verdict(expert_card.get("bars"))
-        returns = (traj["reward"] * traj["mask"]).sum(1)
         name = f"{task}_markov" if markov else task
-        meta = {"task": task, "markov_control": markov, "generator_version": GENERATOR_VERSION, "seed": seed,
-                "mechanism": card["mechanism"], "expert_return_mean": float(returns.mean()),
-                "expert_return_std": float(returns.std())}
+        meta = demo_meta(task, markov, seed, traj)
         ds = to_dataset(traj, meta)
         path = Path(opts.out) / f"{name}.npz"
         ds.save(path, compress=True)
@@ -303,7 +308,7 @@ def make_task(task: str, opts) -> dict:
                        "expert_return_std": meta["expert_return_std"], "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
                        "mean_length": float(ds.lengths.mean()), "bytes": path.stat().st_size,
                        "mode_values": sorted(int(v) for v in np.unique(ds.mode[ds.mask]))}
-        record_checksum(card[phase], ds, (previous or {}).get(phase), name)
+        record_checksum(card[phase], path, (previous or {}).get(phase))
         if "success" in traj:
             card[phase]["expert_success"] = float(traj["success"].mean())
         card[phase]["mode_observability"] = mode_observability(ds, seed=opts.seed)

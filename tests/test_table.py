@@ -208,3 +208,17 @@ def test_a_corrupt_row_stops_the_table_with_one_line_naming_file_and_line(tmp_pa
     assert make_table.main(["--runs", str(tmp_path / "none"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"StoreError: {out / cells_lib.STORE_FILE} line 1: no 'task'"]
+
+
+def test_a_dataset_this_machine_lacks_is_named_by_its_card(tmp_path, monkeypatch):
+    """The datasets drawn from the PPO/SAC experts are not shipped: a cell names the demos by the
+    checksum their card records, so runs on them fill it on a machine without the file."""
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    (demos / "ant.json").write_text(json.dumps({"demos": {"file": "ant.npz", "checksum": "c0ffee"},
+                                                "supplementary": {"file": "ant_supp.npz", "checksum": "5a1ad"}}))
+    monkeypatch.setattr(cells_lib, "DEMOS", demos)
+    assert cells_lib.data_of("bc", "ant") == {"ant.npz": "c0ffee"}
+    assert cells_lib.data_of("iswbc", "ant") == {"ant.npz": "c0ffee", "ant_supp.npz": "5a1ad"}
+    (demos / "ant.json").unlink()
+    assert cells_lib.data_of("bc", "ant") == {"ant.npz": None}  # unknown: fills no cell

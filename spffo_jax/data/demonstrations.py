@@ -33,7 +33,6 @@ D4RL-style HDF5 files are read and written by ``spffo_jax.data.datasets`` (an op
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import secrets
@@ -141,20 +140,6 @@ class Demonstrations:
     def arrays(self) -> dict[str, np.ndarray]:
         """The fields that are not None, as a name -> numpy array dict."""
         return {k: getattr(self, k) for k in _FILE_FIELDS if getattr(self, k) is not None}
-
-    def checksum(self) -> str:
-        """SHA-256 (hex, 16 digits) of the arrays, their names, dtypes and shapes; ``meta`` is not in it.
-
-        A dataset regenerated from the same expert and seeds on the same kind of machine gives the
-        same checksum; MJX on another backend (CPU against GPU) need not agree bit for bit, so a
-        dataset's card keeps one checksum per backend.
-        """
-        h = hashlib.sha256()
-        for name, x in self.arrays().items():
-            x = np.ascontiguousarray(x)
-            h.update(f"{name}:{x.dtype.str}:{x.shape};".encode())
-            h.update(x.tobytes())
-        return h.hexdigest()[:16]
 
     def to_jax(self) -> DemoBatch:
         """Learner-visible arrays as JAX arrays: floats as float32, integers as int32."""

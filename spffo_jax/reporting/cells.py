@@ -66,11 +66,19 @@ def defaults(method: str, task: str) -> dict:
 
 
 def data_of(method: str, task: str) -> dict:
-    """{file: sha256} of the demos a run of `method` on `task` reads (and the supplementary ones)."""
+    """{file: sha256} of the demos a run of `method` on `task` reads (and the supplementary ones):
+    of the file where this machine has it, else the one its card (data/demos/<task>.json) names,
+    since the datasets drawn from the PPO/SAC experts are made where they are needed, not shipped."""
     from spffo_jax.data import checksums
 
     files = [DEMOS / f"{task}.npz"] + ([DEMOS / f"{task}_supp.npz"] if methods.get(method).supplementary else [])
-    return checksums(*files)
+    sums = checksums(*files)
+    card_path = DEMOS / f"{task}.json"
+    if None in sums.values() and card_path.exists():
+        card = json.loads(card_path.read_text())
+        named = {card[k]["file"]: card[k].get("checksum") for k in ("demos", "supplementary") if k in card}
+        sums = {f: h if h is not None else named.get(f) for f, h in sums.items()}
+    return sums
 
 
 def row_label(row: dict) -> str:
