@@ -8,14 +8,21 @@ drift from results/: the block between ``<!-- results:begin -->`` and ``<!-- res
 (and the speed lines between ``<!-- speed:begin -->`` and ``<!-- speed:end -->``) is this
 script's output, and tests/test_readme.py fails when it is not, or when a number in it is not
 in the file its row cites. Which method leads a task is computed here too (the largest mean
-return, the smallest fidelity distance), not typed in. The files' own tables print mean ±
-population std (ddof 0) over seeds; the rows copy their cells.
+return, the smallest fidelity distance, the best option accuracy), not typed in. The files' own
+tables print mean ± population std (ddof 0) over seeds; the rows copy their cells, with the
+seeds x episodes a cell carries where they are not its spec's ('1521.0 ± 8.8 (5 x 256)').
+
+The numbers come from the reports the results commands write (table2.md, biped.md, stages.md,
+recovery.md, restarts.md, default_seeds.md, the bench files), each opening with its
+row-definition table (row, method, settings that differ from the defaults) and its spec's
+"Every cell needs seeds ... x N evaluation episodes" line, which the rows read too; a number the
+reports round beyond use (the biped's per-seed Table 1 share) is read from its row of the run
+store (table2_runs.jsonl, through spffo_jax.reporting.store).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from pathlib import Path
@@ -86,65 +93,117 @@ def mean(cell: str) -> float | None:
 
 
 def _short(cell: str) -> str:
-    """A cell's mean ± std, without what follows ('(1 of 2 seeds)')."""
+    """A cell's mean ± std, without what follows ('(1 of 2 seeds)', '(5 x 256)')."""
     return cell.split(" (")[0]
+
+
+def _size(cell: str) -> str | None:
+    """A cell's own seeds x episodes, '5 x 256', where it is not its spec's (None where it is)."""
+    m = re.search(r"\((\d+ x \d+)\)$", cell)
+    return None if m is None else m.group(1)
 
 
 def _files(*names: str) -> str:
     return ", ".join(f"`results/{n}`" for n in names)
 
 
-def _one(values) -> str:
-    values = sorted(set(values))
-    return str(values[0]) if len(values) == 1 else f"{values[0]}-{values[-1]}"
+def _count(seeds: str) -> int:
+    """How many seeds '0-4' or '0, 1' names."""
+    n = 0
+    for part in seeds.split(","):
+        a, _, b = part.strip().partition("-")
+        n += int(b) - int(a) + 1 if b else 1
+    return n
 
 
-def _ordinal(n: int) -> str:
-    return f"{n}{'st' if n == 1 else 'nd' if n == 2 else 'rd' if n == 3 else 'th'}"
+def needs(path: Path, nth: int = 0) -> tuple:
+    """(seeds, episodes) that the `nth` spec of a report asks of every cell: its row-definition
+    table's 'Every cell needs seeds 0-4 x 64 evaluation episodes per seed'."""
+    found = re.findall(r"Every cell needs seeds ([\d, -]+?) x (\d+) evaluation episodes", path.read_text())
+    seeds, episodes = found[nth]
+    return _count(seeds), int(episodes)
+
+
+def differs(path: Path, row: str) -> str:
+    """'init random, restarts 1': the settings in which a report's row differs from its method's
+    Table 2 row, as the row-definition table the report opens with names them ('differs from
+    Table 2's SPFFO in init random (linear_hmm), restarts 1 (4)'; '' where it does not)."""
+    how = table(path, columns=("row", "settings")).row(row)["settings"]
+    pairs = re.findall(r"(\w+) (\S+) \(\S+\)", how.split(" in ", 1)[1]) if " in " in how else []
+    return ", ".join(f"{k} {v}" for k, v in pairs)
+
+
+def _setting(path: Path, row: str, name: str) -> str:
+    """The value of setting `name` in a row of a report's row-definition table."""
+    how = table(path, columns=("row", "method", "settings that differ from the method's defaults")).row(row)
+    return re.search(rf"\b{name} (\S+?)[,;]?(?: |$)", how["settings that differ from the method's defaults"]).group(1)
 
 
 # --------------------------------------------------------------------------------- the rows
+def _store_row(results: Path, method: str, task: str, run: str) -> dict:
+    """The run store's row of `run` (table2_runs.jsonl, read through spffo_jax.reporting.store)."""
+    from spffo_jax.reporting import store
+
+    (row,) = [r for r in store.read(results / "table2_runs.jsonl")
+              if (r["method"], r["task"], r.get("run")) == (method, task, run)]
+    return row
+
+
 def biped_walk(results: Path) -> tuple:
+    """SPFFO's biped run: its gait (biped.md, the per-seed Table 1 share from its store row) and
+    its return, which is not a Table 2 cell (other settings: biped.md's row definitions)."""
     r = table(results / "biped.md", columns=("fall-free", "speed / expert")).row(DEFAULT)
-    gait = json.loads((results / "table2_cells.json").read_text())[f"{DEFAULT}|biped"]["gait"]
+    gait = _store_row(results, "spffo", "biped", r["run"].strip("`"))["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
-    seeds, episodes = r["seeds x episodes"].split(" x ")
-    return (f"biped walking, SPFFO with the Table 1 constraints ({seeds} seeds x {episodes} episodes of "
-            f"{gait['seconds']:g} s)",
-            f"fall-free {r['fall-free']}, speed {r['speed / expert']} of the expert's; Table 1 kept on "
-            f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps per seed",
-            _files("biped.md", "table2_cells.json"))
+    size = r["seeds x episodes (return; gait)"].split(";")[0]
+    how = differs(results / "biped.md", DEFAULT)
+    return (f"biped, SPFFO at {how} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
+            f"fall-free {r['fall-free']}, speed / expert {r['speed / expert']}, Table 1 on "
+            f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps per seed; return {r['return']} ({size})",
+            _files("biped.md", "table2_runs.jsonl"))
 
 
 def returns(results: Path) -> tuple:
-    """Table 2's return: who leads each locomotion task, and where SPFFO stands."""
-    cells = json.loads((results / "table2_cells.json").read_text())
-    leads, spffo, seeds = [], [], []
-    for task in LOCOMOTION:
-        col = table(results / "table2.md", heading="Table 2", columns=(task,)).column(task)
-        ranked = sorted(((m, c) for m, c in col.items() if c), key=lambda mc: -mean(mc[1]))
-        names = [m for m, _ in ranked]
-        leads.append(f"{task} {ranked[0][0]} {ranked[0][1]}")
-        spffo.append(f"{col[DEFAULT]} ({_ordinal(names.index(DEFAULT) + 1)}/{len(ranked)})")
-        seeds.append(_one(c["seeds"] for c in cells.values() if c["task"] == task))
-    return (f"return, Table 2 ({' / '.join(seeds)} seeds)", f"first: {', '.join(leads)}; SPFFO {', '.join(spffo)}",
-            _files("table2.md"))
+    """Table 2's return: which tasks have cells, of what seeds x episodes, who leads; the tasks
+    whose cells are all typed in ('not rerun'); whether SPFFO has a cell."""
+    path = results / "table2.md"
+    t = table(path, heading="Table 2", columns=LOCOMOTION)
+    seeds, episodes = needs(path)
+    spec = f"{seeds} x {episodes}"
+    measured = [task for task in t.header[1:] if any(mean(c) is not None for c in t.column(task).values())]
+    only = " only," if len(measured) == 1 else ""
+    parts, spffo = [], []
+    for task in t.header[1:]:
+        col = t.column(task)
+        got = {m: c for m, c in col.items() if mean(c) is not None}
+        if got:
+            lead = max(got, key=lambda m: mean(got[m]))
+            sizes = sorted({_size(c) or spec for c in got.values()}, key=lambda s: -int(s.split(" x ")[1]))
+            parts.append(f"{task}{only} {len(got)} cells of {' / '.join(sizes)}: {lead} first, {got[lead]}")
+            spffo += [m for m in got if m.startswith(DEFAULT)]
+        elif col and all(c == "not rerun" for c in col.values()):
+            parts.append(f"{task} not rerun")
+    return (f"return, Table 2 (spec: {seeds} seeds x {episodes} episodes)",
+            "; ".join(parts + ([] if spffo else [f"no {DEFAULT} cell"])), _files("table2.md"))
 
 
-def recovery_per_task(results: Path) -> tuple:
+def options_biped(results: Path) -> tuple:
+    """How well each method's options follow the biped's gait phase (biped.md), and which tasks
+    Table 2's option recovery has cells on."""
     t = table(results / "table2.md", heading="Option recovery", columns=LOCOMOTION)
-    parts = []
-    for task in LOCOMOTION:
-        col = {m: c for m, c in t.column(task).items() if c}
-        lead = max(col, key=lambda m: mean(col[m]))
-        parts.append(f"{task} {lead} {col[lead]}" + ("" if lead == DEFAULT else f" (SPFFO {col[DEFAULT]})"))
-    return "options against the hidden mode (held-out accuracy), best per task", "; ".join(parts), _files("table2.md")
+    tasks = [task for task in t.header[1:] if any(mean(c) is not None for c in t.column(task).values())]
+    b = table(results / "biped.md", columns=("option accuracy", "run"))
+    col = {m: c for m, c in b.column("option accuracy").items() if c and "marginal" not in m}
+    ranked = sorted(col, key=lambda m: -mean(col[m]))
+    return (f"options against the biped's gait phase (held-out accuracy; Table 2 has option cells on "
+            f"{', '.join(tasks)} only)", ", ".join(f"{m} {_short(col[m])}" for m in ranked),
+            _files("table2.md", "biped.md"))
 
 
 def fidelity(results: Path) -> tuple:
-    t = table(results / "table2.md", heading="Fidelity to the demonstrations", columns=LOCOMOTION)
-    run = table(results / "table2.md", heading="biped", columns=("run",)).row(DEFAULT)["run"]
-    seeds, episodes = re.search(r"(\d+) seeds x (\d+) episodes", run).groups()
+    path = results / "table2.md"
+    t = table(path, heading="Fidelity to the demonstrations", columns=LOCOMOTION)
+    seeds, episodes = needs(path, 1)
     parts = []
     for task in LOCOMOTION:
         col = {m: c for m, c in t.column(task).items() if c}
@@ -154,33 +213,21 @@ def fidelity(results: Path) -> tuple:
             "; ".join(parts), _files("table2.md"))
 
 
-def _stage_runs(results: Path, method: str) -> tuple:
-    """(seeds, episodes, training piece length) of `method`'s latest line per task and seed."""
-    latest = {}
-    for line in (results / "stages_runs.jsonl").read_text().splitlines():
-        if line.strip() and json.loads(line)["method"] == method:
-            r = json.loads(line)
-            latest[(r["task"], r["seed"])] = r  # a later line replaces an earlier one, as in stages.md
-    seeds = _one(sum(1 for t, _ in latest if t == task) for task in {t for t, _ in latest})
-    pieces = _one(r.get("train_window") or r["option_window"] for r in latest.values())
-    return seeds, _one(r["episodes"] for r in latest.values()), pieces
-
-
 def staged(results: Path, method: str, label: str, others: tuple) -> tuple:
-    t = table(results / "stages.md", columns=STAGED)
-    seeds, episodes, _ = _stage_runs(results, method)
+    path = results / "stages.md"
+    t = table(path, columns=STAGED)
+    seeds, episodes = needs(path)
     text = f"{label}: {' / '.join(t.row(method)[s] for s in STAGED)}; " + "; ".join(
         f"{name}: {' / '.join(str(mean(t.row(m)[s])) for s in STAGED)}" for name, m in others)
-    return (f"success %, patrol / cue / patrol_signal ({seeds} seeds x {episodes} episodes)",
-            text, _files("stages.md", "stages_runs.jsonl"))
+    return (f"success %, patrol / cue / patrol_signal ({seeds} seeds x {episodes} episodes)", text, _files("stages.md"))
 
 
 def staged_default(results: Path) -> tuple:
-    return staged(results, DEFAULT, "SPFFO's defaults", (("BC", "BC"),))
+    return staged(results, DEFAULT, "SPFFO, default init", (("BC", "BC"),))
 
 
 def staged_tuned(results: Path) -> tuple:
-    window = _stage_runs(results, TUNED)[2]
+    window = _setting(results / "stages.md", TUNED, "train_window")
     return staged(results, TUNED, f"SPFFO, decision-point start, std floor, {window}-step pieces",
                   (("GRU BC", GRU),))
 
@@ -190,6 +237,12 @@ def _fraction(cell: str) -> tuple:
     return a, b
 
 
+def _share(cell: str) -> float:
+    """'3/4' as 0.75 (1.0 for '0/0')."""
+    a, b = _fraction(cell)
+    return a / b if b else 1.0
+
+
 def recovery_benchmark(results: Path) -> tuple:
     t = table(results / "recovery.md", columns=("family", "K", "N", "T"))
     (column,) = [c for c in t.header if c.endswith("(identifiable)")]  # ">= 0.9 (identifiable)"
@@ -197,7 +250,7 @@ def recovery_benchmark(results: Path) -> tuple:
     rows = [dict(zip(t.header, r)) for r in t.rows]
     got = [_fraction(r[column]) for r in rows]
     passed, total = sum(a for a, _ in got), sum(b for _, b in got)
-    w = min(rows, key=lambda r: (lambda a, b: a / b if b else 1.0)(*_fraction(r[column])))
+    w = min(rows, key=lambda r: _share(r[column]))
     return ("option recovery of the default fit on generated non-Markov problems",
             f"{column.split(' (')[0]} on {passed}/{total} identifiable instances ({round(100 * passed / total)}%"
             f"{f'; goal {goal.group(2)}' if goal else ''}); "
@@ -206,19 +259,25 @@ def recovery_benchmark(results: Path) -> tuple:
 
 
 def restarts(results: Path) -> tuple:
+    """Bad EM optima: at the default's number of restarts R, how many fits of random starts
+    recover the mode, per problem; and the default fit's own seeds (default_seeds.md)."""
     t = table(results / "restarts.md", columns=("problem", "R", "recovery min"))
     passed = [c for c in t.header if c.startswith("fits >=")][-1]  # the strictest threshold
-    one = {r[0]: dict(zip(t.header, r)) for r in t.rows if r[1] == "1"}
-    d = table(results / "default_seeds.md", columns=("recovery per seed",)).rows[0]
-    d = dict(zip(table(results / "default_seeds.md", columns=("recovery per seed",)).header, d))
-    return ("bad EM optima: one random start per fit",
-            f"switching_linear {one['switching_linear'][passed]} {passed} (worst "
-            f"{one['switching_linear']['recovery min']}), hidden_stage {one['hidden_stage'][passed]}; "
-            f"the default (warm start, {d['restarts']} restarts): {d['recovery per seed']} on {d['problem']}",
-            _files("restarts.md", "default_seeds.md"))
+    d = table(results / "default_seeds.md", columns=("recovery per seed",))
+    (d,) = [dict(zip(d.header, r)) for r in d.rows]
+    rows = sorted((dict(zip(t.header, r)) for r in t.rows if r[t.header.index("R")] == d["restarts"]),
+                  key=lambda r: _share(r[passed]), reverse=True)
+    # the worst fit where some fits pass and some do not: how bad the kept optimum is
+    parts = [f"{r['problem']} {r[passed]}" + (f" (min {r['recovery min']})" if 0 < _share(r[passed]) < 1 else "")
+             for r in rows]
+    seeds = d["recovery per seed"].split(", ")
+    got = f"{seeds[0]} on all {len(seeds)} seeds" if len(set(seeds)) == 1 else d["recovery per seed"]
+    return (f"bad EM optima: {passed}, best held-out of R random starts kept",
+            f"R = {d['restarts']}: {', '.join(parts)}; default (warm start): {got}, {d['problem']} data seed "
+            f"{d['data seed']} only", _files("restarts.md", "default_seeds.md"))
 
 
-ROWS = (biped_walk, returns, recovery_per_task, fidelity, staged_default, staged_tuned, recovery_benchmark, restarts)
+ROWS = (biped_walk, returns, options_biped, fidelity, staged_default, staged_tuned, recovery_benchmark, restarts)
 
 
 def results_block(results: Path) -> str:
@@ -269,6 +328,8 @@ def speed_block(results: Path) -> str:
     parts = []
     for r in timing.rows:
         row = dict(zip(timing.header, r))
+        if mean(row["restarts = 4"]) is None or mean(row["restarts = 1"]) is None:
+            continue  # 'not rerun': times copied by hand, no run behind them
         parts.append(f"{row['restarts = 4']} against {row['restarts = 1']} on {row['device']} (commit {row['commit']})")
     lines.append(f"- **4 restarts against one** (a fit of 300 epochs): {'; '.join(parts)} ({_files('restarts.md')}).")
     return "\n".join(lines)

@@ -91,7 +91,9 @@ def test_a_number_not_in_its_file_is_caught():
 
 def test_stale_block_is_refused(tmp_path):
     readme = tmp_path / "README.md"
-    readme.write_text(README.replace("first: ", "first:  ", 1))
+    stale = README.replace("| measured | result |", "| measured |  result |", 1)  # the block's header row
+    assert stale != README
+    readme.write_text(stale)
     assert readme_table.main(["--readme", str(readme), "--check"]) == 1
     assert readme_table.main(["--readme", str(readme)]) == 0
     assert readme.read_text() == README
