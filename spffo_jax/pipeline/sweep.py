@@ -19,6 +19,11 @@ from pathlib import Path
 from spffo_jax import cli
 from spffo_jax.pipeline import methods
 
+# Args has a field named `methods` (the --methods flag): inside its class body that name is the
+# field, so the body reads the registry through these module-level names instead.
+_METHOD_KEYS = tuple(methods.METHODS)
+_DEFAULT_OPTIONS = methods.DEFAULT_OPTIONS
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 ABLATION_K = (1, 2, 8)
 
@@ -32,9 +37,9 @@ def _tasks():
 @dataclasses.dataclass(frozen=True)
 class Args:
     task: str | None = cli.arg(help="the task (or --all)", choices=_tasks())
-    methods: str = cli.arg("spffo", help=f"comma-separated methods ({','.join(methods.METHODS)})")
+    methods: str = cli.arg("spffo", help=f"comma-separated methods ({','.join(_METHOD_KEYS)})")
     seeds: int = cli.arg(5, help="seeds 0..SEEDS-1, fitted at once")
-    options: int = cli.arg(methods.DEFAULT_OPTIONS, help="number of options K (methods with options)")
+    options: int = cli.arg(_DEFAULT_OPTIONS, help="number of options K (methods with options)")
     max_epochs: int = cli.arg(3000, help="training epochs")
     runs: str = cli.arg("runs", help="where run directories go", metavar="DIR")
     data_dir: str = cli.arg(str(REPO_ROOT / "data" / "demos"), help="where <task>.npz demos are", metavar="DIR")
