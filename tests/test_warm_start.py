@@ -26,11 +26,43 @@ def test_kmeans_finds_separated_clusters_up_to_their_names():
         warm_start.kmeans(points, 301, np.random.default_rng(0))
 
 
-def test_kmeans_keeps_every_cluster_when_points_repeat():
+@pytest.mark.parametrize("seed", range(8))
+def test_kmeans_keeps_every_cluster_when_points_repeat(seed):
+    """Repeated points, as many distinct ones as clusters: every cluster keeps a point. (Two
+    clusters emptied at once were both reseeded at the same farthest point, and one stayed
+    empty: counts [1, 8, 0, 1] for k = 4.)"""
+    points = np.zeros((10, 1))
+    points[-3:] = [[1.0], [2.0], [3.0]]
+    labels = warm_start.kmeans(points, 4, np.random.default_rng(seed))
+    assert np.bincount(labels, minlength=4).min() >= 1, np.bincount(labels, minlength=4)
+    assert len(np.unique(labels[:7])) == 1  # the repeated point is one cluster
+
+
+class _SameDraws:
+    """A generator whose every draw is point 0: all k-means++ seeds coincide, so k - 1 clusters
+    are empty at once in the first assignment."""
+
+    def integers(self, n):
+        return 0
+
+    def choice(self, n, p=None):
+        return 0
+
+
+def test_kmeans_gives_each_of_several_empty_clusters_its_own_point():
+    points = np.zeros((10, 1))
+    points[-3:] = [[1.0], [2.0], [3.0]]
+    labels = warm_start.kmeans(points, 4, _SameDraws())
+    assert sorted(np.bincount(labels, minlength=4)) == [1, 1, 1, 7]
+
+
+def test_kmeans_refuses_fewer_distinct_points_than_clusters():
+    """Two distinct points cannot make four clusters: a clear error, not an empty cluster
+    (whose centre is NaN, which decision_points' argmin then picked for every decision)."""
     points = np.zeros((10, 1))
     points[-1] = 1.0
-    labels = warm_start.kmeans(points, 3, np.random.default_rng(0))
-    assert set(np.unique(labels)) == {0, 1, 2}
+    with pytest.raises(ValueError, match="2 distinct points, fewer than k = 4"):
+        warm_start.kmeans(points, 4, np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("family", ["hidden_stage", "switching_linear"])
