@@ -64,11 +64,15 @@ def residual_clusters(ds: Demonstrations, num_options: int, seed: int = 0, iters
 
 
 def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 100) -> np.ndarray:
-    """Lloyd's k-means from k-means++ seeds: int [n] cluster of each point (every cluster
-    kept non-empty by reseeding an empty one at the point farthest from its centre)."""
+    """Lloyd's k-means from k-means++ seeds: int [n] cluster of each point, every cluster
+    non-empty (`_fill_empty`). Fewer distinct points than k is an error: some cluster would
+    have to be empty or split identical points."""
     n = len(points)
     if not 1 <= k <= n:
         raise ValueError(f"kmeans: need 1 <= k <= {n} points, got k = {k}")
+    distinct = len(np.unique(points.reshape(n, -1), axis=0))
+    if distinct < k:
+        raise ValueError(f"kmeans: {distinct} distinct points, fewer than k = {k} clusters")
     centres = [points[rng.integers(n)]]
     for _ in range(1, k):
         d2 = np.min(((points[:, None] - np.asarray(centres)[None]) ** 2).sum(-1), axis=1)
@@ -77,15 +81,28 @@ def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10
     labels = np.full(n, -1)
     for _ in range(iters):
         d2 = ((points[:, None] - centres[None]) ** 2).sum(-1)
-        new = d2.argmin(1)
-        for j in range(k):
-            if not (new == j).any():
-                far = d2[np.arange(n), new].argmax()
-                new[far] = j
+        new = _fill_empty(points, d2.argmin(1), d2.min(1), k)
         if (new == labels).all():
             break
         labels = new
         centres = np.stack([points[labels == j].mean(0) for j in range(k)])
+    return labels
+
+
+def _fill_empty(points: np.ndarray, labels: np.ndarray, nearest: np.ndarray, k: int) -> np.ndarray:
+    """`labels` with each empty cluster given the point farthest from every centre so far
+    (`nearest`: squared distances to the nearest centre), taken from a cluster that keeps
+    another point. Each pick becomes a centre for the next one, so two empty clusters never
+    share a point (nor a copy of it). A cluster of two or more points exists while one is
+    empty (n >= k), so every cluster ends non-empty."""
+    labels, nearest = labels.copy(), nearest.copy()
+    counts = np.bincount(labels, minlength=k)
+    for j in np.flatnonzero(counts == 0):
+        movable = np.flatnonzero(counts[labels] > 1)
+        far = movable[nearest[movable].argmax()]
+        counts[labels[far]] -= 1
+        labels[far], counts[j] = j, 1
+        nearest = np.minimum(nearest, ((points - points[far]) ** 2).sum(-1))
     return labels
 
 
