@@ -123,9 +123,14 @@ def test_resume_checks_the_settings_and_continues(demos, tmp_path, capsys):
     assert experiment.main([*base, "--resume", "--baseline-config", '{"learning_rate": 0.01}']) == 2
     assert "config.learning_rate: 0.0003 -> 0.01" in capsys.readouterr().err
     assert (out / "config.json").read_text() == saved
-    # It may extend the budget: the baselines resume as SPFFO does, from the loop's checkpoints.
+    # It may extend the budget: the baselines resume as SPFFO does, from the loop's checkpoints,
+    # after a kill that cut the last line of each log (it is dropped, with a warning).
+    for name in ("eval.jsonl", "metrics.jsonl"):
+        with open(out / name, "a") as f:
+            f.write('{"epoch": 2')
     base[base.index("--max-epochs") + 1] = "30"
-    assert experiment.main([*base, "--resume"]) == 0
+    with pytest.warns(UserWarning, match="dropped its last line"):
+        assert experiment.main([*base, "--resume"]) == 0
     config = json.loads((out / "config.json").read_text())
     assert config["config"]["max_epochs"] == 30 and config["resumes"][0]["max_epochs"] == [20, 30]
     rows = [json.loads(line) for line in (out / "eval.jsonl").read_text().splitlines()]

@@ -112,6 +112,69 @@ def test_resume_after_a_kill_reaches_the_same_state(tmp_path):
     np.testing.assert_array_equal(resumed.history["loss"], whole.history["loss"])
 
 
+def _killed_at_20(run_dir):
+    """A run of 30 epochs in `run_dir` killed after epoch 20 (its checkpoint); the config."""
+    cfg = loop.LoopConfig(max_epochs=30, eval_every=10, batch_size=4, patience=None)
+
+    class Killed(Exception):
+        pass
+
+    def kill_at_20(epoch, summary):
+        if epoch == 20:
+            raise Killed
+
+    with pytest.raises(Killed):
+        loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, progress=False, callback=kill_at_20)
+    return cfg
+
+
+def test_resume_drops_a_last_line_cut_by_the_kill_with_a_warning(tmp_path):
+    run_dir = tmp_path / "run"
+    cfg = _killed_at_20(run_dir)
+    with open(run_dir / "metrics.jsonl", "a") as f:
+        f.write('{"epoch": 21, "seed": 0, "resta')  # the kill came mid-line
+    with pytest.warns(UserWarning, match="metrics.jsonl: dropped its last line"):
+        resumed = loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, resume=True, progress=False)
+    whole = loop.run(toy(), DATA, cfg, seeds=[0], progress=False)
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == list(range(1, 31))
+    np.testing.assert_array_equal(resumed.history["loss"], whole.history["loss"])
+
+
+def test_a_bad_line_before_the_last_is_an_error_naming_the_file(tmp_path):
+    """Only the last line can be cut by a kill: a bad one elsewhere is damage, not a kill."""
+    run_dir = tmp_path / "run"
+    cfg = _killed_at_20(run_dir)
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines(keepends=True)
+    (run_dir / "metrics.jsonl").write_text("".join(lines[:3] + ["{not json\n"] + lines[3:]))
+    with pytest.raises(ValueError, match="metrics.jsonl: line 4 is not JSON"):
+        loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, resume=True, progress=False)
+
+
+def test_a_kill_while_resuming_leaves_the_metrics_file_whole(tmp_path, monkeypatch):
+    """The resume rewrites metrics.jsonl without the rows its checkpoint does not cover: into a
+    new file that replaces the old one, so a kill during the rewrite loses nothing."""
+    run_dir = tmp_path / "run"
+    cfg = _killed_at_20(run_dir)
+    before = (run_dir / "metrics.jsonl").read_text()
+
+    class Killed(Exception):
+        pass
+
+    dumps = json.dumps
+
+    def killed(obj, *args, **kwargs):  # the kill comes while metrics rows are written
+        if isinstance(obj, dict) and "epoch" in obj:
+            raise Killed
+        return dumps(obj, *args, **kwargs)
+
+    monkeypatch.setattr(json, "dumps", killed)
+    with pytest.raises(Killed):
+        loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, resume=True, progress=False)
+    monkeypatch.undo()
+    assert (run_dir / "metrics.jsonl").read_text() == before
+
+
 def test_bad_seeds_and_config_are_refused():
     with pytest.raises(ValueError, match="distinct"):
         loop.run(toy(), DATA, loop.LoopConfig(max_epochs=1), seeds=[1, 1], progress=False)
