@@ -259,13 +259,12 @@ def fit(plan: Plan, evaluator, log):
     rows: list[dict] = []
     eval_path = plan.out / "eval.jsonl"
     if plan.args.resume and eval_path.exists():  # keep what the checkpoint covers, as the loop does for metrics
-        from spffo_jax.training import checkpoint
+        from spffo_jax.training import checkpoint, jsonl
 
         ckpt = checkpoint.Checkpointer(str(plan.out / "checkpoints"))
         upto = ckpt.latest() or 0
         ckpt.close()
-        rows = [r for r in map(json.loads, eval_path.read_text().splitlines()) if r["epoch"] <= upto]
-        eval_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        rows = jsonl.keep(eval_path, lambda r: r["epoch"] <= upto)
     elif eval_path.exists():
         eval_path.unlink()
     start = time.time()

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from spffo_jax.training import checkpoint
+from spffo_jax.training import checkpoint, jsonl
 
 
 class Learner(NamedTuple):
@@ -384,12 +384,6 @@ def _append_history(history: dict, rows: list[dict]) -> None:
 def _read_history(path: str, upto_epoch: int, seeds, restarts: int) -> dict:
     """Keep the rows of epochs a checkpoint covers; drop those a killed run wrote after it."""
     history: dict[str, list] = {}
-    if not os.path.exists(path):
-        return history
-    with open(path) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
-    rows = [r for r in rows if r["epoch"] <= upto_epoch and r["seed"] in seeds and r.get("restart", 0) < restarts]
-    with open(path, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in rows)
+    rows = jsonl.keep(path, lambda r: r["epoch"] <= upto_epoch and r["seed"] in seeds and r.get("restart", 0) < restarts)
     _append_history(history, rows)
     return history
