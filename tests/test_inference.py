@@ -307,6 +307,21 @@ def test_scaled_pass_over_a_long_horizon_with_large_emissions():
     np.testing.assert_allclose(float(post.log_likelihood), ref_log_lik, rtol=1e-5)
 
 
+def test_scaled_pass_gives_finite_log_posteriors_where_they_underflow():
+    """3000 steps, K = 8, log-emissions of scale 50: many posteriors fall under float32's range.
+    Their logs stay finite, as the log-space pass's do (an entropy's 0 * -inf is NaN), and the
+    posteriors agree with it; log p(tau) is unchanged."""
+    args = tuple(map(jnp.asarray, random_chain(np.random.default_rng(0), 3000, 8, emit_scale=50.0)))
+    post, ref = FB(*args), FB_LOG(*args)
+    log_gamma, log_xi = np.asarray(post.log_gamma), np.asarray(post.log_xi)
+    assert np.isfinite(log_gamma).all() and np.isfinite(log_xi[1:]).all()
+    gamma = np.exp(log_gamma)
+    assert np.isfinite(np.sum(gamma * log_gamma))  # the entropy of the posterior
+    np.testing.assert_allclose(gamma, np.exp(np.asarray(ref.log_gamma)), atol=1e-5)
+    np.testing.assert_allclose(np.exp(log_xi), np.exp(np.asarray(ref.log_xi)), atol=1e-5)
+    np.testing.assert_allclose(float(post.log_likelihood), float(ref.log_likelihood), rtol=1e-6)
+
+
 # --------------------------------------------------------------------------- choice and large K
 
 
