@@ -91,7 +91,8 @@ def _log0_jvp(primals, tangents):
 
 
 def _max_shift(s: Array) -> tuple[Array, Array]:
-    """(exp(s - m), m) with m = max(s) over the last axis: the largest entry is exactly 1.
+    """(exp(s - m), m) with m = max(s) over the last axis: the largest entry is exactly 1, and
+    a finite entry under float's tiny (~1e-38 in float32) is raised to tiny (`_floor`).
 
     m carries no gradient: what is built from the pair does not depend on the shift, so the
     gradient with m held fixed is the true one. An all -inf s (an impossible step) gives zeros
@@ -99,7 +100,21 @@ def _max_shift(s: Array) -> tuple[Array, Array]:
     """
     peak = lax.stop_gradient(jnp.max(s, axis=-1))
     peak = jnp.where(peak > -jnp.inf, peak, 0.0)
-    return jnp.exp(s - peak[..., None]), peak
+    shifted = s - peak[..., None]
+    return _floor(jnp.exp(shifted), shifted > -jnp.inf), peak
+
+
+def _floor(x: Array, possible: Array) -> Array:
+    """x raised to float's tiny where `possible`, exactly 0 elsewhere.
+
+    Why: the scaled pass's messages are probabilities relative to the step's largest, and with
+    emissions spread over hundreds of nats many underflow to 0, whose log (-inf) is not the
+    log-space pass's finite value; an entropy's 0 * -inf is then NaN. A floor at tiny keeps
+    every possible option's log finite (>= -87 nats in float32) and changes the posteriors
+    and the likelihood by at most K x tiny relative to the leading option. Structural zeros
+    (-inf potentials) stay exact zeros, so their logs stay -inf.
+    """
+    return jnp.where(possible, jnp.maximum(x, jnp.finfo(x.dtype).tiny), 0.0)
 
 
 def _vecmat(v: Array, m: Array) -> Array:
@@ -185,14 +200,17 @@ def _scaled_backward(alphas, preds, trans) -> Float[Array, "T K"]:
 
     alpha_{t-1}(i) A_t[i, j] / pred_t(j) = p(o_{t-1} = i | o_t = j, a_{0:t-1}) is column-stochastic,
     so g keeps its sum (no normaliser per step) and the emissions are not needed again. `preds`
-    comes floored at float's tiny: pred_t(j) = 0 only where g_t(j) = 0.
+    comes floored at float's tiny: pred_t(j) = 0 only where g_t(j) = 0. Like the filtered
+    messages, g is floored at tiny where both factors are possible (`_floor`), so an option's
+    underflowing smoothed probability keeps a finite log.
     """
     if alphas.shape[0] == 1:  # nothing to smooth, and no pred_t to index
         return alphas
 
     def _step(g, t):
         # Rows of A_t sum to 1 and g_t(j) / pred_t(j) <= g_t(j) / tiny: A_t (g_t / pred_t) stays finite.
-        g_prev = alphas[t - 1] * _matvec(trans[t], g / preds[t - 1])
+        alpha, back = alphas[t - 1], _matvec(trans[t], g / preds[t - 1])
+        g_prev = _floor(alpha * back, (alpha > 0) & (back > 0))
         return g_prev, g_prev
 
     _, gs = lax.scan(_step, alphas[-1], jnp.arange(1, alphas.shape[0]), reverse=True)
@@ -212,7 +230,9 @@ def forward_backward(
     structural zeros:
         log xi_t(i, j) = log alpha_{t-1}(i) + log_trans_t(i, j) + log gamma_t(j) - log pred_t(j).
     Agrees with `forward_backward_log` to float32 rounding unless an option path whose filtered
-    probability falls under ~1e-38 of the leading one's later dominates. O(T K^2) time.
+    probability falls under ~1e-38 of the leading one's later dominates. Posteriors under
+    ~1e-38 come out at about that (log >= -87 nats in float32, where the log-space pass gives
+    their exact, lower, finite logs): finite, never -inf, except at structural zeros. O(T K^2) time.
     """
     _check_shapes(log_init, log_trans, log_emit, mask)
     mask = jnp.asarray(mask, bool)
