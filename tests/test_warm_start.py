@@ -255,3 +255,33 @@ def test_decision_points_find_patrols_next_target_where_per_step_starts_do_not()
     target = patrol.next_target_labels(ds)
     assert option_recovery(warm_start.decision_points(ds, 3), target, ds.mask)["accuracy"] >= 0.84
     assert option_recovery(warm_start.residual_clusters(ds, 3), target, ds.mask)["accuracy"] < 0.5
+
+
+def _two_runs(monkeypatch, gap):
+    """Demo 0 has a run of high action spread at steps 10-11 (action +1), `gap` steps of none,
+    and a weaker run (action -1); demo 1 has one clear step of each action. action_spread is
+    replaced by this design, so only decision_points' rule for runs is under test."""
+    act = np.zeros((2, 50, 1))
+    spread = np.zeros((2, 50))
+    spread[0, 10:12], act[0, 10:12] = 4.0, 1.0
+    second = slice(12 + gap, 14 + gap)
+    spread[0, second], act[0, second] = 2.0, -1.0
+    spread[1, 20], act[1, 20] = 10.0, 1.0
+    spread[1, 30], act[1, 30] = 10.0, -1.0
+    ds = Demonstrations.create(np.zeros((2, 50, 1)), act)
+    monkeypatch.setattr(warm_start, "action_spread", lambda d, neighbours=30: spread)
+    return ds, second
+
+
+@pytest.mark.parametrize("gap,max_gap,joined", [(2, 2, True), (3, 2, False), (3, 3, True), (1, 0, False)])
+def test_decision_points_bridge_gaps_of_up_to_max_gap_steps(monkeypatch, gap, max_gap, joined):
+    """A run of high spread continues across at most `max_gap` steps below `low` S (default 2,
+    the rule the thresholds were chosen with): joined, the two runs are one decision, whose
+    spread-weighted action (+1 outweighs -1) every step up to its end takes; apart, the steps
+    between them take the second run's choice."""
+    ds, second = _two_runs(monkeypatch, gap)
+    kwargs = {} if max_gap == 2 else {"max_gap": max_gap}
+    labels = warm_start.decision_points(ds, 2, top=0.97, **kwargs)
+    first, between = labels[0, 5], labels[0, second.start - 1]
+    assert (first == between) == joined, labels[0, :20]
+    assert labels[0, second.stop - 1] == between
