@@ -153,7 +153,7 @@ def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
 
 
 def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbours: int = 30,
-                    top: float = 0.99, low: float = 0.2, high: float = 0.45) -> np.ndarray:
+                    top: float = 0.99, low: float = 0.2, high: float = 0.45, max_gap: int = 2) -> np.ndarray:
     """int [N, T] labels: each step labelled with the choice the demo makes at its *next*
     decision; 0 on padding. An option is then what must be remembered until the choice.
 
@@ -162,8 +162,9 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     choices are `num_options` k-means clusters of their actions. That quantile's spread S also
     sets the scale of the rest: a decision is a run of steps whose spread stays above `low` S
     and peaks above `high` S (a place where the demos, from the same state, act differently),
-    and it takes the cluster nearest its spread-weighted mean action (gaps of up to 3 steps
-    below `low` S do not end a run). Fractions of S, not
+    and it takes the cluster nearest its spread-weighted mean action (a gap of up to `max_gap`
+    steps below `low` S does not end a run; 2, the rule the thresholds were chosen with: 0.860
+    of patrol's next target, 0.857 with 3). Fractions of S, not
     further quantiles, so that demos whose decisions are rare and sharp do not promote noise
     to decisions. The steps after a demo's last decision take its
     label (nothing follows to name). Why hindsight: on patrol the choice at the junction
@@ -185,7 +186,7 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     out = np.zeros(mask.shape, np.int32)
     for n in range(mask.shape[0]):
         steps = np.flatnonzero(mask[n] & (spread[n] > lo))
-        runs = np.split(steps, np.flatnonzero(np.diff(steps) > 3) + 1) if steps.size else []
+        runs = np.split(steps, np.flatnonzero(np.diff(steps) > max_gap + 1) + 1) if steps.size else []
         events = []
         for r in runs:
             if spread[n, r].max() < hi:
