@@ -285,3 +285,17 @@ def test_decision_points_bridge_gaps_of_up_to_max_gap_steps(monkeypatch, gap, ma
     first, between = labels[0, 5], labels[0, second.start - 1]
     assert (first == between) == joined, labels[0, :20]
     assert labels[0, second.stop - 1] == between
+
+
+def test_linear_hmm_with_one_option_is_one_linear_regression():
+    """K = 1: the switching linear regression's likelihood is the regression's own, from the
+    first E-step on (its one transition row sums to 1; it summed to the stay probability 0.95)."""
+    ds = synthetic.switching_linear(num_trajectories=6, horizon=30, num_modes=2, seed=0, min_length=20)
+    mask, x, act = design = warm_start._design(ds)
+    coef, var = warm_start._weighted_regression(x[mask], act[mask], np.ones(int(mask.sum())), 1e-3,
+                                                warm_start._var_floor(act[mask]))
+    exact = warm_start._log_density(x[mask], act[mask], coef, var).sum()
+    labels, ll = warm_start._linear_hmm_em(design, 1, np.zeros(mask.shape, np.int32), iters=1, ridge=1e-3,
+                                           stay=0.95, tol=1e-5)
+    assert (labels == 0).all()
+    np.testing.assert_allclose(ll, exact, rtol=1e-5)
