@@ -334,7 +334,9 @@ def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
     xv, yv = x[mask], act[mask]
     floor = _var_floor(yv)
     gamma = np.eye(k)[labels[mask]]
-    trans = np.full((k, k), (1 - stay) / max(k - 1, 1)) + np.eye(k) * (stay - (1 - stay) / max(k - 1, 1))
+    # Stay with probability `stay`, switch to each other option with the rest shared; with one
+    # option there is nothing to switch to, and it stays with probability 1.
+    trans = np.eye(k) if k == 1 else np.full((k, k), (1 - stay) / (k - 1)) + np.eye(k) * (stay - (1 - stay) / (k - 1))
     first = np.full(k, 1.0 / k)
     best_ll, ll = -np.inf, -np.inf
     for _ in range(iters):
