@@ -245,16 +245,40 @@ def test_decision_points_name_what_they_cannot_use():
     assert spffo.Config(init="decision_points").init == "decision_points"
 
 
-def test_decision_points_find_patrols_next_target_where_per_step_starts_do_not():
-    """On the shipped patrol demos the next target decides one turn per trip and is carried over
-    the stem and the wait, where nothing shows it: the next-decision labels match it at 0.86
-    (the rule allows 0.90), per-step clusters at chance (results/README.md)."""
-    from envs import patrol
+def _trips(num_demos=16, horizon=600, noise=0.05, seed=0):
+    """Demos of trips down a corridor x: 0 -> 1, each at its own pace after a wait of its own
+    length at x = 0 (a still stretch, like patrol's wait), ending in a 3-step turn by the
+    trip's random choice (y-action -0.5, 0 or +0.5); Gaussian noise on every action. The
+    decisions are known: int [N, T] choice of each step's trip, and the demos."""
+    rng = np.random.default_rng(seed)
+    obs, act = np.zeros((num_demos, horizon, 1)), np.zeros((num_demos, horizon, 2))
+    choice, mask = np.zeros((num_demos, horizon), np.int64), np.zeros((num_demos, horizon), bool)
+    for n in range(num_demos):
+        t = 0
+        while True:
+            wait, length = rng.integers(5, 40), rng.integers(60, 140)
+            if t + wait + length > horizon:
+                break
+            trip, moving = slice(t, t + wait + length), slice(t + wait, t + wait + length)
+            c = rng.integers(0, 3)
+            obs[n, moving, 0] = np.arange(length) / length
+            act[n, moving, 0] = 1.0 / length
+            act[n, t + wait + length - 3: t + wait + length, 1] = 0.5 * (c - 1)
+            choice[n, trip], mask[n, trip] = c, True
+            t += wait + length
+    act += noise * rng.normal(size=act.shape) * mask[..., None]
+    return Demonstrations.create(obs, act, mask=mask), choice
 
-    ds = Demonstrations.load(Path(__file__).resolve().parents[1] / "data" / "demos" / "patrol.npz")
-    target = patrol.next_target_labels(ds)
-    assert option_recovery(warm_start.decision_points(ds, 3), target, ds.mask)["accuracy"] >= 0.84
-    assert option_recovery(warm_start.residual_clusters(ds, 3), target, ds.mask)["accuracy"] < 0.5
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_decision_points_find_the_choice_carried_across_waits_and_paces(seed):
+    """Trips of different lengths and waits, decisions 3 steps in ~100, noise on every action:
+    the next-decision labels are the trips' choices; per-step clusters are near chance.
+    (The shipped patrol demos' figure, which the thresholds were chosen on, is a benchmark:
+    experiments/bench_warm_start.py.)"""
+    ds, choice = _trips(seed=seed)
+    assert option_recovery(warm_start.decision_points(ds, 3), choice, ds.mask)["accuracy"] == 1.0
+    assert option_recovery(warm_start.residual_clusters(ds, 3), choice, ds.mask)["accuracy"] < 0.5
 
 
 def _two_runs(monkeypatch, gap):
