@@ -1,6 +1,7 @@
 """The one host loop (spffo_jax/training/loop.py) on toy learners that compile in a second: epochs and
 chunks, a key per step, restarts and their choice, early stopping, checkpoints and resume."""
 
+import dataclasses
 import json
 
 import jax
@@ -173,6 +174,54 @@ def test_a_kill_while_resuming_leaves_the_metrics_file_whole(tmp_path, monkeypat
         loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, resume=True, progress=False)
     monkeypatch.undo()
     assert (run_dir / "metrics.jsonl").read_text() == before
+
+
+def _peaked_at(epoch):
+    """An online learner (no data, one step per epoch) whose score peaks after `epoch` epochs;
+    its w takes a random walk, so its parameters differ at every epoch."""
+
+    def init(key):
+        return {"n": jnp.zeros((), jnp.int32), "w": jax.random.normal(key, ())}
+
+    def step(state, batch, key):
+        return {"n": state["n"] + 1, "w": state["w"] + jax.random.normal(key, ())}, {"loss": state["w"]}
+
+    return loop.Learner(init=init, step=step, score=lambda s: -((s["n"] - epoch) ** 2).astype(jnp.float32),
+                        params=lambda s: s)
+
+
+def _scored(history) -> dict:
+    """{epoch: score of member 0} at the epochs the run scored."""
+    ll = np.asarray(history["heldout_ll"])[:, 0]
+    return {e + 1: float(v) for e, v in enumerate(ll) if np.isfinite(v)}
+
+
+def test_a_resume_with_a_larger_budget_is_the_uninterrupted_run(tmp_path):
+    """Chunks end at multiples of eval_every counted from epoch 0 (and at the budget), whatever
+    the budget. A run of 25 epochs keeps its best of epochs 10, 20 and 25; resumed to 40, it
+    scores at 30 and 40 as a run of 40 does, and keeps what that run keeps (the peak at 30)."""
+    cfg = loop.LoopConfig(max_epochs=25, eval_every=10, batch_size=None, patience=None)
+    short = loop.run(_peaked_at(30), None, cfg, seeds=[0], out_dir=tmp_path / "run", progress=False)
+    assert short.best_epoch[0] == 25 and int(short.params["n"][0]) == 25
+    longer = dataclasses.replace(cfg, max_epochs=40)
+    resumed = loop.run(_peaked_at(30), None, longer, seeds=[0], out_dir=tmp_path / "run", resume=True,
+                       progress=False)
+    whole = loop.run(_peaked_at(30), None, longer, seeds=[0], progress=False)
+    assert resumed.resumed_from == 25 and whole.best_epoch[0] == 30 and resumed.best_epoch[0] == 30
+    for a, b in zip(jax.tree.leaves(resumed.params), jax.tree.leaves(whole.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert _scored(whole.history) == {10: -400.0, 20: -100.0, 30: 0.0, 40: -100.0}
+    assert _scored(resumed.history) == {**_scored(whole.history), 25: -25.0}  # the short run's own end too
+    np.testing.assert_array_equal(resumed.history["loss"], whole.history["loss"])
+
+
+def test_a_resume_of_a_finished_run_returns_what_it_returned(tmp_path):
+    cfg = loop.LoopConfig(max_epochs=25, eval_every=10, batch_size=None, patience=None)
+    first = loop.run(_peaked_at(30), None, cfg, seeds=[0], out_dir=tmp_path / "run", progress=False)
+    again = loop.run(_peaked_at(30), None, cfg, seeds=[0], out_dir=tmp_path / "run", resume=True, progress=False)
+    assert again.best_epoch[0] == first.best_epoch[0] == 25 and again.best_heldout[0] == first.best_heldout[0]
+    for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(again.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_bad_seeds_and_config_are_refused():
