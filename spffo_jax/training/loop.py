@@ -18,7 +18,9 @@ Between chunks the host only: scores every member on held-out data, keeps each m
 best parameters (early stopping after `patience` epochs without improvement, once every
 member is stale), writes `metrics.jsonl` (one row per epoch and member), orbax checkpoints
 (`resume=True` continues from the last one and reaches the same parameters as an
-uninterrupted run), shows progress, and calls `evaluate` (e.g. env rollouts). At the end,
+uninterrupted run, also with a larger budget: chunks end on multiples of `eval_every`
+counted from epoch 0, and a budget's end off that grid is scored for that run's result
+only), shows progress, and calls `evaluate` (e.g. env rollouts). At the end,
 each seed keeps the restart with the best held-out score: EM has bad local optima, and the
 held-out likelihood ranks them (results/recovery.md).
 """
@@ -246,7 +248,9 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     bar = _progress(cfg.max_epochs, start_epoch, progress, desc)
     t0, epoch, last_eval, compile_s, chunk_times = time.time(), start_epoch, {}, 0.0, []
     while epoch < cfg.max_epochs and not stopped(loop):
-        n = min(cfg.eval_every, cfg.max_epochs - epoch)
+        # Chunks end on multiples of eval_every from epoch 0, wherever the budget ends, so a
+        # resume with a larger budget scores where an uninterrupted run of that budget does.
+        n = min(cfg.eval_every - epoch % cfg.eval_every, cfg.max_epochs - epoch)
         first = n not in chunks
         if first and progress:
             _status(bar, say, f"{desc}: compiling the train chunk ({n} epochs x {num_members} members)...")
@@ -257,12 +261,11 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         chunk_times.append(time.time() - tc)
         if first and progress:
             _status(bar, say, f"{desc}: compiled and ran the first chunk in {chunk_times[-1]:.1f} s")
-        improved = ll > loop["best_ll"]
         epoch += n
-        loop = {"state": state, "rng": rng, "best_params": _where_members(improved, params_of(state), loop["best_params"]),
-                "best_ll": jnp.where(improved, ll, loop["best_ll"]),
-                "best_epoch": jnp.where(improved, epoch, loop["best_epoch"]),
-                "stale": jnp.where(improved, 0, loop["stale"] + n), "epoch": jnp.asarray(epoch, jnp.int32)}
+        if epoch % cfg.eval_every == 0:
+            loop = _scored(loop, state, rng, ll, epoch, n, params_of)
+        else:  # the budget's end off the grid: its score counts for this run's result only (_final)
+            loop = {**loop, "state": state, "rng": rng, "epoch": jnp.asarray(epoch, jnp.int32)}
         rows = _metric_rows(metrics, ll, epoch - n, seeds, restarts)
         _append_history(history, rows)
         if metrics_path is not None:
@@ -287,8 +290,29 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         bar.close()
     if len(chunk_times) > 1:
         compile_s = max(chunk_times[0] - float(np.median(chunk_times[1:])), 0.0)
+    loop = _final(loop, score, params_of, cfg.eval_every)
     return _result(loop, params_of, seeds, restarts, cfg.select_best, history, epoch, start_epoch,
                    time.time() - t0, compile_s, 1 if mesh is None else len(mesh.devices))
+
+
+def _scored(loop: dict, state, rng, ll, epoch: int, n: int, params_of) -> dict:
+    """The loop state after a chunk of `n` epochs that ended at `epoch` with scores `ll`: each
+    member's best parameters, score and epoch kept, its stale epochs counted."""
+    improved = ll > loop["best_ll"]
+    return {"state": state, "rng": rng, "best_params": _where_members(improved, params_of(state), loop["best_params"]),
+            "best_ll": jnp.where(improved, ll, loop["best_ll"]), "best_epoch": jnp.where(improved, epoch, loop["best_epoch"]),
+            "stale": jnp.where(improved, 0, loop["stale"] + n), "epoch": jnp.asarray(epoch, jnp.int32)}
+
+
+def _final(loop: dict, score, params_of, eval_every: int) -> dict:
+    """What the run returns: the loop state, with a last epoch off the eval_every grid (a budget
+    that is not a multiple of it) scored too. The checkpoint holds the state without that score,
+    so a resume with a larger budget keeps the best of the grid epochs only, as an uninterrupted
+    run of that budget does; a resume of the same budget scores that epoch again, the same."""
+    epoch = int(loop["epoch"])
+    if epoch == 0 or epoch % eval_every == 0:
+        return loop
+    return _scored(loop, loop["state"], loop["rng"], score(loop["state"]), epoch, epoch % eval_every, params_of)
 
 
 def leading_params(loop: dict, params_of, num_seeds: int, restarts: int):
