@@ -91,7 +91,7 @@ def test_fit_with_residual_clusters_warm_starts_from_the_training_trajectories_c
     auto = spffo.fit(ds, cfg, progress=False)
     train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
     labels = np.zeros(ds.mask.shape, np.int32)
-    labels[train_idx] = warm_start.residual_clusters(ds.subset(train_idx), 3, cfg.split_seed)
+    labels[train_idx] = warm_start.residual_clusters(ds.subset(train_idx), 3, seed=0)  # drawn with the training seed
     given = spffo.fit(ds, cfg, progress=False, init_labels=labels)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}), progress=False)
     for a, b, c in zip(*(jax.tree.leaves(r.params) for r in (auto, given, rand))):
@@ -139,16 +139,19 @@ def test_default_init_warm_starts_restart_zero_only():
     auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
                      seeds=[0, 1], progress=False)
-    labels = np.zeros(ds.mask.shape, np.int32)
     train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
-    labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, cfg.split_seed)
-    given = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
-                      seeds=[0, 1], progress=False, init_labels=labels)
-    # restart 1 of each seed trained as from a random start, restart 0 as from the labels
+    given = []
+    for seed in (0, 1):  # each seed's own labels (drawn with it), given to a fit of that seed alone
+        labels = np.zeros(ds.mask.shape, np.int32)
+        labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, seed)
+        given.append(spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
+                               seeds=[seed], progress=False, init_labels=labels).restart_heldout[0])
+    given = np.stack(given)
+    # restart 1 of each seed trained as from a random start, restart 0 as from its labels
     np.testing.assert_allclose(auto.restart_heldout[:, 1], rand.restart_heldout[:, 1], rtol=1e-6)
-    np.testing.assert_allclose(auto.restart_heldout[:, 0], given.restart_heldout[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(auto.restart_heldout[:, 0], given[:, 0], rtol=1e-6)
     assert not np.allclose(auto.restart_heldout[:, 0], rand.restart_heldout[:, 0])
-    assert not np.allclose(given.restart_heldout[:, 1], rand.restart_heldout[:, 1])
+    assert not np.allclose(given[:, 1], rand.restart_heldout[:, 1])
 
 
 def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
@@ -323,3 +326,28 @@ def test_linear_hmm_with_one_option_is_one_linear_regression():
                                            stay=0.95, tol=1e-5)
     assert (labels == 0).all()
     np.testing.assert_allclose(ll, exact, rtol=1e-5)
+
+
+def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
+    """Config.init's labels are drawn with the training seed, not the split's: seeds are
+    independent fits. Here seed s's labels put every step on option s % 2: each seed of one
+    fit is the fit of that seed alone from its own labels."""
+    ds = synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=2, seed=3, min_length=20)
+    drawn = []
+
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None):
+        drawn.append(seed)
+        return np.full(train_ds.mask.shape, seed % num_options, np.int32)
+
+    monkeypatch.setattr(warm_start, "labels_for", labels_for)
+    cfg = spffo.Config(num_options=2, restarts=1, hidden_sizes=(8,), batch_size=4, max_epochs=4, eval_every=2,
+                       patience=None, label_warmup_steps=100, split_seed=7)
+    both = spffo.fit(ds, cfg, seeds=[4, 1], progress=False)
+    assert sorted(drawn) == [1, 4]
+    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    for index, seed in enumerate((4, 1)):
+        labels = np.zeros(ds.mask.shape, np.int32)
+        labels[train_idx] = seed % 2
+        alone = spffo.fit(ds, cfg, seeds=[seed], progress=False, init_labels=labels)
+        for a, b in zip(jax.tree.leaves(both.member(index)), jax.tree.leaves(alone.member(0))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
