@@ -249,8 +249,16 @@ def test_restart_inputs_reach_that_restart_of_every_seed():
     np.testing.assert_array_equal(out.chosen_restart, [1, 1])
     with pytest.raises(ValueError, match="leading axis of 3"):
         loop.run(learner, None, cfg, seeds=[0], restart_inputs=jnp.array([1.0, 3.0]), progress=False)
-    with pytest.raises(ValueError, match="not both"):
-        loop.run(learner, None, cfg, seeds=[0], restart_inputs=jnp.zeros(3), init_inputs=jnp.zeros(1), progress=False)
+
+
+
+def test_seed_and_restart_inputs_reach_init_as_a_pair():
+    learner = loop.Learner(init=lambda key, pair: {"w": 10.0 * pair[0] + pair[1] + 0.0 * jax.random.normal(key, ())},
+                           step=lambda s, b, k: (s, {"loss": jnp.zeros(())}), score=lambda s: s["w"])
+    cfg = loop.LoopConfig(max_epochs=1, eval_every=1, batch_size=None, patience=None, restarts=3)
+    out = loop.run(learner, None, cfg, seeds=[0, 1], init_inputs=jnp.array([1.0, 2.0]),
+                   restart_inputs=jnp.array([1.0, 3.0, 2.0]), progress=False)
+    np.testing.assert_allclose(out.restart_heldout, [[11.0, 13.0, 12.0], [21.0, 23.0, 22.0]])
 
 
 def test_checkpoints_keep_zero_size_arrays(tmp_path):

@@ -101,14 +101,16 @@ def fit(
     train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    # Given labels start every restart; Config.init's start restart 0 (see Config.init).
-    warm = np.ones(cfg.restarts, bool)
+    # Given labels start every restart of every seed; Config.init's start restart 0 of each seed,
+    # drawn with that seed (see Config.init).
+    warm, label_sets = np.ones(cfg.restarts, bool), np.zeros(len(seeds), np.int32)
+    sets = None if init_labels is None else [init_labels]
     if init_labels is None and cfg.init != "random":
-        say(f"SPFFO: warm start of restart 0 from {cfg.init} labels of the {len(train_idx)} training demos")
-        init_labels = _scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, cfg.split_seed,
-                                                                    cfg.min_dwell))
-        warm[1:] = False
-    labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
+        say(f"SPFFO: warm start of restart 0 of each seed from {cfg.init} labels of the {len(train_idx)} training demos")
+        sets = [_scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, seed, cfg.min_dwell))
+                for seed in seeds]
+        warm[1:], label_sets = False, np.arange(len(seeds), dtype=np.int32)
+    labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
     test = make_batch(ds, test_idx)
@@ -117,7 +119,7 @@ def fit(
     out = loop.run(learner(cfg, train_ds, shape_batch, test, normalizer), train,
                    loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds, out_dir=out_dir, resume=resume,
                    progress=progress, desc="SPFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
-                   callback=callback, devices=devices, log=log, restart_inputs=warm)
+                   callback=callback, devices=devices, log=log, init_inputs=label_sets, restart_inputs=warm)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      test_indices=test_idx)
 

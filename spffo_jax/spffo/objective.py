@@ -73,7 +73,8 @@ class Config:
     parallel_inference: bool | None = None
     task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
     # Where restart 0 of each seed starts EM (the other restarts start at random, and the
-    # held-out likelihood chooses): "linear_hmm", the options of a switching linear regression
+    # held-out likelihood chooses), from labels drawn with that training seed (k-means seeds,
+    # so the seeds are independent fits; the labels cost S times one): "linear_hmm", the options of a switching linear regression
     # fitted by exact EM; "residual_clusters", k-means of what a linear fit of the action on the
     # observation leaves unexplained; "piece_mixture", a mixture of linear regressions with one
     # option per piece of min_dwell steps (10 without it): the start for options that persist;
@@ -150,7 +151,9 @@ class Batch(NamedTuple):
     act: Float[Array, "B T da"]
     mask: Array  # [B, T] bool
     features: dict | None = None  # constraint name -> pytree of [B, T, ...] (Constraint.precompute)
-    labels: Array | None = None  # [B, T] int option labels of a warm start (Config.label_warmup_steps)
+    # [B, L, T] int option labels of L warm starts (Config.label_warmup_steps): one per training
+    # seed of Config.init, or one for every member; each member follows its own (TrainState.label_set).
+    labels: Array | None = None
 
 
 class TrainState(NamedTuple):
@@ -163,6 +166,7 @@ class TrainState(NamedTuple):
     # Adam steps whose M-step weighs Q with the batch's warm-start labels (0: this member starts
     # at random; Config.label_warmup_steps for the members that start from the labels).
     warmup: Int[Array, ""]
+    label_set: Int[Array, ""]  # which of the batch's label sets this member follows (Batch.labels)
 
 
 # --------------------------------------------------------------------------- model pieces
@@ -313,12 +317,14 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
 
 
 def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch | None = None,
-               normalizer: Normalizer | None = None, warm: bool | Array = True) -> TrainState:
+               normalizer: Normalizer | None = None, warm: bool | Array = True,
+               label_set: int | Array = 0) -> TrainState:
     """A fresh train state; `ds` supplies the observation normaliser (unless given) and the shapes.
 
     `shape_batch`: a small batch of `ds` with its constraint features, to size the multipliers
     (default: one step of two trajectories, with features precomputed for it). `warm`: whether
-    this member's first `cfg.label_warmup_steps` steps follow the batch's labels, if it has any.
+    this member's first `cfg.label_warmup_steps` steps follow the batch's labels, if it has any;
+    `label_set`: which of them (Batch.labels).
     """
     normalizer = Normalizer.fit(ds.obs, ds.mask) if normalizer is None else normalizer
     model = make_model(cfg, ds.act_dim)
@@ -332,7 +338,8 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch |
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
     warmup = jnp.where(jnp.asarray(warm, bool), cfg.label_warmup_steps, 0).astype(jnp.int32)
-    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32), warmup)
+    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32), warmup,
+                      jnp.asarray(label_set, jnp.int32))
 
 
 def make_batch(ds: Demonstrations, indices, constraints: Sequence[cons.Constraint] = ()) -> Batch:
@@ -364,7 +371,7 @@ def _train_step_fn(cfg: Config):
                              "spffo.make_batch(ds, indices, spffo.constraint_set(cfg))")
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         if batch.labels is not None and cfg.label_warmup_steps:
-            warm = label_posterior(batch.labels, batch.mask, cfg.num_options)
+            warm = label_posterior(batch.labels[:, state.label_set], batch.mask, cfg.num_options)
             use = state.step < state.warmup
             post = post._replace(log_gamma=jnp.where(use, warm.log_gamma, post.log_gamma),
                                  log_xi=jnp.where(use, warm.log_xi, post.log_xi))
@@ -414,8 +421,9 @@ def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Ba
     valid step of `test`. A learner for `make_train_chunk` alone needs none of them."""
     step = _train_step_fn(cfg)
 
-    def init(key, warm=True):
-        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm)
+    def init(key, inputs=(0, True)):  # (label set, warm): loop.run's per-seed and per-restart inputs
+        label_set, warm = inputs
+        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm, label_set)
 
     def score(state: TrainState):
         return heldout_score(cfg, state.params, state.normalizer, test)

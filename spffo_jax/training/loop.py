@@ -43,7 +43,7 @@ from spffo_jax.training import checkpoint, jsonl
 
 
 class Learner(NamedTuple):
-    init: Callable[..., Any]  # init(key) or, with run(init_inputs=...), init(key, member_input)
+    init: Callable[..., Any]  # init(key) or, with run(init_inputs=... and/or restart_inputs=...), init(key, input)
     step: Callable[[Any, Any, jax.Array], tuple[Any, dict]]
     score: Callable[[Any], jax.Array]
     params: Callable[[Any], Any] = lambda state: state
@@ -188,7 +188,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     pytree with a leading [S] axis, seed s's entry given to init of each of its restarts
     (e.g. a pretrained policy per seed). `restart_inputs`: a pytree with a leading [R] axis,
     restart r's entry given to init of restart r of every seed (e.g. which restart starts from
-    a warm start); at most one of the two.
+    a warm start). Given both, init gets the pair (seed's entry, restart's entry).
     """
     seeds = tuple(int(s) for s in seeds)
     if not seeds or len(set(seeds)) != len(seeds):
@@ -198,19 +198,20 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     say = log or (print if progress else (lambda _msg: None))
     keys = member_keys(seeds, restarts)
     init_keys, rngs = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-    if init_inputs is not None and restart_inputs is not None:
-        raise ValueError("run: give init_inputs (per seed) or restart_inputs (per restart), not both")
     if init_inputs is None and restart_inputs is None:
         states = jax.jit(jax.vmap(learner.init))(init_keys)
     else:
+        per_seed = per_restart = None
         if init_inputs is not None:  # members are seed-major: seed s's restarts are consecutive
-            per_member = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
-        else:
+            per_seed = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
+        if restart_inputs is not None:
             sizes = {np.shape(x)[0] for x in jax.tree.leaves(restart_inputs)}
             if sizes != {restarts}:
                 raise ValueError(f"run: restart_inputs need a leading axis of {restarts} (the restarts), got {sizes}")
-            per_member = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (num_seeds,) + (1,) * (np.ndim(x) - 1)),
-                                      restart_inputs)
+            per_restart = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (num_seeds,) + (1,) * (np.ndim(x) - 1)),
+                                       restart_inputs)
+        both = per_seed is not None and per_restart is not None
+        per_member = (per_seed, per_restart) if both else per_seed if per_restart is None else per_restart
         states = jax.jit(jax.vmap(learner.init))(init_keys, per_member)
     loop = {"state": states, "rng": rngs, "best_params": jax.vmap(learner.params)(states),
             "best_ll": jnp.full((num_members,), -jnp.inf), "best_epoch": jnp.zeros((num_members,), jnp.int32),
