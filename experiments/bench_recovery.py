@@ -106,7 +106,6 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
     if max_epochs is not None:
         fields["max_epochs"] = max_epochs
     cfg = spffo.Config(**fields)
-    test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     wall = time.time() - t0
@@ -114,10 +113,10 @@ def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=Non
     return {"family": family, "K": k, "N": n, "T": t, "instance": seed, "restarts": cfg.restarts, "init": cfg.init,
             "warmup": cfg.label_warmup_steps, "labelled": labelled_recovery(ds, k, max_epochs),
             "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
-            "oracle": oracle_recovery(ds, test_idx), "recovery": rec["accuracy"], "nmi": rec["nmi"],
-            "heldout_ll": float(result.best_heldout[0]), "epochs": int(result.epochs_run),
-            "chosen_restart": int(result.chosen_restart[0]),
-            "restart_heldout": [float(x) for x in result.restart_heldout[0]], "wall_s": wall,
+            "oracle": oracle_recovery(ds, result.report_indices), "recovery": rec["accuracy"], "nmi": rec["nmi"],
+            "heldout_ll": float(result.heldout_ll[0]), "test_ll": float(result.test_ll[0]),
+            "epochs": int(result.epochs_run), "chosen_restart": int(result.chosen_restart[0]),
+            "restart_heldout": [float(x) for x in result.restart_scores[0]], "wall_s": wall,
             "device": summary.provenance()["device"], "commit": summary.commit()}
 
 

@@ -42,8 +42,8 @@ def run(family: str, data_seed: int, seeds, max_epochs: int) -> dict:
     rec = [score["accuracy"] for score in summary.option_scores(methods.get("spffo"), result, ds)]
     prov = summary.provenance()
     return {"family": family, "data_seed": data_seed, "seeds": list(seeds), "recovery": rec,
-            "heldout_ll": [float(x) for x in result.best_heldout], "chosen_restart": result.chosen_restart.tolist(),
-            "restart_heldout": np.asarray(result.restart_heldout).tolist(), "init": cfg.init,
+            "heldout_ll": [float(x) for x in result.heldout_ll], "chosen_restart": result.chosen_restart.tolist(),
+            "restart_heldout": np.asarray(result.restart_scores).tolist(), "init": cfg.init,
             "restarts": cfg.restarts, "warmup": cfg.label_warmup_steps, "max_epochs": max_epochs,
             "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
             "epochs": int(result.epochs_run), "wall_s": wall, "device": prov["device"], "commit": prov["commit"],

@@ -211,10 +211,10 @@ def bc_check(ds: D.Demonstrations, epochs: int, seed: int) -> dict:
     with_mode = D.Demonstrations.create(np.concatenate([ds.obs.astype(np.float32), onehot], -1), ds.act,
                                         ds.mask, ds.mode, ds.reward, ds.meta)
     given = spffo.fit(with_mode, cfg, progress=False)
-    return {"markov_bc_heldout_loglik": float(markov.best_heldout[0]),
-            "bc_with_mode_heldout_loglik": float(given.best_heldout[0]),
-            "gap_per_step": float(given.best_heldout[0] - markov.best_heldout[0]),
-            "epochs": epochs, "held_out_trajectories": int(len(markov.test_indices))}
+    return {"markov_bc_heldout_loglik": float(markov.heldout_ll[0]),
+            "bc_with_mode_heldout_loglik": float(given.heldout_ll[0]),
+            "gap_per_step": float(given.heldout_ll[0] - markov.heldout_ll[0]),
+            "epochs": epochs, "held_out_trajectories": int(len(markov.validation_indices))}
 
 
 def _mechanism(task: str) -> str:

@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     model = train.load_model(args.run)
     data = args.data or json.load(open(os.path.join(args.run, "config.json")))["data"]
     ds = Demonstrations.load(data)
-    test = ds.subset(ds.split_indices(model.cfg.test_fraction, model.cfg.split_seed)[1])
+    test = ds.subset(model.report_indices)
     rows = [diagnose(model, test, i) for i in range(len(model.seeds))]
     for r in rows:
         print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in r.items()))

@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     prov = summary.provenance()
     print(json.dumps({"labels": a.labels, "warm_steps": a.warm_steps, "init": cfg.init, "options": a.options, "hidden": a.hidden,
                       "window": a.window, "epochs_run": int(result.epochs_run), "seed": a.seed,
-                      "heldout_ll": round(float(result.best_heldout[0]), 3), "leg_match": round(float(match), 3),
+                      "heldout_ll": round(float(result.heldout_ll[0]), 3), "leg_match": round(float(match), 3),
                       "success": success, "deterministic_switches": switches, "episodes": a.episodes,
                       "task": a.task, "nll_beta": a.nll_beta, "min_dwell": a.min_dwell, "min_std": a.min_std,
                       "restarts": a.restarts, "label_noise": a.label_noise,

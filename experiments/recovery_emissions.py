@@ -51,7 +51,7 @@ def probe(k: int, n: int, seed: int) -> dict:
     ds = bench_recovery.instance("hidden_stage", k, n, 100, seed)
     t0 = time.time()
     result = bench_recovery.labelled_fit(ds, k)
-    test = ds.subset(result.test_indices)
+    test = ds.subset(result.report_indices)
     chain, mask = policy._chains(result, test, 0)
 
     def decode(log_init, log_trans, log_emit) -> float:
@@ -73,7 +73,7 @@ def probe(k: int, n: int, seed: int) -> dict:
             "oracle_pi_l": decode(chain.log_init, chain.log_trans, oracle_emit),
             "llr_spread_u": float(np.std((log_u[..., 0] - log_u[..., 1])[valid])),
             "llr_spread_z": float(np.std((log_z[..., 0] - log_z[..., 1])[valid])),
-            "heldout_ll": float(result.best_heldout[0]), "wall_s": time.time() - t0,
+            "heldout_ll": float(result.heldout_ll[0]), "wall_s": time.time() - t0,
             "device": summary.provenance()["device"], "commit": summary.commit()}
 
 

@@ -41,13 +41,13 @@ def probe(family: str, data_seeds, members: int, max_epochs: int) -> list[dict]:
         t0 = time.time()
         result = spffo.fit(ds, cfg, seeds=list(range(members)), progress=False)
         wall = time.time() - t0
-        test = ds.subset(result.test_indices)
-        curve = np.asarray(result.history["heldout_ll"], float)  # [epochs, members], NaN between chunks
+        test = ds.subset(result.report_indices)
+        curve = np.asarray(result.history["selection_score"], float)  # [epochs, members], NaN between chunks
         best_so_far = np.fmax.accumulate(np.where(np.isnan(curve), -np.inf, curve), axis=0)
         for i in range(members):
             rec = option_recovery(np.asarray(spffo.segment(result, test, i)), test.mode, test.mask)["accuracy"]
             rows.append({"family": family, "data_seed": data_seed, "init": i, "recovery": rec,
-                         "heldout_ll": float(result.best_heldout[i]), "epochs": int(result.epochs_run),
+                         "heldout_ll": float(result.heldout_ll[i]), "epochs": int(result.epochs_run),
                          # the best held-out score by these epochs: would an early choice pick the same init?
                          "heldout_by": {str(e): float(best_so_far[min(e, len(curve)) - 1, i]) for e in EARLY},
                          "wall_s_all_members": wall})

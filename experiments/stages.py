@@ -109,14 +109,14 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     and how well the observation alone predicts its options on every demo (options_observability).
     Each seed's demos are segmented once; the held-out rows are taken from that."""
     init_carry, policy_fn = method.policies(result)["deterministic"]
-    test = demos.subset(result.test_indices)
+    test = demos.subset(result.report_indices)
     seeds = range(len(result.seeds))
     match, observability = [None] * len(seeds), [None] * len(seeds)
     if method.has_options:
         options = [np.asarray(method.segment(result, demos, i)) for i in seeds]
         observability = [options_observability(o, demos) for o in options]
         if task in OPTION_LABELS:
-            match = [option_recovery(o[np.asarray(result.test_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
+            match = [option_recovery(o[np.asarray(result.report_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
                      for o in options]
     return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
                    observability[i]) for i in seeds]

@@ -32,11 +32,11 @@ def test_bc_learns_and_matches_spffo_k1(markov_ds):
     cfg = bc.Config(hidden_sizes=(32,), max_epochs=400, eval_every=20, patience=None, learning_rate=3e-3)
     res = bc.fit(markov_ds, cfg, seeds=[0, 1])
     untrained = bc.fit(markov_ds, bc.Config(hidden_sizes=(32,), max_epochs=1, eval_every=1, learning_rate=1e-9))
-    assert np.all(res.best_heldout > untrained.best_heldout[0] + 1.0)  # it learned, by a wide margin
+    assert np.all(res.test_ll > untrained.test_ll[0] + 1.0)  # it learned, by a wide margin
     k1 = spffo.fit(markov_ds, spffo.Config(restarts=1, num_options=1, hidden_sizes=(32,), max_epochs=400, eval_every=20,
                                            patience=None, learning_rate=3e-3, min_usage=None), seeds=[0, 1],
                    progress=False)
-    assert abs(float(np.mean(res.best_heldout)) - float(np.mean(k1.best_heldout))) < 0.15
+    assert abs(float(np.mean(res.test_ll)) - float(np.mean(k1.test_ll))) < 0.15
     params, _, policy = bc.make_policy(res)
     test = markov_ds.subset(res.test_indices)
     act, _ = policy(params, (), jnp.asarray(test.obs[0, 0], jnp.float32), jax.random.PRNGKey(0))
@@ -54,8 +54,8 @@ def test_bc_train_window_trains_on_pieces(markov_ds):
 
 
 def test_bc_nll_beta_trains_on_the_weighted_loss_and_scores_the_likelihood(markov_ds):
-    """The held-out score early stopping reads stays the likelihood of the returned policy,
-    whatever the training loss; a bad nll_beta is named."""
+    """The validation score early stopping reads, and the test log-likelihood, stay the
+    likelihood of the returned policy, whatever the training loss; a bad nll_beta is named."""
     from spffo_jax.spffo.models import Normalizer
 
     cfg = bc.Config(max_epochs=20, eval_every=10, patience=None, nll_beta=0.5)
@@ -65,6 +65,7 @@ def test_bc_nll_beta_trains_on_the_weighted_loss_and_scores_the_likelihood(marko
     params = jax.tree.map(lambda x: x[0], result.params)
     assert isinstance(result.normalizer, Normalizer)
     per_step = bc.log_likelihood(model, params, result.normalizer, test) / jnp.sum(test.mask)
-    np.testing.assert_allclose(float(per_step), float(result.best_heldout[0]), rtol=1e-4)
+    np.testing.assert_allclose(float(per_step), float(result.test_ll[0]), rtol=1e-4)
+    np.testing.assert_allclose(result.selection_score, result.heldout_ll, rtol=1e-5)
     with pytest.raises(ValueError, match="nll_beta"):
         bc.Config(nll_beta=2.0)

@@ -149,7 +149,7 @@ def test_table1_constraints_change_a_fit():
     act = np.full((n, t, 10), 2.5, np.float32) + 0.05 * rng.standard_normal((n, t, 10)).astype(np.float32)
     ds = Demonstrations.create(obs, act, np.ones((n, t), bool), meta={"task": "biped"})
     base = dict(num_options=2, hidden_sizes=(16,), batch_size=8, max_epochs=300, eval_every=100, patience=None,
-                learning_rate=3e-3, min_usage=None, test_fraction=0.25)
+                learning_rate=3e-3, min_usage=None, validation_fraction=0.25, test_fraction=0.0)
     free = spffo.fit(ds, spffo.Config(restarts=1, **base), progress=False)
     held = spffo.fit(ds, spffo.Config(restarts=1, **base, task_constraints=bc.table1_constraints(step_size=5.0, contact=False)),
                      progress=False)

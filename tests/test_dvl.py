@@ -2,6 +2,7 @@
 steps are read off the mask, and on the circling linear expert plus random-action data the
 advantage favours expert actions and the extracted policy beats BC on the pooled data."""
 
+import dataclasses
 import time
 
 import jax
@@ -36,7 +37,7 @@ def test_chi2_dual_reaches_its_closed_form_optimum():
     # Q(+1) = 1 / (1/2 + 1/3) = 1.2, Q(-1) = 0; V = log E_{d_S} exp(Q) (Gumbel regression, T_V = 1).
     expert, supp = _bandit(5, 8)
     cfg = dvl.Config(critic_hidden_sizes=(16,), hidden_sizes=(8,), test_fraction=0.2)
-    train, _, normalizer, _ = iswbc.union_batch(expert, supp, cfg.test_fraction, cfg.split_seed)
+    train, _, normalizer = iswbc.union_batch(expert, supp, dataclasses.replace(cfg, test_fraction=0.0))
     assert int(train.expert.sum()) == 4 and bool(train.terminal.all())
     model, critics = dvl.GaussianPolicy(1, cfg.hidden_sizes), dvl.Critics(cfg.critic_hidden_sizes)
     k1, k2 = jax.random.split(jax.random.PRNGKey(0))
@@ -66,13 +67,14 @@ def test_transitions_terminal_and_time_limit_ends():
     obs = np.arange(12, dtype=np.float32).reshape(2, 6, 1)
     mask = np.array([[1, 1, 1, 0, 0, 0], [1, 1, 1, 1, 1, 1]], bool)  # a fall at t=2; a full-length run
     ds = Demonstrations.create(obs, np.zeros((2, 6, 1), np.float32), mask)
-    train, _, _, _ = iswbc.union_batch(ds, ds, 0.5, 0)
+    halves = dvl.Config(validation_fraction=0.5, test_fraction=0.0)
+    train = iswbc.union_batch(ds, ds, halves)[0]
     next_obs, has_next, terminal = dvl.transitions(train)
     for i, length in enumerate(np.asarray(train.mask).sum(1)):
         assert np.asarray(has_next[i]).tolist() == [t < length - 1 for t in range(6)]
         assert np.asarray(terminal[i]).tolist() == [t == length - 1 and length < 6 for t in range(6)]
         np.testing.assert_array_equal(np.asarray(next_obs[i, : length - 1]), np.asarray(train.obs[i, 1:length]))
-    off = iswbc.union_batch(ds, ds, 0.5, 0, early_end_is_terminal=False)[0]
+    off = iswbc.union_batch(ds, ds, halves, early_end_is_terminal=False)[0]
     assert not np.asarray(dvl.transitions(off)[2]).any()
 
 
@@ -84,8 +86,9 @@ def problem():
 @pytest.fixture(scope="module")
 def fitted(problem):
     expert, supp, _, _ = problem
+    # No test split: the expert demos train as many as before it (the margin over BC was set on them).
     cfg = dvl.Config(hidden_sizes=(32,), critic_hidden_sizes=(32,), max_epochs=200, eval_every=40, patience=None,
-                     learning_rate=3e-3, batch_size=8)
+                     learning_rate=3e-3, batch_size=8, test_fraction=0.0)
     t0 = time.time()
     res = dvl.fit(expert, cfg, seeds=[0, 1], supplementary=supp)
     print(f"ReCOIL fit: {time.time() - t0:.1f} s")
@@ -112,11 +115,11 @@ def test_extracted_policy_is_closer_to_expert_than_bc_on_union(problem, fitted):
     params, init_carry, policy = dvl.make_policy(fitted)
     assert init_carry is None and set(params) == {"pi", "q1", "q2", "v"}
     err = policy_error(params, policy, fresh)
-    bc_params, bc_policy = bc_on_union(expert, supp, fitted.test_indices, 400, 3e-3)
+    bc_params, bc_policy = bc_on_union(expert, supp, fitted, 400, 3e-3)
     err_bc = policy_error(bc_params, bc_policy, fresh)
     print(f"policy MSE to the expert's mean action: ReCOIL {err:.4f}, BC on the union {err_bc:.4f}")
     assert err < 0.4 * err_bc
-    assert np.all(np.isfinite(fitted.best_heldout))
+    assert np.all(np.isfinite(fitted.heldout_ll)) and np.isnan(fitted.test_ll).all()
 
 
 def test_supplementary_must_match_the_demonstrations(problem):

@@ -126,7 +126,7 @@ def _check_learned(result, switching, min_f1):
     untrained = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 2)), jnp.zeros((1, 2)))
     heldout = jax.jit(lambda p: hips.heldout_log_likelihood(result.cfg, model, p, result.normalizer, test.to_jax()))
     before = float(heldout(untrained))
-    assert result.best_heldout[0] > before + 2.0, (result.best_heldout, before)  # nats per step
+    assert result.test_ll[0] > before + 2.0, (result.test_ll, before)  # nats per step
 
     pred, true = np.asarray(hips.boundaries(result, test)), _true_switches(test)
     f1 = _boundary_f1(pred, true)

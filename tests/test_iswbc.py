@@ -57,11 +57,13 @@ def policy_error(params, policy, ds: Demonstrations) -> float:
     return float(np.mean(np.sum((np.asarray(act) - expert_mean(np.asarray(obs))) ** 2, -1)))
 
 
-def bc_on_union(expert, supp, test_indices, epochs, lr):
-    """BC on the same pooled training trajectories as the method under test."""
-    train = expert.subset(np.setdiff1d(np.arange(expert.num_trajectories), test_indices))
+def bc_on_union(expert, supp, fitted, epochs, lr):
+    """BC on the same pooled training trajectories as the method under test (`fitted`)."""
+    held_out = np.concatenate([fitted.validation_indices, fitted.test_indices])
+    train = expert.subset(np.setdiff1d(np.arange(expert.num_trajectories), held_out))
     res = bc.fit(concat(train, supp), bc.Config(hidden_sizes=(32,), max_epochs=epochs, eval_every=epochs // 4,
-                                                patience=None, learning_rate=lr, batch_size=8, test_fraction=0.05))
+                                                patience=None, learning_rate=lr, batch_size=8,
+                                                validation_fraction=0.05, test_fraction=0.0))
     params, _, policy = bc.make_policy(res)
     return params, policy
 
@@ -105,11 +107,11 @@ def test_weighted_policy_is_closer_to_expert_than_bc_on_union(problem, fitted):
     params, init_carry, policy = iswbc.make_policy(fitted)
     assert init_carry is None
     err = policy_error(params, policy, fresh)
-    bc_params, bc_policy = bc_on_union(expert, supp, fitted.test_indices, 400, 3e-3)
+    bc_params, bc_policy = bc_on_union(expert, supp, fitted, 400, 3e-3)
     err_bc = policy_error(bc_params, bc_policy, fresh)
     print(f"policy MSE to the expert's mean action: ISW-BC {err:.4f}, BC on the union {err_bc:.4f}")
     assert err < 0.4 * err_bc
-    assert np.all(np.isfinite(fitted.best_heldout))
+    assert np.all(np.isfinite(fitted.heldout_ll)) and np.all(np.isfinite(fitted.test_ll))
 
 
 def test_supplementary_must_match_the_demonstrations(problem):

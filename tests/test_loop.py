@@ -36,7 +36,7 @@ def test_epochs_batches_and_an_exact_stop():
     # 25 epochs exactly, though 25 is not a multiple of 10 (chunks of 10, 10, 5); 12 // 5 = 2 steps each
     assert out.epochs_run == 25 and int(out.params["n"][0]) <= 50
     assert out.history["loss"].shape == (25, 1)
-    assert np.isnan(out.history["heldout_ll"][:9]).all() and np.isfinite(out.history["heldout_ll"][[9, 19, 24]]).all()
+    assert np.isnan(out.history["selection_score"][:9]).all() and np.isfinite(out.history["selection_score"][[9, 19, 24]]).all()
 
 
 def test_every_step_and_member_gets_its_own_key():
@@ -63,10 +63,10 @@ def test_restarts_keep_the_best_held_out_one_per_seed():
     learner = toy(score_of=lambda w: jnp.where(w > 0, 1.0, 0.0) - 0.01 * jnp.abs(w))._replace(step=frozen_step)
     cfg = loop.LoopConfig(max_epochs=2, eval_every=1, batch_size=None, patience=None, restarts=6)
     out = loop.run(learner, None, cfg, seeds=[0, 1], progress=False)
-    assert out.restart_heldout.shape == (2, 6) and out.chosen_restart.shape == (2,)
+    assert out.restart_scores.shape == (2, 6) and out.chosen_restart.shape == (2,)
     for s in range(2):
-        assert out.chosen_restart[s] == np.argmax(out.restart_heldout[s])
-        assert out.best_heldout[s] == out.restart_heldout[s].max()
+        assert out.chosen_restart[s] == np.argmax(out.restart_scores[s])
+        assert out.best_score[s] == out.restart_scores[s].max()
     init_w = np.asarray(jax.vmap(lambda k: jax.random.normal(jax.random.split(k)[0], ()))(loop.member_keys([0, 1], 6)))
     np.testing.assert_allclose(np.asarray(out.params["w"]), init_w.reshape(2, 6)[np.arange(2), out.chosen_restart])
     assert (np.asarray(out.params["w"]) > 0).all()  # each seed escaped the bad basin through its restarts
@@ -85,7 +85,7 @@ def test_metrics_rows_name_seed_and_restart(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 4 * 2
     assert {(r["epoch"], r["seed"], r["restart"]) for r in rows} == {(e, 5, r) for e in range(1, 5) for r in (0, 1)}
-    assert all((r["heldout_ll"] is None) == (r["epoch"] % 2 == 1) for r in rows)
+    assert all((r["selection_score"] is None) == (r["epoch"] % 2 == 1) for r in rows)
 
 
 def test_resume_after_a_kill_reaches_the_same_state(tmp_path):
@@ -192,7 +192,7 @@ def _peaked_at(epoch):
 
 def _scored(history) -> dict:
     """{epoch: score of member 0} at the epochs the run scored."""
-    ll = np.asarray(history["heldout_ll"])[:, 0]
+    ll = np.asarray(history["selection_score"])[:, 0]
     return {e + 1: float(v) for e, v in enumerate(ll) if np.isfinite(v)}
 
 
@@ -219,7 +219,7 @@ def test_a_resume_of_a_finished_run_returns_what_it_returned(tmp_path):
     cfg = loop.LoopConfig(max_epochs=25, eval_every=10, batch_size=None, patience=None)
     first = loop.run(_peaked_at(30), None, cfg, seeds=[0], out_dir=tmp_path / "run", progress=False)
     again = loop.run(_peaked_at(30), None, cfg, seeds=[0], out_dir=tmp_path / "run", resume=True, progress=False)
-    assert again.best_epoch[0] == first.best_epoch[0] == 25 and again.best_heldout[0] == first.best_heldout[0]
+    assert again.best_epoch[0] == first.best_epoch[0] == 25 and again.best_score[0] == first.best_score[0]
     for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(again.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -245,7 +245,7 @@ def test_restart_inputs_reach_that_restart_of_every_seed():
                            step=lambda s, b, k: (s, {"loss": jnp.zeros(())}), score=lambda s: s["w"])
     cfg = loop.LoopConfig(max_epochs=1, eval_every=1, batch_size=None, patience=None, restarts=3)
     out = loop.run(learner, None, cfg, seeds=[0, 1], restart_inputs=jnp.array([1.0, 3.0, 2.0]), progress=False)
-    np.testing.assert_allclose(out.restart_heldout, [[1.0, 3.0, 2.0]] * 2)
+    np.testing.assert_allclose(out.restart_scores, [[1.0, 3.0, 2.0]] * 2)
     np.testing.assert_array_equal(out.chosen_restart, [1, 1])
     with pytest.raises(ValueError, match="leading axis of 3"):
         loop.run(learner, None, cfg, seeds=[0], restart_inputs=jnp.array([1.0, 3.0]), progress=False)
@@ -258,7 +258,7 @@ def test_seed_and_restart_inputs_reach_init_as_a_pair():
     cfg = loop.LoopConfig(max_epochs=1, eval_every=1, batch_size=None, patience=None, restarts=3)
     out = loop.run(learner, None, cfg, seeds=[0, 1], init_inputs=jnp.array([1.0, 2.0]),
                    restart_inputs=jnp.array([1.0, 3.0, 2.0]), progress=False)
-    np.testing.assert_allclose(out.restart_heldout, [[11.0, 13.0, 12.0], [21.0, 23.0, 22.0]])
+    np.testing.assert_allclose(out.restart_scores, [[11.0, 13.0, 12.0], [21.0, 23.0, 22.0]])
 
 
 def test_checkpoints_keep_zero_size_arrays(tmp_path):

@@ -172,14 +172,14 @@ def test_tiny_swimmer_run_is_finite_for_a_vmapped_seed_axis(swimmer, swimmer_fit
     assert not np.allclose(*np.asarray(result.params["policy"]["params"]["low"]["Dense_0"]["kernel"]))
     rms = result.params["obs_rms"]
     np.testing.assert_array_equal(rms.count, np.sum(ds.mask[np.sort(
-        np.setdiff1d(np.arange(6), result.test_indices))]) + 2 * cfg.num_samples)
+        np.setdiff1d(np.arange(6), np.concatenate([result.validation_indices, result.test_indices])))]) + 2 * cfg.num_samples)
     assert rms.mean.shape == (2, env.observation_size)
     for name, values in result.history.items():
         assert values.shape == (2, 2), name
         assert np.all(np.isfinite(values)), name
     # every episode is cut at episode_length = 6 steps: 4 envs x 8 steps end 4 episodes an iteration
     np.testing.assert_array_equal(result.history["episodes"], 4)
-    assert np.all(np.isfinite(result.best_heldout)) and result.best_heldout.shape == (2,)
+    assert np.all(np.isfinite(result.heldout_ll)) and result.heldout_ll.shape == (2,)
 
     params, init_carry, policy = og.make_policy(result, sample=False)
     action, carry = jax.jit(policy)(params, init_carry(), jnp.zeros(env.observation_size), jax.random.PRNGKey(0))

@@ -91,7 +91,7 @@ def test_pffo_recovers_the_hidden_modes_and_beats_bc(switching, pffo_fit):
     assert rec["accuracy"] >= 0.85, rec
     markov = bc.fit(switching, bc.Config(hidden_sizes=(32,), max_epochs=300, eval_every=20, patience=None,
                                          learning_rate=3e-3))
-    assert pffo_fit.best_heldout[0] > markov.best_heldout[0] + 0.3, (pffo_fit.best_heldout, markov.best_heldout)
+    assert pffo_fit.test_ll[0] > markov.test_ll[0] + 0.3, (pffo_fit.test_ll, markov.test_ll)
 
 
 def test_pffo_policy_keeps_its_option_until_it_terminates(pffo_fit, switching):
@@ -102,8 +102,9 @@ def test_pffo_policy_keeps_its_option_until_it_terminates(pffo_fit, switching):
 
 
 def test_pffo_nll_beta_weighs_q_only_and_scores_the_likelihood(switching, pffo_fit):
-    """nll_beta changes the emissions Q weighs, not the chain's transitions; the held-out score
-    early stopping reads stays the exact likelihood of the returned parameters; a bad value is named."""
+    """nll_beta changes the emissions Q weighs, not the chain's transitions; the validation score
+    early stopping reads, and the test log-likelihood, stay the exact likelihood of the returned
+    parameters; a bad value is named."""
     from spffo_jax.spffo.models import beta_weighted_log_prob
 
     params = jax.tree.map(lambda x: x[0], pffo_fit.params)
@@ -121,6 +122,6 @@ def test_pffo_nll_beta_weighs_q_only_and_scores_the_likelihood(switching, pffo_f
     test = switching.subset(result.test_indices).to_jax()
     chain = pffo.chains(cfg, jax.tree.map(lambda x: x[0], result.params), result.normalizer, test)
     ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
-    np.testing.assert_allclose(float(jnp.sum(ll) / jnp.sum(test.mask)), float(result.best_heldout[0]), rtol=1e-4)
+    np.testing.assert_allclose(float(jnp.sum(ll) / jnp.sum(test.mask)), float(result.test_ll[0]), rtol=1e-4)
     with pytest.raises(ValueError, match="nll_beta"):
         pffo.Config(nll_beta=2.0)

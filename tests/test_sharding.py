@@ -23,8 +23,8 @@ SCRIPT = textwrap.dedent("""
     except ValueError as e:
         uneven = str(e)
     print(json.dumps({"devices": len(jax.devices()), "leaf_devices": len(leaf.sharding.device_set),
-                      "max_param_diff": diff, "heldout": sharded.best_heldout.tolist(),
-                      "heldout_single": single.best_heldout.tolist(), "uneven": uneven}))
+                      "max_param_diff": diff, "heldout": sharded.selection_score.tolist(),
+                      "heldout_single": single.selection_score.tolist(), "uneven": uneven}))
 """)
 
 

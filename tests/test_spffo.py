@@ -144,7 +144,7 @@ def test_vmap_over_seeds_equals_separate_runs(small_ds, small_cfg):
         alone = spffo.fit(small_ds, small_cfg, seeds=(seed,), progress=False)
         for a, b in zip(jax.tree.leaves(joint.member(i)), jax.tree.leaves(alone.member(0))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-        np.testing.assert_allclose(joint.best_heldout[i], alone.best_heldout[0], rtol=1e-4)
+        np.testing.assert_allclose(joint.selection_score[i], alone.selection_score[0], rtol=1e-4)
     # Different seeds really are different runs.
     a, b = (jax.tree.leaves(joint.member(i))[0] for i in (0, 1))
     assert not np.allclose(np.asarray(a), np.asarray(b))
@@ -267,6 +267,8 @@ def test_config_rejects_bad_values():
         spffo.Config(restarts=1, num_options=0)
     with pytest.raises(ValueError, match="test_fraction"):
         spffo.Config(restarts=1, test_fraction=1.5)
+    with pytest.raises(ValueError, match="validation_fraction"):
+        spffo.Config(restarts=1, validation_fraction=0.0)
     with pytest.raises(ValueError, match="min_usage"):
         spffo.Config(restarts=1, num_options=4, min_usage=0.3)
 
@@ -386,11 +388,13 @@ def test_spffo_recovers_hidden_modes_on_held_out_trajectories(recovery_data, rec
 
 def test_spffo_beats_markov_bc_on_held_out_likelihood(recovery_data, recovery_fit):
     bc = spffo.fit(recovery_data, spffo.Config(restarts=1, num_options=1, max_epochs=600, seed=0), progress=False)
-    assert recovery_fit.best_heldout[0] > bc.best_heldout[0] + 0.5, (recovery_fit.best_heldout, bc.best_heldout)
-    test = recovery_data.subset(recovery_fit.test_indices)
-    # The reported held-out score is the per-step log-likelihood of the held-out trajectories.
-    ll = np.asarray(spffo.log_likelihood(recovery_fit, test))
-    np.testing.assert_allclose(ll.sum() / test.lengths.sum(), recovery_fit.best_heldout[0], rtol=1e-4)
+    assert recovery_fit.test_ll[0] > bc.test_ll[0] + 0.5, (recovery_fit.test_ll, bc.test_ll)
+    # The reported held-out and test scores are the per-step log-likelihoods of those splits.
+    for idx, reported in ((recovery_fit.validation_indices, recovery_fit.heldout_ll),
+                          (recovery_fit.test_indices, recovery_fit.test_ll)):
+        part = recovery_data.subset(idx)
+        ll = np.asarray(spffo.log_likelihood(recovery_fit, part))
+        np.testing.assert_allclose(ll.sum() / part.lengths.sum(), reported[0], rtol=1e-4)
 
 
 def test_train_window_trains_on_pieces_of_the_trajectories(small_ds, small_cfg):
@@ -404,7 +408,7 @@ def test_train_window_trains_on_pieces_of_the_trajectories(small_ds, small_cfg):
     short = spffo.fit(small_ds, dataclasses.replace(small_cfg, train_window=5), seeds=(0,), progress=False)
     assert not np.allclose(np.asarray(jax.tree.leaves(short.params)[0]), np.asarray(jax.tree.leaves(whole.params)[0]))
     # held-out scores are of whole trajectories either way
-    assert short.best_heldout.shape == whole.best_heldout.shape == (1,)
+    assert short.heldout_ll.shape == whole.heldout_ll.shape == short.test_ll.shape == (1,)
     with pytest.raises(ValueError, match="train_window"):
         spffo.Config(restarts=1, train_window=0)
 

@@ -450,7 +450,7 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     demos = D.Demonstrations.load(Path(stages.REPO_ROOT) / "data" / "demos" / "patrol.npz")
     test_idx = np.arange(demos.num_trajectories)[-8:]
     truth = stages.OPTION_LABELS["patrol"](demos)
-    result = types.SimpleNamespace(test_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))})
+    result = types.SimpleNamespace(report_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))})
 
     def method(has_options):
         def segment(res, ds, i):  # seed 0 segments any demos as their next target, seed 1 as one option

@@ -57,7 +57,7 @@ def test_figures_draw_measured_curves_only(tmp_path):
     epochs, returns = figures.load_eval(runs / "ant" / "spffo" / "a")
     assert epochs.tolist() == [10, 20, 30] and returns.shape == (3, 2) and returns[2, 1] == 60.0
     metrics = runs / "ant" / "spffo" / "a" / "metrics.jsonl"
-    metrics.write_text("".join(json.dumps({"epoch": e, "seed": s, "loss": float(e + s), "usage": [0.5], "heldout_ll": None}) + "\n"
+    metrics.write_text("".join(json.dumps({"epoch": e, "seed": s, "loss": float(e + s), "usage": [0.5], "selection_score": None}) + "\n"
                                for e in (1, 2) for s in (0, 1)))
     series = figures.load_metrics(runs / "ant" / "spffo" / "a")
     assert set(series) == {"loss"} and series["loss"][1].tolist() == [1.5, 2.5]  # mean over seeds

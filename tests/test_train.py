@@ -76,23 +76,25 @@ def test_outputs_and_summary(data_file, tmp_path):
     assert summary["method"] == "SPFFO K=3" and summary["restarts"] == 1 and summary["commit"]
     assert 0.0 <= summary["option_accuracy"]["mean"] <= 1.0
     row = json.loads(open(os.path.join(out, "metrics.jsonl")).readline())
-    for key in ("loss", "q", "log_likelihood", "usage", "multiplier/option_usage", "heldout_ll"):
+    for key in ("loss", "q", "log_likelihood", "usage", "multiplier/option_usage", "selection_score"):
         assert key in row, key
-    # load_model gives back the fitted model: its held-out likelihood is the one the run reported.
+    # load_model gives back the fitted model: its held-out and test likelihoods are those the run reported.
     from spffo_jax import spffo
     from spffo_jax.data import Demonstrations
     from spffo_jax.training import train
 
     model = train.load_model(out)
-    test = Demonstrations.load(data_file).subset(model.test_indices)
-    ll = float(np.sum(spffo.log_likelihood(model, test, 0)) / test.mask.sum())
-    np.testing.assert_allclose(ll, summary["heldout_log_likelihood_per_step"]["mean"], rtol=1e-4)
+    for idx, key in ((model.validation_indices, "heldout_log_likelihood_per_step"),
+                     (model.test_indices, "test_log_likelihood_per_step")):
+        part = Demonstrations.load(data_file).subset(idx)
+        ll = float(np.sum(spffo.log_likelihood(model, part, 0)) / part.mask.sum())
+        np.testing.assert_allclose(ll, summary[key]["mean"], rtol=1e-4)
     assert model.seeds == (4,) and model.cfg.num_options == 3 and model.act_dim == 2
     # experiments/option_diagnostics.py reads the same model; acting with the posterior's own
     # option is, by definition, each head's error on its own steps.
     from experiments import option_diagnostics
 
-    (diag,) = [option_diagnostics.diagnose(model, test, 0)]
+    (diag,) = [option_diagnostics.diagnose(model, part, 0)]  # the test demos
     assert 0.0 <= diag["filter_agreement"] <= 1.0 and diag["seed"] == 4
     np.testing.assert_allclose(diag["mse_smoothed_option"], diag["mse_on_option"], rtol=1e-9)
     assert option_diagnostics.main(["--run", str(tmp_path / "nothing")]) == 2

@@ -11,6 +11,7 @@ from spffo_jax import spffo
 from spffo_jax.data import Demonstrations, synthetic
 from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.spffo import warm_start
+from spffo_jax.training import split as splits
 
 
 def test_kmeans_finds_separated_clusters_up_to_their_names():
@@ -89,7 +90,7 @@ def test_fit_with_residual_clusters_warm_starts_from_the_training_trajectories_c
     cfg = spffo.Config(restarts=1, num_options=3, hidden_sizes=(16, 16), batch_size=4, max_epochs=4, eval_every=2,
                        patience=None, init="residual_clusters", label_warmup_steps=6)
     auto = spffo.fit(ds, cfg, progress=False)
-    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    train_idx = splits.of(ds, cfg).train
     labels = np.zeros(ds.mask.shape, np.int32)
     labels[train_idx] = warm_start.residual_clusters(ds.subset(train_idx), 3, seed=0)  # drawn with the training seed
     given = spffo.fit(ds, cfg, progress=False, init_labels=labels)
@@ -139,19 +140,19 @@ def test_default_init_warm_starts_restart_zero_only():
     auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
                      seeds=[0, 1], progress=False)
-    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    train_idx = splits.of(ds, cfg).train
     given = []
     for seed in (0, 1):  # each seed's own labels (drawn with it), given to a fit of that seed alone
         labels = np.zeros(ds.mask.shape, np.int32)
         labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, seed)
         given.append(spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
-                               seeds=[seed], progress=False, init_labels=labels).restart_heldout[0])
+                               seeds=[seed], progress=False, init_labels=labels).restart_scores[0])
     given = np.stack(given)
     # restart 1 of each seed trained as from a random start, restart 0 as from its labels
-    np.testing.assert_allclose(auto.restart_heldout[:, 1], rand.restart_heldout[:, 1], rtol=1e-6)
-    np.testing.assert_allclose(auto.restart_heldout[:, 0], given[:, 0], rtol=1e-6)
-    assert not np.allclose(auto.restart_heldout[:, 0], rand.restart_heldout[:, 0])
-    assert not np.allclose(given[:, 1], rand.restart_heldout[:, 1])
+    np.testing.assert_allclose(auto.restart_scores[:, 1], rand.restart_scores[:, 1], rtol=1e-6)
+    np.testing.assert_allclose(auto.restart_scores[:, 0], given[:, 0], rtol=1e-6)
+    assert not np.allclose(auto.restart_scores[:, 0], rand.restart_scores[:, 0])
+    assert not np.allclose(given[:, 1], rand.restart_scores[:, 1])
 
 
 def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
@@ -344,7 +345,7 @@ def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
                        patience=None, label_warmup_steps=100, split_seed=7)
     both = spffo.fit(ds, cfg, seeds=[4, 1], progress=False)
     assert sorted(drawn) == [1, 4]
-    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    train_idx = splits.of(ds, cfg).train
     for index, seed in enumerate((4, 1)):
         labels = np.zeros(ds.mask.shape, np.int32)
         labels[train_idx] = seed % 2

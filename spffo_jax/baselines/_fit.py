@@ -2,9 +2,11 @@
 the one host loop (spffo_jax/training/loop.py: chunks, held-out early stopping, restarts, checkpoints).
 
 Each baseline supplies its model's `init(key) -> params`, `loss(params, batch, key)` (per
-valid step; `key` is the step's own PRNG key) and `heldout(params) -> log-likelihood per valid
-step`; the training is SPFFO's (trajectory batches, Adam with gradient clipping), so the
-methods differ only there.
+valid step; `key` is the step's own PRNG key) and `log_likelihood(params, batch) -> its
+log-likelihood per valid step of a batch`, which scores the validation split (early stopping,
+restarts) and the returned parameters on the validation and test splits (training/result.py);
+the training is SPFFO's (trajectory batches, Adam with gradient clipping), so the methods
+differ only there.
 """
 
 from __future__ import annotations
@@ -20,13 +22,15 @@ from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import Normalizer
 from spffo_jax.training import loop
 from spffo_jax.training.result import FitResult, from_loop
+from spffo_jax.training.split import Split
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """The training fields every offline baseline shares: Table 3's optimiser (Adam, learning
-    rate 3e-4, batch of 64 trajectories, gradient clipping 1.0, at most 3000 epochs), held-out
-    early stopping, restarts and the split, as SPFFO's `Config`. Each baseline's Config extends it."""
+    rate 3e-4, batch of 64 trajectories, gradient clipping 1.0, at most 3000 epochs), early
+    stopping on the validation split, restarts and the three splits, as SPFFO's `Config`. Each
+    baseline's Config extends it."""
 
     hidden_sizes: tuple[int, ...] = (64, 64)  # the policy network
     learning_rate: float = 3e-4
@@ -35,7 +39,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     patience: int | None = 300
     eval_every: int = 10
-    restarts: int = 1  # as SPFFO's Config: independent initialisations per seed, the best held-out kept
+    restarts: int = 1  # as SPFFO's Config: independent initialisations per seed, the best-scored kept
+    validation_fraction: float = 0.2  # as SPFFO's Config (training/split.py)
     test_fraction: float = 0.2
     split_seed: int = 0
     train_window: int | None = None  # as SPFFO's Config: train on pieces of this many steps
@@ -90,14 +95,23 @@ def windowed(cfg, train):
     return Demonstrations(*(np.asarray(x) for x in train)).windows(cfg.train_window).to_jax()
 
 
-def fit(method: str, cfg, ds: Demonstrations, seeds: Sequence[int], train, init, loss, heldout,
-        normalizer: Normalizer, test_indices, *, desc: str, out_dir=None, resume: bool = False,
+def eval_batches(ds: Demonstrations, split: Split) -> tuple[DemoBatch, DemoBatch | None]:
+    """The validation and test demos as DemoBatches (None without a test split)."""
+    test = ds.subset(split.test).to_jax() if len(split.test) else None
+    return ds.subset(split.validation).to_jax(), test
+
+
+def fit(method: str, cfg, ds: Demonstrations, seeds: Sequence[int], train, init, loss, log_likelihood,
+        normalizer: Normalizer, split: Split, *, desc: str, out_dir=None, resume: bool = False,
         evaluate=None, evaluate_every: int | None = None, progress: bool = False, callback=None,
         log=None) -> FitResult:
-    """Train a loss-based baseline with the host loop and return its FitResult."""
-    out = loop.run(adam_learner(cfg, init, loss, heldout), windowed(cfg, train), loop.LoopConfig.of(cfg), seeds,
-                   out_dir=out_dir, resume=resume, progress=progress, desc=desc, evaluate=evaluate,
-                   evaluate_every=evaluate_every, callback=callback, log=log)
+    """Train a loss-based baseline with the host loop and return its FitResult: `log_likelihood`
+    of the validation split is the selection score."""
+    validation, test = eval_batches(ds, split)
+    out = loop.run(adam_learner(cfg, init, loss, lambda params: log_likelihood(params, validation)),
+                   windowed(cfg, train), loop.LoopConfig.of(cfg), seeds, out_dir=out_dir, resume=resume,
+                   progress=progress, desc=desc, evaluate=evaluate, evaluate_every=evaluate_every, callback=callback,
+                   log=log)
     return from_loop(out, method=method, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
-                     test_indices=test_indices)
+                     split=split, log_likelihood=log_likelihood, validation=validation, test=test)
 

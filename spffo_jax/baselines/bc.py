@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from spffo_jax.baselines import _fit
 from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.training import split as splits
 from spffo_jax.training.result import FitResult
 from spffo_jax.spffo.models import (
     LOG_STD_MAX,
@@ -54,15 +55,20 @@ def log_likelihood(model: GaussianPolicy, params, normalizer: Normalizer, batch:
     return jnp.sum(jnp.where(batch.mask, gaussian_log_prob(batch.act, mean, log_std), 0.0))
 
 
+def log_likelihood_per_step(model: GaussianPolicy, params, normalizer: Normalizer, batch: DemoBatch) -> jax.Array:
+    """log pi(a_t | s_t) per valid step of the batch: the held-out and test log-likelihood."""
+    return log_likelihood(model, params, normalizer, batch) / jnp.maximum(jnp.sum(batch.mask), 1)
+
+
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), **run) -> FitResult:
-    """Fit BC for every seed (and restart) at once, early stopping on held-out likelihood.
+    """Fit BC for every seed (and restart) at once, early stopping on the validation likelihood.
 
     `run`: the host loop's options (out_dir, resume, evaluate, evaluate_every, progress,
     callback; loop.run).
     """
     seeds = tuple(int(s) for s in seeds)
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
+    split = splits.of(ds, cfg)
+    train = ds.subset(split.train).to_jax()
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
 
@@ -71,11 +77,9 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         weighted = beta_weighted_log_prob(b.act, mean, log_std, cfg.nll_beta)
         return -jnp.sum(jnp.where(b.mask, weighted, 0.0)) / jnp.maximum(jnp.sum(b.mask), 1)
 
-    def heldout(params):
-        return log_likelihood(model, params, normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
-
     return _fit.fit("bc", cfg, ds, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss,
-                    heldout, normalizer, test_idx, desc="BC", **run)
+                    lambda params, batch: log_likelihood_per_step(model, params, normalizer, batch), normalizer,
+                    split, desc="BC", **run)
 
 
 def make_policy(result: FitResult):

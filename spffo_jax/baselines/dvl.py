@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
+from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood_per_step
 from spffo_jax.baselines.iswbc import UnionBatch, masked_mean, union_batch
 from spffo_jax.data import Demonstrations
 from spffo_jax.spffo.models import MLP, gaussian_log_prob
@@ -181,8 +181,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         raise ValueError(f"mixture_beta must be in (0, 1), got {cfg.mixture_beta}")
     if not 0.0 <= cfg.discount < 1.0:
         raise ValueError(f"discount must be in [0, 1), got {cfg.discount}")
-    train, test, normalizer, test_idx = union_batch(ds, supplementary, cfg.test_fraction, cfg.split_seed,
-                                                    cfg.early_end_is_terminal)
+    train, split, normalizer = union_batch(ds, supplementary, cfg, cfg.early_end_is_terminal)
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
     critics = Critics(cfg.critic_hidden_sizes)
 
@@ -194,10 +193,10 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         parts = recoil_losses(cfg, critics, model, normalizer, params, b)
         return parts["q"] + parts["v"] + parts["pi"]
 
-    def heldout(params):
-        return log_likelihood(model, params["pi"], normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
+    def per_step(params, batch):  # the policy's likelihood, BC's measure
+        return log_likelihood_per_step(model, params["pi"], normalizer, batch)
 
-    return _fit.fit("dvl", cfg, ds, seeds, train, init, loss, heldout, normalizer, test_idx, desc="ReCOIL",
+    return _fit.fit("dvl", cfg, ds, seeds, train, init, loss, per_step, normalizer, split, desc="ReCOIL",
                     evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 

@@ -75,8 +75,9 @@ Adapted for continuous control:
 * All networks see normalised observations (`Normalizer`, as the other baselines); subgoals
   are stored and compared in normalised units.
 
-Held-out score (`heldout`, used for early stopping and `best_heldout`): the log-likelihood per
-valid step of the held-out actions under pi_theta, on the detector's greedy segmentation
+Held-out score (`heldout_log_likelihood`: the selection score on the validation split, and the
+held-out and test log-likelihood of the result): the log-likelihood per valid step of a
+split's actions under pi_theta, on the detector's greedy segmentation
 (argmax j from each start), each segment's subgoal passed through the VQ-VAE as in training
 and at test time. Like the other baselines' numbers it scores actions only, but it is
 *conditional* on the detector's subgoals, which look at future states (through log2 K bits
@@ -107,6 +108,7 @@ from spffo_jax.baselines import _fit
 from spffo_jax.baselines.bc import GaussianPolicy
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.training import split as splits
 from spffo_jax.training.result import FitResult
 
 _NEG = -1e9  # masked logit: finite, so an all-masked row gives zeros, not NaN gradients
@@ -441,13 +443,13 @@ def heldout_log_likelihood(cfg: Config, model: HIPSNets, params, normalizer: Nor
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
         evaluate_every: int | None = None, progress: bool = False, **run) -> FitResult:
-    """Fit HIPS for every seed at once (seeds vmapped), early stopping on the held-out score.
+    """Fit HIPS for every seed at once (seeds vmapped), early stopping on the validation score.
 
     `evaluate(epoch, params)` as in `bc.fit`.
     """
     seeds = tuple(int(s) for s in seeds)
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
+    split = splits.of(ds, cfg)
+    train = ds.subset(split.train).to_jax()
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = _model(cfg, ds.obs_dim, ds.act_dim)
 
@@ -456,7 +458,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         return model.init(key, zeros, zeros)
 
     return _fit.fit("hips", cfg, ds, seeds, train, init, lambda p, b, key: training_loss(cfg, model, p, normalizer, b, key),
-                    lambda p: heldout_log_likelihood(cfg, model, p, normalizer, test), normalizer, test_idx,
+                    lambda p, batch: heldout_log_likelihood(cfg, model, p, normalizer, batch), normalizer, split,
                     desc="HIPS", evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 

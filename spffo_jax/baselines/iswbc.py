@@ -50,9 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from spffo_jax.baselines import _fit
-from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood
+from spffo_jax.baselines.bc import GaussianPolicy, log_likelihood_per_step
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer, gaussian_log_prob
+from spffo_jax.training import split as splits
 from spffo_jax.training.result import FitResult
 
 
@@ -99,19 +100,18 @@ def check_supplementary(ds: Demonstrations, supplementary) -> None:
                              f"{name} = {mine}; both must come from the same task")
 
 
-def union_batch(ds: Demonstrations, supplementary: Demonstrations, test_fraction: float, split_seed: int,
-                early_end_is_terminal: bool = True):
-    """(UnionBatch of the training data, held-out expert DemoBatch, Normalizer, test indices).
+def union_batch(ds: Demonstrations, supplementary: Demonstrations, cfg, early_end_is_terminal: bool = True):
+    """(UnionBatch of the training data, Split of the expert demos, Normalizer).
 
-    The held-out split is BC's (`ds.split_indices(test_fraction, split_seed)`, expert demos
-    only); every supplementary trajectory is training data. The normaliser is fitted on the
+    The validation and test splits are BC's (`split.of(ds, cfg)`, expert demos only); every
+    supplementary trajectory is training data. The normaliser is fitted on the
     union's valid training steps. `terminal` marks trajectories shorter than their own
     dataset's horizon when `early_end_is_terminal` (rollouts record steps up to and
     including the first done, so a short trajectory ended in a terminal state).
     """
     check_supplementary(ds, supplementary)
-    train_idx, test_idx = ds.split_indices(test_fraction, split_seed)
-    parts = [ds.subset(train_idx), supplementary]
+    split = splits.of(ds, cfg)
+    parts = [ds.subset(split.train), supplementary]
     horizon = max(p.horizon for p in parts)
 
     def pad(x):
@@ -129,7 +129,7 @@ def union_batch(ds: Demonstrations, supplementary: Demonstrations, test_fraction
     train = UnionBatch(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(mask), jnp.asarray(expert),
                        jnp.asarray(terminal), jnp.arange(len(expert), dtype=jnp.int32))
     normalizer = Normalizer.fit(obs, mask)
-    return train, ds.subset(test_idx).to_jax(), normalizer, test_idx
+    return train, split, normalizer
 
 
 def masked_mean(x: jax.Array, m: jax.Array) -> jax.Array:
@@ -201,7 +201,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     {"pi": policy, "disc": discriminator} with a leading seed axis.
     """
     seeds = tuple(int(s) for s in seeds)
-    train, test, normalizer, test_idx = union_batch(ds, supplementary, cfg.test_fraction, cfg.split_seed)
+    train, split, normalizer = union_batch(ds, supplementary, cfg)
     model = GaussianPolicy(ds.act_dim, tuple(cfg.hidden_sizes))
     disc = Discriminator(MLP(tuple(cfg.disc_hidden_sizes), 1))
     eps = cfg.weight_eps
@@ -229,10 +229,10 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         bc_loss = -masked_mean(w * gaussian_log_prob(b.act, mean, log_std), m)
         return disc_loss + cfg.grad_penalty * gp + bc_loss
 
-    def heldout(params):
-        return log_likelihood(model, params["pi"], normalizer, test) / jnp.maximum(jnp.sum(test.mask), 1)
+    def per_step(params, batch):  # the policy's likelihood, BC's measure
+        return log_likelihood_per_step(model, params["pi"], normalizer, batch)
 
-    return _fit.fit("iswbc", cfg, ds, seeds, train, init, loss, heldout, normalizer, test_idx, desc="ISW-BC",
+    return _fit.fit("iswbc", cfg, ds, seeds, train, init, loss, per_step, normalizer, split, desc="ISW-BC",
                     evaluate=evaluate, evaluate_every=evaluate_every, progress=progress, **run)
 
 

@@ -88,8 +88,8 @@ The rollout, GAE, option-PPO update and running statistics (steps 1, 5 and 6) li
 option_ppo.py; this module holds the discriminator, the E-step, the iteration and the fit.
 
 Use: `fit(ds, cfg, seeds, env=envs.make(task), evaluate=..., evaluate_every=..., progress=...)`.
-The expert tuples come from the training split (ds.split_indices(test_fraction, split_seed),
-SPFFO's); the held-out split gives the reported log-likelihood. The fitted params of each
+The expert tuples come from the training split (training/split.py, SPFFO's); the validation
+and test splits give the reported log-likelihoods. The fitted params of each
 seed are {"policy", "critic", "disc", "obs_rms"} (leading seed axis): the final ones, as
 GAIL has no held-out criterion to select by. The policy normalises observations with its
 own running statistics `obs_rms`, so `make_policy` needs only a result's cfg and act_dim.
@@ -113,7 +113,7 @@ from spffo_jax.baselines import _fit
 from spffo_jax.baselines.option_ppo import EnvCarry, Networks, RunningStats, adam, ppo_batch, ppo_update, rollout
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer
-from spffo_jax.training import loop
+from spffo_jax.training import loop, split as splits
 from spffo_jax.training.result import FitResult, from_loop
 
 
@@ -124,7 +124,7 @@ class Config(_fit.TrainConfig):
     Shared fields mean: max_epochs = training iterations (the reference's epochs),
     eval_every = iterations per compiled chunk, hidden_sizes = pi_H, pi_L and the critic,
     learning_rate = PPO's (and H-BC's), batch_size = PPO and discriminator minibatch (and
-    H-BC's trajectory batch); grad_clip, test_fraction, split_seed are H-BC's (SPFFO's).
+    H-BC's trajectory batch); grad_clip and the splits' fields are H-BC's (SPFFO's).
     patience is accepted and unused: GAIL has no held-out measure to stop on, and the
     final parameters are returned.
     """
@@ -180,7 +180,8 @@ def _spffo_config(cfg: Config, max_epochs: int = 1) -> spffo.Config:
     return spffo.Config(restarts=1, num_options=cfg.num_options, hidden_sizes=tuple(cfg.hidden_sizes),
                         learning_rate=cfg.learning_rate, batch_size=cfg.batch_size, max_epochs=max_epochs,
                         grad_clip=cfg.grad_clip, patience=None, eval_every=min(10, max_epochs),
-                        test_fraction=cfg.test_fraction, split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
+                        validation_fraction=cfg.validation_fraction, test_fraction=cfg.test_fraction,
+                        split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
 
 
 # --------------------------------------------------------------------------- networks
@@ -357,7 +358,7 @@ def initial_policy(cfg: Config, ds: Demonstrations, seeds: Sequence[int] = (0,),
     model = spffo.make_model(_spffo_config(cfg), ds.act_dim)
     params = jax.vmap(lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))))(
         jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
-    train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+    train = ds.subset(splits.of(ds, cfg).train)
     return params, Normalizer.fit(train.obs, train.mask)
 
 
@@ -388,34 +389,35 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         raise ValueError(f"seeds must be distinct, got {seeds}")
     if cfg.restarts != 1:
         raise ValueError(f"Option-GAIL starts each seed from its H-BC fit, so restarts must be 1, got {cfg.restarts}")
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train = ds.subset(train_idx)
+    split = splits.of(ds, cfg)
+    train = ds.subset(split.train)
     t0 = time.time()
     policy_params, normalizer = initial_policy(cfg, ds, seeds, progress)
     obs_rms = RunningStats.from_normalizer(normalizer, int(train.mask.sum()))
     expert = _demo_batch(train)
-    test = _demo_batch(ds.subset(test_idx))
+    validation = _demo_batch(ds.subset(split.validation))
+    test = _demo_batch(ds.subset(split.test)) if len(split.test) else None
     episode_length = cfg.episode_length or ds.horizon
     nets = networks(cfg, ds.act_dim)
     iteration = make_iteration(cfg, env, expert, episode_length)
     learner = loop.Learner(
         init=lambda key, policy: init_state(cfg, env, nets, policy, obs_rms, ds.obs_dim, ds.act_dim, key),
         step=lambda state, _batch, key: iteration(state, key),
-        score=lambda state: _heldout_one(cfg, state.params, test),
+        score=lambda state: _log_likelihood_per_step(cfg, state.params, validation),
         params=lambda state: state.params)
     out = loop.run(learner, None, loop.LoopConfig.of(cfg, batch_size=None, patience=None, select_best=False), seeds,
                    progress=progress, desc="Option-GAIL", evaluate=evaluate, evaluate_every=evaluate_every,
                    callback=callback, init_inputs=policy_params, show=("disc_loss", "d_policy", "env_return"), **run)
     result = from_loop(out, method="option_gail", cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim,
-                       act_dim=ds.act_dim, test_indices=test_idx)
+                       act_dim=ds.act_dim, split=split, validation=validation, test=test,
+                       log_likelihood=lambda params, batch: _log_likelihood_per_step(cfg, params, batch))
     return result._replace(wall_time_s=time.time() - t0)  # the H-BC pretraining included
 
 
-def _heldout_one(cfg: Config, params, test: DemoBatch) -> Array:
-    """log p(a | s) per valid step of the held-out demos under one seed's policy (SPFFO's
-    marginal likelihood, the measure every method reports)."""
-    ll = spffo.marginal_log_likelihood(_spffo_config(cfg), params["policy"], params["obs_rms"], test)
-    return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+def _log_likelihood_per_step(cfg: Config, params, batch: DemoBatch) -> Array:
+    """log p(a | s) per valid step of `batch` under one seed's policy (SPFFO's marginal
+    likelihood, the measure every method reports)."""
+    return spffo.log_likelihood_per_step(_spffo_config(cfg), params["policy"], params["obs_rms"], batch)
 
 
 # --------------------------------------------------------------------------- using a fit

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
 from spffo_jax.data import DemoBatch, Demonstrations
+from spffo_jax.training import split as splits
 from spffo_jax.training.result import FitResult
 from spffo_jax.spffo.models import (
     LOG_STD_MAX,
@@ -146,10 +147,10 @@ def option_marginals(post: inference.Posterior, num_options: int) -> jax.Array:
 
 def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,), evaluate=None,
         evaluate_every: int | None = None, progress: bool = False, **run) -> FitResult:
-    """EM for every seed at once (seeds vmapped), early stopping on held-out likelihood."""
+    """EM for every seed at once (seeds vmapped), early stopping on the validation likelihood."""
     seeds = tuple(int(s) for s in seeds)
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train, test = ds.subset(train_idx).to_jax(), ds.subset(test_idx).to_jax()
+    split = splits.of(ds, cfg)
+    train = ds.subset(split.train).to_jax()
     normalizer = Normalizer.fit(train.obs, train.mask)
     model = _model(cfg, ds.act_dim)
 
@@ -163,13 +164,13 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
         q = jax.vmap(expected_log_likelihood)(chain, post)
         return -jnp.sum(q) / jnp.maximum(jnp.sum(b.mask), 1)
 
-    def heldout(params):
-        chain = chains(cfg, params, normalizer, test)
-        ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, test.mask)
-        return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+    def per_step(params, batch):
+        chain = chains(cfg, params, normalizer, batch)
+        ll = jax.vmap(inference.log_likelihood)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+        return jnp.sum(ll) / jnp.maximum(jnp.sum(batch.mask), 1)
 
     return _fit.fit("pffo", cfg, ds, seeds, train, lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))), loss,
-                    heldout, normalizer, test_idx, desc="PFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
+                    per_step, normalizer, split, desc="PFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
                     progress=progress, **run)
 
 

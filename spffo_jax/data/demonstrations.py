@@ -194,16 +194,40 @@ class Demonstrations:
         """Sorted (train, test) trajectory indices of a random disjoint split, deterministic given seed.
 
         The test set has round(test_fraction * N) trajectories, clipped to [1, N - 1]
-        so both parts are non-empty; needs N >= 2 and 0 < test_fraction < 1.
+        so both parts are non-empty; needs N >= 2 and 0 < test_fraction < 1. It is
+        `fit_splits` without a test split: (train, validation) of fit_splits(test_fraction, 0, seed).
         """
-        n = self.num_trajectories
         if not 0.0 < float(test_fraction) < 1.0:
             raise DataError(f"split: test_fraction must be in (0, 1), got {test_fraction}")
-        if n < 2:
-            raise DataError(f"split: need at least 2 trajectories for a train/test split, have {n}")
-        n_test = int(np.clip(round(float(test_fraction) * n), 1, n - 1))
+        train, held_out, _ = self.fit_splits(test_fraction, 0.0, seed)
+        return train, held_out
+
+    def fit_splits(self, validation_fraction: float, test_fraction: float,
+                   seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sorted (train, validation, test) trajectory indices of a random disjoint split,
+        deterministic given seed: what a fit trains on, what early stopping and the choice
+        among restarts score, and what no selection sees (its reported test log-likelihood).
+
+        Of one permutation, the first round(test_fraction * N) trajectories are the test split
+        (none when test_fraction = 0, else clipped to [1, N - 2]), the next
+        round(validation_fraction * N) the validation split (clipped to leave one for
+        training), the rest the training split: the test split does not move with the
+        validation fraction, and without one the validation split is the two-way split's.
+        """
+        n = self.num_trajectories
+        vf, tf = float(validation_fraction), float(test_fraction)
+        if not (0.0 < vf < 1.0 and 0.0 <= tf < 1.0 and vf + tf < 1.0):
+            raise DataError(f"split: need 0 < validation_fraction, 0 <= test_fraction and their sum < 1, "
+                            f"got {validation_fraction} and {test_fraction}")
+        need = 3 if tf > 0 else 2
+        if n < need:
+            parts = "train/validation/test splits (test_fraction 0 holds no test split out)" if tf > 0 else \
+                "a train/validation split"
+            raise DataError(f"split: need at least {need} trajectories for {parts}, have {n}")
+        n_test = int(np.clip(round(tf * n), 1, n - 2)) if tf > 0 else 0
+        n_val = int(np.clip(round(vf * n), 1, n - n_test - 1))
         perm = np.random.default_rng(seed).permutation(n)
-        return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+        return np.sort(perm[n_test + n_val:]), np.sort(perm[n_test:n_test + n_val]), np.sort(perm[:n_test])
 
     def split(self, test_fraction: float, seed: int) -> tuple["Demonstrations", "Demonstrations"]:
         """(train, test) datasets of `split_indices`; each keeps the original trajectory order

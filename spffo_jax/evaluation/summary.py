@@ -1,9 +1,13 @@
 """The one summary.json schema of a fit, whichever method or command made it.
 
-`fit_summary(method, result, ds)` holds what the fit itself says: held-out likelihood, option
-recovery against the hidden mode (where the data has one and the method has options), the
-restarts, epochs and timings, and the provenance (commit, machine, date). The experiment
-adds its evaluation (returns, scores, fidelity, gait) to the same dict.
+`fit_summary(method, result, ds)` holds what the fit itself says: the log-likelihood per step
+on the validation split (`heldout_log_likelihood_per_step`: the demos that selected the
+parameters) and on the test split (`test_log_likelihood_per_step`: demos no selection saw),
+the score the selection maximised (`selection_score`; the dwell prior's penalised one where it
+differs), option recovery against the hidden mode (where the data has one and the method has
+options; on the test split), the splits' sizes, the restarts, epochs and timings, and the
+provenance (commit, machine, date). The experiment adds its evaluation (returns, scores,
+fidelity, gait) to the same dict.
 """
 
 from __future__ import annotations
@@ -49,10 +53,11 @@ def provenance(run_dir=None) -> dict:
 
 
 def option_scores(method, result: FitResult, ds: Demonstrations) -> list[dict] | None:
-    """Option recovery of each seed on the held-out trajectories, or None (no mode or no options)."""
+    """Option recovery of each seed on the test trajectories (the validation ones without a test
+    split: FitResult.report_indices), or None (no mode or no options)."""
     if ds.mode is None:
         return None
-    test = ds.subset(result.test_indices)
+    test = ds.subset(result.report_indices)
     scores = []
     for i in range(len(result.seeds)):
         labels = method.segment(result, test, i)
@@ -62,16 +67,28 @@ def option_scores(method, result: FitResult, ds: Demonstrations) -> list[dict] |
     return scores
 
 
+def _number(x) -> float | None:
+    """A float for JSON, None for NaN (no such measurement: a fit without a test split)."""
+    return None if np.isnan(x) else float(x)
+
+
+def _over_seeds_or_none(values) -> dict | None:
+    values = np.asarray(values, float)
+    return None if np.isnan(values).all() else over_seeds(values)
+
+
 def fit_summary(method, result: FitResult, ds: Demonstrations, run_dir=None) -> dict:
     cfg = result.cfg
     per_seed = []
     recovery = option_scores(method, result, ds)
     for i, seed in enumerate(result.seeds):
         row = {"seed": int(seed), "best_epoch": int(result.best_epoch[i]),
-               "heldout_log_likelihood_per_step": float(result.best_heldout[i])}
-        if result.restart_heldout is not None:
+               "heldout_log_likelihood_per_step": _number(result.heldout_ll[i]),
+               "test_log_likelihood_per_step": _number(result.test_ll[i]),
+               "selection_score": _number(result.selection_score[i])}
+        if result.restart_scores is not None:
             row["chosen_restart"] = int(result.chosen_restart[i])
-            row["restart_heldout_log_likelihood_per_step"] = [float(v) for v in result.restart_heldout[i]]
+            row["restart_selection_scores"] = [_number(v) for v in result.restart_scores[i]]
         if recovery is not None:
             row["option_accuracy"], row["option_nmi"] = recovery[i]["accuracy"], recovery[i]["nmi"]
         per_seed.append(row)
@@ -83,10 +100,15 @@ def fit_summary(method, result: FitResult, ds: Demonstrations, run_dir=None) -> 
         "restarts": result.num_restarts,
         "seeds": [int(s) for s in result.seeds],
         "per_seed": per_seed,
-        "heldout_log_likelihood_per_step": over_seeds(result.best_heldout),
+        "heldout_log_likelihood_per_step": _over_seeds_or_none(result.heldout_ll),
+        "test_log_likelihood_per_step": _over_seeds_or_none(result.test_ll),
+        "selection_score": _over_seeds_or_none(result.selection_score),
+        "splits": {"train": ds.num_trajectories - len(result.validation_indices) - len(result.test_indices),
+                   "validation": len(result.validation_indices), "test": len(result.test_indices)},
         "option_accuracy": None if recovery is None else over_seeds([r["accuracy"] for r in recovery]),
         "option_nmi": None if recovery is None else over_seeds([r["nmi"] for r in recovery]),
-        "option_decoder": "Viterbi path of the held-out demos (option recovery)" if recovery is not None else None,
+        "option_decoder": (f"Viterbi path of the {'test' if len(result.test_indices) else 'validation'} demos "
+                           "(option recovery)") if recovery is not None else None,
         "epochs_run": int(result.epochs_run),
         "resumed_from_epoch": int(result.resumed_from),
         "best_epoch": [int(e) for e in result.best_epoch],

@@ -20,11 +20,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Mapping
 
-import numpy as np
 
 from spffo_jax.data import Demonstrations
 from spffo_jax.spffo.models import Normalizer
-from spffo_jax.training.result import FitResult
+from spffo_jax.training import split as splits
+from spffo_jax.training.result import FitResult, without_params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,17 +70,15 @@ class Method:
 
     def spec(self, ds: Demonstrations, cfg, supplementary: Demonstrations | None = None) -> FitResult:
         """What the policies need before the fit: its normaliser is the one fit computes."""
-        test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
+        split = splits.of(ds, cfg)
         if self.supplementary:  # normalised with the statistics of both datasets' training trajectories
             from spffo_jax.baselines import iswbc
 
-            normalizer = iswbc.union_batch(ds, supplementary, cfg.test_fraction, cfg.split_seed)[2]
+            normalizer = iswbc.union_batch(ds, supplementary, cfg)[2]
         else:
-            train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+            train = ds.subset(split.train)
             normalizer = Normalizer.fit(train.obs, train.mask)
-        zeros = np.zeros(0)
-        return FitResult(method=self.key, cfg=cfg, seeds=(), params=None, normalizer=normalizer, obs_dim=ds.obs_dim,
-                         act_dim=ds.act_dim, test_indices=test_idx, best_heldout=zeros, best_epoch=zeros)
+        return without_params(self.key, cfg, normalizer, ds.obs_dim, ds.act_dim, split)
 
     def fit(self, ds: Demonstrations, cfg, seeds, *, supplementary: Demonstrations | None = None, env=None,
             **run) -> FitResult:

@@ -52,7 +52,9 @@ def load_eval(run: Path) -> tuple[np.ndarray, np.ndarray] | None:
 # fresh checkout would otherwise lose every cell whose run lives elsewhere.
 CELLS_FILE = "table2_cells.json"
 CELL_METRICS = {"return": "return_deterministic", "normalized_score": "normalized_score_deterministic",
-                "option_accuracy": "option_accuracy", "heldout_ll": "heldout_log_likelihood_per_step"}
+                "option_accuracy": "option_accuracy", "heldout_ll": "heldout_log_likelihood_per_step",
+                # on demos no selection saw; runs made before the test split have none
+                "test_ll": "test_log_likelihood_per_step"}
 
 
 #: How the evaluation picks an option, for cells whose summary does not say (runs made since
@@ -115,9 +117,10 @@ def _seeds_measured(fid: dict, key: str) -> int | None:
 
 
 def _fidelity_record(cell: dict) -> dict:
-    """A cell's fidelity numbers with the run, held-out score and return they go with."""
+    """A cell's fidelity numbers with the run, held-out and test scores and return they go with."""
     return {**{k: cell.get(k) for k in ("run", "seeds", "episodes", "device", "commit", "source")},
-            "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "return": cell.get("return")}
+            "fidelity": cell["fidelity"], "heldout_ll": cell.get("heldout_ll"), "test_ll": cell.get("test_ll"),
+            "return": cell.get("return")}
 
 
 def fidelity_source(cell: dict) -> dict | None:

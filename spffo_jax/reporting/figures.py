@@ -115,7 +115,7 @@ def fig3(cells: dict, spffo_run: Path | None, path: Path, title: str = "Biped: t
     ax_r.set(title="return (deterministic policy)", xlabel="epoch")
     if spffo_run is not None:
         metrics = load_metrics(spffo_run)
-        for key, label in (("log_likelihood", "train (expected complete-data)"), ("heldout_ll", "held-out")):
+        for key, label in (("log_likelihood", "train (expected complete-data)"), ("selection_score", "validation (selection score)")):
             if key in metrics:
                 ax_l.plot(*metrics[key], label=label)
         for key in sorted(k for k in metrics if k.startswith("violation/")):

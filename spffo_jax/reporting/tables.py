@@ -118,7 +118,8 @@ FIDELITY_COLUMNS = {"speed_wasserstein": "forward speed W1 (m/s)", "time_near_co
 
 def fidelity_detail(cells: dict) -> list[str]:
     """One table per task with fidelity: every distance fidelity.report measured, the return and
-    the held-out log-likelihood per step of the same run, and where the numbers come from."""
+    the held-out (validation) and test log-likelihood per step of the same run, and where the
+    numbers come from."""
     lines = []
     for task in TASKS:
         rows = [(c["method"], fidelity_source(c)) for c in cells.values() if c["task"] == task]
@@ -128,11 +129,13 @@ def fidelity_detail(cells: dict) -> list[str]:
         keys = [k for k in FIDELITY_COLUMNS if any(k in src["fidelity"] for _, src in rows)]
         keys += sorted({k for _, src in rows for k in src["fidelity"]} - set(keys))
         lines += [f"### {task}", "", "| method | " + " | ".join(FIDELITY_COLUMNS.get(k, k) for k in keys)
-                  + " | held-out log-lik. per step | return | run |", "|---" * (len(keys) + 4) + "|"]
+                  + " | held-out log-lik. per step | test log-lik. per step | return | run |",
+                  "|---" * (len(keys) + 5) + "|"]
         for m, src in rows:
             facts = f"`{src['run']}`, {src['seeds']} seeds x {src['episodes']} episodes, {src['device']}"
             lines.append(f"| {m} | " + " | ".join(_fid_cell(_fid_stat(src, k)) for k in keys)
-                         + f" | {_cell(src.get('heldout_ll'), 2)} | {_cell(src.get('return'))} | {facts} |")
+                         + f" | {_cell(src.get('heldout_ll'), 2)} | {_cell(src.get('test_ll'), 2)}"
+                         f" | {_cell(src.get('return'))} | {facts} |")
         lines.append("")
     return lines or ["No run has measured fidelity yet.", ""]
 
@@ -178,16 +181,19 @@ def main(argv=None) -> int:
           f"`{CELLS_FILE}`, so a cell survives on a machine that lacks its run). Empty: not run yet.", "",
           *ret_lines, "",
           "## Normalised score (R - R_random) / (R_expert - R_random)", "", *score_lines, "",
-          "## Option recovery: accuracy against the hidden mode (held-out demos)", "", *acc_lines, "",
+          "## Option recovery: accuracy against the hidden mode (test demos; validation demos for runs made "
+          "before the test split)", "", *acc_lines, "",
           "## Fidelity to the demonstrations (lower is closer; spffo_jax/evaluation/fidelity.py)", "",
           "What the return cannot see: how the closed-loop behaviour's distribution matches the demos'. "
           "Speed-command tasks: 1-D Wasserstein distance between the forward-speed distributions (m/s); "
           "staged tasks: between the rest-dwell distributions (steps); the biped: between the gait-phase "
           "durations (steps). Mean ± std over seeds; empty where the run predates the metric.", "", *fid_lines, "",
           "### Fidelity in detail", "",
-          "Every distance of `fidelity.report` per task, with the held-out log-likelihood per step and the "
-          "return of the same run. Where Table 2's cell comes from a larger run that predates the metric, "
-          "these numbers come from the smaller run named here.", "", *fidelity_detail(cells),
+          "Every distance of `fidelity.report` per task, with the log-likelihood per step on the validation "
+          "split (held-out: it chose the epoch and restart) and on the test split (demos no selection saw; "
+          "empty for runs made before the test split) and the return of the same run. Where Table 2's cell "
+          "comes from a larger run that predates the metric, these numbers come from the smaller run named "
+          "here.", "", *fidelity_detail(cells),
           "## Runs", "", *(sources or ["- none yet"])]
     (out / "table2.md").write_text("\n".join(md) + "\n")
     with open(out / "table2.csv", "w", newline="") as f:

@@ -14,7 +14,8 @@ _EXPORTS = frozenset({
     "METHOD", "fit", "normalizer_for", "spec",
     # re-exported by api.py: the train step's public names (objective.py)
     "LABELS_THROUGHOUT", "Batch", "Config", "TrainState", "constraint_set", "e_step", "expected_log_likelihood",
-    "heads", "heldout_score", "init_state", "label_posterior", "learner", "make_batch", "make_model",
+    "heads", "heldout_score", "init_state", "label_posterior", "learner", "log_likelihood_per_step", "make_batch",
+    "make_model",
     "make_train_chunk", "make_train_step", "marginal_log_likelihood", "potentials", "with_features",
     # policy.py
     "PolicyCarry", "choose_option", "initial_carry", "log_likelihood", "make_policy", "posterior", "segment",

@@ -8,8 +8,8 @@ The method's public face. Its pieces live where the data flows:
     policy.py          posteriors, segmentations and the hierarchical policy of a fitted model
 
 `fit` composes them: the demos' training split (cut into pieces with `train_window`) is the
-data, the train step the learner, the held-out split the score that early stopping and the
-choice among restarts use.
+data, the train step the learner, the validation split the score that early stopping and the
+choice among restarts use; the test split is left to the report (training/split.py).
 
     result = spffo.fit(ds, spffo.Config(num_options=4), seeds=[0, 1, 2])
 """
@@ -39,6 +39,7 @@ from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public 
     init_state,
     label_posterior,
     learner,
+    log_likelihood_per_step,
     make_batch,
     make_model,
     make_train_chunk,
@@ -56,15 +57,15 @@ from spffo_jax.spffo.policy import (  # noqa: F401
     posterior,
     segment,
 )
-from spffo_jax.training import loop
-from spffo_jax.training.result import FitResult, from_loop
+from spffo_jax.training import loop, split as splits
+from spffo_jax.training.result import FitResult, from_loop, without_params
 
 METHOD = "spffo"
 
 
 def normalizer_for(ds: Demonstrations, cfg: Config) -> Normalizer:
     """The observation normaliser a fit of `ds` uses: statistics of its training split."""
-    train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+    train = ds.subset(splits.of(ds, cfg).train)
     return Normalizer.fit(train.obs, train.mask)
 
 
@@ -98,7 +99,8 @@ def fit(
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     say = log or (print if progress else (lambda _msg: None))
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
+    split = splits.of(ds, cfg)
+    train_idx = split.train
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
     # Given labels start every restart of every seed; Config.init's start restart 0 of each seed,
@@ -113,15 +115,17 @@ def fit(
     labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
-    test = make_batch(ds, test_idx)
+    validation = make_batch(ds, split.validation)
+    test = make_batch(ds, split.test) if len(split.test) else None
     normalizer = Normalizer.fit(train_ds.obs, train_ds.mask)
     shape_batch = jax.tree.map(lambda x: x[:2, :1], train)
-    out = loop.run(learner(cfg, train_ds, shape_batch, test, normalizer), train,
+    out = loop.run(learner(cfg, train_ds, shape_batch, validation, normalizer), train,
                    loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds, out_dir=out_dir, resume=resume,
                    progress=progress, desc="SPFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
                    callback=callback, devices=devices, log=log, init_inputs=label_sets, restart_inputs=warm)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
-                     test_indices=test_idx)
+                     split=split, validation=validation, test=test,
+                     log_likelihood=lambda params, batch: log_likelihood_per_step(cfg, params, normalizer, batch))
 
 
 def _scatter(ds: Demonstrations, idx, labels_of_subset) -> np.ndarray:
@@ -151,8 +155,4 @@ def spec(ds: Demonstrations, cfg: Config) -> FitResult:
     """A FitResult without parameters: what `make_policy` needs (config, normaliser, sizes)
     before a fit exists, e.g. to compile evaluation rollouts that take the parameters as input.
     Its normaliser is the one `fit` computes from the same data and config."""
-    test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
-    zeros = np.zeros(0)
-    return FitResult(method=METHOD, cfg=cfg, seeds=(), params=None, normalizer=normalizer_for(ds, cfg),
-                     obs_dim=ds.obs_dim, act_dim=ds.act_dim, test_indices=test_idx, best_heldout=zeros,
-                     best_epoch=zeros)
+    return without_params(METHOD, cfg, normalizer_for(ds, cfg), ds.obs_dim, ds.act_dim, splits.of(ds, cfg))

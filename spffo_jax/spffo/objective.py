@@ -30,7 +30,7 @@ from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import constraints as cons, warm_start
 from spffo_jax.spffo.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy,
                                     beta_weighted_log_prob, chain_potentials)
-from spffo_jax.training import loop
+from spffo_jax.training import loop, split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,11 +47,15 @@ class Config:
     seed: int = 0
     eval_every: int = 10  # epochs per compiled chunk; held-out evaluation and early stopping between chunks
     # Initialisations per seed, one vmap axis with the seeds; each seed keeps the one with the best
-    # held-out log-likelihood. EM falls into bad optima on some inits (3 of 16 on the 3-goal point
+    # validation score (heldout_score). EM falls into bad optima on some inits (3 of 16 on the 3-goal point
     # problem, recovery 0.54-0.62 against 1.0), which the held-out score ranks last every time;
     # 4 restarts cost 2.5x one fit on the 2-core CPU (results/restarts.md).
     restarts: int = 4
-    test_fraction: float = 0.2  # held-out trajectories for early stopping and reporting
+    # The demos split three ways (training/split.py): training, validation (early stopping and the
+    # choice among restarts score it) and test (nothing of the fit sees it: the reported test
+    # log-likelihood and option recovery). 60/20/20 by default; test_fraction = 0 holds none out.
+    validation_fraction: float = 0.2
+    test_fraction: float = 0.2
     split_seed: int = 0  # the split is shared by all training seeds, so they are comparable
     min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
     usage_step_size: float = 5.0  # dual step size of the usage constraint
@@ -95,7 +99,7 @@ class Config:
     nll_beta: float = 0.0
     # Mean steps an option of the posterior lasts, at least (constraints.min_option_dwell): a
     # prior on how often the hidden variable changes. None leaves EM free to switch. With it,
-    # the held-out score that early stopping and the restarts use is penalised for switching
+    # the validation score that early stopping and the restarts use is penalised for switching
     # more often than that (heldout_score), and init="piece_mixture" sorts D-step pieces.
     min_dwell: float | None = None
     # A floor on every pi_L head's std, in action units; None keeps models.LOG_STD_MIN (e^-5).
@@ -118,7 +122,7 @@ class Config:
             "grad_clip": self.grad_clip > 0,
             "eval_every": self.eval_every >= 1,
             "restarts": self.restarts >= 1,
-            "test_fraction": 0.0 < self.test_fraction < 1.0,
+            **split.fractions_ok(self),
             "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
             "patience": self.patience is None or self.patience >= 1,
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
@@ -261,6 +265,11 @@ def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: 
 DWELL_PENALTY, DWELL_SLACK = 10.0, 2.0
 
 
+def log_likelihood_per_step(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
+    """log p(a | s) per valid step of `batch`: the held-out and test log-likelihood reported."""
+    return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / jnp.maximum(jnp.sum(batch.mask), 1)
+
+
 def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
     """What early stopping and the choice among restarts rank fits by (higher is better): the
     log-likelihood per valid step of `batch`, minus, with cfg.min_dwell = D, DWELL_PENALTY x
@@ -273,9 +282,9 @@ def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> 
     switches three times as often as the prior allows, by 70 for motion phases (D r ~ 9 on cue).
     The slack keeps a fit that holds the prior in training but a little less on held-out
     trials from being stopped early for it (at slack 1 the cue fits stopped at epoch 410-580)."""
-    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
     if cfg.min_dwell is None:  # the forward pass alone
-        return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / num_valid
+        return log_likelihood_per_step(cfg, params, normalizer, batch)
+    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
     post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
     ll = jnp.sum(post.log_likelihood) / num_valid
     rate = cons.switch_rate(jnp.exp(post.log_xi), batch.mask)
@@ -415,10 +424,10 @@ def make_train_chunk(cfg: Config, num_train: int, num_epochs: int):
 
 
 def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Batch | None = None,
-            test: Batch | None = None, normalizer: Normalizer | None = None) -> loop.Learner:
+            validation: Batch | None = None, normalizer: Normalizer | None = None) -> loop.Learner:
     """SPFFO for the host loop: init from `train_ds` (shapes, and the normaliser unless given;
-    `shape_batch` sizes the multipliers), the train step, and the held-out log-likelihood per
-    valid step of `test`. A learner for `make_train_chunk` alone needs none of them."""
+    `shape_batch` sizes the multipliers), the train step, and `heldout_score` of the `validation`
+    batch. A learner for `make_train_chunk` alone needs none of them."""
     step = _train_step_fn(cfg)
 
     def init(key, inputs=(0, True)):  # (label set, warm): loop.run's per-seed and per-restart inputs
@@ -426,7 +435,7 @@ def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Ba
         return init_state(cfg, train_ds, key, shape_batch, normalizer, warm, label_set)
 
     def score(state: TrainState):
-        return heldout_score(cfg, state.params, state.normalizer, test)
+        return heldout_score(cfg, state.params, state.normalizer, validation)
 
     return loop.Learner(init=init, step=lambda state, batch, key: step(state, batch), score=score,
                         params=lambda state: state.params)

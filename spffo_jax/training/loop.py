@@ -4,7 +4,9 @@ A learner is four pure functions (`Learner`):
 
     init(key) -> state                          one member's train state (any pytree)
     step(state, batch, key) -> (state, metrics) one update on a batch of trajectories
-    score(state) -> scalar                      held-out log-likelihood per valid step (higher is better)
+    score(state) -> scalar                      selection score on the validation split (higher is
+                                                better): the log-likelihood per valid step, or
+                                                what a method ranks fits by (spffo.heldout_score)
     params(state) -> pytree                     what is kept, selected and returned (the policy's parameters)
 
 `run` trains every member at once: the members are the seeds times `restarts` independent
@@ -14,15 +16,16 @@ batches (`batch_size`; remainder dropped, so every step has a full batch) under 
 a learner without data (an online one) takes one step per epoch with `batch=None`. A chunk
 is `eval_every` epochs, also under `lax.scan`. Every step gets its own PRNG key.
 
-Between chunks the host only: scores every member on held-out data, keeps each member's
+Between chunks the host only: scores every member on the validation split, keeps each member's
 best parameters (early stopping after `patience` epochs without improvement, once every
 member is stale), writes `metrics.jsonl` (one row per epoch and member), orbax checkpoints
 (`resume=True` continues from the last one and reaches the same parameters as an
 uninterrupted run, also with a larger budget: chunks end on multiples of `eval_every`
 counted from epoch 0, and a budget's end off that grid is scored for that run's result
 only), shows progress, and calls `evaluate` (e.g. env rollouts). At the end,
-each seed keeps the restart with the best held-out score: EM has bad local optima, and the
-held-out likelihood ranks them (results/recovery.md).
+each seed keeps the restart with the best score: EM has bad local optima, and the held-out
+likelihood ranks them (results/recovery.md). The score is `selection_score` in metrics.jsonl
+and the result; a fit's test split, which it never sees, is for reporting (training/split.py).
 """
 
 from __future__ import annotations
@@ -54,11 +57,11 @@ class LoopConfig:
     """How long and how a learner trains; every method's Config has these fields (`of`)."""
 
     max_epochs: int = 3000  # Table 3
-    eval_every: int = 10  # epochs per compiled chunk; held-out scoring and early stopping between chunks
-    patience: int | None = 300  # epochs without a held-out improvement; None never stops early
+    eval_every: int = 10  # epochs per compiled chunk; validation scoring and early stopping between chunks
+    patience: int | None = 300  # epochs without a validation improvement; None never stops early
     batch_size: int | None = 64  # trajectories per step (Table 3); None: the step sees no data batch
-    restarts: int = 1  # independent initialisations per seed; the best held-out one is kept
-    select_best: bool = True  # return each member's best held-out parameters (False: the final ones)
+    restarts: int = 1  # independent initialisations per seed; the best-scored one is kept
+    select_best: bool = True  # return each member's best-scored parameters (False: the final ones)
     checkpoint_every: int | None = None  # epochs between checkpoints (default: every chunk)
 
     def __post_init__(self):
@@ -84,11 +87,11 @@ class LoopResult(NamedTuple):
 
     seeds: tuple[int, ...]
     params: Any  # [S, ...] the chosen restart's best (or final) parameters
-    best_heldout: np.ndarray  # [S]
+    best_score: np.ndarray  # [S] the chosen restart's best selection score
     best_epoch: np.ndarray  # [S]
     chosen_restart: np.ndarray  # [S]
-    restart_heldout: np.ndarray  # [S, R] best held-out score of every restart
-    history: dict  # name -> float [epochs, S * R]; heldout_ll is NaN between chunk ends
+    restart_scores: np.ndarray  # [S, R] best selection score of every restart
+    history: dict  # name -> float [epochs, S * R]; selection_score is NaN between chunk ends
     epochs_run: int
     resumed_from: int
     wall_time_s: float
@@ -182,7 +185,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     `evaluate(epoch, params [S, ...])` runs every `evaluate_every` epochs (default every chunk)
     and after the last chunk, on each seed's leading restart; it returns floats for the
     progress bar. `callback(epoch, summary)` runs after every chunk, `summary` holding every
-    scalar metric of the chunk's last epoch averaged over members, `heldout_ll` and the last
+    scalar metric of the chunk's last epoch averaged over members, `selection_score` and the last
     evaluation; the bar shows the `show` metrics of it. With `out_dir`: metrics.jsonl and
     checkpoints/; `resume=True` continues from the last checkpoint there. `init_inputs`: a
     pytree with a leading [S] axis, seed s's entry given to init of each of its restarts
@@ -281,7 +284,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         summary.update(last_eval)
         if bar is not None:
             bar.update(n)
-            bar.set_postfix({k: summary[k] for k in (*show, "heldout_ll", *last_eval) if k in summary})
+            bar.set_postfix({k: summary[k] for k in (*show, "selection_score", *last_eval) if k in summary})
         if callback is not None:
             callback(epoch, summary)
     if ckpt is not None:
@@ -317,7 +320,7 @@ def _final(loop: dict, score, params_of, eval_every: int) -> dict:
 
 
 def leading_params(loop: dict, params_of, num_seeds: int, restarts: int):
-    """[S, ...] current parameters of each seed's restart with the best held-out score so far."""
+    """[S, ...] current parameters of each seed's restart with the best selection score so far."""
     current = params_of(loop["state"])
     lead = np.argmax(np.asarray(loop["best_ll"]).reshape(num_seeds, restarts), axis=1)
     idx = np.arange(num_seeds) * restarts + lead
@@ -331,15 +334,15 @@ def _result(loop, params_of, seeds, restarts, select_best, history, epoch, start
     else:  # the final parameters, scored once more
         params = params_of(loop["state"])
         members = num_seeds * restarts
-        best_ll = (np.asarray(history["heldout_ll"][-members:], float) if "heldout_ll" in history
+        best_ll = (np.asarray(history["selection_score"][-members:], float) if "selection_score" in history
                    else np.full(members, np.nan))
         best_epoch = np.full(num_seeds * restarts, epoch)
     by_seed = best_ll.reshape(num_seeds, restarts)
     chosen = np.argmax(np.where(np.isnan(by_seed), -np.inf, by_seed), axis=1)
     idx = np.arange(num_seeds) * restarts + chosen
     hist = {k: np.asarray(v, dtype=float).reshape(-1, num_seeds * restarts) for k, v in history.items()}
-    return LoopResult(seeds=seeds, params=jax.tree.map(lambda x: x[idx], params), best_heldout=best_ll[idx],
-                      best_epoch=best_epoch[idx], chosen_restart=chosen, restart_heldout=by_seed, history=hist,
+    return LoopResult(seeds=seeds, params=jax.tree.map(lambda x: x[idx], params), best_score=best_ll[idx],
+                      best_epoch=best_epoch[idx], chosen_restart=chosen, restart_scores=by_seed, history=hist,
                       epochs_run=epoch, resumed_from=start_epoch, wall_time_s=wall, compile_time_s=compile_s,
                       devices=devices)
 
@@ -380,10 +383,10 @@ def _status(bar, say, message: str) -> None:
         say(message)
 
 
-def _metric_rows(metrics: dict, heldout_ll, first_epoch: int, seeds, restarts: int) -> list[dict]:
+def _metric_rows(metrics: dict, scores, first_epoch: int, seeds, restarts: int) -> list[dict]:
     """One JSON row per (epoch, member). Vector metrics (usage, multipliers) become lists."""
     metrics = jax.device_get(metrics)
-    heldout_ll = np.asarray(heldout_ll)
+    scores = np.asarray(scores)
     num_epochs = next(iter(metrics.values())).shape[1] if metrics else 1
     rows = []
     for e in range(num_epochs):
@@ -392,8 +395,8 @@ def _metric_rows(metrics: dict, heldout_ll, first_epoch: int, seeds, restarts: i
             for name, value in metrics.items():
                 v = np.asarray(value[m, e])
                 row[name] = v.tolist() if v.ndim else float(v)
-            # Held-out scores are measured at the end of each chunk only.
-            row["heldout_ll"] = float(heldout_ll[m]) if e == num_epochs - 1 else None
+            # Selection scores are measured at the end of each chunk only.
+            row["selection_score"] = float(scores[m]) if e == num_epochs - 1 else None
             rows.append(row)
     return rows
 

@@ -2,8 +2,8 @@
 
     python -m spffo_jax.training.train --data FILE --options K --seeds 0 1 2 --max-epochs N --out DIR
 
-Writes to DIR: config.json, metrics.jsonl (one row per seed and epoch: loss, Q, train and
-held-out log-likelihood, multipliers, option usage), checkpoints/ (orbax; --resume continues
+Writes to DIR: config.json, metrics.jsonl (one row per seed and epoch: loss, Q, train
+log-likelihood and validation selection score, multipliers, option usage), checkpoints/ (orbax; --resume continues
 a killed run), model.msgpack (best parameters per seed and the normaliser), summary.json,
 curves.png and, where the data has a hidden mode, options.png. Bad input exits with
 code 2, a one-line message and no output written.
@@ -27,6 +27,7 @@ from spffo_jax.evaluation import summary as summary_lib
 from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.pipeline import methods
 from spffo_jax.spffo import warm_start
+from spffo_jax.training import split as splits
 
 _DEFAULTS = spffo.Config()
 
@@ -39,7 +40,8 @@ class Args:
     out: str = cli.arg(help="output directory", metavar="DIR", required=True)
     options: int = cli.arg(_DEFAULTS.num_options, help="number of options K")
     seeds: tuple[int, ...] = cli.arg((_DEFAULTS.seed,), help="training seeds, fitted at once (a vmap axis)")
-    restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best held-out one")
+    restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best-scored one "
+                                                     "on the validation split")
     init: str = cli.arg(_DEFAULTS.init, help="where restart 0 starts EM (the others start at random): "
                                              "linear_hmm (a switching linear regression's options), "
                                              "residual_clusters, piece_mixture (one option per piece of "
@@ -53,7 +55,10 @@ class Args:
     patience: int = cli.arg(_DEFAULTS.patience, help="early-stopping patience in epochs (0: off)")
     eval_every: int = cli.arg(_DEFAULTS.eval_every, help="epochs per compiled chunk")
     checkpoint_every: int | None = cli.arg(help="epochs between checkpoints (default: every chunk)")
-    test_fraction: float = cli.arg(_DEFAULTS.test_fraction, help="held-out fraction of the trajectories")
+    validation_fraction: float = cli.arg(_DEFAULTS.validation_fraction,
+                                         help="fraction of the trajectories early stopping and the restart choice score")
+    test_fraction: float = cli.arg(_DEFAULTS.test_fraction, help="fraction of the trajectories held out from the whole "
+                                                                 "fit, for the test log-likelihood (0: none)")
     min_usage: float = cli.arg(_DEFAULTS.min_usage, help="option-usage constraint epsilon")
     no_usage_constraint: bool = cli.arg(False, help="switch the option-usage constraint off")
     min_dwell: float | None = cli.arg(help="dwell prior: the posterior's options last at least this many steps "
@@ -84,6 +89,7 @@ def config_from_args(args: Args) -> spffo.Config:
         eval_every=args.eval_every,
         restarts=args.restarts,
         init=args.init,
+        validation_fraction=args.validation_fraction,
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
         min_dwell=args.min_dwell,
@@ -103,8 +109,8 @@ def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
 
 
 def plot_curves(result: spffo.FitResult, path: str) -> None:
-    """Train and held-out log-likelihood per step over epochs, one line per seed and restart
-    (the restart each seed keeps drawn solid, the others thin)."""
+    """Train log-likelihood and validation selection score per step over epochs, one line per
+    seed and restart (the restart each seed keeps drawn solid, the others thin)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,7 +119,7 @@ def plot_curves(result: spffo.FitResult, path: str) -> None:
     restarts = result.num_restarts
     chosen = result.chosen_restart if result.chosen_restart is not None else np.zeros(len(result.seeds), int)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    for name, ax in zip(("log_likelihood", "heldout_ll"), axes):
+    for name, ax in zip(("log_likelihood", "selection_score"), axes):
         values = np.asarray(result.history[name]).reshape(-1, len(result.seeds) * restarts)
         epochs = np.arange(1, values.shape[0] + 1)
         for m in range(values.shape[1]):
@@ -121,10 +127,10 @@ def plot_curves(result: spffo.FitResult, path: str) -> None:
             ok = np.isfinite(values[:, m])
             kept = r == chosen[s]
             label = f"seed {result.seeds[s]}" + (f" restart {r}" if restarts > 1 else "") if kept or restarts < 4 else None
-            ax.plot(epochs[ok], values[ok, m], marker="." if name == "heldout_ll" else None, markersize=3,
+            ax.plot(epochs[ok], values[ok, m], marker="." if name == "selection_score" else None, markersize=3,
                     lw=1.4 if kept else 0.5, alpha=1.0 if kept else 0.5, color=f"C{s % 10}", label=label)
         ax.set_xlabel("epoch")
-        ax.set_title("train log-likelihood / step" if name == "log_likelihood" else "held-out log-likelihood / step")
+        ax.set_title("train log-likelihood / step" if name == "log_likelihood" else "validation selection score / step")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     extra = f", {restarts} restarts per seed (kept: solid)" if restarts > 1 else ""
@@ -141,7 +147,7 @@ def plot_options(result: spffo.FitResult, ds: Demonstrations, path: str, num_tra
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    test = ds.subset(result.test_indices)
+    test = ds.subset(result.report_indices)
     pred = np.asarray(spffo.segment(result, test, 0))
     mapping = option_recovery(pred, test.mode, test.mask)["mapping"]
     pred, modes, masks = pred[:num_trajectories], test.mode[:num_trajectories], test.mask[:num_trajectories]
@@ -157,7 +163,8 @@ def plot_options(result: spffo.FitResult, ds: Demonstrations, path: str, num_tra
         ax.set_xlim(0, length)
         ax.set_ylim(0, 2)
     axes[-1, 0].set_xlabel("t")
-    fig.suptitle(f"SPFFO K={result.cfg.num_options}: Viterbi options (matched) vs the hidden mode, held-out trajectories")
+    fig.suptitle(f"SPFFO K={result.cfg.num_options}: Viterbi options (matched) vs the hidden mode, "
+                 f"{'test' if len(result.test_indices) else 'validation'} trajectories")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -176,19 +183,25 @@ def save_model(result: spffo.FitResult, path: str) -> None:
 def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
     """The fitted model of a run directory (config.json and model.msgpack, as written by this
     CLI or by spffo_jax.pipeline.experiment): every seed's best parameters and the normaliser, for
-    make_policy, posterior, segment and log_likelihood. History and timings are not restored;
-    test_indices are the split the run held out (recomputed from its config and data)."""
+    make_policy, posterior, segment and log_likelihood. History, scores and timings are not
+    restored; validation_indices and test_indices are the run's splits (recomputed from its
+    config and data; empty where the data cannot be read)."""
     import dataclasses
 
     from flax import serialization
 
     from spffo_jax.spffo.models import Normalizer
+    from spffo_jax.training.result import without_params
 
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
     fields = {f.name for f in dataclasses.fields(spffo.Config)}
     raw = {k: v for k, v in saved["config"].items() if k in fields and k != "task_constraints"}
     raw["hidden_sizes"] = tuple(raw["hidden_sizes"])
+    if "validation_fraction" not in saved["config"]:
+        # Made before the test split (see results/README.md): its one held-out split is
+        # today's validation split without a test split, the same trajectories.
+        raw.update(validation_fraction=raw.get("test_fraction", 0.2), test_fraction=0.0)
     cfg = spffo.Config(**raw)  # the constraints shaped the fit; using it needs none
     with open(os.path.join(run_dir, "model.msgpack"), "rb") as f:
         blob = serialization.msgpack_restore(f.read())
@@ -198,17 +211,15 @@ def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
     last = sorted(low, key=lambda name: int(name.split("_")[-1]))[-1]
     act_dim = low[last]["kernel"].shape[-1] // (2 * cfg.num_options)
     seeds = tuple(saved.get("seeds", [cfg.seed]))
-    test_indices = np.array([], int)
+    split = splits.Split(*(np.array([], int),) * 3)
     data = saved.get("data", "")
     if data.startswith("minari:") or os.path.exists(data.split("?")[0]):
         try:
-            test_indices = datasets.load_any(data).split_indices(cfg.test_fraction, cfg.split_seed)[1]
+            split = splits.of(datasets.load_any(data), cfg)
         except (DataError, ImportError):
             pass  # the data moved or its reader is not installed: the model is usable without the split
-    zeros = np.zeros(len(seeds))
-    return spffo.FitResult(method="spffo", cfg=cfg, seeds=seeds, params=params, normalizer=normalizer,
-                           obs_dim=int(normalizer.mean.shape[-1]), act_dim=int(act_dim), test_indices=test_indices,
-                           best_heldout=zeros, best_epoch=zeros.astype(int))
+    return without_params("spffo", cfg, normalizer, normalizer.mean.shape[-1], act_dim, split, seeds)._replace(
+        params=params)
 
 
 def main(argv=None) -> int:
@@ -226,8 +237,10 @@ def main(argv=None) -> int:
         return _fail(str(e))
     except ImportError as e:  # a Minari or HDF5 dataset without the optional extra
         return _fail(str(e))
-    if ds.num_trajectories < 2:
-        return _fail(f"{args.data}: needs at least 2 trajectories (one is held out), found {ds.num_trajectories}")
+    try:
+        splits.of(ds, cfg)  # enough trajectories for the training, validation and test splits
+    except DataError as e:
+        return _fail(f"{args.data}: {e}")
     ckpt_dir = os.path.join(args.out, "checkpoints")
     if not args.resume and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
         return _fail(f"{args.out} already holds a run: pass --resume to continue it, or choose another --out")
@@ -263,8 +276,10 @@ def main(argv=None) -> int:
         plot_options(result, ds, os.path.join(args.out, "options.png"))
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
-    ll = summary["heldout_log_likelihood_per_step"]
+    ll, test = summary["heldout_log_likelihood_per_step"], summary["test_log_likelihood_per_step"]
     line = f"SPFFO K={cfg.num_options}, {len(args.seeds)} seed(s): held-out log-lik/step {ll['mean']:.3f} ± {ll['std']:.3f}"
+    if test is not None:
+        line += f", test {test['mean']:.3f} ± {test['std']:.3f}"
     if summary["option_accuracy"] is not None:
         acc = summary["option_accuracy"]
         line += f", option accuracy {acc['mean']:.3f} ± {acc['std']:.3f}"
