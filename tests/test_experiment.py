@@ -243,3 +243,29 @@ def test_the_biped_pipeline_with_constraints_and_gait_report(tmp_path):
     assert config["config"]["train_window"] == experiment.BIPED_TRAIN_WINDOW == 100  # likewise
     metrics = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert {"multiplier/contact", "violation/torque"} <= set(metrics[0])
+
+
+def test_experiment_reads_hdf5_and_minari_demos(demos, tmp_path, monkeypatch):
+    """--data takes what `spffo train` takes (datasets.load_any): a D4RL-style HDF5 file (with
+    ?mode= naming its hidden-mode field) and a local Minari dataset, not only our .npz."""
+    from spffo_jax import cli
+
+    ds = D.Demonstrations.load(demos)
+
+    def resolved(spec):
+        args = cli.parse(experiment.Args, COMMON + ["--data", spec, "--out", str(tmp_path / "never")])
+        return experiment.resolve(args)
+
+    path = tmp_path / "demos.hdf5"
+    ds.to_hdf5(path)
+    plan = resolved(f"{path}?mode=mode")
+    np.testing.assert_allclose(plan.ds.act[plan.ds.mask], ds.act[ds.mask], rtol=1e-6)
+    np.testing.assert_array_equal(plan.ds.mode[plan.ds.mask], ds.mode[ds.mask])
+    assert plan.settings["data"] == f"{path}?mode=mode"
+    pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ds.to_minari("toy/patrol-v0", author="tests", author_email="tests@example.org", code_permalink="n/a")
+    plan = resolved("minari:toy/patrol-v0")
+    np.testing.assert_allclose(plan.ds.act[plan.ds.mask], ds.act[ds.mask], rtol=1e-6)
+    assert plan.settings["data"] == "minari:toy/patrol-v0"
+    assert not (tmp_path / "never").exists()  # resolving writes nothing
