@@ -101,6 +101,12 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"{text!r} is not on or off")
 
 
+def fail(message: str) -> int:
+    """Bad input, told the commands' one way: one `error:` line on stderr; returns exit status 2."""
+    print(f"error: {message}", file=sys.stderr)
+    return 2
+
+
 class UsageExit(Exception):
     """argparse refused the arguments (it has printed why); `code` is its exit status."""
 

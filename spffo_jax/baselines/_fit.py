@@ -20,7 +20,7 @@ import optax
 
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import Normalizer
-from spffo_jax.training import loop
+from spffo_jax.training import checks as training_checks, loop
 from spffo_jax.training.result import FitResult, from_loop
 from spffo_jax.training.split import Split
 
@@ -45,6 +45,9 @@ class TrainConfig:
     split_seed: int = 0
     train_window: int | None = None  # as SPFFO's Config: train on pieces of this many steps
 
+    def __post_init__(self):
+        training_checks.require(self, training_checks.shared(self))
+
 
 @dataclasses.dataclass(frozen=True)
 class WeightedNLLConfig(TrainConfig):
@@ -56,6 +59,7 @@ class WeightedNLLConfig(TrainConfig):
     nll_beta: float = 0.0
 
     def __post_init__(self):
+        super().__post_init__()
         if not 0.0 <= self.nll_beta <= 1.0:
             raise ValueError(f"Config: invalid nll_beta={self.nll_beta!r} (need 0 <= nll_beta <= 1)")
 

@@ -130,6 +130,8 @@ class Config(_fit.TrainConfig):
     reach_tolerance: float = 0.1  # ours: RMS distance, normalised units, at which a subgoal counts as reached
 
     def __post_init__(self):
+        super().__post_init__()
+
         def need(ok, field, what):
             if not ok:
                 raise ValueError(f"hips.Config.{field} {what}, got {getattr(self, field)!r}")

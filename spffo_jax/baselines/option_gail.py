@@ -113,7 +113,7 @@ from spffo_jax.baselines import _fit
 from spffo_jax.baselines.option_ppo import EnvCarry, Networks, RunningStats, adam, ppo_batch, ppo_update, rollout
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer
-from spffo_jax.training import loop, split as splits
+from spffo_jax.training import checks as training_checks, loop, split as splits
 from spffo_jax.training.result import FitResult, from_loop
 
 
@@ -152,23 +152,19 @@ class Config(_fit.TrainConfig):
 
     def __post_init__(self):
         checks = {
-            "num_options": self.num_options >= 1,
+            **training_checks.shared(self),
             "num_envs": self.num_envs >= 1,
             "rollout_length": self.rollout_length >= 1,
             "batch_size": 1 <= self.batch_size <= self.num_envs * self.rollout_length,
             "episode_length": self.episode_length is None or self.episode_length >= 1,
             "pretrain_epochs": self.pretrain_epochs >= 0,
-            "max_epochs": self.max_epochs >= 1,
-            "eval_every": self.eval_every >= 1,
             "disc_passes": self.disc_passes >= 1,
             "disc_steps_per_batch": self.disc_steps_per_batch >= 1,
             "ppo_epochs": self.ppo_epochs >= 1,
             "gamma": 0.0 <= self.gamma <= 1.0,
             "gae_lambda": 0.0 <= self.gae_lambda <= 1.0,
         }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"option_gail.Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+        training_checks.require(self, checks, "option_gail.Config")
 
     @property
     def num_samples(self) -> int:
@@ -384,9 +380,7 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     objective is not the likelihood); `history` has every metric per iteration and seed.
     """
     check_env(ds, env)
-    seeds = tuple(int(s) for s in seeds)
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct, got {seeds}")
+    seeds = loop.check_seeds(seeds)  # before the H-BC pretraining, which would fit them first
     if cfg.restarts != 1:
         raise ValueError(f"Option-GAIL starts each seed from its H-BC fit, so restarts must be 1, got {cfg.restarts}")
     split = splits.of(ds, cfg)

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from spffo_jax import cli
-from spffo_jax.data import DataError, Demonstrations
+from spffo_jax.data import DataError, Demonstrations, datasets
 from spffo_jax.evaluation import fidelity, rollouts, summary as summary_lib
 from spffo_jax.pipeline import methods
 
@@ -53,8 +53,11 @@ def _tasks():
 class Args:
     task: str = cli.arg(help="the task (envs.make)", choices=_tasks(), required=True)
     method: str = cli.arg("spffo", help="the learner", choices=tuple(methods.METHODS))
-    data: str | None = cli.arg(help="demonstrations (default data/demos/<task>.npz)", metavar="FILE")
-    supplementary: str | None = cli.arg(help="imperfect demos for ISW-BC and DVL (default data/demos/<task>_supp.npz)",
+    data: str | None = cli.arg(help="demonstrations: a spffo-jax .npz, minari:<id> (a local Minari dataset) or a "
+                                    "D4RL-style .hdf5, ?mode=<info key> naming a Minari/HDF5 hidden-mode field "
+                                    "(default data/demos/<task>.npz)", metavar="SPEC")
+    supplementary: str | None = cli.arg(help="imperfect demos for ISW-BC and DVL, as --data (default "
+                                             "<task>_supp.npz beside the demos)",
                                         metavar="FILE")
     out: str | None = cli.arg(help="run directory (default runs/<task>/<method>[-k<K>]/<timestamp>)", metavar="DIR")
     options: int = cli.arg(methods.DEFAULT_OPTIONS, help="number of options K (methods with options)")
@@ -65,7 +68,7 @@ class Args:
     eval_every: int = cli.arg(10, help="epochs per compiled chunk (held-out likelihood between chunks)")
     eval_every_epochs: int | None = cli.arg(help="epochs between env evaluations (default 500 on CPU, 100 on GPU)")
     eval_episodes: int | None = cli.arg(help="episodes per seed (default 8 on CPU, 256 on GPU)")
-    episode_length: int | None = cli.arg(help="evaluation horizon (default: the dataset's)")
+    episode_length: int | None = cli.arg(help="evaluation horizon, steps >= 1 (default: the dataset's)")
     gait_episodes: int | None = cli.arg(help="biped: episodes per seed of the gait report (default 16 on CPU, "
                                              "64 on GPU; 0 skips it)")
     baseline_config: str | None = cli.arg(help="JSON of Config fields of the method, e.g. '{\"num_envs\": 64}'",
@@ -96,7 +99,7 @@ class Plan:
     method: methods.Method
     cfg: object
     ds: Demonstrations
-    data: Path
+    data: str  # the demos' --data spec
     supplementary: Demonstrations | None
     card: dict
     out: Path
@@ -187,25 +190,29 @@ def resolve(args: Args) -> Plan:
     import envs
 
     method = methods.get(args.method)
-    data = Path(args.data or REPO_ROOT / "data" / "demos" / f"{args.task}.npz")
-    try:
-        ds = Demonstrations.load(data)
-    except DataError as e:
-        hint = (f"make it with `make demos TASKS={args.task}`" if args.task in _tasks() else "")
-        raise UsageError(f"{e}" + (f" ({hint})" if hint and not args.data else "")) from None
+    demos_dir = REPO_ROOT / "data" / "demos"
+    data = args.data or str(demos_dir / f"{args.task}.npz")
+    data = data if data.startswith("minari:") else str(Path(data))  # a path as config.json has always held it
+    hint = f"make it with `make demos TASKS={args.task}`" if args.task in _tasks() and not args.data else ""
+    ds = _load(data, hint)
     if ds.meta.get("task") not in (None, args.task):
         raise UsageError(f"{data} holds demos of {ds.meta['task']!r}, not {args.task!r}")
-    card_path = data.with_name(f"{args.task}.json")
+    # The card and the imperfect demos sit beside a local file (the shipped demos' folder for Minari).
+    beside = demos_dir if data.startswith("minari:") else Path(data.split("?")[0]).parent
+    card_path = beside / f"{args.task}.json"
     card = json.loads(card_path.read_text()) if card_path.exists() else {}
     supplementary = None
     if method.supplementary:
-        supp_path = Path(args.supplementary or data.with_name(f"{args.task}_supp.npz"))
-        try:
-            supplementary = Demonstrations.load(supp_path)
-        except DataError as e:
-            raise UsageError(f"{e} ({method.label} needs imperfect demos: make them with "
-                             f"`python experiments/make_supplementary.py --tasks {args.task}`)") from None
+        supplementary = _load(args.supplementary or str(beside / f"{args.task}_supp.npz"),
+                              f"{method.label} needs imperfect demos: make them with "
+                              f"`python experiments/make_supplementary.py --tasks {args.task}`")
     cfg = method_config(method, args)
+    if args.episode_length is not None and args.episode_length < 1:
+        raise UsageError(f"--episode-length must be a number of steps >= 1, got {args.episode_length}")
+    try:  # what the fit would refuse (seeds, splits, options, the warm start), before anything is written
+        method.check(ds, cfg, args.seeds)
+    except ValueError as e:
+        raise UsageError(f"{data}: {e}") from None
     eval_every_epochs = args.eval_every_epochs or default_eval_every_epochs()
     if eval_every_epochs < 1 or (args.eval_episodes is not None and args.eval_episodes < 1):
         raise UsageError("--eval-every-epochs and --eval-episodes must be positive")
@@ -214,16 +221,26 @@ def resolve(args: Args) -> Plan:
         raise UsageError(f"{data}: obs/act dims {ds.obs_dim}/{ds.act_dim} do not match the {args.task} env's "
                          f"{env.observation_size}/{env.action_size}")
     episodes = args.eval_episodes or default_eval_episodes()
-    horizon = args.episode_length or ds.horizon
+    horizon = ds.horizon if args.episode_length is None else args.episode_length
     num_options = getattr(cfg, "num_options", None)
     out = Path(args.out or REPO_ROOT / "runs" / args.task / method.run_dir(num_options)
                / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     settings = {"method": method.key, "config": config_json(cfg), "seeds": list(args.seeds), "task": args.task,
-                "data": str(data), "eval_episodes": episodes, "eval_every_epochs": eval_every_epochs,
+                "data": data, "eval_episodes": episodes, "eval_every_epochs": eval_every_epochs,
                 "horizon": horizon}
     _check_run_dir(out, args.resume, settings)
     return Plan(args, method, cfg, ds, data, supplementary, card, out, env, episodes, horizon, eval_every_epochs,
                 settings)
+
+
+def _load(spec: str, hint: str = "") -> Demonstrations:
+    """datasets.load_any(spec), its errors (and a missing Minari/HDF5 reader) one UsageError line."""
+    try:
+        return datasets.load_any(spec)
+    except DataError as e:
+        raise UsageError(f"{e}" + (f" ({hint})" if hint else "")) from None
+    except ImportError as e:
+        raise UsageError(str(e)) from None
 
 
 def _check_run_dir(out: Path, resume: bool, settings: dict) -> None:
@@ -383,8 +400,7 @@ def main(argv=None) -> int:
     try:
         plan = resolve(args)
     except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(str(e))
     start = time.time()
     plan.out.mkdir(parents=True, exist_ok=True)
     config_path = plan.out / "config.json"

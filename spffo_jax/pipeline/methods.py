@@ -21,9 +21,9 @@ import dataclasses
 from typing import Any, Callable, Mapping
 
 
-from spffo_jax.data import Demonstrations
+from spffo_jax.data import DataError, Demonstrations
 from spffo_jax.spffo.models import Normalizer
-from spffo_jax.training import split as splits
+from spffo_jax.training import loop, split as splits
 from spffo_jax.training.result import FitResult, without_params
 
 
@@ -67,6 +67,22 @@ class Method:
             return cls(**{**fields, **self.fixed})
         except (TypeError, ValueError) as e:
             raise ValueError(f"{self.label} config: {e}") from None
+
+    def check(self, ds: Demonstrations, cfg, seeds) -> None:
+        """ValueError (one line) where a fit of `ds` with `cfg` and `seeds` would fail: what the
+        commands check before they write anything, rather than let the fit fail after."""
+        loop.check_seeds(seeds)
+        try:
+            split = splits.of(ds, cfg)
+        except DataError as e:
+            raise ValueError(str(e)) from None
+        if self.has_options:
+            steps = int(ds.mask[split.train].sum())
+            if cfg.num_options > steps:  # the warm starts' k-means needs a step per option, at least
+                raise ValueError(f"{cfg.num_options} options, more than the {steps} valid steps of the training split")
+        own = getattr(self._module(), "check", None)  # the method's own (spffo.check)
+        if own is not None:
+            own(ds, cfg)
 
     def spec(self, ds: Demonstrations, cfg, supplementary: Demonstrations | None = None) -> FitResult:
         """What the policies need before the fit: its normaliser is the one fit computes."""

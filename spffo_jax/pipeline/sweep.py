@@ -49,14 +49,16 @@ class Args:
 
 
 def plan(args: Args, extra: list[str]) -> list[tuple[str, str, int, list[str]]]:
-    """[(task, method, K, experiment argv)] in order."""
+    """[(task, method, K, experiment argv)] in order; ValueError (one line) for a sweep that cannot run."""
     data = Path(args.data_dir)
     if args.all:
         tasks = [t for t in _tasks() if (data / f"{t}.npz").exists()]
+        if not tasks:  # else a sweep of nothing would pass for a finished one
+            raise ValueError(f"no <task>.npz demos in {data} for --all (make demos, or give --data-dir)")
         chosen = list(methods.METHODS)
     else:
         if args.task is None:
-            raise SystemExit("spffo sweep: give --task (or --all)")
+            raise ValueError("give --task (or --all)")
         tasks, chosen = [args.task], [m.strip() for m in args.methods.split(",") if m.strip()]
         for m in chosen:
             methods.get(m)  # an unknown method fails here, before any run
@@ -70,7 +72,7 @@ def plan(args: Args, extra: list[str]) -> list[tuple[str, str, int, list[str]]]:
             if method.supplementary and not (data / f"{task}_supp.npz").exists():
                 if args.all:
                     continue  # ISW-BC and DVL only where their imperfect demos exist
-                raise SystemExit(f"spffo sweep: {method.label} needs {data / f'{task}_supp.npz'} "
+                raise ValueError(f"{method.label} needs {data / f'{task}_supp.npz'} "
                                  f"(python experiments/make_supplementary.py --tasks {task})")
             run_dir = Path(args.runs) / task / method.run_dir(k) / f"sweep-{args.seeds}seeds"
             argv = ["--task", task, "--method", key, "--data", str(data / f"{task}.npz"), "--options", str(k),
@@ -88,7 +90,10 @@ def main(argv=None) -> int:
         args = cli.parse(Args, own, prog="spffo sweep", description=__doc__.split("\n\n")[0])
     except cli.UsageExit as e:
         return e.code
-    jobs = plan(args, extra)
+    try:
+        jobs = plan(args, extra)
+    except ValueError as e:
+        return cli.fail(str(e))
     from spffo_jax.pipeline import experiment
 
     for i, (task, key, k, run_argv) in enumerate(jobs, 1):

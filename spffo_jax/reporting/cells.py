@@ -22,10 +22,14 @@ METHODS: tuple[str, ...] = tuple(m.label for m in methods.METHODS.values())
 
 
 def collect(runs: Path) -> dict:
-    """{(method, task): summary} keeping the run with most seeds, then the latest."""
+    """{(method, task): summary} keeping the run with most seeds, then the latest. A summary.json
+    that is not JSON is a ValueError naming it: a run left out silently would change a table."""
     best: dict = {}
     for path in sorted(runs.glob("*/*/**/summary.json")):
-        s = json.loads(path.read_text())
+        try:
+            s = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not JSON ({e}); rerun or remove that run") from None
         if "return_deterministic" not in s or s.get("task") not in TASKS:
             continue
         key = (s.get("method", "SPFFO"), s["task"])

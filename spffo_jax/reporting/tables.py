@@ -19,6 +19,7 @@ import json
 import sys
 from pathlib import Path
 
+from spffo_jax import cli
 from spffo_jax.reporting.cells import (CELLS_FILE, METHODS, TASKS, cells_from_runs, collect,  # noqa: F401
                                        fidelity_source, merge_cells)
 
@@ -161,7 +162,13 @@ def main(argv=None) -> int:
     p.add_argument("--runs", default="runs")
     p.add_argument("--out", default="results")
     opts = p.parse_args(argv)
-    found = collect(Path(opts.runs))
+    runs = Path(opts.runs)
+    if not runs.is_dir():  # else the tables would be rebuilt from the stored cells alone, silently
+        return cli.fail(f"--runs {runs}: no such directory (an empty one rebuilds the tables from {CELLS_FILE} alone)")
+    try:
+        found = collect(runs)
+    except ValueError as e:
+        return cli.fail(str(e))
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     store = out / CELLS_FILE

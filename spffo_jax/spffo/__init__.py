@@ -11,7 +11,7 @@ import importlib
 
 _EXPORTS = frozenset({
     # api.py
-    "METHOD", "fit", "normalizer_for", "spec",
+    "METHOD", "check", "fit", "normalizer_for", "spec",
     # re-exported by api.py: the train step's public names (objective.py)
     "LABELS_THROUGHOUT", "Batch", "Config", "TrainState", "constraint_set", "e_step", "expected_log_likelihood",
     "heads", "heldout_score", "init_state", "label_posterior", "learner", "log_likelihood_per_step", "make_batch",

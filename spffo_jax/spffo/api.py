@@ -69,6 +69,17 @@ def normalizer_for(ds: Demonstrations, cfg: Config) -> Normalizer:
     return Normalizer.fit(train.obs, train.mask)
 
 
+def check(ds: Demonstrations, cfg: Config) -> None:
+    """ValueError where `fit(ds, cfg)` would fail in its warm start, which runs before the loop:
+    decision_points compares each step with other demos' steps, so it needs two training demos."""
+    if cfg.init == "decision_points":
+        train = ds.subset(splits.of(ds, cfg).train)
+        demos = int((train.mask.sum(1) > 0).sum())
+        if demos < 2:
+            raise ValueError(f"init decision_points needs at least 2 training demos (it compares each step with "
+                             f"other demos'), the training split has {demos}")
+
+
 def fit(
     ds: Demonstrations,
     cfg: Config,

@@ -30,7 +30,7 @@ from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import constraints as cons, warm_start
 from spffo_jax.spffo.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy,
                                     beta_weighted_log_prob, chain_potentials)
-from spffo_jax.training import loop, split
+from spffo_jax.training import checks as training_checks, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,28 +115,16 @@ class Config:
 
     def __post_init__(self):
         checks = {
-            "num_options": self.num_options >= 1,
-            "learning_rate": self.learning_rate > 0,
-            "batch_size": self.batch_size >= 1,
-            "max_epochs": self.max_epochs >= 1,
-            "grad_clip": self.grad_clip > 0,
-            "eval_every": self.eval_every >= 1,
-            "restarts": self.restarts >= 1,
-            **split.fractions_ok(self),
-            "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
-            "patience": self.patience is None or self.patience >= 1,
+            **training_checks.shared(self),
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
-            "train_window": self.train_window is None or self.train_window >= 1,
             "label_warmup_steps": self.label_warmup_steps >= 0,
             "init": self.init in warm_start.INITS,
             "nll_beta": 0.0 <= self.nll_beta <= 1.0,
             "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
             "min_std": self.min_std is None or np.exp(LOG_STD_MIN) <= self.min_std < np.exp(LOG_STD_MAX),
         }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+        training_checks.require(self, checks)
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)

@@ -99,6 +99,15 @@ class LoopResult(NamedTuple):
     devices: int  # devices the member axis was sharded over
 
 
+def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+    """The seeds as ints; ValueError unless there is at least one and they are distinct (each
+    seed is one member's PRNG key: a repeated seed would train the same member twice)."""
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
+    return seeds
+
+
 def member_keys(seeds: Sequence[int], restarts: int) -> jax.Array:
     """[S * R] keys: restart 0 of seed s is PRNGKey(s) (a run without restarts is unchanged by
     them), restart r > 0 is fold_in(PRNGKey(s), r)."""
@@ -193,9 +202,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     restart r's entry given to init of restart r of every seed (e.g. which restart starts from
     a warm start). Given both, init gets the pair (seed's entry, restart's entry).
     """
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
+    seeds = check_seeds(seeds)
     num_seeds, restarts = len(seeds), cfg.restarts
     num_members = num_seeds * restarts
     say = log or (print if progress else (lambda _msg: None))

@@ -29,8 +29,3 @@ def of(ds: Demonstrations, cfg) -> Split:
     """The sorted trajectory indices of each split of `ds` under `cfg`."""
     return Split(*ds.fit_splits(cfg.validation_fraction, cfg.test_fraction, cfg.split_seed))
 
-
-def fractions_ok(cfg) -> dict[str, bool]:
-    """Config checks of the two fractions (name -> valid), for a Config's __post_init__."""
-    vf, tf = cfg.validation_fraction, cfg.test_fraction
-    return {"validation_fraction": 0.0 < vf < 1.0 and vf + tf < 1.0, "test_fraction": 0.0 <= tf < 1.0 and vf + tf < 1.0}

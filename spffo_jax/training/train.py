@@ -27,7 +27,7 @@ from spffo_jax.evaluation import summary as summary_lib
 from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.pipeline import methods
 from spffo_jax.spffo import warm_start
-from spffo_jax.training import split as splits
+from spffo_jax.training import loop, split as splits
 
 _DEFAULTS = spffo.Config()
 
@@ -96,11 +96,6 @@ def config_from_args(args: Args) -> spffo.Config:
         min_std=args.min_std,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
     )
-
-
-def _fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 2
 
 
 def summarize(result: spffo.FitResult, ds: Demonstrations) -> dict:
@@ -230,20 +225,21 @@ def main(argv=None) -> int:
     try:
         cfg = config_from_args(args)
     except ValueError as e:
-        return _fail(str(e))
+        return cli.fail(str(e))
     try:
         ds = datasets.load_any(args.data)
     except DataError as e:
-        return _fail(str(e))
+        return cli.fail(str(e))
     except ImportError as e:  # a Minari or HDF5 dataset without the optional extra
-        return _fail(str(e))
-    try:
-        splits.of(ds, cfg)  # enough trajectories for the training, validation and test splits
-    except DataError as e:
-        return _fail(f"{args.data}: {e}")
+        return cli.fail(str(e))
+    try:  # what the fit and the loop would refuse, refused before anything is written
+        methods.get("spffo").check(ds, cfg, args.seeds)
+        loop.LoopConfig.of(cfg, checkpoint_every=args.checkpoint_every)
+    except ValueError as e:
+        return cli.fail(f"{args.data}: {e}")
     ckpt_dir = os.path.join(args.out, "checkpoints")
     if not args.resume and os.path.isdir(ckpt_dir) and os.listdir(ckpt_dir):
-        return _fail(f"{args.out} already holds a run: pass --resume to continue it, or choose another --out")
+        return cli.fail(f"{args.out} already holds a run: pass --resume to continue it, or choose another --out")
     data = args.data if args.data.startswith("minari:") else os.path.abspath(args.data)
     settings = {"config": cfg.to_json(), "seeds": list(args.seeds), "data": data}
     config_path = os.path.join(args.out, "config.json")
@@ -252,7 +248,7 @@ def main(argv=None) -> int:
             old = json.load(f)
         differ = [k for k in settings if old.get(k) != json.loads(json.dumps(settings[k]))]
         if differ:
-            return _fail(f"--resume with settings that differ from those saved in {config_path}: {', '.join(differ)}")
+            return cli.fail(f"--resume with settings that differ from those saved in {config_path}: {', '.join(differ)}")
     else:
         os.makedirs(args.out, exist_ok=True)
         with open(config_path, "w") as f:
