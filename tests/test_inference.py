@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax.inference import chain as inference
+from spffo_jax import inference
+from spffo_jax.inference import parallel
 
 jax.config.update("jax_enable_x64", False)
 
@@ -224,7 +225,7 @@ def test_both_forms_of_the_log_semiring_product(num_options):
     a = jax.random.normal(jax.random.PRNGKey(0), (2, num_options, num_options)) * 30
     b = jax.random.normal(jax.random.PRNGKey(1), (2, num_options, num_options)) * 30
     ref = np.logaddexp.reduce(np.asarray(a, np.float64)[:, :, :, None] + np.asarray(b, np.float64)[:, None, :, :], axis=2)
-    np.testing.assert_allclose(np.asarray(inference._log_matmul(a, b)), ref, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(parallel._log_matmul(a, b)), ref, rtol=1e-6)
 
 
 # --------------------------------------------------------------------------- the scaled sequential pass

@@ -61,21 +61,25 @@ def load_inference():
     except ImportError as err:
         log(f"spffo_jax.inference not available: {err}")
         return None
+    try:  # the associative scan's own module (since 2026-12-24; chain.py held it before)
+        from spffo_jax.inference import parallel
+    except ImportError:
+        parallel = inference
 
     def matmul_form(*args):
         # Traced with the unrolled product switched off: the matrix-product form at every K.
-        saved, inference._UNROLL_MAX_OPTIONS = inference._UNROLL_MAX_OPTIONS, 0
+        saved, parallel._UNROLL_MAX_OPTIONS = parallel._UNROLL_MAX_OPTIONS, 0
         try:
-            return inference.forward_backward_parallel(*args)
+            return parallel.forward_backward_parallel(*args)
         finally:
-            inference._UNROLL_MAX_OPTIONS = saved
+            parallel._UNROLL_MAX_OPTIONS = saved
 
     found = {
         "jax_seq": inference.forward_backward,
         "jax_seq_log": getattr(inference, "forward_backward_log", None),
-        "jax_par": inference.forward_backward_parallel,
+        "jax_par": parallel.forward_backward_parallel,
         "jax_par_reduce": matmul_form,
-        **{f"jax_par_blk{b}": functools.partial(inference.forward_backward_parallel, block_size=b) for b in BLOCK_SIZES},
+        **{f"jax_par_blk{b}": functools.partial(parallel.forward_backward_parallel, block_size=b) for b in BLOCK_SIZES},
     }
     return {name: fn for name, fn in found.items() if fn is not None}
 

@@ -89,7 +89,7 @@ def pkg_version(name: str) -> str | None:
         return None
 
 
-MEASURED_FILES = ("spffo_jax/inference/chain.py", "experiments/bench_inference.py", "experiments/bench")
+MEASURED_FILES = ("spffo_jax/inference/chain.py", "spffo_jax/inference/parallel.py", "experiments/bench_inference.py", "experiments/bench")
 
 
 def git_commit() -> str:
