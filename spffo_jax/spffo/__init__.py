@@ -1,7 +1,7 @@
 """SPFFO: the method (api.py: `fit`, `Config`, ... as ``spffo.fit``) and its pieces: the
-chain's potentials (models.py), where EM starts (warm_start.py), the E-step and the
-Lagrangian M-step (objective.py, constraints.py, features.py), the fitted model's policy
-(policy.py) and the tabular model (tabular.py).
+chain's potentials (models.py), the settings (config.py), where EM starts (warm_start.py), the
+E-step and the Lagrangian M-step (objective.py, constraints.py, features.py), the fitted
+model's policy (policy.py) and the tabular model (tabular.py).
 
 ``from spffo_jax import spffo`` gives the public API of api.py, loaded on first use: importing
 a piece (``spffo_jax.spffo.models``) does not load the rest.
@@ -12,7 +12,7 @@ import importlib
 _EXPORTS = frozenset({
     # api.py
     "METHOD", "check", "fit", "normalizer_for", "spec",
-    # re-exported by api.py: the train step's public names (objective.py)
+    # re-exported by api.py: the settings (config.py) and the train step's public names (objective.py)
     "LABELS_THROUGHOUT", "Batch", "Config", "TrainState", "constraint_set", "e_step", "expected_log_likelihood",
     "heads", "heldout_score", "init_state", "label_posterior", "learner", "log_likelihood_per_step", "make_batch",
     "make_model",

@@ -2,6 +2,7 @@
 
 The method's public face. Its pieces live where the data flows:
 
+    config.py          the settings (`Config`)
     objective.py       the E-step and the Lagrangian M-step + dual ascent in one train step
     features.py        what constraints precompute of the demos (kept beside the checkpoints)
     training/loop.py   the host loop every learner shares (chunks, early stopping, restarts, resume)
@@ -25,11 +26,10 @@ import numpy as np
 
 from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import features, warm_start
+from spffo_jax.spffo.config import LABELS_THROUGHOUT, Config  # noqa: F401  (re-exported)
 from spffo_jax.spffo.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
 from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public names)
-    LABELS_THROUGHOUT,
     Batch,
-    Config,
     TrainState,
     constraint_set,
     e_step,
