@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax.baselines import hips
+from spffo_jax.baselines import hips, hips_segments
 from spffo_jax.data import Demonstrations, synthetic
 from spffo_jax.evaluation.metrics import option_recovery
+from spffo_jax.spffo.models import gaussian_log_prob
 
 
 @pytest.mark.parametrize("field,value", [("codebook_size", 0), ("min_segment_length", 11),
@@ -27,9 +28,9 @@ def _enumerate(cfg, model, params, ns, act, length, p):
 
     @jax.jit
     def log_lik(params):  # one call for every (t, start, end)
-        _, sub = hips._subgoal(model, params, ns[i], ns[e])
+        _, sub = hips_segments._subgoal(model, params, ns[i], ns[e])
         mean, log_std = model.apply(params, ns[t], sub, method=hips.HIPSNets.low)
-        return hips.gaussian_log_prob(act[t], mean, log_std)
+        return gaussian_log_prob(act[t], mean, log_std)
 
     ll = np.asarray(log_lik(params), np.float64).reshape(n, n, n)
 
@@ -64,9 +65,9 @@ def test_expected_return_and_segment_probabilities_match_enumeration(min_len):
 
     @jax.jit
     def dynamic_program(params):
-        det = hips.detector(cfg, model, params, ns, jnp.arange(num_steps) < length)
-        reward = hips.segment_rewards(cfg, model, params, ns, act, det)
-        return det.p, hips.expected_return(det.p, reward, det.length), hips.start_probabilities(det.p, det.length)
+        det = hips_segments.detector(cfg, model, params, ns, jnp.arange(num_steps) < length)
+        reward = hips_segments.segment_rewards(cfg, model, params, ns, act, det)
+        return det.p, hips_segments.expected_return(det.p, reward, det.length), hips_segments.start_probabilities(det.p, det.length)
 
     p, value, starts = dynamic_program(params)
     want_value, want_starts = _enumerate(cfg, model, params, ns, act, length, np.asarray(p, np.float64))
@@ -124,7 +125,7 @@ def _check_learned(result, switching, min_f1):
     test = switching.subset(result.test_indices)
     model = hips._result_model(result)
     untrained = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 2)), jnp.zeros((1, 2)))
-    heldout = jax.jit(lambda p: hips.heldout_log_likelihood(result.cfg, model, p, result.normalizer, test.to_jax()))
+    heldout = jax.jit(lambda p: hips_segments.heldout_log_likelihood(result.cfg, model, p, result.normalizer, test.to_jax()))
     before = float(heldout(untrained))
     assert result.test_ll[0] > before + 2.0, (result.test_ll, before)  # nats per step
 
@@ -160,7 +161,7 @@ def test_segment_labels_with_nan_padding_and_one_step_trajectories(fitted, switc
     assert not starts[~mask].any() and not starts[0].any() and starts[1:, 0].all()
     model = hips._result_model(fitted)
     params = jax.tree.map(lambda x: x[0], fitted.params)
-    heldout = jax.jit(lambda p: hips.heldout_log_likelihood(CFG, model, p, fitted.normalizer, short.to_jax()))
+    heldout = jax.jit(lambda p: hips_segments.heldout_log_likelihood(CFG, model, p, fitted.normalizer, short.to_jax()))
     assert np.isfinite(float(heldout(params)))
 
 
