@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from spffo_jax.spffo import tabular as tb
+from spffo_jax.spffo import tabular as tb, tabular_data as tbd
 
 # ----------------------------------------------------------------------------------------
 # The option chain: S = 4 states in a row, actions {0: left, 1: right}, K = 2 options
@@ -143,7 +143,7 @@ def q_value(pi_h, pi_l, counts, c=0.0):
 
 def chain_data(seed, n, t):
     pi_h, pi_l = chain_truth()
-    obs, act, opt = tb.sample(jax.random.PRNGKey(seed), as_params(pi_h, pi_l), chain_dynamics(), n, t)
+    obs, act, opt = tbd.sample(jax.random.PRNGKey(seed), as_params(pi_h, pi_l), chain_dynamics(), n, t)
     return np.asarray(obs), np.asarray(act), np.asarray(opt)
 
 
@@ -336,8 +336,8 @@ def test_recovers_the_option_chain(chain_fit):
     assert float(res.log_likelihood) >= float(jnp.sum(post_true.log_likelihood)) - 1.0
 
     post = tb.e_step(res.params, obs, act, mask)
-    perm, acc = tb.match_options(opt, np.argmax(post.log_gamma, -1), mask, K)
-    learned = tb.relabel_options(res.params, perm)
+    perm, acc = tbd.match_options(opt, np.argmax(post.log_gamma, -1), mask, K)
+    learned = tbd.relabel_options(res.params, perm)
     err_h = np.abs(np.exp(np.asarray(learned.log_pi_h)) - pi_h).max(-1)  # [S, K+1]
     err_l = np.abs(np.exp(np.asarray(learned.log_pi_l)) - pi_l).max(-1)  # [S, K]
     n_h, n_l = true_counts(obs, act, opt, mask)
@@ -354,7 +354,7 @@ def test_recovers_the_option_chain(chain_fit):
 
     # Posterior option accuracy: as good as decoding with the true parameters (the ceiling, ~0.91
     # here: actions are only 80-95% informative) up to 0.01.
-    _, acc_true = tb.match_options(opt, np.argmax(post_true.log_gamma, -1), mask, K)
+    _, acc_true = tbd.match_options(opt, np.argmax(post_true.log_gamma, -1), mask, K)
     assert acc >= 0.88 and acc >= acc_true - 0.01, (acc, acc_true)
 
 
@@ -377,12 +377,12 @@ def test_match_options_and_relabel():
     pred = np.argsort(perm_true)[true]
     pred[0, 0] = (pred[0, 0] + 1) % 3
     mask = np.ones(true.shape, bool)
-    perm, acc = tb.match_options(true, pred, mask, 3)
+    perm, acc = tbd.match_options(true, pred, mask, 3)
     np.testing.assert_array_equal(perm, perm_true)
     assert acc == pytest.approx(44 / 45)
 
     params = tb.TabularParams(rng.normal(size=(S, 4, 3)), rng.normal(size=(S, 3, A)))
-    new = jax.tree.map(np.asarray, tb.relabel_options(params, perm_true))
+    new = jax.tree.map(np.asarray, tbd.relabel_options(params, perm_true))
     for j in range(3):
         np.testing.assert_array_equal(new.log_pi_l[:, perm_true[j]], params.log_pi_l[:, j])
         np.testing.assert_array_equal(new.log_pi_h[:, 3, perm_true[j]], params.log_pi_h[:, 3, j])
