@@ -85,7 +85,8 @@ Where this module departs from the reference, and why:
     turn; expert minibatches for the discriminator are drawn with replacement.
 
 The rollout, GAE, option-PPO update and running statistics (steps 1, 5 and 6) live in
-option_ppo.py; this module holds the discriminator, the E-step, the iteration and the fit.
+option_ppo.py, the discriminator in option_gail_disc.py; this module holds the E-step, the
+iteration and the fit.
 
 Use: `fit(ds, cfg, seeds, env=envs.make(task), evaluate=..., evaluate_every=..., progress=...)`.
 The expert tuples come from the training split (training/split.py, SPFFO's); the validation
@@ -105,11 +106,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Int
 
 from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
+from spffo_jax.baselines.option_gail_disc import disc_input, disc_update, expert_probability, gail_reward
 from spffo_jax.baselines.option_ppo import EnvCarry, Networks, RunningStats, adam, ppo_batch, ppo_update, rollout
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer
@@ -189,22 +190,6 @@ def networks(cfg: Config, act_dim: int) -> Networks:
                     MLP(tuple(cfg.disc_hidden_sizes), 1), cfg.num_options)
 
 
-def disc_input(obs_n, act, prev, option, num_options: int) -> Array:
-    """[..., ds + da + (K+1) + K]: normalised state, action, onehot(o_{t-1}), onehot(o_t)."""
-    return jnp.concatenate([obs_n, act, jax.nn.one_hot(prev, num_options + 1), jax.nn.one_hot(option, num_options)],
-                           axis=-1)
-
-
-def gail_reward(nets: Networks, disc_params, x: Array) -> Array:
-    """r = -log sigmoid(d) = -log(1 - D(x)), D = P(expert | x): the reference's reward [...]."""
-    return -jax.nn.log_sigmoid(nets.disc.apply(disc_params, x)[..., 0])
-
-
-def expert_probability(nets: Networks, disc_params, x: Array) -> Array:
-    """D(x) = P(expert | s, a, o_{t-1}, o_t) = sigmoid(-d) [...]."""
-    return jax.nn.sigmoid(-nets.disc.apply(disc_params, x)[..., 0])
-
-
 # --------------------------------------------------------------------------- E-step on the demonstrations
 
 
@@ -218,43 +203,6 @@ def previous_options(labels: Int[Array, "N T"], num_options: int) -> Int[Array, 
     """o_{t-1} of every step: the start symbol K at t = 0, then the labels shifted by one."""
     start = jnp.full(labels.shape[:1] + (1,), num_options, labels.dtype)
     return jnp.concatenate([start, labels[:, :-1]], axis=1)
-
-
-# --------------------------------------------------------------------------- discriminator update
-
-
-def disc_update(cfg: Config, nets: Networks, opt, disc_params, opt_state, policy_x: Array, expert_x: Array, key):
-    """`disc_passes` passes over policy_x [n, F] in minibatches, each joined by as many expert
-    tuples drawn from expert_x [M, F]; `disc_steps_per_batch` Adam steps per minibatch.
-    Returns (params, opt_state, mean loss)."""
-    bs = cfg.batch_size
-    num_batches = policy_x.shape[0] // bs
-    labels = jnp.concatenate([jnp.ones(bs), jnp.zeros(bs)])  # policy 1, expert 0 (the reference's)
-
-    def loss_fn(p, x):
-        return jnp.mean(optax.sigmoid_binary_cross_entropy(nets.disc.apply(p, x)[:, 0], labels))
-
-    def _minibatch(c, idx):
-        x = jnp.concatenate([policy_x[idx[0]], expert_x[idx[1]]])
-
-        def _adam_step(c, _):
-            p, o = c
-            loss, grad = jax.value_and_grad(loss_fn)(p, x)
-            updates, o = opt.update(grad, o, p)
-            return (optax.apply_updates(p, updates), o), loss
-
-        c, losses = jax.lax.scan(_adam_step, c, None, length=cfg.disc_steps_per_batch)
-        return c, losses.mean()
-
-    def _pass(c, pass_key):
-        k_perm, k_exp = jax.random.split(pass_key)
-        order = jax.random.permutation(k_perm, policy_x.shape[0])[: num_batches * bs].reshape(num_batches, bs)
-        experts = jax.random.randint(k_exp, (num_batches, bs), 0, expert_x.shape[0])
-        return jax.lax.scan(_minibatch, c, jnp.stack([order, experts], axis=1))
-
-    (disc_params, opt_state), losses = jax.lax.scan(_pass, (disc_params, opt_state),
-                                                    jax.random.split(key, cfg.disc_passes))
-    return disc_params, opt_state, losses.mean()
 
 
 # --------------------------------------------------------------------------- one training iteration
