@@ -37,9 +37,10 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 # filtered option is off on about 1% of steps, at the switches. eps = 0.5 cut that error about
 # 5x and two of three seeds walked (results/biped.md).
 BIPED_HEAD_SMOOTHING = 0.5
-# The biped's 20 training demos of 1000 steps fill one batch of 64 trajectories, so an epoch was
-# one Adam step and 3000 epochs left every method under-fitted (held-out likelihood and return
-# still rising). Pieces of 100 steps give 3 batches per epoch for the same work per epoch.
+# The biped's 20 training demos of 1000 steps (15 since the three-way split) fill one batch of 64
+# trajectories, so an epoch was one Adam step and 3000 epochs left every method under-fitted
+# (held-out likelihood and return still rising). Pieces of 100 steps give 3 batches per epoch
+# for the same work per epoch (2 for 15 demos' 150 pieces).
 BIPED_TRAIN_WINDOW = 100
 
 
