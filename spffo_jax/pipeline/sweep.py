@@ -18,20 +18,14 @@ from pathlib import Path
 
 from spffo_jax import cli
 from spffo_jax.pipeline import methods
+from spffo_jax.pipeline.plan import REPO_ROOT, tasks as _tasks
 
 # Args has a field named `methods` (the --methods flag): inside its class body that name is the
 # field, so the body reads the registry through these module-level names instead.
 _METHOD_KEYS = tuple(methods.METHODS)
 _DEFAULT_OPTIONS = methods.DEFAULT_OPTIONS
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 ABLATION_K = (1, 2, 8)
-
-
-def _tasks():
-    import envs
-
-    return tuple(getattr(envs, "ALL_NAMES", envs.NAMES))
 
 
 @dataclasses.dataclass(frozen=True)
