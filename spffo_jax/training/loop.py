@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from spffo_jax.training import checkpoint, jsonl
+from spffo_jax.training import checkpoint, history as history_lib
 
 
 class Learner(NamedTuple):
@@ -240,7 +240,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
             loop = ckpt.restore(loop)
     start_epoch = int(loop["epoch"])
     metrics_path = None if out_dir is None else os.path.join(out_dir, "metrics.jsonl")
-    history = _read_history(metrics_path, start_epoch, seeds, restarts) if metrics_path else {}
+    history = history_lib.read(metrics_path, start_epoch, seeds, restarts) if metrics_path else {}
 
     n_traj = _num_trajectories(data)
     chunks: dict[int, Callable] = {}
@@ -277,15 +277,15 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
             loop = _scored(loop, state, rng, ll, epoch, n, params_of)
         else:  # the budget's end off the grid: its score counts for this run's result only (_final)
             loop = {**loop, "state": state, "rng": rng, "epoch": jnp.asarray(epoch, jnp.int32)}
-        rows = _metric_rows(metrics, ll, epoch - n, seeds, restarts)
-        _append_history(history, rows)
+        rows = history_lib.metric_rows(metrics, ll, epoch - n, seeds, restarts)
+        history_lib.append(history, rows)
         if metrics_path is not None:
             with open(metrics_path, "a") as f:
                 f.writelines(json.dumps(row) + "\n" for row in rows)
         done = epoch >= cfg.max_epochs or stopped(loop)
         if ckpt is not None and (epoch % checkpoint_every == 0 or done):
             ckpt.save(epoch, loop)
-        summary = _summary(rows[-num_members:])
+        summary = history_lib.summary(rows[-num_members:])
         if evaluate is not None and (done or epoch % (evaluate_every or cfg.eval_every) < n):
             last_eval = evaluate(epoch, leading_params(loop, params_of, num_seeds, restarts))
         summary.update(last_eval)
@@ -354,27 +354,6 @@ def _result(loop, params_of, seeds, restarts, select_best, history, epoch, start
                       devices=devices)
 
 
-def _summary(rows: list[dict]) -> dict:
-    """Every metric of one epoch's member rows, averaged over the members that have it finite;
-    a vector metric (option usage, a multiplier per option) becomes one entry per index."""
-    out = {}
-    for name in rows[0]:
-        if name in ("epoch", "seed", "restart"):
-            continue
-        values = [r.get(name) for r in rows]
-        if all(isinstance(v, list) for v in values):
-            flat = np.asarray(values, float).reshape(len(rows), -1)
-            finite = np.isfinite(flat)
-            sums, counts = np.where(finite, flat, 0.0).sum(0), finite.sum(0)
-            out.update({f"{name}/{i}": float(sums[i] / counts[i]) if counts[i] else float("nan")
-                        for i in range(flat.shape[1])})
-            continue
-        vals = [v for v in values if isinstance(v, float) and np.isfinite(v)]
-        if vals or all(isinstance(v, float) for v in values):
-            out[name] = float(np.mean(vals)) if vals else float("nan")
-    return out
-
-
 def _progress(total: int, initial: int, enabled: bool, desc: str):
     if not enabled:
         return None
@@ -388,37 +367,3 @@ def _status(bar, say, message: str) -> None:
         bar.write(message)
     else:
         say(message)
-
-
-def _metric_rows(metrics: dict, scores, first_epoch: int, seeds, restarts: int) -> list[dict]:
-    """One JSON row per (epoch, member). Vector metrics (usage, multipliers) become lists."""
-    metrics = jax.device_get(metrics)
-    scores = np.asarray(scores)
-    num_epochs = next(iter(metrics.values())).shape[1] if metrics else 1
-    rows = []
-    for e in range(num_epochs):
-        for m in range(len(seeds) * restarts):
-            row = {"epoch": first_epoch + e + 1, "seed": seeds[m // restarts], "restart": m % restarts}
-            for name, value in metrics.items():
-                v = np.asarray(value[m, e])
-                row[name] = v.tolist() if v.ndim else float(v)
-            # Selection scores are measured at the end of each chunk only.
-            row["selection_score"] = float(scores[m]) if e == num_epochs - 1 else None
-            rows.append(row)
-    return rows
-
-
-def _append_history(history: dict, rows: list[dict]) -> None:
-    for row in rows:
-        for name, value in row.items():
-            if name in ("epoch", "seed", "restart") or isinstance(value, list):
-                continue
-            history.setdefault(name, []).append(np.nan if value is None else value)
-
-
-def _read_history(path: str, upto_epoch: int, seeds, restarts: int) -> dict:
-    """Keep the rows of epochs a checkpoint covers; drop those a killed run wrote after it."""
-    history: dict[str, list] = {}
-    rows = jsonl.keep(path, lambda r: r["epoch"] <= upto_epoch and r["seed"] in seeds and r.get("restart", 0) < restarts)
-    _append_history(history, rows)
-    return history
