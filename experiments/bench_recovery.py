@@ -43,8 +43,10 @@ from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.pipeline import methods
 from spffo_jax.spffo import warm_start
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from recovery_schedule import SHARING, deadline_queue, shard_of  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # `python experiments/bench_recovery.py` puts experiments/ there, not the root
+    sys.path.insert(0, str(REPO_ROOT))
+from experiments.recovery_schedule import SHARING, deadline_queue, shard_of  # noqa: E402
 
 GRIDS = {
     # What the 2-core CPU runs in a few hours: every K, the smaller N x T.

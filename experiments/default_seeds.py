@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from restarts import PROBLEMS  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # `python experiments/default_seeds.py` puts experiments/ there, not the root
+    sys.path.insert(0, str(REPO_ROOT))
+from experiments.restarts import PROBLEMS  # noqa: E402
 
 from spffo_jax import spffo  # noqa: E402
 from spffo_jax.data import synthetic  # noqa: E402

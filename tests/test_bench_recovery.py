@@ -1,14 +1,10 @@
 """The recovery benchmark's report: what its headline counts, and the figure drawn from the same rows."""
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import bench_recovery  # noqa: E402
-import recovery_schedule  # noqa: E402
+from experiments import bench_recovery, recovery_schedule
 
 
 def _row(family, k, instance, recovery, oracle, labelled):

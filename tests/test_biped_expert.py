@@ -1,8 +1,5 @@
 """Model-based biped walking expert: IK against MuJoCo, jit + clock, a short walk (MuJoCo C)."""
 
-import os
-import sys
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -12,8 +9,7 @@ import pytest
 from envs import biped as B
 from envs import biped_expert as E
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..', 'experiments'))
-import biped_walk as W  # noqa: E402
+from experiments import biped_walk as W
 
 
 @pytest.fixture(scope='module')

@@ -159,11 +159,7 @@ def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
     """A recovery-benchmark instance (hidden stage, K = 3, 64 demos of 100 steps) where every
     random start stayed below 0.56: the default warm start (one restart, to keep it cheap) and
     EM after it recover the stage on the held-out demos."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import bench_recovery
+    from experiments import bench_recovery
 
     ds = bench_recovery.instance("hidden_stage", 3, 64, 100, 0)
     result = spffo.fit(ds, spffo.Config(num_options=3, restarts=1, max_epochs=1500), progress=False)
