@@ -88,20 +88,28 @@ def test_metrics_rows_name_seed_and_restart(tmp_path):
     assert all((r["selection_score"] is None) == (r["epoch"] % 2 == 1) for r in rows)
 
 
-def test_resume_after_a_kill_reaches_the_same_state(tmp_path):
-    cfg = loop.LoopConfig(max_epochs=30, eval_every=10, batch_size=4, patience=None, restarts=2)
-    whole = loop.run(toy(), DATA, cfg, seeds=[0, 1], progress=False)
-    run_dir = tmp_path / "run"
+class Killed(Exception):
+    """What a test's callback raises for a kill."""
 
-    class Killed(Exception):
-        pass
+
+def _killed_at_20(run_dir, cfg=None, seeds=(0,)):
+    """A run of 30 epochs in `run_dir` killed after epoch 20 (its checkpoint); the config."""
+    cfg = cfg or loop.LoopConfig(max_epochs=30, eval_every=10, batch_size=4, patience=None)
 
     def kill_at_20(epoch, summary):
         if epoch == 20:
             raise Killed
 
     with pytest.raises(Killed):
-        loop.run(toy(), DATA, cfg, seeds=[0, 1], out_dir=run_dir, progress=False, callback=kill_at_20)
+        loop.run(toy(), DATA, cfg, seeds=list(seeds), out_dir=run_dir, progress=False, callback=kill_at_20)
+    return cfg
+
+
+def test_resume_after_a_kill_reaches_the_same_state(tmp_path):
+    cfg = loop.LoopConfig(max_epochs=30, eval_every=10, batch_size=4, patience=None, restarts=2)
+    whole = loop.run(toy(), DATA, cfg, seeds=[0, 1], progress=False)
+    run_dir = tmp_path / "run"
+    _killed_at_20(run_dir, cfg, seeds=(0, 1))
     with pytest.raises(FileExistsError, match="resume"):
         loop.run(toy(), DATA, cfg, seeds=[0, 1], out_dir=run_dir, progress=False)
     resumed = loop.run(toy(), DATA, cfg, seeds=[0, 1], out_dir=run_dir, resume=True, progress=False)
@@ -111,22 +119,6 @@ def test_resume_after_a_kill_reaches_the_same_state(tmp_path):
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in rows] == [e for e in range(1, 31) for _ in range(4)]  # no rows repeated
     np.testing.assert_array_equal(resumed.history["loss"], whole.history["loss"])
-
-
-def _killed_at_20(run_dir):
-    """A run of 30 epochs in `run_dir` killed after epoch 20 (its checkpoint); the config."""
-    cfg = loop.LoopConfig(max_epochs=30, eval_every=10, batch_size=4, patience=None)
-
-    class Killed(Exception):
-        pass
-
-    def kill_at_20(epoch, summary):
-        if epoch == 20:
-            raise Killed
-
-    with pytest.raises(Killed):
-        loop.run(toy(), DATA, cfg, seeds=[0], out_dir=run_dir, progress=False, callback=kill_at_20)
-    return cfg
 
 
 def test_resume_drops_a_last_line_cut_by_the_kill_with_a_warning(tmp_path):
@@ -158,10 +150,6 @@ def test_a_kill_while_resuming_leaves_the_metrics_file_whole(tmp_path, monkeypat
     run_dir = tmp_path / "run"
     cfg = _killed_at_20(run_dir)
     before = (run_dir / "metrics.jsonl").read_text()
-
-    class Killed(Exception):
-        pass
-
     dumps = json.dumps
 
     def killed(obj, *args, **kwargs):  # the kill comes while metrics rows are written
