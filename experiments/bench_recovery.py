@@ -45,8 +45,10 @@ from spffo_jax.pipeline import methods
 from spffo_jax.reporting import render, store
 from spffo_jax.spffo import warm_start
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from recovery_schedule import SHARING, deadline_queue, shard_of  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # `python experiments/bench_recovery.py` puts experiments/ there, not the root
+    sys.path.insert(0, str(REPO_ROOT))
+from experiments.recovery_schedule import SHARING, deadline_queue, shard_of  # noqa: E402
 
 GRIDS = {
     # What the 2-core CPU runs in a few hours: every K, the smaller N x T.
@@ -98,10 +100,16 @@ def labelled_recovery(ds, k: int, max_epochs=None) -> float:
     return summary.option_scores(methods.get("spffo"), labelled_fit(ds, k, max_epochs), ds)[0]["accuracy"]
 
 
+def spec_fit(**fields) -> spffo.Config:
+    """The default Config with the spec's settings (the split its stored rows were made with),
+    `fields` on top: the fit the table shows."""
+    return spffo.Config(**{**SPEC["settings"], **fields})
+
+
 def fit_config(k: int, restarts=None, max_epochs=None, init=None) -> spffo.Config:
-    """The fit of an instance: the default Config with K options, the CLI's overrides on top."""
+    """The fit of an instance: the spec's fit with K options, the CLI's overrides on top."""
     given = {"restarts": restarts, "max_epochs": max_epochs, "init": init}
-    return spffo.Config(num_options=k, **{f: v for f, v in given.items() if v is not None})
+    return spec_fit(num_options=k, **{f: v for f, v in given.items() if v is not None})
 
 
 def fit_settings(cfg) -> dict:
@@ -137,21 +145,21 @@ def fit_key(settings: dict) -> str:
 def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
     ds = instance(family, k, n, t, seed)
     cfg = fit_config(k, restarts, max_epochs, init)
-    test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     wall = time.time() - t0
     rec = summary.option_scores(methods.get("spffo"), result, ds)[0]
-    values = {"labelled": labelled_recovery(ds, k, max_epochs), "oracle": oracle_recovery(ds, test_idx),
-              "recovery": rec["accuracy"], "nmi": rec["nmi"], "heldout_ll": float(result.best_heldout[0]),
+    values = {"labelled": labelled_recovery(ds, k, max_epochs), "oracle": oracle_recovery(ds, result.report_indices),
+              "recovery": rec["accuracy"], "nmi": rec["nmi"], "heldout_ll": float(result.heldout_ll[0]),
+              "test_ll": float(result.test_ll[0]),
               "epochs": int(result.epochs_run), "chosen_restart": int(result.chosen_restart[0]),
-              "restart_heldout": [float(x) for x in result.restart_heldout[0]], "wall_s": wall}
+              "restart_heldout": [float(x) for x in result.restart_scores[0]], "wall_s": wall}
     return store_row(family, n, t, seed, fit_settings(cfg), values, summary.provenance())
 
 
 #: The table of recovery.md (store.py's spec): the default fit with K options on every instance of
 #: the full grid; rows of any other fit, or of other grid points, are listed apart.
-SPEC = {"title": "recovery.md", "settings": {}, "seeds": list(range(GRIDS["full"]["instances"])), "episodes": None,
+SPEC = {"title": "recovery.md", "settings": dict(store.LEGACY_SPLIT), "seeds": list(range(GRIDS["full"]["instances"])), "episodes": None,
         "rows": [{"row": f, "method": "spffo", "task": f} for f in FAMILIES],
         "columns": [{"column": f"K={k} N={n} T={t}", "task": None, "settings": {"num_options": k, "N": n, "T": t}}
                     for k, n, t in itertools.product(GRIDS["full"]["K"], GRIDS["full"]["N"], GRIDS["full"]["T"])]}
@@ -188,7 +196,7 @@ def table(rows: list[dict]) -> list[str]:
 def others(rows: list[dict]) -> list[str]:
     """One line per other fit among the store's rows no cell uses (store rows): how it differs
     from the default fit, its instances and commits, and its count against the goal."""
-    default = fit_settings(spffo.Config())
+    default = fit_settings(spec_fit())
     lines = []
     for key in sorted({fit_key(r["settings"]) for r in rows}):
         g = [r for r in rows if fit_key(r["settings"]) == key]
@@ -208,10 +216,11 @@ def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()
     frac = good / len(ok) if ok else float("nan")
     fit_ok = [r for r in rows if r.get("labelled", 0.0) >= 0.9]
     fit_good = sum(r["recovery"] >= 0.9 for r in fit_ok)
-    default = spffo.Config()
+    default = spec_fit()
+    split = ", ".join(f"{k} {v}" for k, v in store.differences(fit_settings(default), fit_settings(spffo.Config())).items())
     md = ["# Option recovery of the default SPFFO fit (`make bench-recovery`)", "",
           "| row | method | settings that differ from the method's defaults |", "|---|---|---|",
-          "| every (family, K, N, T) | SPFFO | num_options K (the generator's modes) |", "",
+          f"| every (family, K, N, T) | SPFFO | num_options K (the generator's modes){', ' + split if split else ''} |", "",
           f"Every cell needs instances {render.span(SPEC['seeds'])} (the instance seed; N demos of T steps); "
           f"every other setting is the default: {default.restarts} restarts per seed, init {default.init} for "
           f"restart 0 (with {warm_start.LINEAR_HMM_INITS} k-means starts) and random for the others, label warm-up "
@@ -219,7 +228,9 @@ def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()
           f"Written by `experiments/bench_recovery.py` from the rows of `recovery_runs.jsonl` of these settings "
           f"({len(rows)} instances; device {', '.join(sorted({r['device'] for r in rows}))}; commit "
           f"{', '.join(sorted({str(r['commit']) for r in rows}))}). "
-          "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes. "
+          "Recovery: accuracy of the Viterbi options on the held-out demos after matching options to modes "
+          "(with test_fraction 0, the split every stored row was made with, the validation demos, which also "
+          "chose the epoch and restart). "
           f"Identifiable: the generator's own model recovers the mode at >= {IDENTIFIABLE} (oracle column). "
           "Labelled: the SPFFO model fitted on the true mode throughout (no EM), decoded the same way: what the "
           "network model can do with the answer given and this few demos; where it is below 0.9 the goal "

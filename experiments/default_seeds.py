@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from restarts import PROBLEMS  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:  # `python experiments/default_seeds.py` puts experiments/ there, not the root
+    sys.path.insert(0, str(REPO_ROOT))
+from experiments.restarts import PROBLEMS  # noqa: E402
 
 from spffo_jax import spffo  # noqa: E402
 from spffo_jax.data import synthetic  # noqa: E402
@@ -42,8 +44,8 @@ def run(family: str, data_seed: int, seeds, max_epochs: int) -> dict:
     rec = [score["accuracy"] for score in summary.option_scores(methods.get("spffo"), result, ds)]
     prov = summary.provenance()
     return {"family": family, "data_seed": data_seed, "seeds": list(seeds), "recovery": rec,
-            "heldout_ll": [float(x) for x in result.best_heldout], "chosen_restart": result.chosen_restart.tolist(),
-            "restart_heldout": np.asarray(result.restart_heldout).tolist(), "init": cfg.init,
+            "heldout_ll": [float(x) for x in result.heldout_ll], "chosen_restart": result.chosen_restart.tolist(),
+            "restart_heldout": np.asarray(result.restart_scores).tolist(), "init": cfg.init,
             "restarts": cfg.restarts, "warmup": cfg.label_warmup_steps, "max_epochs": max_epochs,
             "linear_hmm_inits": warm_start.LINEAR_HMM_INITS,
             "epochs": int(result.epochs_run), "wall_s": wall, "device": prov["device"], "commit": prov["commit"],

@@ -40,7 +40,7 @@ EARLY = (50, 100, 200, 300, 500)
 #: "random"): the probe asks how many random starts a fit needs, so the default start of restart 0
 #: (linear_hmm, since 2026-12-20) is not one of them.
 SPEC = {"title": "restarts.md", "seeds": list(range(8)), "episodes": None,
-        "settings": {"num_options": 3, "restarts": 1, "init": "random", "max_epochs": 1500},
+        "settings": {"num_options": 3, "restarts": 1, "init": "random", "max_epochs": 1500, **store.LEGACY_SPLIT},
         "rows": [{"row": f, "method": "spffo", "task": f} for f in PROBLEMS],
         "columns": [{"column": f"data seed {d}", "task": None, "settings": {"data_seed": d}} for d in (0, 1)]}
 
@@ -69,14 +69,14 @@ def probe(family: str, data_seed: int, members: int, max_epochs: int) -> dict:
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=list(range(members)), progress=False)
     wall = time.time() - t0
-    test = ds.subset(result.test_indices)
-    curve = np.asarray(result.history["heldout_ll"], float)  # [epochs, members], NaN between chunks
+    test = ds.subset(result.report_indices)
+    curve = np.asarray(result.history["selection_score"], float)  # [epochs, members], NaN between chunks
     best_so_far = np.fmax.accumulate(np.where(np.isnan(curve), -np.inf, curve), axis=0)
     values = {"recovery": [], "heldout_ll": [], "epochs": [], "heldout_by": []}
     for i in range(members):
         values["recovery"].append(option_recovery(np.asarray(spffo.segment(result, test, i)), test.mode,
                                                   test.mask)["accuracy"])
-        values["heldout_ll"].append(float(result.best_heldout[i]))
+        values["heldout_ll"].append(float(result.heldout_ll[i]))
         values["epochs"].append(int(result.epochs_run))
         # the best held-out score by these epochs: would an early choice pick the same init?
         values["heldout_by"].append({str(e): float(best_so_far[min(e, len(curve)) - 1, i]) for e in EARLY})

@@ -80,10 +80,15 @@ def num_stages(task: str) -> int:
     return envs.make(task).num_stages
 
 
+#: The split of every fit here: the one its stored rows were made with (store.LEGACY_SPLIT, the
+#: table's spec), until the table is rerun on the three-way split of today's defaults.
+SPLIT = store.LEGACY_SPLIT
+
+
 def bc_config(opts) -> bc.Config:
     """The Config of BC and the oracle (their pieces: --train-window)."""
     return bc.Config(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.train_window,
-                     nll_beta=opts.nll_beta)
+                     nll_beta=opts.nll_beta, **SPLIT)
 
 
 def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
@@ -120,14 +125,14 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     and how well the observation alone predicts its options on every demo (options_observability).
     Each seed's demos are segmented once; the held-out rows are taken from that."""
     init_carry, policy_fn = method.policies(result)["deterministic"]
-    test = demos.subset(result.test_indices)
+    test = demos.subset(result.report_indices)
     seeds = range(len(result.seeds))
     match, observability = [None] * len(seeds), [None] * len(seeds)
     if method.has_options:
         options = [np.asarray(method.segment(result, demos, i)) for i in seeds]
         observability = [options_observability(o, demos) for o in options]
         if task in OPTION_LABELS:
-            match = [option_recovery(o[np.asarray(result.test_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
+            match = [option_recovery(o[np.asarray(result.report_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
                      for o in options]
     return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
                    observability[i]) for i in seeds]
@@ -150,7 +155,7 @@ def learner_config(key: str, task: str, opts):
     """The Config of a learner's row: one option per stage, the run's epochs, patience, pieces
     (--option-window) and nll_beta where its Config has the field."""
     method = methods.get(key)
-    fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window)
+    fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window, **SPLIT)
     if method.has_options:
         fields["num_options"] = num_stages(task)
     if _takes_nll_beta(method):
@@ -201,7 +206,7 @@ def variant_config(task: str, opts, fields: dict):
     """SPFFO's Config as the learners' rows have it, one initialisation, `fields` on top."""
     return methods.get("spffo").config(**{**dict(num_options=num_stages(task), max_epochs=opts.max_epochs,
                                                  patience=opts.patience, train_window=opts.option_window,
-                                                 nll_beta=opts.nll_beta, restarts=1), **fields})
+                                                 nll_beta=opts.nll_beta, restarts=1, **SPLIT), **fields})
 
 
 #: The dwell row's prior (Config.min_dwell), per task: how many steps the hidden variable lasts.

@@ -27,7 +27,8 @@ from spffo_jax.reporting import store
 #: On cue the learners' pieces are its whole trials (150 steps).
 TASK_OPTIONS = {"cue": {"option_window": 150}}
 SPEC = {"title": "stages.md", "seeds": list(range(5)), "episodes": 32,
-        "settings": {"max_epochs": 1500, "patience": 300, "train_window": 50, "option_window": 50, "nll_beta": 0.5},
+        "settings": {"max_epochs": 1500, "patience": 300, "train_window": 50, "option_window": 50, "nll_beta": 0.5,
+                     **store.LEGACY_SPLIT},
         "columns": [{"column": t, "task": t, "settings": TASK_OPTIONS.get(t, {})} for t in STAGED_NAMES],
         "rows": [{"row": name, "method": name,
                   **({"columns": list(DWELL_PRIOR)} if name in (DWELL, FLOORED) else
@@ -51,11 +52,11 @@ def fit_config(name: str, task: str, opts, variant: dict | None = None):
 def row_settings(name: str, task: str, opts, variant: dict | None = None) -> dict:
     """Every setting of a row's fit, as the run store keys it: its Config (config.json's form),
     the GRU reference's size and steps, nothing for the expert."""
-    from spffo_jax.pipeline import experiment
+    from spffo_jax.pipeline import plan
 
     cfg = fit_config(name, task, opts, variant)
     if cfg is not None:
-        return experiment.config_json(cfg)
+        return plan.config_json(cfg)
     if name == RECURRENT:
         from experiments import recurrent_bc  # it imports this module for the rollout
 
@@ -65,12 +66,12 @@ def row_settings(name: str, task: str, opts, variant: dict | None = None) -> dic
 
 def row_defaults(name: str, task: str) -> dict:
     """The defaults of a row's method: its Config with nothing given (one option per stage)."""
-    from spffo_jax.pipeline import experiment
+    from spffo_jax.pipeline import plan
 
     if name not in (*LEARNER_ROWS, "BC", ORACLE, LABELLED, DWELL, FLOORED, DECISIONS):
         return row_settings(name, task, None)
     method = methods.get(LEARNER_ROWS.get(name, "bc" if name in ("BC", ORACLE) else "spffo"))
-    return experiment.config_json(method.config(**({"num_options": num_stages(task)} if method.has_options else {})))
+    return plan.config_json(method.config(**({"num_options": num_stages(task)} if method.has_options else {})))
 
 
 def data_files(name: str, task: str, data_dir) -> dict:

@@ -1,13 +1,9 @@
 """The recovery benchmark's report: what its headline counts, and the figure drawn from the same rows."""
 
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import bench_recovery  # noqa: E402
-import recovery_schedule  # noqa: E402
+from experiments import bench_recovery, recovery_schedule
 
 
 def _row(family, k, instance, recovery, oracle, labelled):
@@ -35,12 +31,11 @@ def test_the_headline_counts_each_criterion_over_its_own_instances(tmp_path):
 
 def _store_rows(rows, **fit):
     """The flat rows as the run store holds them: the default fit with K options, `fit` on top."""
-    from spffo_jax import spffo
 
     prov = {"commit": "abc1234", "device": "cpu", "date": "2026-12-24T00:00:00+00:00"}
     out = []
     for r in rows:
-        settings = bench_recovery.fit_settings(spffo.Config(num_options=r["K"], **fit))
+        settings = bench_recovery.fit_settings(bench_recovery.spec_fit(num_options=r["K"], **fit))
         values = {k: r[k] for k in ("oracle", "recovery", "labelled", "wall_s", "epochs")}
         out.append(bench_recovery.store_row(r["family"], r["N"], r["T"], r["instance"], settings, values, prov))
     return out
@@ -80,10 +75,9 @@ def test_a_shorter_fit_leaves_the_recovery_table_unchanged(tmp_path):
     # ... and a resumed run counts those instances as not done under the default fit
     done = {(*bench_recovery.cell_key(bench_recovery.flat(r)), r["seeds"][0], bench_recovery.fit_key(r["settings"]))
             for r in store.read(runs)}
-    from spffo_jax import spffo
 
-    default = (bench_recovery.fit_key(bench_recovery.fit_settings(spffo.Config(num_options=2))),)
-    short = (bench_recovery.fit_key(bench_recovery.fit_settings(spffo.Config(num_options=2, max_epochs=20))),)
+    default = (bench_recovery.fit_key(bench_recovery.fit_settings(bench_recovery.spec_fit(num_options=2))),)
+    short = (bench_recovery.fit_key(bench_recovery.fit_settings(bench_recovery.spec_fit(num_options=2, max_epochs=20))),)
     cell = ("point_mass", 2, 16, 100, 0)
     assert (*cell, *default) in done and (*cell, *short) in done and default != short
 

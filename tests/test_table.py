@@ -10,11 +10,11 @@ from spffo_jax.reporting import tables as make_table
 
 def _run(root, task, method, per_seed, name, episodes=64, max_epochs=3000, acc=0.5, data=None, **extra):
     """A run directory as `spffo experiment` writes it: config.json with the settings the
-    method runs with on `task` (`max_epochs` on top), summary.json with the shipped demos'
-    checksums."""
+    method runs with on `task` in the tables' split (store.LEGACY_SPLIT; `max_epochs` on top),
+    summary.json with the shipped demos' checksums."""
     d = root / task / method / name
     d.mkdir(parents=True)
-    settings = cells_lib.defaults(method, task)
+    settings = {**cells_lib.defaults(method, task), **store.LEGACY_SPLIT}
     horizon = settings.pop("horizon")
     seeds = list(range(len(per_seed)))
     (d / "config.json").write_text(json.dumps({
@@ -46,7 +46,7 @@ def test_table_marks_the_best_complete_cell_and_leaves_missing_cells_empty(tmp_p
     _run(runs, "biped", "bc", [20.0, 30.0, 40.0, 30.0, 30.0], "d")
     md = _table(runs, tmp_path / "out")
     assert md.startswith("# Table 2: episode return\n\n| row | method | settings that differ")
-    assert "| SPFFO | SPFFO | max_epochs 3000 |" in md and render.STD_NOTE in md
+    assert "| SPFFO | SPFFO | max_epochs 3000, test_fraction 0 |" in md and render.STD_NOTE in md
     assert "| SPFFO |  |  |  |  |  |  | **150.0 ± 31.6** |  |  |" in md  # ddof 0 over 5 seeds
     assert "| BC |  |  |  |  | 30.0 ± 6.3 |  | 60.0 ± 6.3 |  |  |" in md  # the only biped cell: not bold
     rows = list(csv.reader((tmp_path / "out" / "table2.csv").read_text().splitlines()))
@@ -121,6 +121,7 @@ def test_typed_in_rows_render_as_not_rerun_and_never_as_numbers(tmp_path):
         "method": "bc", "task": "ant", "settings": {"max_epochs": 3000}, "data": {}, "episodes": 64,
         "seeds": list(range(5)), "values": {}, "commit": "a85e3cb", "device": "H100", "date": "2026-12-12",
         "provenance": "typed_in", "source": "typed in from results/table2.md of commit a4284e1"})
+    (tmp_path / "none").mkdir()  # a machine without the runs: the tables come from the store alone
     md = _table(tmp_path / "none", out)
     assert "| BC |  |  |  |  |  |  | not rerun |  |  |" in md
     typed = md.split("## Typed in, not rerun")[1]
@@ -139,7 +140,7 @@ def test_figures_draw_measured_curves_only(tmp_path):
     epochs, returns = figures.load_eval(a)
     assert epochs.tolist() == [10, 20, 30] and returns.shape == (3, 2) and returns[2, 1] == 60.0
     metrics = a / "metrics.jsonl"
-    metrics.write_text("".join(json.dumps({"epoch": e, "seed": s, "loss": float(e + s), "usage": [0.5], "heldout_ll": None})
+    metrics.write_text("".join(json.dumps({"epoch": e, "seed": s, "loss": float(e + s), "usage": [0.5], "selection_score": None})
                                + "\n" for e in (1, 2) for s in (0, 1)))
     series = figures.load_metrics(a)
     assert set(series) == {"loss"} and series["loss"][1].tolist() == [1.5, 2.5]  # mean over seeds
@@ -205,6 +206,7 @@ def test_a_corrupt_row_stops_the_table_with_one_line_naming_file_and_line(tmp_pa
     out = tmp_path / "out"
     out.mkdir()
     (out / cells_lib.STORE_FILE).write_text('{"method": "bc"}\n')
+    (tmp_path / "none").mkdir()
     assert make_table.main(["--runs", str(tmp_path / "none"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"StoreError: {out / cells_lib.STORE_FILE} line 1: no 'task'"]

@@ -11,6 +11,7 @@ from spffo_jax import spffo
 from spffo_jax.data import Demonstrations, synthetic
 from spffo_jax.evaluation.metrics import option_recovery
 from spffo_jax.spffo import warm_start
+from spffo_jax.training import split as splits
 
 
 def test_kmeans_finds_separated_clusters_up_to_their_names():
@@ -26,11 +27,43 @@ def test_kmeans_finds_separated_clusters_up_to_their_names():
         warm_start.kmeans(points, 301, np.random.default_rng(0))
 
 
-def test_kmeans_keeps_every_cluster_when_points_repeat():
+@pytest.mark.parametrize("seed", range(8))
+def test_kmeans_keeps_every_cluster_when_points_repeat(seed):
+    """Repeated points, as many distinct ones as clusters: every cluster keeps a point. (Two
+    clusters emptied at once were both reseeded at the same farthest point, and one stayed
+    empty: counts [1, 8, 0, 1] for k = 4.)"""
+    points = np.zeros((10, 1))
+    points[-3:] = [[1.0], [2.0], [3.0]]
+    labels = warm_start.kmeans(points, 4, np.random.default_rng(seed))
+    assert np.bincount(labels, minlength=4).min() >= 1, np.bincount(labels, minlength=4)
+    assert len(np.unique(labels[:7])) == 1  # the repeated point is one cluster
+
+
+class _SameDraws:
+    """A generator whose every draw is point 0: all k-means++ seeds coincide, so k - 1 clusters
+    are empty at once in the first assignment."""
+
+    def integers(self, n):
+        return 0
+
+    def choice(self, n, p=None):
+        return 0
+
+
+def test_kmeans_gives_each_of_several_empty_clusters_its_own_point():
+    points = np.zeros((10, 1))
+    points[-3:] = [[1.0], [2.0], [3.0]]
+    labels = warm_start.kmeans(points, 4, _SameDraws())
+    assert sorted(np.bincount(labels, minlength=4)) == [1, 1, 1, 7]
+
+
+def test_kmeans_refuses_fewer_distinct_points_than_clusters():
+    """Two distinct points cannot make four clusters: a clear error, not an empty cluster
+    (whose centre is NaN, which decision_points' argmin then picked for every decision)."""
     points = np.zeros((10, 1))
     points[-1] = 1.0
-    labels = warm_start.kmeans(points, 3, np.random.default_rng(0))
-    assert set(np.unique(labels)) == {0, 1, 2}
+    with pytest.raises(ValueError, match="2 distinct points, fewer than k = 4"):
+        warm_start.kmeans(points, 4, np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("family", ["hidden_stage", "switching_linear"])
@@ -57,9 +90,9 @@ def test_fit_with_residual_clusters_warm_starts_from_the_training_trajectories_c
     cfg = spffo.Config(restarts=1, num_options=3, hidden_sizes=(16, 16), batch_size=4, max_epochs=4, eval_every=2,
                        patience=None, init="residual_clusters", label_warmup_steps=6)
     auto = spffo.fit(ds, cfg, progress=False)
-    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
+    train_idx = splits.of(ds, cfg).train
     labels = np.zeros(ds.mask.shape, np.int32)
-    labels[train_idx] = warm_start.residual_clusters(ds.subset(train_idx), 3, cfg.split_seed)
+    labels[train_idx] = warm_start.residual_clusters(ds.subset(train_idx), 3, seed=0)  # drawn with the training seed
     given = spffo.fit(ds, cfg, progress=False, init_labels=labels)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}), progress=False)
     for a, b, c in zip(*(jax.tree.leaves(r.params) for r in (auto, given, rand))):
@@ -107,27 +140,26 @@ def test_default_init_warm_starts_restart_zero_only():
     auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
                      seeds=[0, 1], progress=False)
-    labels = np.zeros(ds.mask.shape, np.int32)
-    train_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[0]
-    labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, cfg.split_seed)
-    given = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
-                      seeds=[0, 1], progress=False, init_labels=labels)
-    # restart 1 of each seed trained as from a random start, restart 0 as from the labels
-    np.testing.assert_allclose(auto.restart_heldout[:, 1], rand.restart_heldout[:, 1], rtol=1e-6)
-    np.testing.assert_allclose(auto.restart_heldout[:, 0], given.restart_heldout[:, 0], rtol=1e-6)
-    assert not np.allclose(auto.restart_heldout[:, 0], rand.restart_heldout[:, 0])
-    assert not np.allclose(given.restart_heldout[:, 1], rand.restart_heldout[:, 1])
+    train_idx = splits.of(ds, cfg).train
+    given = []
+    for seed in (0, 1):  # each seed's own labels (drawn with it), given to a fit of that seed alone
+        labels = np.zeros(ds.mask.shape, np.int32)
+        labels[train_idx] = warm_start.linear_hmm(ds.subset(train_idx), 2, seed)
+        given.append(spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
+                               seeds=[seed], progress=False, init_labels=labels).restart_scores[0])
+    given = np.stack(given)
+    # restart 1 of each seed trained as from a random start, restart 0 as from its labels
+    np.testing.assert_allclose(auto.restart_scores[:, 1], rand.restart_scores[:, 1], rtol=1e-6)
+    np.testing.assert_allclose(auto.restart_scores[:, 0], given[:, 0], rtol=1e-6)
+    assert not np.allclose(auto.restart_scores[:, 0], rand.restart_scores[:, 0])
+    assert not np.allclose(given[:, 1], rand.restart_scores[:, 1])
 
 
 def test_default_fit_recovers_the_hidden_stage_that_random_starts_missed():
     """A recovery-benchmark instance (hidden stage, K = 3, 64 demos of 100 steps) where every
     random start stayed below 0.56: the default warm start (one restart, to keep it cheap) and
     EM after it recover the stage on the held-out demos."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import bench_recovery
+    from experiments import bench_recovery
 
     ds = bench_recovery.instance("hidden_stage", 3, 64, 100, 0)
     result = spffo.fit(ds, spffo.Config(num_options=3, restarts=1, max_epochs=1500), progress=False)
@@ -213,13 +245,106 @@ def test_decision_points_name_what_they_cannot_use():
     assert spffo.Config(init="decision_points").init == "decision_points"
 
 
-def test_decision_points_find_patrols_next_target_where_per_step_starts_do_not():
-    """On the shipped patrol demos the next target decides one turn per trip and is carried over
-    the stem and the wait, where nothing shows it: the next-decision labels match it at 0.86
-    (the rule allows 0.90), per-step clusters at chance (results/README.md)."""
-    from envs import patrol
+def _trips(num_demos=16, horizon=600, noise=0.05, seed=0):
+    """Demos of trips down a corridor x: 0 -> 1, each at its own pace after a wait of its own
+    length at x = 0 (a still stretch, like patrol's wait), ending in a 3-step turn by the
+    trip's random choice (y-action -0.5, 0 or +0.5); Gaussian noise on every action. The
+    decisions are known: int [N, T] choice of each step's trip, and the demos."""
+    rng = np.random.default_rng(seed)
+    obs, act = np.zeros((num_demos, horizon, 1)), np.zeros((num_demos, horizon, 2))
+    choice, mask = np.zeros((num_demos, horizon), np.int64), np.zeros((num_demos, horizon), bool)
+    for n in range(num_demos):
+        t = 0
+        while True:
+            wait, length = rng.integers(5, 40), rng.integers(60, 140)
+            if t + wait + length > horizon:
+                break
+            trip, moving = slice(t, t + wait + length), slice(t + wait, t + wait + length)
+            c = rng.integers(0, 3)
+            obs[n, moving, 0] = np.arange(length) / length
+            act[n, moving, 0] = 1.0 / length
+            act[n, t + wait + length - 3: t + wait + length, 1] = 0.5 * (c - 1)
+            choice[n, trip], mask[n, trip] = c, True
+            t += wait + length
+    act += noise * rng.normal(size=act.shape) * mask[..., None]
+    return Demonstrations.create(obs, act, mask=mask), choice
 
-    ds = Demonstrations.load(Path(__file__).resolve().parents[1] / "data" / "demos" / "patrol.npz")
-    target = patrol.next_target_labels(ds)
-    assert option_recovery(warm_start.decision_points(ds, 3), target, ds.mask)["accuracy"] >= 0.84
-    assert option_recovery(warm_start.residual_clusters(ds, 3), target, ds.mask)["accuracy"] < 0.5
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_decision_points_find_the_choice_carried_across_waits_and_paces(seed):
+    """Trips of different lengths and waits, decisions 3 steps in ~100, noise on every action:
+    the next-decision labels are the trips' choices; per-step clusters are near chance.
+    (The shipped patrol demos' figure, which the thresholds were chosen on, is a benchmark:
+    experiments/bench_warm_start.py.)"""
+    ds, choice = _trips(seed=seed)
+    assert option_recovery(warm_start.decision_points(ds, 3), choice, ds.mask)["accuracy"] == 1.0
+    assert option_recovery(warm_start.residual_clusters(ds, 3), choice, ds.mask)["accuracy"] < 0.5
+
+
+def _two_runs(monkeypatch, gap):
+    """Demo 0 has a run of high action spread at steps 10-11 (action +1), `gap` steps of none,
+    and a weaker run (action -1); demo 1 has one clear step of each action. action_spread is
+    replaced by this design, so only decision_points' rule for runs is under test."""
+    act = np.zeros((2, 50, 1))
+    spread = np.zeros((2, 50))
+    spread[0, 10:12], act[0, 10:12] = 4.0, 1.0
+    second = slice(12 + gap, 14 + gap)
+    spread[0, second], act[0, second] = 2.0, -1.0
+    spread[1, 20], act[1, 20] = 10.0, 1.0
+    spread[1, 30], act[1, 30] = 10.0, -1.0
+    ds = Demonstrations.create(np.zeros((2, 50, 1)), act)
+    monkeypatch.setattr(warm_start, "action_spread", lambda d, neighbours=30: spread)
+    return ds, second
+
+
+@pytest.mark.parametrize("gap,max_gap,joined", [(2, 2, True), (3, 2, False), (3, 3, True), (1, 0, False)])
+def test_decision_points_bridge_gaps_of_up_to_max_gap_steps(monkeypatch, gap, max_gap, joined):
+    """A run of high spread continues across at most `max_gap` steps below `low` S (default 2,
+    the rule the thresholds were chosen with): joined, the two runs are one decision, whose
+    spread-weighted action (+1 outweighs -1) every step up to its end takes; apart, the steps
+    between them take the second run's choice."""
+    ds, second = _two_runs(monkeypatch, gap)
+    kwargs = {} if max_gap == 2 else {"max_gap": max_gap}
+    labels = warm_start.decision_points(ds, 2, top=0.97, **kwargs)
+    first, between = labels[0, 5], labels[0, second.start - 1]
+    assert (first == between) == joined, labels[0, :20]
+    assert labels[0, second.stop - 1] == between
+
+
+def test_linear_hmm_with_one_option_is_one_linear_regression():
+    """K = 1: the switching linear regression's likelihood is the regression's own, from the
+    first E-step on (its one transition row sums to 1; it summed to the stay probability 0.95)."""
+    ds = synthetic.switching_linear(num_trajectories=6, horizon=30, num_modes=2, seed=0, min_length=20)
+    mask, x, act = design = warm_start._design(ds)
+    coef, var = warm_start._weighted_regression(x[mask], act[mask], np.ones(int(mask.sum())), 1e-3,
+                                                warm_start._var_floor(act[mask]))
+    exact = warm_start._log_density(x[mask], act[mask], coef, var).sum()
+    labels, ll = warm_start._linear_hmm_em(design, 1, np.zeros(mask.shape, np.int32), iters=1, ridge=1e-3,
+                                           stay=0.95, tol=1e-5)
+    assert (labels == 0).all()
+    np.testing.assert_allclose(ll, exact, rtol=1e-5)
+
+
+def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
+    """Config.init's labels are drawn with the training seed, not the split's: seeds are
+    independent fits. Here seed s's labels put every step on option s % 2: each seed of one
+    fit is the fit of that seed alone from its own labels."""
+    ds = synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=2, seed=3, min_length=20)
+    drawn = []
+
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None):
+        drawn.append(seed)
+        return np.full(train_ds.mask.shape, seed % num_options, np.int32)
+
+    monkeypatch.setattr(warm_start, "labels_for", labels_for)
+    cfg = spffo.Config(num_options=2, restarts=1, hidden_sizes=(8,), batch_size=4, max_epochs=4, eval_every=2,
+                       patience=None, label_warmup_steps=100, split_seed=7)
+    both = spffo.fit(ds, cfg, seeds=[4, 1], progress=False)
+    assert sorted(drawn) == [1, 4]
+    train_idx = splits.of(ds, cfg).train
+    for index, seed in enumerate((4, 1)):
+        labels = np.zeros(ds.mask.shape, np.int32)
+        labels[train_idx] = seed % 2
+        alone = spffo.fit(ds, cfg, seeds=[seed], progress=False, init_labels=labels)
+        for a, b in zip(jax.tree.leaves(both.member(index)), jax.tree.leaves(alone.member(0))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

@@ -85,11 +85,12 @@ Where this module departs from the reference, and why:
     turn; expert minibatches for the discriminator are drawn with replacement.
 
 The rollout, GAE, option-PPO update and running statistics (steps 1, 5 and 6) live in
-option_ppo.py; this module holds the discriminator, the E-step, the iteration and the fit.
+option_ppo.py, the discriminator in option_gail_disc.py; this module holds the E-step, the
+iteration and the fit.
 
 Use: `fit(ds, cfg, seeds, env=envs.make(task), evaluate=..., evaluate_every=..., progress=...)`.
-The expert tuples come from the training split (ds.split_indices(test_fraction, split_seed),
-SPFFO's); the held-out split gives the reported log-likelihood. The fitted params of each
+The expert tuples come from the training split (training/split.py, SPFFO's); the validation
+and test splits give the reported log-likelihoods. The fitted params of each
 seed are {"policy", "critic", "disc", "obs_rms"} (leading seed axis): the final ones, as
 GAIL has no held-out criterion to select by. The policy normalises observations with its
 own running statistics `obs_rms`, so `make_policy` needs only a result's cfg and act_dim.
@@ -105,15 +106,15 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Int
 
 from spffo_jax import inference, spffo
 from spffo_jax.baselines import _fit
+from spffo_jax.baselines.option_gail_disc import disc_input, disc_update, expert_probability, gail_reward
 from spffo_jax.baselines.option_ppo import EnvCarry, Networks, RunningStats, adam, ppo_batch, ppo_update, rollout
 from spffo_jax.data import DemoBatch, Demonstrations
 from spffo_jax.spffo.models import MLP, Normalizer
-from spffo_jax.training import loop
+from spffo_jax.training import checks as training_checks, loop, split as splits
 from spffo_jax.training.result import FitResult, from_loop
 
 
@@ -124,7 +125,7 @@ class Config(_fit.TrainConfig):
     Shared fields mean: max_epochs = training iterations (the reference's epochs),
     eval_every = iterations per compiled chunk, hidden_sizes = pi_H, pi_L and the critic,
     learning_rate = PPO's (and H-BC's), batch_size = PPO and discriminator minibatch (and
-    H-BC's trajectory batch); grad_clip, test_fraction, split_seed are H-BC's (SPFFO's).
+    H-BC's trajectory batch); grad_clip and the splits' fields are H-BC's (SPFFO's).
     patience is accepted and unused: GAIL has no held-out measure to stop on, and the
     final parameters are returned.
     """
@@ -152,23 +153,19 @@ class Config(_fit.TrainConfig):
 
     def __post_init__(self):
         checks = {
-            "num_options": self.num_options >= 1,
+            **training_checks.shared(self),
             "num_envs": self.num_envs >= 1,
             "rollout_length": self.rollout_length >= 1,
             "batch_size": 1 <= self.batch_size <= self.num_envs * self.rollout_length,
             "episode_length": self.episode_length is None or self.episode_length >= 1,
             "pretrain_epochs": self.pretrain_epochs >= 0,
-            "max_epochs": self.max_epochs >= 1,
-            "eval_every": self.eval_every >= 1,
             "disc_passes": self.disc_passes >= 1,
             "disc_steps_per_batch": self.disc_steps_per_batch >= 1,
             "ppo_epochs": self.ppo_epochs >= 1,
             "gamma": 0.0 <= self.gamma <= 1.0,
             "gae_lambda": 0.0 <= self.gae_lambda <= 1.0,
         }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"option_gail.Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
+        training_checks.require(self, checks, "option_gail.Config")
 
     @property
     def num_samples(self) -> int:
@@ -180,7 +177,8 @@ def _spffo_config(cfg: Config, max_epochs: int = 1) -> spffo.Config:
     return spffo.Config(restarts=1, num_options=cfg.num_options, hidden_sizes=tuple(cfg.hidden_sizes),
                         learning_rate=cfg.learning_rate, batch_size=cfg.batch_size, max_epochs=max_epochs,
                         grad_clip=cfg.grad_clip, patience=None, eval_every=min(10, max_epochs),
-                        test_fraction=cfg.test_fraction, split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
+                        validation_fraction=cfg.validation_fraction, test_fraction=cfg.test_fraction,
+                        split_seed=cfg.split_seed, stay_bias=cfg.stay_bias)
 
 
 # --------------------------------------------------------------------------- networks
@@ -190,22 +188,6 @@ def networks(cfg: Config, act_dim: int) -> Networks:
     """SPFFO's option policy, the option critic and the discriminator (option_ppo.Networks)."""
     return Networks(spffo.make_model(_spffo_config(cfg), act_dim), MLP(tuple(cfg.hidden_sizes), cfg.num_options),
                     MLP(tuple(cfg.disc_hidden_sizes), 1), cfg.num_options)
-
-
-def disc_input(obs_n, act, prev, option, num_options: int) -> Array:
-    """[..., ds + da + (K+1) + K]: normalised state, action, onehot(o_{t-1}), onehot(o_t)."""
-    return jnp.concatenate([obs_n, act, jax.nn.one_hot(prev, num_options + 1), jax.nn.one_hot(option, num_options)],
-                           axis=-1)
-
-
-def gail_reward(nets: Networks, disc_params, x: Array) -> Array:
-    """r = -log sigmoid(d) = -log(1 - D(x)), D = P(expert | x): the reference's reward [...]."""
-    return -jax.nn.log_sigmoid(nets.disc.apply(disc_params, x)[..., 0])
-
-
-def expert_probability(nets: Networks, disc_params, x: Array) -> Array:
-    """D(x) = P(expert | s, a, o_{t-1}, o_t) = sigmoid(-d) [...]."""
-    return jax.nn.sigmoid(-nets.disc.apply(disc_params, x)[..., 0])
 
 
 # --------------------------------------------------------------------------- E-step on the demonstrations
@@ -221,43 +203,6 @@ def previous_options(labels: Int[Array, "N T"], num_options: int) -> Int[Array, 
     """o_{t-1} of every step: the start symbol K at t = 0, then the labels shifted by one."""
     start = jnp.full(labels.shape[:1] + (1,), num_options, labels.dtype)
     return jnp.concatenate([start, labels[:, :-1]], axis=1)
-
-
-# --------------------------------------------------------------------------- discriminator update
-
-
-def disc_update(cfg: Config, nets: Networks, opt, disc_params, opt_state, policy_x: Array, expert_x: Array, key):
-    """`disc_passes` passes over policy_x [n, F] in minibatches, each joined by as many expert
-    tuples drawn from expert_x [M, F]; `disc_steps_per_batch` Adam steps per minibatch.
-    Returns (params, opt_state, mean loss)."""
-    bs = cfg.batch_size
-    num_batches = policy_x.shape[0] // bs
-    labels = jnp.concatenate([jnp.ones(bs), jnp.zeros(bs)])  # policy 1, expert 0 (the reference's)
-
-    def loss_fn(p, x):
-        return jnp.mean(optax.sigmoid_binary_cross_entropy(nets.disc.apply(p, x)[:, 0], labels))
-
-    def _minibatch(c, idx):
-        x = jnp.concatenate([policy_x[idx[0]], expert_x[idx[1]]])
-
-        def _adam_step(c, _):
-            p, o = c
-            loss, grad = jax.value_and_grad(loss_fn)(p, x)
-            updates, o = opt.update(grad, o, p)
-            return (optax.apply_updates(p, updates), o), loss
-
-        c, losses = jax.lax.scan(_adam_step, c, None, length=cfg.disc_steps_per_batch)
-        return c, losses.mean()
-
-    def _pass(c, pass_key):
-        k_perm, k_exp = jax.random.split(pass_key)
-        order = jax.random.permutation(k_perm, policy_x.shape[0])[: num_batches * bs].reshape(num_batches, bs)
-        experts = jax.random.randint(k_exp, (num_batches, bs), 0, expert_x.shape[0])
-        return jax.lax.scan(_minibatch, c, jnp.stack([order, experts], axis=1))
-
-    (disc_params, opt_state), losses = jax.lax.scan(_pass, (disc_params, opt_state),
-                                                    jax.random.split(key, cfg.disc_passes))
-    return disc_params, opt_state, losses.mean()
 
 
 # --------------------------------------------------------------------------- one training iteration
@@ -357,7 +302,7 @@ def initial_policy(cfg: Config, ds: Demonstrations, seeds: Sequence[int] = (0,),
     model = spffo.make_model(_spffo_config(cfg), ds.act_dim)
     params = jax.vmap(lambda key: model.init(key, jnp.zeros((1, ds.obs_dim))))(
         jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
-    train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+    train = ds.subset(splits.of(ds, cfg).train)
     return params, Normalizer.fit(train.obs, train.mask)
 
 
@@ -383,39 +328,38 @@ def fit(ds: Demonstrations, cfg: Config = Config(), seeds: Sequence[int] = (0,),
     objective is not the likelihood); `history` has every metric per iteration and seed.
     """
     check_env(ds, env)
-    seeds = tuple(int(s) for s in seeds)
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct, got {seeds}")
+    seeds = loop.check_seeds(seeds)  # before the H-BC pretraining, which would fit them first
     if cfg.restarts != 1:
         raise ValueError(f"Option-GAIL starts each seed from its H-BC fit, so restarts must be 1, got {cfg.restarts}")
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
-    train = ds.subset(train_idx)
+    split = splits.of(ds, cfg)
+    train = ds.subset(split.train)
     t0 = time.time()
     policy_params, normalizer = initial_policy(cfg, ds, seeds, progress)
     obs_rms = RunningStats.from_normalizer(normalizer, int(train.mask.sum()))
     expert = _demo_batch(train)
-    test = _demo_batch(ds.subset(test_idx))
+    validation = _demo_batch(ds.subset(split.validation))
+    test = _demo_batch(ds.subset(split.test)) if len(split.test) else None
     episode_length = cfg.episode_length or ds.horizon
     nets = networks(cfg, ds.act_dim)
     iteration = make_iteration(cfg, env, expert, episode_length)
     learner = loop.Learner(
         init=lambda key, policy: init_state(cfg, env, nets, policy, obs_rms, ds.obs_dim, ds.act_dim, key),
         step=lambda state, _batch, key: iteration(state, key),
-        score=lambda state: _heldout_one(cfg, state.params, test),
+        score=lambda state: _log_likelihood_per_step(cfg, state.params, validation),
         params=lambda state: state.params)
     out = loop.run(learner, None, loop.LoopConfig.of(cfg, batch_size=None, patience=None, select_best=False), seeds,
                    progress=progress, desc="Option-GAIL", evaluate=evaluate, evaluate_every=evaluate_every,
                    callback=callback, init_inputs=policy_params, show=("disc_loss", "d_policy", "env_return"), **run)
     result = from_loop(out, method="option_gail", cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim,
-                       act_dim=ds.act_dim, test_indices=test_idx)
+                       act_dim=ds.act_dim, split=split, validation=validation, test=test,
+                       log_likelihood=lambda params, batch: _log_likelihood_per_step(cfg, params, batch))
     return result._replace(wall_time_s=time.time() - t0)  # the H-BC pretraining included
 
 
-def _heldout_one(cfg: Config, params, test: DemoBatch) -> Array:
-    """log p(a | s) per valid step of the held-out demos under one seed's policy (SPFFO's
-    marginal likelihood, the measure every method reports)."""
-    ll = spffo.marginal_log_likelihood(_spffo_config(cfg), params["policy"], params["obs_rms"], test)
-    return jnp.sum(ll) / jnp.maximum(jnp.sum(test.mask), 1)
+def _log_likelihood_per_step(cfg: Config, params, batch: DemoBatch) -> Array:
+    """log p(a | s) per valid step of `batch` under one seed's policy (SPFFO's marginal
+    likelihood, the measure every method reports)."""
+    return spffo.log_likelihood_per_step(_spffo_config(cfg), params["policy"], params["obs_rms"], batch)
 
 
 # --------------------------------------------------------------------------- using a fit

@@ -18,25 +18,22 @@ from pathlib import Path
 
 from spffo_jax import cli
 from spffo_jax.pipeline import methods
-from spffo_jax.pipeline.methods import DEFAULT_OPTIONS
+from spffo_jax.pipeline.plan import REPO_ROOT, tasks as _tasks
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+# Args has a field named `methods` (the --methods flag): inside its class body that name is the
+# field, so the body reads the registry through these module-level names instead.
+_METHOD_KEYS = tuple(methods.METHODS)
+_DEFAULT_OPTIONS = methods.DEFAULT_OPTIONS
+
 ABLATION_K = (1, 2, 8)
-
-
-def _tasks():
-    import envs
-
-    return tuple(getattr(envs, "ALL_NAMES", envs.NAMES))
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     task: str | None = cli.arg(help="the task (or --all)", choices=_tasks())
-    methods: str = cli.arg("spffo", help=f"comma-separated methods ({','.join(methods.METHODS)})")
+    methods: str = cli.arg("spffo", help=f"comma-separated methods ({','.join(_METHOD_KEYS)})")
     seeds: int = cli.arg(5, help="seeds 0..SEEDS-1, fitted at once")
-    # The module's name, not the field `methods` above it in this class body.
-    options: int = cli.arg(DEFAULT_OPTIONS, help="number of options K (methods with options)")
+    options: int = cli.arg(_DEFAULT_OPTIONS, help="number of options K (methods with options)")
     max_epochs: int = cli.arg(3000, help="training epochs")
     runs: str = cli.arg("runs", help="where run directories go", metavar="DIR")
     data_dir: str = cli.arg(str(REPO_ROOT / "data" / "demos"), help="where <task>.npz demos are", metavar="DIR")
@@ -46,14 +43,16 @@ class Args:
 
 
 def plan(args: Args, extra: list[str]) -> list[tuple[str, str, int, list[str]]]:
-    """[(task, method, K, experiment argv)] in order."""
+    """[(task, method, K, experiment argv)] in order; ValueError (one line) for a sweep that cannot run."""
     data = Path(args.data_dir)
     if args.all:
         tasks = [t for t in _tasks() if (data / f"{t}.npz").exists()]
+        if not tasks:  # else a sweep of nothing would pass for a finished one
+            raise ValueError(f"no <task>.npz demos in {data} for --all (make demos, or give --data-dir)")
         chosen = list(methods.METHODS)
     else:
         if args.task is None:
-            raise SystemExit("spffo sweep: give --task (or --all)")
+            raise ValueError("give --task (or --all)")
         tasks, chosen = [args.task], [m.strip() for m in args.methods.split(",") if m.strip()]
         for m in chosen:
             methods.get(m)  # an unknown method fails here, before any run
@@ -67,7 +66,7 @@ def plan(args: Args, extra: list[str]) -> list[tuple[str, str, int, list[str]]]:
             if method.supplementary and not (data / f"{task}_supp.npz").exists():
                 if args.all:
                     continue  # ISW-BC and DVL only where their imperfect demos exist
-                raise SystemExit(f"spffo sweep: {method.label} needs {data / f'{task}_supp.npz'} "
+                raise ValueError(f"{method.label} needs {data / f'{task}_supp.npz'} "
                                  f"(python experiments/make_supplementary.py --tasks {task})")
             run_dir = Path(args.runs) / task / method.run_dir(k) / f"sweep-{args.seeds}seeds"
             argv = ["--task", task, "--method", key, "--data", str(data / f"{task}.npz"), "--options", str(k),
@@ -85,7 +84,10 @@ def main(argv=None) -> int:
         args = cli.parse(Args, own, prog="spffo sweep", description=__doc__.split("\n\n")[0])
     except cli.UsageExit as e:
         return e.code
-    jobs = plan(args, extra)
+    try:
+        jobs = plan(args, extra)
+    except ValueError as e:
+        return cli.fail(str(e))
     from spffo_jax.pipeline import experiment
 
     for i, (task, key, k, run_argv) in enumerate(jobs, 1):

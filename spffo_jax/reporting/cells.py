@@ -25,6 +25,7 @@ import numpy as np
 
 import envs
 from spffo_jax.pipeline import methods, sweep
+from spffo_jax.reporting import store
 
 TASKS: tuple[str, ...] = envs.NAMES
 METHODS: tuple[str, ...] = tuple(m.label for m in methods.METHODS.values())
@@ -37,8 +38,11 @@ ROWS = [{"row": m.label, "method": m.key} for m in methods.METHODS.values()] + \
     [{"row": methods.get("spffo").name(k), "method": "spffo", "settings": {"num_options": k}} for k in sweep.ABLATION_K]
 TABLE2 = {"title": "Table 2", "rows": ROWS, "columns": list(TASKS), "seeds": list(range(5)),
           # `spffo sweep`'s epochs; the GPU sweeps pass --eval-episodes 64 (results/timing.md)
-          "settings": {"max_epochs": sweep.Args().max_epochs}, "episodes": 64}
-FIDELITY = {"title": "the fidelity table", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1], "settings": {}, "episodes": 8}
+          # the split of every stored row (store.LEGACY_SPLIT): the sweeps at today's three-way split
+          # drop it from here when they are in, and their rows replace these cells
+          "settings": {"max_epochs": sweep.Args().max_epochs, **store.LEGACY_SPLIT}, "episodes": 64}
+FIDELITY = {"title": "the fidelity table", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1],
+            "settings": dict(store.LEGACY_SPLIT), "episodes": 8}
 
 #: How the evaluation picks an option, for runs whose summary does not say (runs made since
 #: commit 6f720c3, 2026-12-12: the most likely option of the filtered chain).
@@ -51,12 +55,12 @@ TEST_KEYS = ("test_log_likelihood_per_step",)
 
 @functools.lru_cache(maxsize=None)
 def _defaults(method: str, task: str) -> str:
-    from spffo_jax.pipeline import experiment
+    from spffo_jax.pipeline import experiment, plan
 
-    cfg = experiment.method_config(methods.get(method), experiment.Args(task=task, method=method))
+    cfg = plan.method_config(methods.get(method), experiment.Args(task=task, method=method))
     card = DEMOS / f"{task}.json"
     horizon = json.loads(card.read_text()).get("T") if card.exists() else None
-    return json.dumps({**experiment.config_json(cfg), "horizon": horizon})
+    return json.dumps({**plan.config_json(cfg), "horizon": horizon})
 
 
 def defaults(method: str, task: str) -> dict:
@@ -109,7 +113,10 @@ def row_from_run(run: Path) -> dict | None:
     evaluation (a bare `spffo train`) or without config.json (whose settings nobody knows)."""
     from spffo_jax.evaluation.rollouts import normalized_score
 
-    s = json.loads((run / "summary.json").read_text())
+    try:
+        s = json.loads((run / "summary.json").read_text())
+    except json.JSONDecodeError as e:  # a run left out silently would change a table
+        raise ValueError(f"{run / 'summary.json'}: not JSON ({e}); rerun or remove that run") from None
     if "return_deterministic" not in s or not (run / "config.json").exists():
         return None
     c = json.loads((run / "config.json").read_text())

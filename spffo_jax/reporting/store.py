@@ -71,8 +71,24 @@ def one_line_errors(main: Callable) -> Callable:
     return wrapped
 
 
+#: The split every result before the three-way split (commit 9bd1e21, 2026-12-24) was made with: one
+#: held-out fifth that drove early stopping, the restart choice and the report, which their
+#: settings call `test_fraction`, and no test split. The specs whose cells are still those rows
+#: name it, so that no row of the old split fills a cell of the new defaults, nor the reverse.
+LEGACY_SPLIT = {"validation_fraction": 0.2, "test_fraction": 0}
+
+
+def upgrade_split(settings: dict) -> dict:
+    """The settings of a fit made before the three-way split in today's names: its held-out
+    `test_fraction` was what `validation_fraction` is now, and it held out no test split."""
+    if "test_fraction" in settings and "validation_fraction" not in settings:
+        return {**settings, "validation_fraction": settings["test_fraction"], "test_fraction": 0}
+    return settings
+
+
 def validate(row) -> dict:
-    """`row` if it is a row; StoreError saying what is wrong otherwise."""
+    """`row` if it is a row (a fit's settings from before the three-way split in today's names,
+    ``upgrade_split``); StoreError saying what is wrong otherwise."""
     if not isinstance(row, dict):
         raise StoreError(f"a row is a JSON object, not {type(row).__name__}")
     for name, kind in REQUIRED.items():
@@ -104,6 +120,8 @@ def validate(row) -> dict:
             raise StoreError("a typed-in row holds no numbers: they were not measured here")
     elif not row["values"] and not row.get("summary"):
         raise StoreError("a measured row without values")
+    if isinstance(row.get("settings"), dict):
+        row = {**row, "settings": upgrade_split(row["settings"])}
     return row
 
 
@@ -137,7 +155,7 @@ def add(path, row: dict) -> dict:
     """Append `row` (validated) to `path`, under a lock, so that processes sharing one store
     append whole lines; a line cut by a killed writer before it is dropped first."""
     try:
-        validate(row)
+        row = validate(row)
     except StoreError as e:
         raise StoreError(f"{path}: refusing a row of {row.get('method')} on {row.get('task')}: {e}") from None
     line = (json.dumps(row, sort_keys=True) + "\n").encode()

@@ -18,6 +18,7 @@ import csv
 import sys
 from pathlib import Path
 
+from spffo_jax import cli
 from spffo_jax.pipeline import methods
 from spffo_jax.reporting import render, store
 from spffo_jax.reporting.cells import (FIDELITY, METHODS, STORE_FILE, TABLE2, TASKS, add_new, collect,  # noqa: F401
@@ -99,14 +100,16 @@ def fidelity_detail(sel: dict, rows: list[str]) -> list[str]:
                  if k.startswith("fidelity/")}
         keys = [k for k in FIDELITY_COLUMNS if k in found] + sorted(found - set(FIDELITY_COLUMNS))
         lines += [f"### {task}", "", "| method | " + " | ".join(FIDELITY_COLUMNS.get(k, k) for k in keys)
-                  + " | held-out log-lik. per step | return | run |", "|---" * (len(keys) + 4) + "|"]
+                  + " | held-out log-lik. per step | test log-lik. per step | return | run |",
+                  "|---" * (len(keys) + 5) + "|"]
         for r, s in mine:
             dist = []
             for k in keys:
                 st = s.stat(f"fidelity/{k}")
                 dist.append(_cell(st, 2) + _of(st))
             runs = ", ".join(f"`{row['run']}`" for row in s.rows)
-            lines.append(f"| {r} | " + " | ".join(dist) + f" | {_cell(s.stat('heldout_ll'), 2)} | {_cell(s.stat('return'))}"
+            lines.append(f"| {r} | " + " | ".join(dist) + f" | {_cell(s.stat('heldout_ll'), 2)} | "
+                         f"{_cell(s.stat('test_ll'), 2)} | {_cell(s.stat('return'))}"
                          f" | {runs}, {s.size.replace(' x ', ' seeds x ')} episodes, {render.provenance(s.rows)} |")
         lines.append("")
     return lines or ["No run has measured fidelity yet.", ""]
@@ -202,9 +205,15 @@ def main(argv=None) -> int:
     p.add_argument("--runs", default="runs")
     p.add_argument("--out", default="results")
     opts = p.parse_args(argv)
-    out = Path(opts.out)
+    out, runs = Path(opts.out), Path(opts.runs)
+    if not runs.is_dir():  # else the tables would be rebuilt from the stored rows alone, silently
+        return cli.fail(f"--runs {runs}: no such directory (an empty one rebuilds the tables from "
+                        f"{out / STORE_FILE} alone)")
+    try:
+        found = collect(runs)
+    except ValueError as e:
+        return cli.fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
-    found = collect(Path(opts.runs))
     rows = add_new(out / STORE_FILE, store.read(out / STORE_FILE), found)
     t2, fid = table_cells(TABLE2), table_cells(FIDELITY)
     sel, fsel = store.select_all(rows, t2), store.select_all(rows, fid)
@@ -220,7 +229,8 @@ def main(argv=None) -> int:
           f"from `{STORE_FILE}`. Empty: not run with these settings; '{NOT_RERUN}': a number an older table typed in, "
           "with no run behind it (listed at the end, not shown).", "",
           "## Normalised score (R - R_random) / (R_expert - R_random)", "", *_grid(shown, sel, "normalized_score", 2), "",
-          "## Option recovery: accuracy against the hidden mode (held-out demos)", "",
+          "## Option recovery: accuracy against the hidden mode (test demos; validation demos for runs made "
+          "before the test split)", "",
           *_grid(shown, sel, "option_accuracy", 2), "",
           "## Fidelity to the demonstrations (lower is closer; spffo_jax/evaluation/fidelity.py)", "", *fdefs, "",
           *_grid(fshown, fsel, _primary, 2, lower_is_better=True, fid=True), "",

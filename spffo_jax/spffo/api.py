@@ -2,14 +2,15 @@
 
 The method's public face. Its pieces live where the data flows:
 
+    config.py          the settings (`Config`)
     objective.py       the E-step and the Lagrangian M-step + dual ascent in one train step
     features.py        what constraints precompute of the demos (kept beside the checkpoints)
     training/loop.py   the host loop every learner shares (chunks, early stopping, restarts, resume)
     policy.py          posteriors, segmentations and the hierarchical policy of a fitted model
 
 `fit` composes them: the demos' training split (cut into pieces with `train_window`) is the
-data, the train step the learner, the held-out split the score that early stopping and the
-choice among restarts use.
+data, the train step the learner, the validation split the score that early stopping and the
+choice among restarts use; the test split is left to the report (training/split.py).
 
     result = spffo.fit(ds, spffo.Config(num_options=4), seeds=[0, 1, 2])
 """
@@ -25,11 +26,10 @@ import numpy as np
 
 from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import features, warm_start
+from spffo_jax.spffo.config import LABELS_THROUGHOUT, Config  # noqa: F401  (re-exported)
 from spffo_jax.spffo.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
 from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public names)
-    LABELS_THROUGHOUT,
     Batch,
-    Config,
     TrainState,
     constraint_set,
     e_step,
@@ -39,6 +39,7 @@ from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public 
     init_state,
     label_posterior,
     learner,
+    log_likelihood_per_step,
     make_batch,
     make_model,
     make_train_chunk,
@@ -57,8 +58,8 @@ from spffo_jax.spffo.policy import (  # noqa: F401
     segment,
 )
 from spffo_jax.spffo.saved import load_model  # noqa: F401  (re-exported: a saved run read back)
-from spffo_jax.training import loop
-from spffo_jax.training.result import FitResult, from_loop
+from spffo_jax.training import loop, split as splits
+from spffo_jax.training.result import FitResult, from_loop, without_params
 
 #: The method's key in the registry of learners (spffo_jax.pipeline.methods).
 METHOD = "spffo"
@@ -66,8 +67,19 @@ METHOD = "spffo"
 
 def normalizer_for(ds: Demonstrations, cfg: Config) -> Normalizer:
     """The observation normaliser a fit of `ds` uses: statistics of its training split."""
-    train = ds.subset(ds.split_indices(cfg.test_fraction, cfg.split_seed)[0])
+    train = ds.subset(splits.of(ds, cfg).train)
     return Normalizer.fit(train.obs, train.mask)
+
+
+def check(ds: Demonstrations, cfg: Config) -> None:
+    """ValueError where `fit(ds, cfg)` would fail in its warm start, which runs before the loop:
+    decision_points compares each step with other demos' steps, so it needs two training demos."""
+    if cfg.init == "decision_points":
+        train = ds.subset(splits.of(ds, cfg).train)
+        demos = int((train.mask.sum(1) > 0).sum())
+        if demos < 2:
+            raise ValueError(f"init decision_points needs at least 2 training demos (it compares each step with "
+                             f"other demos'), the training split has {demos}")
 
 
 def fit(
@@ -100,28 +112,33 @@ def fit(
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     say = log or (print if progress else (lambda _msg: None))
-    train_idx, test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)
+    split = splits.of(ds, cfg)
+    train_idx = split.train
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    # Given labels start every restart; Config.init's start restart 0 (see Config.init).
-    warm = np.ones(cfg.restarts, bool)
+    # Given labels start every restart of every seed; Config.init's start restart 0 of each seed,
+    # drawn with that seed (see Config.init).
+    warm, label_sets = np.ones(cfg.restarts, bool), np.zeros(len(seeds), np.int32)
+    sets = None if init_labels is None else [init_labels]
     if init_labels is None and cfg.init != "random":
-        say(f"SPFFO: warm start of restart 0 from {cfg.init} labels of the {len(train_idx)} training demos")
-        init_labels = _scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, cfg.split_seed,
-                                                                    cfg.min_dwell))
-        warm[1:] = False
-    labels = None if init_labels is None else _label_pieces(ds, cfg, init_labels, train_idx)  # checked first
+        say(f"SPFFO: warm start of restart 0 of each seed from {cfg.init} labels of the {len(train_idx)} training demos")
+        sets = [_scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, seed, cfg.min_dwell))
+                for seed in seeds]
+        warm[1:], label_sets = False, np.arange(len(seeds), dtype=np.int32)
+    labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
-    test = make_batch(ds, test_idx)
+    validation = make_batch(ds, split.validation)
+    test = make_batch(ds, split.test) if len(split.test) else None
     normalizer = Normalizer.fit(train_ds.obs, train_ds.mask)
     shape_batch = jax.tree.map(lambda x: x[:2, :1], train)
-    out = loop.run(learner(cfg, train_ds, shape_batch, test, normalizer), train,
+    out = loop.run(learner(cfg, train_ds, shape_batch, validation, normalizer), train,
                    loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds, out_dir=out_dir, resume=resume,
                    progress=progress, desc="SPFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
-                   callback=callback, devices=devices, log=log, restart_inputs=warm)
+                   callback=callback, devices=devices, log=log, init_inputs=label_sets, restart_inputs=warm)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
-                     test_indices=test_idx)
+                     split=split, validation=validation, test=test,
+                     log_likelihood=lambda params, batch: log_likelihood_per_step(cfg, params, normalizer, batch))
 
 
 def _scatter(ds: Demonstrations, idx, labels_of_subset) -> np.ndarray:
@@ -151,8 +168,4 @@ def spec(ds: Demonstrations, cfg: Config) -> FitResult:
     """A FitResult without parameters: what `make_policy` needs (config, normaliser, sizes)
     before a fit exists, e.g. to compile evaluation rollouts that take the parameters as input.
     Its normaliser is the one `fit` computes from the same data and config."""
-    test_idx = ds.split_indices(cfg.test_fraction, cfg.split_seed)[1]
-    zeros = np.zeros(0)
-    return FitResult(method=METHOD, cfg=cfg, seeds=(), params=None, normalizer=normalizer_for(ds, cfg),
-                     obs_dim=ds.obs_dim, act_dim=ds.act_dim, test_indices=test_idx, best_heldout=zeros,
-                     best_epoch=zeros)
+    return without_params(METHOD, cfg, normalizer_for(ds, cfg), ds.obs_dim, ds.act_dim, splits.of(ds, cfg))

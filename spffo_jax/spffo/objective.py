@@ -16,7 +16,6 @@ One train step (`make_train_step`) on a batch of trajectories:
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
@@ -27,120 +26,11 @@ from jaxtyping import Array, Float, Int
 
 from spffo_jax import inference
 from spffo_jax.data import Demonstrations
-from spffo_jax.spffo import constraints as cons, warm_start
-from spffo_jax.spffo.models import (LOG_STD_MAX, LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy,
-                                    beta_weighted_log_prob, chain_potentials)
+from spffo_jax.spffo import constraints as cons
+from spffo_jax.spffo.config import Config
+from spffo_jax.spffo.models import (LOG_STD_MIN, ChainPotentials, Normalizer, OptionPolicy, beta_weighted_log_prob,
+                                    chain_potentials)
 from spffo_jax.training import loop
-
-
-@dataclasses.dataclass(frozen=True)
-class Config:
-    """SPFFO settings; the defaults follow the paper's Table 3 where it gives a value."""
-
-    num_options: int = 4
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    learning_rate: float = 3e-4  # Table 3
-    batch_size: int = 64  # Table 3
-    max_epochs: int = 3000  # Table 3
-    grad_clip: float = 1.0  # Table 3
-    patience: int | None = 300  # epochs without a held-out improvement; None never stops early
-    seed: int = 0
-    eval_every: int = 10  # epochs per compiled chunk; held-out evaluation and early stopping between chunks
-    # Initialisations per seed, one vmap axis with the seeds; each seed keeps the one with the best
-    # held-out log-likelihood. EM falls into bad optima on some inits (3 of 16 on the 3-goal point
-    # problem, recovery 0.54-0.62 against 1.0), which the held-out score ranks last every time;
-    # 4 restarts cost 2.5x one fit on the 2-core CPU (results/restarts.md).
-    restarts: int = 4
-    test_fraction: float = 0.2  # held-out trajectories for early stopping and reporting
-    split_seed: int = 0  # the split is shared by all training seeds, so they are comparable
-    min_usage: float | None = 0.05  # option-usage constraint epsilon; None switches it off
-    usage_step_size: float = 5.0  # dual step size of the usage constraint
-    stay_bias: float = 2.0  # prior logit of o_t = o_{t-1} in pi_H (models.OptionPolicy)
-    # Weight eps / K of every valid step on every pi_L head in the M-step, (1 - eps) gamma on top
-    # (expected_log_likelihood). 0 is plain EM. With eps > 0 each head also learns a passable
-    # action away from its own option's states, where a closed-loop policy that switches a
-    # step early or late asks it to act.
-    head_smoothing: float = 0.0
-    # Train on the training trajectories cut into pieces of this many steps (Demonstrations.windows),
-    # each starting its chain afresh; None trains on whole trajectories. With few long demos (the
-    # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
-    # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
-    train_window: int | None = None
-    # E-step by associative scan (True) or sequential scan (False); None picks by backend, K and
-    # T (inference.choose_smoother): parallel on accelerators for small K, where its O(log T)
-    # depth wins (results/bench_inference_gpu.md), sequential on CPU and for large K, where the
-    # parallel one's O(T K^3) work makes it slower.
-    parallel_inference: bool | None = None
-    task_constraints: tuple[cons.Constraint, ...] = ()  # e.g. the biped's Table 1 limits
-    # Where restart 0 of each seed starts EM (the other restarts start at random, and the
-    # held-out likelihood chooses): "linear_hmm", the options of a switching linear regression
-    # fitted by exact EM; "residual_clusters", k-means of what a linear fit of the action on the
-    # observation leaves unexplained; "piece_mixture", a mixture of linear regressions with one
-    # option per piece of min_dwell steps (10 without it): the start for options that persist;
-    # "decision_points", each step labelled with its demo's next choice where demos disagree
-    # from the same state: the start for options that carry a rare choice; or "random". Labels
-    # given to `fit(..., init_labels=...)` override it and start every restart.
-    init: str = "linear_hmm"
-    # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
-    # posterior; EM refines from there. Without labels (init="random" and none given) it does
-    # nothing. (Steps, not epochs: the step counter is what the train step sees.) Long enough
-    # for the heads to converge on the labels: handed EM after 200 steps (200 epochs of 51
-    # demos) a hidden-stage fit ended at 0.66 of the stage (held-out 0.43 per step), after 1000
-    # at 0.93 (0.59) (results/README.md, option recovery). LABELS_THROUGHOUT never lets go.
-    label_warmup_steps: int = 1000
-    # The M-step's pi_L term weighs each action dimension's log-density with its own
-    # stop-gradient sigma^(2 nll_beta) (models.beta_weighted_log_prob). 0 is EM's Q. The E-step,
-    # the held-out score and the reported likelihood stay exact whatever its value.
-    nll_beta: float = 0.0
-    # Mean steps an option of the posterior lasts, at least (constraints.min_option_dwell): a
-    # prior on how often the hidden variable changes. None leaves EM free to switch. With it,
-    # the held-out score that early stopping and the restarts use is penalised for switching
-    # more often than that (heldout_score), and init="piece_mixture" sorts D-step pieces.
-    min_dwell: float | None = None
-    # A floor on every pi_L head's std, in action units; None keeps models.LOG_STD_MIN (e^-5).
-    # Why: with a scripted expert the likelihood pays log 2 per step for halving a std that
-    # is already far below any difference that matters, so EM spends its options on motion
-    # phases that fit the mean a little more precisely everywhere rather than on a hidden
-    # stage that changes the action a lot at a few steps. On patrol EM left the next-target
-    # options for phases (held-out 3.46 -> 4.78 per step); with the floor at 0.2-0.3 (the
-    # demos' action std is 0.21-0.29) the next-target options score higher than the options
-    # EM finds, and EM started there keeps them (results/README.md). The whole model uses it:
-    # E-step, M-step, held-out score and the stochastic policy.
-    min_std: float | None = None
-
-    def __post_init__(self):
-        checks = {
-            "num_options": self.num_options >= 1,
-            "learning_rate": self.learning_rate > 0,
-            "batch_size": self.batch_size >= 1,
-            "max_epochs": self.max_epochs >= 1,
-            "grad_clip": self.grad_clip > 0,
-            "eval_every": self.eval_every >= 1,
-            "restarts": self.restarts >= 1,
-            "test_fraction": 0.0 < self.test_fraction < 1.0,
-            "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
-            "patience": self.patience is None or self.patience >= 1,
-            "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
-            "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
-            "train_window": self.train_window is None or self.train_window >= 1,
-            "label_warmup_steps": self.label_warmup_steps >= 0,
-            "init": self.init in warm_start.INITS,
-            "nll_beta": 0.0 <= self.nll_beta <= 1.0,
-            "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
-            "min_std": self.min_std is None or np.exp(LOG_STD_MIN) <= self.min_std < np.exp(LOG_STD_MAX),
-        }
-        bad = [name for name, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"Config: invalid {', '.join(f'{b}={getattr(self, b)!r}' for b in bad)}")
-
-    def to_json(self) -> dict:
-        out = dataclasses.asdict(self)
-        out["task_constraints"] = [c.name for c in self.task_constraints]
-        return out
-
-
-#: label_warmup_steps for a model fitted on given labels throughout (no EM): a diagnostic.
-LABELS_THROUGHOUT = 2**31 - 1
 
 
 class Batch(NamedTuple):
@@ -150,7 +40,9 @@ class Batch(NamedTuple):
     act: Float[Array, "B T da"]
     mask: Array  # [B, T] bool
     features: dict | None = None  # constraint name -> pytree of [B, T, ...] (Constraint.precompute)
-    labels: Array | None = None  # [B, T] int option labels of a warm start (Config.label_warmup_steps)
+    # [B, L, T] int option labels of L warm starts (Config.label_warmup_steps): one per training
+    # seed of Config.init, or one for every member; each member follows its own (TrainState.label_set).
+    labels: Array | None = None
 
 
 class TrainState(NamedTuple):
@@ -165,6 +57,7 @@ class TrainState(NamedTuple):
     # Adam steps whose M-step weighs Q with the batch's warm-start labels (0: this member starts
     # at random; Config.label_warmup_steps for the members that start from the labels).
     warmup: Int[Array, ""]
+    label_set: Int[Array, ""]  # which of the batch's label sets this member follows (Batch.labels)
 
 
 # --------------------------------------------------------------------------- model pieces
@@ -261,6 +154,11 @@ def marginal_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: 
 DWELL_PENALTY, DWELL_SLACK = 10.0, 2.0
 
 
+def log_likelihood_per_step(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
+    """log p(a | s) per valid step of `batch`: the held-out and test log-likelihood reported."""
+    return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / jnp.maximum(jnp.sum(batch.mask), 1)
+
+
 def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
     """What early stopping and the choice among restarts rank fits by (higher is better): the
     log-likelihood per valid step of `batch`, minus, with cfg.min_dwell = D, DWELL_PENALTY x
@@ -273,9 +171,9 @@ def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> 
     switches three times as often as the prior allows, by 70 for motion phases (D r ~ 9 on cue).
     The slack keeps a fit that holds the prior in training but a little less on held-out
     trials from being stopped early for it (at slack 1 the cue fits stopped at epoch 410-580)."""
-    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
     if cfg.min_dwell is None:  # the forward pass alone
-        return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / num_valid
+        return log_likelihood_per_step(cfg, params, normalizer, batch)
+    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
     post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
     ll = jnp.sum(post.log_likelihood) / num_valid
     rate = cons.switch_rate(jnp.exp(post.log_xi), batch.mask)
@@ -317,12 +215,14 @@ def _e_and_constraint_inputs(cfg, params, normalizer, batch):
 
 
 def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch | None = None,
-               normalizer: Normalizer | None = None, warm: bool | Array = True) -> TrainState:
+               normalizer: Normalizer | None = None, warm: bool | Array = True,
+               label_set: int | Array = 0) -> TrainState:
     """A fresh train state; `ds` supplies the observation normaliser (unless given) and the shapes.
 
     `shape_batch`: a small batch of `ds` with its constraint features, to size the multipliers
     (default: one step of two trajectories, with features precomputed for it). `warm`: whether
-    this member's first `cfg.label_warmup_steps` steps follow the batch's labels, if it has any.
+    this member's first `cfg.label_warmup_steps` steps follow the batch's labels, if it has any;
+    `label_set`: which of them (Batch.labels).
     """
     normalizer = Normalizer.fit(ds.obs, ds.mask) if normalizer is None else normalizer
     model = make_model(cfg, ds.act_dim)
@@ -336,7 +236,8 @@ def init_state(cfg: Config, ds: Demonstrations, key: Array, shape_batch: Batch |
     duals = cons.init_duals(constraint_set(cfg), inputs)
     opt_state = _optimizer(cfg).init(params)
     warmup = jnp.where(jnp.asarray(warm, bool), cfg.label_warmup_steps, 0).astype(jnp.int32)
-    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32), warmup)
+    return TrainState(params, opt_state, duals, normalizer, rng, jnp.zeros((), jnp.int32), warmup,
+                      jnp.asarray(label_set, jnp.int32))
 
 
 def make_batch(ds: Demonstrations, indices, constraints: Sequence[cons.Constraint] = ()) -> Batch:
@@ -368,7 +269,7 @@ def _train_step_fn(cfg: Config):
                              "spffo.make_batch(ds, indices, spffo.constraint_set(cfg))")
         chain, post, inputs = _e_and_constraint_inputs(cfg, params, state.normalizer, batch)
         if batch.labels is not None and cfg.label_warmup_steps:
-            warm = label_posterior(batch.labels, batch.mask, cfg.num_options)
+            warm = label_posterior(batch.labels[:, state.label_set], batch.mask, cfg.num_options)
             use = state.step < state.warmup
             post = post._replace(log_gamma=jnp.where(use, warm.log_gamma, post.log_gamma),
                                  log_xi=jnp.where(use, warm.log_xi, post.log_xi))
@@ -412,17 +313,18 @@ def make_train_chunk(cfg: Config, num_train: int, num_epochs: int):
 
 
 def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Batch | None = None,
-            test: Batch | None = None, normalizer: Normalizer | None = None) -> loop.Learner:
+            validation: Batch | None = None, normalizer: Normalizer | None = None) -> loop.Learner:
     """SPFFO for the host loop: init from `train_ds` (shapes, and the normaliser unless given;
-    `shape_batch` sizes the multipliers), the train step, and the held-out log-likelihood per
-    valid step of `test`. A learner for `make_train_chunk` alone needs none of them."""
+    `shape_batch` sizes the multipliers), the train step, and `heldout_score` of the `validation`
+    batch. A learner for `make_train_chunk` alone needs none of them."""
     step = _train_step_fn(cfg)
 
-    def init(key, warm=True):
-        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm)
+    def init(key, inputs=(0, True)):  # (label set, warm): loop.run's per-seed and per-restart inputs
+        label_set, warm = inputs
+        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm, label_set)
 
     def score(state: TrainState):
-        return heldout_score(cfg, state.params, state.normalizer, test)
+        return heldout_score(cfg, state.params, state.normalizer, validation)
 
     return loop.Learner(init=init, step=lambda state, batch, key: step(state, batch), score=score,
                         params=lambda state: state.params)

@@ -64,11 +64,15 @@ def residual_clusters(ds: Demonstrations, num_options: int, seed: int = 0, iters
 
 
 def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 100) -> np.ndarray:
-    """Lloyd's k-means from k-means++ seeds: int [n] cluster of each point (every cluster
-    kept non-empty by reseeding an empty one at the point farthest from its centre)."""
+    """Lloyd's k-means from k-means++ seeds: int [n] cluster of each point, every cluster
+    non-empty (`_fill_empty`). Fewer distinct points than k is an error: some cluster would
+    have to be empty or split identical points."""
     n = len(points)
     if not 1 <= k <= n:
         raise ValueError(f"kmeans: need 1 <= k <= {n} points, got k = {k}")
+    distinct = len(np.unique(points.reshape(n, -1), axis=0))
+    if distinct < k:
+        raise ValueError(f"kmeans: {distinct} distinct points, fewer than k = {k} clusters")
     centres = [points[rng.integers(n)]]
     for _ in range(1, k):
         d2 = np.min(((points[:, None] - np.asarray(centres)[None]) ** 2).sum(-1), axis=1)
@@ -77,15 +81,28 @@ def kmeans(points: np.ndarray, k: int, rng: np.random.Generator, iters: int = 10
     labels = np.full(n, -1)
     for _ in range(iters):
         d2 = ((points[:, None] - centres[None]) ** 2).sum(-1)
-        new = d2.argmin(1)
-        for j in range(k):
-            if not (new == j).any():
-                far = d2[np.arange(n), new].argmax()
-                new[far] = j
+        new = _fill_empty(points, d2.argmin(1), d2.min(1), k)
         if (new == labels).all():
             break
         labels = new
         centres = np.stack([points[labels == j].mean(0) for j in range(k)])
+    return labels
+
+
+def _fill_empty(points: np.ndarray, labels: np.ndarray, nearest: np.ndarray, k: int) -> np.ndarray:
+    """`labels` with each empty cluster given the point farthest from every centre so far
+    (`nearest`: squared distances to the nearest centre), taken from a cluster that keeps
+    another point. Each pick becomes a centre for the next one, so two empty clusters never
+    share a point (nor a copy of it). A cluster of two or more points exists while one is
+    empty (n >= k), so every cluster ends non-empty."""
+    labels, nearest = labels.copy(), nearest.copy()
+    counts = np.bincount(labels, minlength=k)
+    for j in np.flatnonzero(counts == 0):
+        movable = np.flatnonzero(counts[labels] > 1)
+        far = movable[nearest[movable].argmax()]
+        counts[labels[far]] -= 1
+        labels[far], counts[j] = j, 1
+        nearest = np.minimum(nearest, ((points - points[far]) ** 2).sum(-1))
     return labels
 
 
@@ -136,7 +153,7 @@ def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
 
 
 def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbours: int = 30,
-                    top: float = 0.99, low: float = 0.2, high: float = 0.45) -> np.ndarray:
+                    top: float = 0.99, low: float = 0.2, high: float = 0.45, max_gap: int = 2) -> np.ndarray:
     """int [N, T] labels: each step labelled with the choice the demo makes at its *next*
     decision; 0 on padding. An option is then what must be remembered until the choice.
 
@@ -145,8 +162,9 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     choices are `num_options` k-means clusters of their actions. That quantile's spread S also
     sets the scale of the rest: a decision is a run of steps whose spread stays above `low` S
     and peaks above `high` S (a place where the demos, from the same state, act differently),
-    and it takes the cluster nearest its spread-weighted mean action (gaps of up to 3 steps
-    below `low` S do not end a run). Fractions of S, not
+    and it takes the cluster nearest its spread-weighted mean action (a gap of up to `max_gap`
+    steps below `low` S does not end a run; 2, the rule the thresholds were chosen with: 0.860
+    of patrol's next target, 0.857 with 3). Fractions of S, not
     further quantiles, so that demos whose decisions are rare and sharp do not promote noise
     to decisions. The steps after a demo's last decision take its
     label (nothing follows to name). Why hindsight: on patrol the choice at the junction
@@ -168,7 +186,7 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     out = np.zeros(mask.shape, np.int32)
     for n in range(mask.shape[0]):
         steps = np.flatnonzero(mask[n] & (spread[n] > lo))
-        runs = np.split(steps, np.flatnonzero(np.diff(steps) > 3) + 1) if steps.size else []
+        runs = np.split(steps, np.flatnonzero(np.diff(steps) > max_gap + 1) + 1) if steps.size else []
         events = []
         for r in runs:
             if spread[n, r].max() < hi:
@@ -316,7 +334,9 @@ def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
     xv, yv = x[mask], act[mask]
     floor = _var_floor(yv)
     gamma = np.eye(k)[labels[mask]]
-    trans = np.full((k, k), (1 - stay) / max(k - 1, 1)) + np.eye(k) * (stay - (1 - stay) / max(k - 1, 1))
+    # Stay with probability `stay`, switch to each other option with the rest shared; with one
+    # option there is nothing to switch to, and it stays with probability 1.
+    trans = np.eye(k) if k == 1 else np.full((k, k), (1 - stay) / (k - 1)) + np.eye(k) * (stay - (1 - stay) / (k - 1))
     first = np.full(k, 1.0 / k)
     best_ll, ll = -np.inf, -np.inf
     for _ in range(iters):

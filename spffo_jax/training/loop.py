@@ -4,7 +4,9 @@ A learner is four pure functions (`Learner`):
 
     init(key) -> state                          one member's train state (any pytree)
     step(state, batch, key) -> (state, metrics) one update on a batch of trajectories
-    score(state) -> scalar                      held-out log-likelihood per valid step (higher is better)
+    score(state) -> scalar                      selection score on the validation split (higher is
+                                                better): the log-likelihood per valid step, or
+                                                what a method ranks fits by (spffo.heldout_score)
     params(state) -> pytree                     what is kept, selected and returned (the policy's parameters)
 
 `run` trains every member at once: the members are the seeds times `restarts` independent
@@ -14,13 +16,16 @@ batches (`batch_size`; remainder dropped, so every step has a full batch) under 
 a learner without data (an online one) takes one step per epoch with `batch=None`. A chunk
 is `eval_every` epochs, also under `lax.scan`. Every step gets its own PRNG key.
 
-Between chunks the host only: scores every member on held-out data, keeps each member's
+Between chunks the host only: scores every member on the validation split, keeps each member's
 best parameters (early stopping after `patience` epochs without improvement, once every
 member is stale), writes `metrics.jsonl` (one row per epoch and member), orbax checkpoints
 (`resume=True` continues from the last one and reaches the same parameters as an
-uninterrupted run), shows progress, and calls `evaluate` (e.g. env rollouts). At the end,
-each seed keeps the restart with the best held-out score: EM has bad local optima, and the
-held-out likelihood ranks them (results/recovery.md).
+uninterrupted run, also with a larger budget: chunks end on multiples of `eval_every`
+counted from epoch 0, and a budget's end off that grid is scored for that run's result
+only), shows progress, and calls `evaluate` (e.g. env rollouts). At the end,
+each seed keeps the restart with the best score: EM has bad local optima, and the held-out
+likelihood ranks them (results/recovery.md). The score is `selection_score` in metrics.jsonl
+and the result; a fit's test split, which it never sees, is for reporting (training/split.py).
 """
 
 from __future__ import annotations
@@ -37,11 +42,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from spffo_jax.training import checkpoint
+from spffo_jax.training import checkpoint, history as history_lib
 
 
 class Learner(NamedTuple):
-    init: Callable[..., Any]  # init(key) or, with run(init_inputs=...), init(key, member_input)
+    init: Callable[..., Any]  # init(key) or, with run(init_inputs=... and/or restart_inputs=...), init(key, input)
     step: Callable[[Any, Any, jax.Array], tuple[Any, dict]]
     score: Callable[[Any], jax.Array]
     params: Callable[[Any], Any] = lambda state: state
@@ -52,11 +57,11 @@ class LoopConfig:
     """How long and how a learner trains; every method's Config has these fields (`of`)."""
 
     max_epochs: int = 3000  # Table 3
-    eval_every: int = 10  # epochs per compiled chunk; held-out scoring and early stopping between chunks
-    patience: int | None = 300  # epochs without a held-out improvement; None never stops early
+    eval_every: int = 10  # epochs per compiled chunk; validation scoring and early stopping between chunks
+    patience: int | None = 300  # epochs without a validation improvement; None never stops early
     batch_size: int | None = 64  # trajectories per step (Table 3); None: the step sees no data batch
-    restarts: int = 1  # independent initialisations per seed; the best held-out one is kept
-    select_best: bool = True  # return each member's best held-out parameters (False: the final ones)
+    restarts: int = 1  # independent initialisations per seed; the best-scored one is kept
+    select_best: bool = True  # return each member's best-scored parameters (False: the final ones)
     checkpoint_every: int | None = None  # epochs between checkpoints (default: every chunk)
 
     def __post_init__(self):
@@ -82,16 +87,25 @@ class LoopResult(NamedTuple):
 
     seeds: tuple[int, ...]
     params: Any  # [S, ...] the chosen restart's best (or final) parameters
-    best_heldout: np.ndarray  # [S]
+    best_score: np.ndarray  # [S] the chosen restart's best selection score
     best_epoch: np.ndarray  # [S]
     chosen_restart: np.ndarray  # [S]
-    restart_heldout: np.ndarray  # [S, R] best held-out score of every restart
-    history: dict  # name -> float [epochs, S * R]; heldout_ll is NaN between chunk ends
+    restart_scores: np.ndarray  # [S, R] best selection score of every restart
+    history: dict  # name -> float [epochs, S * R]; selection_score is NaN between chunk ends
     epochs_run: int
     resumed_from: int
     wall_time_s: float
     compile_time_s: float  # the first chunk's wall time beyond a later chunk's (0 on a resume)
     devices: int  # devices the member axis was sharded over
+
+
+def check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
+    """The seeds as ints; ValueError unless there is at least one and they are distinct (each
+    seed is one member's PRNG key: a repeated seed would train the same member twice)."""
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
+    return seeds
 
 
 def member_keys(seeds: Sequence[int], restarts: int) -> jax.Array:
@@ -180,35 +194,34 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     `evaluate(epoch, params [S, ...])` runs every `evaluate_every` epochs (default every chunk)
     and after the last chunk, on each seed's leading restart; it returns floats for the
     progress bar. `callback(epoch, summary)` runs after every chunk, `summary` holding every
-    scalar metric of the chunk's last epoch averaged over members, `heldout_ll` and the last
+    scalar metric of the chunk's last epoch averaged over members, `selection_score` and the last
     evaluation; the bar shows the `show` metrics of it. With `out_dir`: metrics.jsonl and
     checkpoints/; `resume=True` continues from the last checkpoint there. `init_inputs`: a
     pytree with a leading [S] axis, seed s's entry given to init of each of its restarts
     (e.g. a pretrained policy per seed). `restart_inputs`: a pytree with a leading [R] axis,
     restart r's entry given to init of restart r of every seed (e.g. which restart starts from
-    a warm start); at most one of the two.
+    a warm start). Given both, init gets the pair (seed's entry, restart's entry).
     """
-    seeds = tuple(int(s) for s in seeds)
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
+    seeds = check_seeds(seeds)
     num_seeds, restarts = len(seeds), cfg.restarts
     num_members = num_seeds * restarts
     say = log or (print if progress else (lambda _msg: None))
     keys = member_keys(seeds, restarts)
     init_keys, rngs = jax.vmap(lambda k: tuple(jax.random.split(k)))(keys)
-    if init_inputs is not None and restart_inputs is not None:
-        raise ValueError("run: give init_inputs (per seed) or restart_inputs (per restart), not both")
     if init_inputs is None and restart_inputs is None:
         states = jax.jit(jax.vmap(learner.init))(init_keys)
     else:
+        per_seed = per_restart = None
         if init_inputs is not None:  # members are seed-major: seed s's restarts are consecutive
-            per_member = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
-        else:
+            per_seed = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), restarts, axis=0), init_inputs)
+        if restart_inputs is not None:
             sizes = {np.shape(x)[0] for x in jax.tree.leaves(restart_inputs)}
             if sizes != {restarts}:
                 raise ValueError(f"run: restart_inputs need a leading axis of {restarts} (the restarts), got {sizes}")
-            per_member = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (num_seeds,) + (1,) * (np.ndim(x) - 1)),
-                                      restart_inputs)
+            per_restart = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (num_seeds,) + (1,) * (np.ndim(x) - 1)),
+                                       restart_inputs)
+        both = per_seed is not None and per_restart is not None
+        per_member = (per_seed, per_restart) if both else per_seed if per_restart is None else per_restart
         states = jax.jit(jax.vmap(learner.init))(init_keys, per_member)
     loop = {"state": states, "rng": rngs, "best_params": jax.vmap(learner.params)(states),
             "best_ll": jnp.full((num_members,), -jnp.inf), "best_epoch": jnp.zeros((num_members,), jnp.int32),
@@ -227,7 +240,7 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
             loop = ckpt.restore(loop)
     start_epoch = int(loop["epoch"])
     metrics_path = None if out_dir is None else os.path.join(out_dir, "metrics.jsonl")
-    history = _read_history(metrics_path, start_epoch, seeds, restarts) if metrics_path else {}
+    history = history_lib.read(metrics_path, start_epoch, seeds, restarts) if metrics_path else {}
 
     n_traj = _num_trajectories(data)
     chunks: dict[int, Callable] = {}
@@ -246,7 +259,9 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
     bar = _progress(cfg.max_epochs, start_epoch, progress, desc)
     t0, epoch, last_eval, compile_s, chunk_times = time.time(), start_epoch, {}, 0.0, []
     while epoch < cfg.max_epochs and not stopped(loop):
-        n = min(cfg.eval_every, cfg.max_epochs - epoch)
+        # Chunks end on multiples of eval_every from epoch 0, wherever the budget ends, so a
+        # resume with a larger budget scores where an uninterrupted run of that budget does.
+        n = min(cfg.eval_every - epoch % cfg.eval_every, cfg.max_epochs - epoch)
         first = n not in chunks
         if first and progress:
             _status(bar, say, f"{desc}: compiling the train chunk ({n} epochs x {num_members} members)...")
@@ -257,27 +272,26 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         chunk_times.append(time.time() - tc)
         if first and progress:
             _status(bar, say, f"{desc}: compiled and ran the first chunk in {chunk_times[-1]:.1f} s")
-        improved = ll > loop["best_ll"]
         epoch += n
-        loop = {"state": state, "rng": rng, "best_params": _where_members(improved, params_of(state), loop["best_params"]),
-                "best_ll": jnp.where(improved, ll, loop["best_ll"]),
-                "best_epoch": jnp.where(improved, epoch, loop["best_epoch"]),
-                "stale": jnp.where(improved, 0, loop["stale"] + n), "epoch": jnp.asarray(epoch, jnp.int32)}
-        rows = _metric_rows(metrics, ll, epoch - n, seeds, restarts)
-        _append_history(history, rows)
+        if epoch % cfg.eval_every == 0:
+            loop = _scored(loop, state, rng, ll, epoch, n, params_of)
+        else:  # the budget's end off the grid: its score counts for this run's result only (_final)
+            loop = {**loop, "state": state, "rng": rng, "epoch": jnp.asarray(epoch, jnp.int32)}
+        rows = history_lib.metric_rows(metrics, ll, epoch - n, seeds, restarts)
+        history_lib.append(history, rows)
         if metrics_path is not None:
             with open(metrics_path, "a") as f:
                 f.writelines(json.dumps(row) + "\n" for row in rows)
         done = epoch >= cfg.max_epochs or stopped(loop)
         if ckpt is not None and (epoch % checkpoint_every == 0 or done):
             ckpt.save(epoch, loop)
-        summary = _summary(rows[-num_members:])
+        summary = history_lib.summary(rows[-num_members:])
         if evaluate is not None and (done or epoch % (evaluate_every or cfg.eval_every) < n):
             last_eval = evaluate(epoch, leading_params(loop, params_of, num_seeds, restarts))
         summary.update(last_eval)
         if bar is not None:
             bar.update(n)
-            bar.set_postfix({k: summary[k] for k in (*show, "heldout_ll", *last_eval) if k in summary})
+            bar.set_postfix({k: summary[k] for k in (*show, "selection_score", *last_eval) if k in summary})
         if callback is not None:
             callback(epoch, summary)
     if ckpt is not None:
@@ -287,12 +301,33 @@ def run(learner: Learner, data, cfg: LoopConfig, seeds: Sequence[int], *, out_di
         bar.close()
     if len(chunk_times) > 1:
         compile_s = max(chunk_times[0] - float(np.median(chunk_times[1:])), 0.0)
+    loop = _final(loop, score, params_of, cfg.eval_every)
     return _result(loop, params_of, seeds, restarts, cfg.select_best, history, epoch, start_epoch,
                    time.time() - t0, compile_s, 1 if mesh is None else len(mesh.devices))
 
 
+def _scored(loop: dict, state, rng, ll, epoch: int, n: int, params_of) -> dict:
+    """The loop state after a chunk of `n` epochs that ended at `epoch` with scores `ll`: each
+    member's best parameters, score and epoch kept, its stale epochs counted."""
+    improved = ll > loop["best_ll"]
+    return {"state": state, "rng": rng, "best_params": _where_members(improved, params_of(state), loop["best_params"]),
+            "best_ll": jnp.where(improved, ll, loop["best_ll"]), "best_epoch": jnp.where(improved, epoch, loop["best_epoch"]),
+            "stale": jnp.where(improved, 0, loop["stale"] + n), "epoch": jnp.asarray(epoch, jnp.int32)}
+
+
+def _final(loop: dict, score, params_of, eval_every: int) -> dict:
+    """What the run returns: the loop state, with a last epoch off the eval_every grid (a budget
+    that is not a multiple of it) scored too. The checkpoint holds the state without that score,
+    so a resume with a larger budget keeps the best of the grid epochs only, as an uninterrupted
+    run of that budget does; a resume of the same budget scores that epoch again, the same."""
+    epoch = int(loop["epoch"])
+    if epoch == 0 or epoch % eval_every == 0:
+        return loop
+    return _scored(loop, loop["state"], loop["rng"], score(loop["state"]), epoch, epoch % eval_every, params_of)
+
+
 def leading_params(loop: dict, params_of, num_seeds: int, restarts: int):
-    """[S, ...] current parameters of each seed's restart with the best held-out score so far."""
+    """[S, ...] current parameters of each seed's restart with the best selection score so far."""
     current = params_of(loop["state"])
     lead = np.argmax(np.asarray(loop["best_ll"]).reshape(num_seeds, restarts), axis=1)
     idx = np.arange(num_seeds) * restarts + lead
@@ -306,38 +341,17 @@ def _result(loop, params_of, seeds, restarts, select_best, history, epoch, start
     else:  # the final parameters, scored once more
         params = params_of(loop["state"])
         members = num_seeds * restarts
-        best_ll = (np.asarray(history["heldout_ll"][-members:], float) if "heldout_ll" in history
+        best_ll = (np.asarray(history["selection_score"][-members:], float) if "selection_score" in history
                    else np.full(members, np.nan))
         best_epoch = np.full(num_seeds * restarts, epoch)
     by_seed = best_ll.reshape(num_seeds, restarts)
     chosen = np.argmax(np.where(np.isnan(by_seed), -np.inf, by_seed), axis=1)
     idx = np.arange(num_seeds) * restarts + chosen
     hist = {k: np.asarray(v, dtype=float).reshape(-1, num_seeds * restarts) for k, v in history.items()}
-    return LoopResult(seeds=seeds, params=jax.tree.map(lambda x: x[idx], params), best_heldout=best_ll[idx],
-                      best_epoch=best_epoch[idx], chosen_restart=chosen, restart_heldout=by_seed, history=hist,
+    return LoopResult(seeds=seeds, params=jax.tree.map(lambda x: x[idx], params), best_score=best_ll[idx],
+                      best_epoch=best_epoch[idx], chosen_restart=chosen, restart_scores=by_seed, history=hist,
                       epochs_run=epoch, resumed_from=start_epoch, wall_time_s=wall, compile_time_s=compile_s,
                       devices=devices)
-
-
-def _summary(rows: list[dict]) -> dict:
-    """Every metric of one epoch's member rows, averaged over the members that have it finite;
-    a vector metric (option usage, a multiplier per option) becomes one entry per index."""
-    out = {}
-    for name in rows[0]:
-        if name in ("epoch", "seed", "restart"):
-            continue
-        values = [r.get(name) for r in rows]
-        if all(isinstance(v, list) for v in values):
-            flat = np.asarray(values, float).reshape(len(rows), -1)
-            finite = np.isfinite(flat)
-            sums, counts = np.where(finite, flat, 0.0).sum(0), finite.sum(0)
-            out.update({f"{name}/{i}": float(sums[i] / counts[i]) if counts[i] else float("nan")
-                        for i in range(flat.shape[1])})
-            continue
-        vals = [v for v in values if isinstance(v, float) and np.isfinite(v)]
-        if vals or all(isinstance(v, float) for v in values):
-            out[name] = float(np.mean(vals)) if vals else float("nan")
-    return out
 
 
 def _progress(total: int, initial: int, enabled: bool, desc: str):
@@ -353,43 +367,3 @@ def _status(bar, say, message: str) -> None:
         bar.write(message)
     else:
         say(message)
-
-
-def _metric_rows(metrics: dict, heldout_ll, first_epoch: int, seeds, restarts: int) -> list[dict]:
-    """One JSON row per (epoch, member). Vector metrics (usage, multipliers) become lists."""
-    metrics = jax.device_get(metrics)
-    heldout_ll = np.asarray(heldout_ll)
-    num_epochs = next(iter(metrics.values())).shape[1] if metrics else 1
-    rows = []
-    for e in range(num_epochs):
-        for m in range(len(seeds) * restarts):
-            row = {"epoch": first_epoch + e + 1, "seed": seeds[m // restarts], "restart": m % restarts}
-            for name, value in metrics.items():
-                v = np.asarray(value[m, e])
-                row[name] = v.tolist() if v.ndim else float(v)
-            # Held-out scores are measured at the end of each chunk only.
-            row["heldout_ll"] = float(heldout_ll[m]) if e == num_epochs - 1 else None
-            rows.append(row)
-    return rows
-
-
-def _append_history(history: dict, rows: list[dict]) -> None:
-    for row in rows:
-        for name, value in row.items():
-            if name in ("epoch", "seed", "restart") or isinstance(value, list):
-                continue
-            history.setdefault(name, []).append(np.nan if value is None else value)
-
-
-def _read_history(path: str, upto_epoch: int, seeds, restarts: int) -> dict:
-    """Keep the rows of epochs a checkpoint covers; drop those a killed run wrote after it."""
-    history: dict[str, list] = {}
-    if not os.path.exists(path):
-        return history
-    with open(path) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
-    rows = [r for r in rows if r["epoch"] <= upto_epoch and r["seed"] in seeds and r.get("restart", 0) < restarts]
-    with open(path, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in rows)
-    _append_history(history, rows)
-    return history
