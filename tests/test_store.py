@@ -117,3 +117,24 @@ def test_a_line_cut_by_a_kill_is_skipped_and_the_next_add_drops_it(tmp_path, cap
     assert len(store.read(path)) == 1 and "skipping an unfinished last line" in capsys.readouterr().err
     store.add(path, _row(seeds=(5,)))
     assert [r["seeds"] for r in store.read(path)] == [[0, 1, 2], [5]]
+
+
+def test_a_row_from_before_the_three_way_split_names_its_one_held_out_split_in_todays_terms(tmp_path):
+    """Before the three-way split a row's `test_fraction` was the held-out fifth that chose the
+    epoch and restart (today's validation_fraction) and there was no test split: read so, it fills
+    the cells of a spec naming that split and none of today's defaults, whose test_fraction means
+    another thing."""
+    defaults = {**DEFAULTS, "validation_fraction": 0.2, "test_fraction": 0.2}
+    old = _row(test_fraction=0.2)
+    assert store.validate(old)["settings"]["validation_fraction"] == 0.2
+    assert store.validate(old)["settings"]["test_fraction"] == 0
+    store.add(tmp_path / "s.jsonl", old)
+    stored, = store.read(tmp_path / "s.jsonl")
+    today = store.cells({**SPEC, "settings": {}}, lambda m, t: defaults, data_of=lambda m, t: {"x.npz": "abc"})
+    legacy = store.cells({**SPEC, "settings": dict(store.LEGACY_SPLIT)}, lambda m, t: defaults,
+                         data_of=lambda m, t: {"x.npz": "abc"})
+    assert not store.select_all([stored], today)[("A", "x")].rows
+    assert store.select_all([stored], legacy)[("A", "x")].rows == [stored]
+    new = _row(validation_fraction=0.2, test_fraction=0.2)  # made today: left as it is
+    assert store.validate(new)["settings"] == new["settings"]
+    assert store.select_all([new], today)[("A", "x")].rows == [new]
