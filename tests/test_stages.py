@@ -304,8 +304,8 @@ def test_stages_table_is_rebuilt_from_the_rows_of_its_settings(tmp_path):
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
     assert text.startswith("# Success on the staged memory tasks\n\n| row | method | settings that differ")
-    assert "| BC | BC | max_epochs 1500, nll_beta 0.5, train_window 50 |" in text
-    assert "cue: max_epochs 1500, nll_beta 0.5, train_window 150" in text  # cue's pieces: whole trials
+    assert "| BC | BC | max_epochs 1500, nll_beta 0.5, test_fraction 0, train_window 50 |" in text
+    assert "cue: max_epochs 1500, nll_beta 0.5, test_fraction 0, train_window 150" in text  # cue's pieces: whole trials
     table = text.split("| method | patrol | cue | patrol_signal |")[1].split("\n\n")[0]
     assert [x.split(" | ")[0] for x in table.splitlines()[2:]] == ["| Expert", "| BC", "| SPFFO"]  # METHODS' order
     assert "| BC | 62.5 ± 12.5 (2 x 32) |  |  |" in table and "| SPFFO |  | 100.0 ± 0.0 (1 x 32) |  |" in table
