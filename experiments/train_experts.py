@@ -20,7 +20,6 @@ import functools
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
@@ -34,6 +33,7 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import commands, experts  # noqa: E402
+from experiments.expert_cards import CardWriter, open_card  # noqa: E402
 
 NOTEBOOK = "Brax training notebook (google/brax notebooks/training.ipynb), its train_fn table"
 
@@ -128,10 +128,6 @@ def install_jax_compat() -> None:
         jax.device_put_sharded = device_put_sharded
 
 
-def _scalar(x):
-    return float(np.asarray(x))
-
-
 def _resume_path(out: Path, task: str) -> Path:
     return out / f"{task}.resume.msgpack"
 
@@ -164,103 +160,6 @@ def _load_resume(path: Path, networks, observation_size: int):
     return int(state["env_steps"]), state["params"]
 
 
-def _open_card(task: str, out: Path, trainer: str, cfg, seed: int, resume: bool, env, log):
-    """(card, its new piece, env steps done, the previous card or None) for a run of ``trainer``.
-
-    The piece is None when the previous card has all of ``cfg.num_timesteps`` already.
-
-    ``resume`` continues the card in ``out`` when it was trained with the same trainer and
-    ``num_envs`` (another ``num_envs`` is refused: the run's batches would change); a card of
-    another trainer is left to be replaced, since its networks cannot be continued.
-    """
-    card_path = out / f"{task}.json"
-    previous = json.loads(card_path.read_text()) if resume and card_path.exists() else None
-    if previous is not None and previous.get("trainer", "ppo") != trainer:
-        log(f"[{task}] {card_path.name} was trained with {previous.get('trainer', 'ppo')}; "
-            f"starting a {trainer} run from scratch (its files are replaced at the first evaluation)")
-        previous = None
-    if previous is not None and previous.get(trainer, {}).get("num_envs") != cfg.num_envs:
-        raise SystemExit(f"--resume: {card_path} was trained with num_envs={previous[trainer]['num_envs']}, "
-                         f"not {cfg.num_envs}; resume with the same settings or start a new --out")
-    done = int(previous.get("env_steps", 0)) if previous else 0
-    if previous is not None and done >= cfg.num_timesteps:
-        log(f"[{task}] already trained {done} of {cfg.num_timesteps} env steps; nothing to do")
-        return previous, None, done, previous
-    if previous is not None and "pieces" not in previous:
-        previous["pieces"] = [{"index": 0, "env_steps_start": 0, "env_steps_end": done,
-                               "wall_s": previous.get("wall_s", 0.0), "device": previous.get("device")}]
-    index = len(previous["pieces"]) if previous else 0
-    piece = {"index": index, "env_steps_start": done, "device": jax.devices()[0].device_kind,
-             "jax": jax.__version__, "seed": seed + index,
-             "gpu_sharing": os.environ.get("SPFFO_GPU_SHARING", "none")}
-    card = previous or {
-        "task": task,
-        "trainer": trainer,
-        "mechanism": commands.describe(task),
-        trainer: {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("source", "policy_hidden")},
-        f"{trainer}_source": cfg.source,
-        "seed": seed,
-        "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__,
-        "network": {"observation_size": int(env.observation_size), "action_size": int(env.action_size),
-                    "policy_hidden": list(cfg.policy_hidden)},
-        "evals": [],
-        "pieces": [],
-        "env_steps": 0,
-        "complete": False,
-    }
-    # The notebook's plot ranges were once stored here as a "reference_return": the top of a
-    # training plot's y axis, not a result of any run, so it is dropped.
-    card.pop("reference_return", None)
-    card.pop("reference_source", None)
-    card[trainer]["num_timesteps"] = cfg.num_timesteps
-    card["complete"] = False
-    card["pieces"].append(piece)
-    return card, piece, done, previous
-
-
-class _CardWriter:
-    """Writes the card atomically after each evaluation and appends the evaluation rows."""
-
-    def __init__(self, card: dict, piece: dict, path: Path, done: int, task: str, log):
-        self.card, self.piece, self.path, self.done, self.task, self.log = card, piece, path, done, task, log
-        self.start = time.perf_counter()
-        self.wall_before = sum(p.get("wall_s", 0.0) for p in card["pieces"][:-1])
-
-    def write(self):
-        self.piece["wall_s"] = round(time.perf_counter() - self.start, 1)
-        self.card["wall_s"] = round(self.wall_before + self.piece["wall_s"], 1)  # over all pieces
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.card, indent=2) + "\n")
-        os.replace(tmp, self.path)
-
-    def saved(self, step: int):
-        self.card["env_steps"] = self.piece["env_steps_end"] = self.done + int(step)
-        self.write()
-
-    def progress(self, step, metrics):
-        if step == 0 and self.done > 0:
-            return  # a resumed piece's step-0 evaluation repeats the last one of the previous piece
-        row = {"env_steps": self.done + int(step),
-               "wall_s": round(self.wall_before + time.perf_counter() - self.start, 1)}
-        for key in ("eval/episode_reward", "eval/episode_reward_std", "eval/episode_task_reward",
-                    "eval/avg_episode_length"):
-            if key in metrics:
-                row[key.split("/", 1)[1]] = _scalar(metrics[key])
-        if "training/sps" in metrics:
-            row["sps"] = _scalar(metrics["training/sps"])
-        if "first_eval_wall_s" not in self.piece:
-            self.piece["first_eval_wall_s"] = round(time.perf_counter() - self.start, 1)  # compile + first eval
-        self.card["evals"].append(row)
-        self.write()
-        self.log(f"[{self.task}] {row}")
-
-    def finish(self):
-        self.card["complete"] = True
-        self.write()
-        return self.card
-
-
 def train(task: str, out: Path, cfg: PPOConfig, seed: int = 0, log=print, resume: bool = False) -> dict:
     """Train (or, with ``resume``, continue) the expert of ``task``; returns its card.
 
@@ -280,7 +179,7 @@ def train(task: str, out: Path, cfg: PPOConfig, seed: int = 0, log=print, resume
     networks = experts.make_networks(env.observation_size, env.action_size, cfg.policy_hidden)
     out.mkdir(parents=True, exist_ok=True)
     params_path, resume_path = out / f"{task}.msgpack", _resume_path(out, task)
-    card, piece, done, previous = _open_card(task, out, "ppo", cfg, seed, resume, env, log)
+    card, piece, done, previous = open_card(task, out, "ppo", cfg, seed, resume, env, log)
     if piece is None:
         return card
     restore, restore_value = None, True
@@ -296,7 +195,7 @@ def train(task: str, out: Path, cfg: PPOConfig, seed: int = 0, log=print, resume
     elif resume and previous is None:
         log(f"[{task}] nothing to resume in {out}; starting from scratch")
     piece["env_steps_start"] = done
-    writer = _CardWriter(card, piece, out / f"{task}.json", done, task, log)
+    writer = CardWriter(card, piece, out / f"{task}.json", done, task, log)
 
     def save_params(step, make_policy, params):
         if step == 0 and done > 0:
@@ -352,15 +251,15 @@ def train_sac(task: str, out: Path, cfg: SACConfig, seed: int = 0, log=print, re
     env = commands.training_env(task, envs.make(task))
     out.mkdir(parents=True, exist_ok=True)
     params_path, ckpt_dir = out / f"{task}.msgpack", out / f"{task}.sac"
-    card, piece, done, previous = _open_card(task, out, "sac", cfg, seed, resume, env, log)
+    card, piece, done, previous = open_card(task, out, "sac", cfg, seed, resume, env, log)
     if piece is None:
         return card
     latest = sorted(ckpt_dir.glob("[0-9]" * 12)) if previous is not None and ckpt_dir.exists() else []
     if previous is not None and not latest:
         log(f"[{task}] no checkpoint in {ckpt_dir}; starting from scratch")
-        card, piece, done, previous = _open_card(task, out, "sac", cfg, seed, False, env, log)
+        card, piece, done, previous = open_card(task, out, "sac", cfg, seed, False, env, log)
     piece["env_steps_start"] = done
-    writer = _CardWriter(card, piece, out / f"{task}.json", done, task, log)
+    writer = CardWriter(card, piece, out / f"{task}.json", done, task, log)
     staging = out / f"{task}.sac.new"
     shutil.rmtree(staging, ignore_errors=True)
 
