@@ -6,7 +6,7 @@ The container's names are importable from here (``from spffo_jax.data import Dem
 loaded on first use so that importing a submodule stays as cheap as the submodule itself.
 """
 
-import importlib
+from spffo_jax._lazy import exports
 
 _EXPORTS = {
     "DemoBatch": "demonstrations",
@@ -18,16 +18,4 @@ _EXPORTS = {
     "coerce_mask": "validation",
     "validate": "validation",
 }
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__, __all__ = exports(__name__, _EXPORTS, globals())

@@ -6,7 +6,7 @@ The passes' public names are importable from here (``inference.forward_backward`
 first use; code that reaches a private name imports ``spffo_jax.inference.chain`` or ``.parallel``.
 """
 
-import importlib
+from spffo_jax._lazy import exports
 
 #: public name -> the module that defines it
 _HOMES = {
@@ -20,17 +20,4 @@ _HOMES = {
     "choose_smoother": "parallel",
     "forward_backward_parallel": "parallel",
 }
-_EXPORTS = frozenset(_HOMES)
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{_HOMES[name]}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | _EXPORTS)
+__getattr__, __dir__, __all__ = exports(__name__, _HOMES, globals())

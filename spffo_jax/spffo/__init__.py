@@ -29,7 +29,7 @@ action, carry = act(params, init_carry(), ds.obs[0, 0], jax.random.key(0))
 ```
 """
 
-import importlib
+from spffo_jax._lazy import exports
 
 _EXPORTS = frozenset({
     # api.py
@@ -46,16 +46,5 @@ _EXPORTS = frozenset({
     # models.py, the data container and the fit's result
     "ChainPotentials", "Normalizer", "Demonstrations", "FitResult", "from_loop",
 })
-__all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.api"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | _EXPORTS)
+# Every name loads through api.py, which imports or re-exports it.
+__getattr__, __dir__, __all__ = exports(__name__, dict.fromkeys(_EXPORTS, "api"), globals())
