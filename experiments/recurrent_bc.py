@@ -37,7 +37,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 import envs  # noqa: E402
-from experiments import stages  # noqa: E402
+from experiments.stage_policy import Policy, evaluate  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation import summary  # noqa: E402
 from spffo_jax.spffo.models import Normalizer  # noqa: E402
@@ -129,8 +129,8 @@ def main(argv=None) -> int:
     model, params, norm, heldout = fit(ds, a.steps, a.seed, a.hidden)
     fit_s = time.time() - t0
     init_carry, policy_fn = policy(model, norm)
-    pol = stages.Policy(envs.make(a.task), policy_fn, params, init_carry)
-    success = {str(s): stages.evaluate(pol, a.episodes, s) for s in a.eval_seeds}
+    pol = Policy(envs.make(a.task), policy_fn, params, init_carry)
+    success = {str(s): evaluate(pol, a.episodes, s) for s in a.eval_seeds}
     prov = summary.provenance()
     line = json.dumps({"method": "recurrent BC (GRU)", "task": a.task, "seed": a.seed, "steps": a.steps,
                        "hidden": a.hidden, "heldout_sq_error": round(heldout, 5), "success": success,

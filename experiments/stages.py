@@ -26,7 +26,7 @@ import functools
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import numpy as np
@@ -46,23 +46,12 @@ from spffo_jax.pipeline import methods  # noqa: E402
 from spffo_jax.reporting import store  # noqa: E402
 
 from experiments import stages_report  # noqa: E402
+from experiments.stage_policy import Policy, evaluate  # noqa: E402,F401  (stages.Policy, stages.evaluate)
 
 
 class Data(NamedTuple):
     demos: D.Demonstrations  # stage not in obs
     markov: D.Demonstrations  # stage appended to obs as a one-hot
-
-
-class Policy(NamedTuple):
-    """What ``envs.rollout`` needs: the env it acts in (the oracle's shows the stage)."""
-
-    env: Any
-    policy_fn: Callable
-    params: Any
-    init_carry: Callable | None
-    option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
-    # ... and how well the current observation alone predicts those options (options_observability)
-    option_observability: dict | None = None
 
 
 def expert(task, data: Data, seeds, opts) -> list[Policy]:
@@ -287,7 +276,7 @@ def recurrent_bc_row(task, data: Data, seeds, opts) -> list[Policy]:
     """BC whose policy carries a GRU state (experiments/recurrent_bc.py, its defaults), on the demos
     with the stage dropped. Not a learner of the library and not one of the paper's methods: a
     reference for what a policy that may remember learns from the same demos, without options."""
-    from experiments import recurrent_bc  # it imports this module for the rollout
+    from experiments import recurrent_bc  # imported here: it loads flax modules only this row needs
 
     policies = []
     for seed in seeds:
@@ -311,14 +300,6 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     LABELLED: labelled_spffo,
     RECURRENT: recurrent_bc_row,
 }
-
-
-def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False):
-    """Success rate of ``episodes`` episodes (and the rollout, if ``trajectory``)."""
-    out = envs.rollout(policy.env, policy.policy_fn, policy.params, jax.random.PRNGKey(10_000 + seed), episodes,
-                       init_carry=policy.init_carry, return_trajectory=True)
-    rate = float(pointmass.episode_success(out.info, out.mask).mean())
-    return (rate, out) if trajectory else rate
 
 
 @store.one_line_errors

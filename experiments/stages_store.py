@@ -58,7 +58,7 @@ def row_settings(name: str, task: str, opts, variant: dict | None = None) -> dic
     if cfg is not None:
         return plan.config_json(cfg)
     if name == RECURRENT:
-        from experiments import recurrent_bc  # it imports this module for the rollout
+        from experiments import recurrent_bc
 
         return {"hidden": recurrent_bc.HIDDEN, "steps": recurrent_bc.STEPS}
     return {}

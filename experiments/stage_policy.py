@@ -1,0 +1,31 @@
+"""A staged task's policy as a row of experiments/stages.py evaluates it, and its success rate:
+shared by the rows, the GRU reference (experiments/recurrent_bc.py) and the diagnostics."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+
+import envs
+from envs import pointmass
+
+
+class Policy(NamedTuple):
+    """What ``envs.rollout`` needs: the env it acts in (the oracle's shows the stage)."""
+
+    env: Any
+    policy_fn: Callable
+    params: Any
+    init_carry: Callable | None
+    option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
+    # ... and how well the current observation alone predicts those options (options_observability)
+    option_observability: dict | None = None
+
+
+def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False):
+    """Success rate of ``episodes`` episodes (and the rollout, if ``trajectory``)."""
+    out = envs.rollout(policy.env, policy.policy_fn, policy.params, jax.random.PRNGKey(10_000 + seed), episodes,
+                       init_carry=policy.init_carry, return_trajectory=True)
+    rate = float(pointmass.episode_success(out.info, out.mask).mean())
+    return (rate, out) if trajectory else rate
