@@ -14,15 +14,18 @@ tmp=${TMPDIR:-/tmp}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$PWD/.jax_cache} \
   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=-1
-export SPFFO_GPU_SHARING=time-sliced
+# A caller that started the daemon itself (one call running gpu_experts.sh and gpu_sweep.sh side
+# by side) exports SPFFO_GPU_SHARING=mps and its pipe directory: the scripts then join it.
+export SPFFO_GPU_SHARING=${SPFFO_GPU_SHARING:-time-sliced}
 
 gpu_share_start() {
+  [ "$SPFFO_GPU_SHARING" = mps ] && [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] && return 0
   [ "${MPS:-1}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null || return 0
   export CUDA_MPS_PIPE_DIRECTORY=$tmp/spffo-mps/pipe CUDA_MPS_LOG_DIRECTORY=$tmp/spffo-mps/log
   mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
   if nvidia-cuda-mps-control -d && timeout 120 python3 -c \
       "import jax, jax.numpy as jnp; assert jax.devices()[0].platform == 'gpu'; print(jnp.ones(3).sum())" > /dev/null; then
-    SPFFO_GPU_SHARING=mps
+    SPFFO_GPU_SHARING=mps SPFFO_MPS_OWNER=$$
   else
     echo quit | nvidia-cuda-mps-control 2> /dev/null
     unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
@@ -30,6 +33,6 @@ gpu_share_start() {
 }
 
 gpu_share_stop() {
-  [ "$SPFFO_GPU_SHARING" = mps ] && echo quit | nvidia-cuda-mps-control
+  [ "$SPFFO_GPU_SHARING" = mps ] && [ "${SPFFO_MPS_OWNER:-}" = $$ ] && echo quit | nvidia-cuda-mps-control
   return 0
 }
