@@ -68,6 +68,9 @@ sweep-all: ## every task with demos x every method x SWEEP_SEEDS, plus SPFFO wit
 	$(SPFFO) sweep --all --seeds $(SWEEP_SEEDS) --max-epochs $(EPOCHS) --runs $(RUNS) -- $(ARGS)
 
 table: ## results/table2.{md,csv}, the fidelity table, results/biped.md and the figures from runs/
+	@# a fresh clone has no runs/ yet: the tables then come from the stored rows alone (a RUNS
+	@# given by hand must exist, so that a typo is an error, not an empty table)
+	$(if $(filter runs,$(RUNS)),@mkdir -p runs)
 	$(SPFFO) table --runs $(RUNS) --out results
 
 readme-table: ## README.md's results table and speed lines, regenerated from the files in results/ they cite
