@@ -10,11 +10,13 @@ from spffo_jax.reporting import tables as make_table
 
 def _run(root, task, method, per_seed, name, episodes=64, max_epochs=3000, acc=0.5, data=None, **extra):
     """A run directory as `spffo experiment` writes it: config.json with the settings the
-    method runs with on `task` in the tables' split (store.LEGACY_SPLIT; `max_epochs` on top),
+    method runs with on `task` in the settings of the table whose episodes it has (the fidelity
+    table's 8, else Table 2's; `max_epochs` on top),
     summary.json with the shipped demos' checksums."""
     d = root / task / method / name
     d.mkdir(parents=True)
-    settings = {**cells_lib.defaults(method, task), **store.LEGACY_SPLIT}
+    spec = cells_lib.FIDELITY if episodes == cells_lib.FIDELITY["episodes"] else cells_lib.TABLE2
+    settings = {**cells_lib.defaults(method, task), **spec["settings"]}
     horizon = settings.pop("horizon")
     seeds = list(range(len(per_seed)))
     (d / "config.json").write_text(json.dumps({
@@ -46,7 +48,7 @@ def test_table_marks_the_best_complete_cell_and_leaves_missing_cells_empty(tmp_p
     _run(runs, "biped", "bc", [20.0, 30.0, 40.0, 30.0, 30.0], "d")
     md = _table(runs, tmp_path / "out")
     assert md.startswith("# Table 2: episode return\n\n| row | method | settings that differ")
-    assert "| SPFFO | SPFFO | max_epochs 3000, test_fraction 0 |" in md and render.STD_NOTE in md
+    assert "| SPFFO | SPFFO | max_epochs 3000 |" in md and render.STD_NOTE in md
     assert "| SPFFO |  |  |  |  |  |  | **150.0 ± 31.6** |  |  |" in md  # ddof 0 over 5 seeds
     assert "| BC |  |  |  |  | 30.0 ± 6.3 |  | 60.0 ± 6.3 |  |  |" in md  # the only biped cell: not bold
     rows = list(csv.reader((tmp_path / "out" / "table2.csv").read_text().splitlines()))

@@ -37,10 +37,10 @@ DEMOS = REPO_ROOT / "data" / "demos"
 ROWS = [{"row": m.label, "method": m.key} for m in methods.METHODS.values()] + \
     [{"row": methods.get("spffo").name(k), "method": "spffo", "settings": {"num_options": k}} for k in sweep.ABLATION_K]
 TABLE2 = {"title": "Table 2", "rows": ROWS, "columns": list(TASKS), "seeds": list(range(5)),
-          # `spffo sweep`'s epochs; the GPU sweeps pass --eval-episodes 64 (results/timing.md)
-          # the split of every stored row (store.LEGACY_SPLIT): the sweeps at today's three-way split
-          # drop it from here when they are in, and their rows replace these cells
-          "settings": {"max_epochs": sweep.Args().max_epochs, **store.LEGACY_SPLIT}, "episodes": 64}
+          # `spffo sweep`'s epochs at today's three-way split; the GPU sweeps pass --eval-episodes 64
+          # (results/timing.md). The rows of the one 80/20 split (store.LEGACY_SPLIT) made before
+          # 2026-12-24 are listed apart, with how they differ.
+          "settings": {"max_epochs": sweep.Args().max_epochs}, "episodes": 64}
 FIDELITY = {"title": "the fidelity table", "rows": ROWS, "columns": list(TASKS), "seeds": [0, 1],
             "settings": dict(store.LEGACY_SPLIT), "episodes": 8}
 
