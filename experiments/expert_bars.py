@@ -119,6 +119,14 @@ def write_bars(task: str, experts_dir: Path, bars: dict) -> None:
     os.replace(tmp, path)
 
 
+def current(card: dict) -> dict | None:
+    """The card's bars if they were measured on the parameters the card names now, else None: a
+    run trained on after its bars were measured keeps the old ones on its card until they are
+    measured again (a resumed run copies the card it continues)."""
+    bars = card.get("bars")
+    return bars if bars and bars.get("env_steps") == card.get("env_steps") else None
+
+
 def verdict(bars: dict | None) -> str:
     """'pass', 'below its bar', 'no bar' (a plain task's return, reported) or 'not measured'."""
     if not bars:
@@ -162,7 +170,7 @@ def write_report(experts_dir: Path, path: Path) -> None:
              "|---|---|---|---|---|---|---|---|---|"]
     for card_path in sorted(Path(experts_dir).glob("*.json")):
         card = json.loads(card_path.read_text())
-        bars = card.get("bars")
+        bars, stale = current(card), card.get("bars")
         speeds = ", ".join(f"{s}: {r['mean_speed']:.2f}" for s, r in (bars or {}).get("tracking", {})
                            .get("per_command", {}).items())
         budget = card.get(card.get("trainer", "ppo"), {}).get("num_timesteps")
@@ -170,8 +178,10 @@ def write_report(experts_dir: Path, path: Path) -> None:
         full = f"{bars['full_length_fraction']:.0%}" if bars else ""
         ret = f"{bars['task_return']['mean']:.0f} ± {bars['task_return']['std']:.0f}" if bars else ""
         measured = " ".join(str((bars or {}).get("measured", {}).get(k, "")) for k in ("date", "device"))
+        state = verdict(bars) if bars or not stale else \
+            f"not measured at these steps ({verdict(stale)} at {stale.get('env_steps', 0) / 1e6:.2f}M)"
         lines.append(f"| {card['task']} | {card.get('trainer', 'ppo')} | {card.get('env_steps', 0) / 1e6:.2f}M{done} | "
-                     f"{verdict(bars)} | {full} | {speeds} | {ret} | {measured} | {_piece_sps(card)} |")
+                     f"{state} | {full} | {speeds} | {ret} | {measured} | {_piece_sps(card)} |")
     path.write_text("\n".join(lines) + "\n")
 
 

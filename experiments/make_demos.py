@@ -298,7 +298,7 @@ def make_task(task: str, opts) -> dict:
             trainer = expert_card.get("trainer", "ppo").upper()
             card["expert"] = (f"data/experts/{task}.msgpack (Brax {trainer}, {expert_card.get('env_steps')} env steps; "
                               f"card data/experts/{task}.json), deterministic")
-            card["expert_bars"] = expert_bars.verdict(expert_card.get("bars"))
+            card["expert_bars"] = expert_bars.verdict(expert_bars.current(expert_card))
         name = f"{task}_markov" if markov else task
         meta = demo_meta(task, markov, seed, traj)
         ds = to_dataset(traj, meta)

@@ -46,7 +46,7 @@ def test_report_rows_say_the_verdict_and_the_measured_throughput(tmp_path):
     card = {"task": "hopper", "trainer": "sac", "env_steps": 500_000, "sac": {"num_timesteps": 1_000_000},
             "pieces": [{"env_steps_start": 0, "env_steps_end": 500_000, "wall_s": 300.0, "first_eval_wall_s": 100.0,
                         "device": "NVIDIA H200", "gpu_sharing": "mps"}],
-            "bars": {"pass": False, "full_length_fraction": 0.9, "task_return": {"mean": 10.0, "std": 1.0},
+            "bars": {"env_steps": 500_000, "pass": False, "full_length_fraction": 0.9, "task_return": {"mean": 10.0, "std": 1.0},
                      "tracking": {"per_command": {"1": {"mean_speed": 0.5}}}, "measured": {"date": "d", "device": "cpu"}}}
     (tmp_path / "hopper.json").write_text(json.dumps(card))
     (tmp_path / "pusher.json").write_text(json.dumps({"task": "pusher", "env_steps": 10, "pieces": []}))
@@ -55,3 +55,17 @@ def test_report_rows_say_the_verdict_and_the_measured_throughput(tmp_path):
             if line.startswith("| hopper") or line.startswith("| pusher")}
     assert "0.50M of 1.00M | below its bar | 90% | 1: 0.50 | 10 ± 1 | d cpu | 2k (NVIDIA H200, mps)" in rows["hopper"]
     assert "not measured" in rows["pusher"]
+
+
+def test_bars_of_other_parameters_than_the_cards_are_not_its_verdict(tmp_path):
+    """A run trained on after its bars were measured carries the old bars on its card: they are
+    named as old, never shown as the expert's verdict."""
+    import json
+
+    bars = {"env_steps": 100, "pass": True, "full_length_fraction": 1.0, "task_return": {"mean": 1.0, "std": 0.0}}
+    card = {"task": "ant", "env_steps": 200, "pieces": [], "bars": bars}
+    assert B.current(card) is None and B.current({**card, "env_steps": 100}) == bars
+    (tmp_path / "ant.json").write_text(json.dumps(card))
+    B.write_report(tmp_path, tmp_path / "experts.md")
+    row = next(x for x in (tmp_path / "experts.md").read_text().splitlines() if x.startswith("| ant"))
+    assert "not measured at these steps (pass at 0.00M)" in row and "| pass |" not in row
