@@ -1,0 +1,315 @@
+"""A second reference for the staged tasks: BC-RNN as robomimic builds it (an LSTM, a GMM head).
+
+    .venv/bin/python experiments/bc_rnn.py --task patrol --seed 0
+    .venv/bin/python experiments/bc_rnn.py --task cue --rnn-horizon episode --lr 1e-3 --steps 5000
+    .venv/bin/python experiments/bc_rnn.py --task patrol --tune --tune-steps 1000 --runs /tmp/bc_rnn.jsonl
+
+What: BC-RNN of robomimic (Mandlekar et al., CoRL 2021; its `BC_RNN_GMM` with the
+`RNNGMMActorNetwork`), written here from the paper's description, not copied: observations
+normalised by the training demos' mean and std, an LSTM of `layers` x `units` (2 x 400), and
+from its top layer at each step a mixture of `modes` (5) diagonal Gaussians over the action:
+means tanh-squashed, stds softplus + MIN_STD (1e-4), free mixture logits (no MLP between the
+LSTM and the head, as robomimic's BC-RNN configs have it). Trained by the negative
+log-likelihood of the demo action on subsequences of `rnn_horizon` steps (robomimic's
+seq_length) that start at any valid step of a training demo (the steps past a demo's end are
+padded and masked out), each from a zero LSTM state, Adam (robomimic's lr 1e-4 by default),
+batches of `batch` (100) sequences. `rnn_horizon=None` ("episode"): whole demos, never reset.
+
+Acting as robomimic's rollout does: the LSTM state is reset to zero every `rnn_horizon` steps
+(a step counter in the carry; at steps 0, H, 2H, ...), never with None; the action is the mean of
+the most likely mode, clipped to [-1, 1] (deterministic; robomimic's low-noise eval instead
+samples the mode). The held-out NLL per step is measured the same way: whole held-out demos,
+the state reset every `rnn_horizon` steps, so configurations of any horizon compare on what
+their policies would see.
+
+Why: `experiments/recurrent_bc.py` (a GRU trained on whole demos by squared error) asks whether
+a policy that may remember learns the staged tasks from the demos; this row asks the same of the
+best-known recurrent BC of the robot-learning literature, as its authors build it, so that the
+answer does not hang on our own GRU's design. Not a learner of the library: in
+`experiments/stages.py` it is the reference row `stages.BC_RNN`.
+
+Validation: a seeded split of the demos (`split`: a fifth held out). `tune` chooses among up to 8
+configurations (`CONFIGS`) by the held-out NLL alone, never by evaluation episodes. Prints one
+JSON line (the held-out NLL, the success per evaluation seed, the fit's seconds, the commit and
+device); ``--runs FILE`` appends it there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+from spffo_jax import data as D  # noqa: E402
+from spffo_jax.spffo.models import Normalizer  # noqa: E402
+
+MIN_STD = 1e-4  # robomimic's GMM min_std
+STEPS = 10_000  # Adam steps of a fit (robomimic trains far longer: 2000 epochs x 100 steps)
+TUNE_STEPS = 2_000  # Adam steps of each candidate in `tune`
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One BC-RNN; the defaults are robomimic's BC-RNN (low-dim) ones."""
+
+    rnn_horizon: int | None = 10  # training sequence length and rollout reset period; None: whole episode
+    units: int = 400
+    lr: float = 1e-4
+    layers: int = 2
+    modes: int = 5
+    batch: int = 100  # sequences per Adam step (whole demos with rnn_horizon None: at most the training demos)
+
+
+#: The candidates of `tune` (at most 8): robomimic's horizons 10 to the whole episode, at its lr and
+#: at 10x it (a short budget may need the faster one); its 400 units throughout, as the row's name says.
+CONFIGS = tuple(Config(rnn_horizon=h, lr=lr) for h in (10, 50, 200, None) for lr in (1e-4, 1e-3))
+
+
+class BCRNN(nn.Module):
+    """`step(state, s) -> (state, (means [M, da], stds [M, da], logits [M]))`: one time step."""
+
+    units: int = 400
+    layers: int = 2
+    act_dim: int = 2
+    modes: int = 5
+
+    def setup(self):
+        self.cells = [nn.OptimizedLSTMCell(self.units) for _ in range(self.layers)]
+        self.mean = nn.Dense(self.modes * self.act_dim)
+        self.scale = nn.Dense(self.modes * self.act_dim)
+        self.logits = nn.Dense(self.modes)
+
+    def step(self, state, s):
+        x, new = s, []
+        for cell, c in zip(self.cells, state):
+            c, x = cell(c, x)
+            new.append(c)
+        shape = (self.modes, self.act_dim)
+        means = jnp.tanh(self.mean(x).reshape(shape))
+        stds = nn.softplus(self.scale(x).reshape(shape)) + MIN_STD
+        return tuple(new), (means, stds, self.logits(x))
+
+
+def zero_state(units: int, layers: int):
+    """The LSTM state robomimic starts (and resets) from: zero cell and hidden state per layer."""
+    return tuple((jnp.zeros(units), jnp.zeros(units)) for _ in range(layers))
+
+
+def gmm_log_prob(means, stds, logits, action):
+    """log p(action) under the mixture: logsumexp over modes of log w_k + sum_d log N(a_d; mu_kd, s_kd).
+    means, stds [..., M, da], logits [..., M], action [..., da] -> [...]."""
+    z = (action[..., None, :] - means) / stds
+    per_mode = (-0.5 * z ** 2 - jnp.log(stds) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    return jax.nn.logsumexp(jax.nn.log_softmax(logits, -1) + per_mode, -1)
+
+
+def gmm_action(means, logits):
+    """The deterministic action: the mean of the most likely mode, clipped to [-1, 1]."""
+    return jnp.clip(means[jnp.argmax(logits)], -1.0, 1.0)
+
+
+def model_of(cfg: Config, act_dim: int) -> BCRNN:
+    return BCRNN(cfg.units, cfg.layers, act_dim, cfg.modes)
+
+
+def init_carry_of(cfg: Config):
+    """The rollout carry: (steps taken, LSTM state)."""
+    return lambda: (jnp.zeros((), jnp.int32), zero_state(cfg.units, cfg.layers))
+
+
+def step(model: BCRNN, params, horizon: int | None, carry, s):
+    """One step of the policy on a normalised observation: the LSTM state is zeroed first whenever
+    the steps taken are a multiple of `horizon` (robomimic's rollout); never when None."""
+    count, state = carry
+    if horizon is not None:
+        fresh = count % horizon == 0
+        state = jax.tree.map(lambda z: jnp.where(fresh, jnp.zeros_like(z), z), state)
+    state, out = model.apply(params, state, s, method=BCRNN.step)
+    return (count + 1, state), out
+
+
+def unroll(model: BCRNN, params, horizon: int | None, x):
+    """The policy's outputs over a sequence x [T, ds] from a fresh carry, resets as in a rollout."""
+    carry = (jnp.zeros((), jnp.int32), zero_state(model.units, model.layers))
+    return jax.lax.scan(lambda c, s: step(model, params, horizon, c, s), carry, x)[1]
+
+
+def sequence_nll(model: BCRNN, params, horizon: int | None, x, act, mask):
+    """Mean negative log-likelihood per valid step of a batch x [B, T, ds], act [B, T, da], mask [B, T]."""
+    means, stds, logits = jax.vmap(lambda o: unroll(model, params, horizon, o))(x)
+    nll = -gmm_log_prob(means, stds, logits, act)
+    valid = mask > 0
+    return jnp.where(valid, nll, 0.0).sum() / jnp.maximum(valid.sum(), 1)
+
+
+def split(n: int, seed: int, fraction: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """(training, held-out) demo indices: a seeded fifth held out (at least one; one demo: none)."""
+    held = np.sort(np.random.default_rng(seed).permutation(n)[:max(1, round(fraction * n)) if n > 1 else 0])
+    return np.setdiff1d(np.arange(n), held), held
+
+
+class Sampler:
+    """Batches of training sequences: `rnn_horizon`-step windows starting at a uniform valid step
+    of a training demo (robomimic's sampling of seq_length; steps past the end: padded, mask 0), or
+    with None whole demos."""
+
+    def __init__(self, x, act, mask, horizon: int | None, batch: int, seed: int):
+        self.horizon, self.rng = horizon, np.random.default_rng(seed)
+        self.batch = batch if horizon is not None else min(batch, len(x))
+        if horizon is None:
+            self.x, self.act, self.mask = x, act, mask
+            return
+        pad = [(0, 0), (0, horizon)]
+        self.x, self.act = (np.pad(a, pad + [(0, 0)]) for a in (x, act))
+        self.mask = np.pad(mask, pad)
+        self.starts = np.argwhere(mask > 0)  # (demo, step) of every valid step
+
+    def __call__(self):
+        if self.horizon is None:
+            b = self.rng.choice(len(self.x), self.batch, replace=False)
+            return self.x[b], self.act[b], self.mask[b]
+        d, t = self.starts[self.rng.integers(len(self.starts), size=self.batch)].T
+        t = t[:, None] + np.arange(self.horizon)
+        return self.x[d[:, None], t], self.act[d[:, None], t], self.mask[d[:, None], t]
+
+
+class Fit(NamedTuple):
+    model: BCRNN
+    params: object
+    norm: Normalizer
+    heldout_nll: float  # per valid step of the held-out demos, the state reset as in a rollout
+    config: Config
+
+
+def fit(ds: D.Demonstrations, cfg: Config, steps: int, seed: int) -> Fit:
+    """BC-RNN on the training part of `split(len(ds), seed)`; the held-out NLL on the rest."""
+    obs, act = np.asarray(ds.obs, np.float32), np.asarray(ds.act, np.float32)
+    mask = np.asarray(ds.mask, np.float32)
+    train, held = split(len(obs), seed)
+    norm = Normalizer.fit(obs[train], mask[train])
+    x = np.asarray(norm(obs))
+    model = model_of(cfg, act.shape[-1])
+    params = model.init(jax.random.PRNGKey(seed), zero_state(cfg.units, cfg.layers), x[0, 0], method=BCRNN.step)
+    opt = optax.adam(cfg.lr)
+    loss = jax.jit(lambda p, xb, ab, mb: sequence_nll(model, p, cfg.rnn_horizon, xb, ab, mb))
+
+    @jax.jit
+    def update(p, state, xb, ab, mb):
+        grad = jax.grad(lambda q: sequence_nll(model, q, cfg.rnn_horizon, xb, ab, mb))(p)
+        change, state = opt.update(grad, state, p)
+        return optax.apply_updates(p, change), state
+
+    state = opt.init(params)
+    sample = Sampler(x[train], act[train], mask[train], cfg.rnn_horizon, cfg.batch, seed)
+    for _ in range(steps):
+        params, state = update(params, state, *sample())
+    heldout = float(loss(params, x[held], act[held], mask[held])) if len(held) else float("nan")
+    return Fit(model, params, norm, heldout, cfg)
+
+
+def policy(f: Fit):
+    """(init_carry, policy_fn) for `envs.rollout`: the fitted model stepped once per observation."""
+
+    def policy_fn(params, carry, obs, key):
+        carry, (means, _, logits) = step(f.model, params, f.config.rnn_horizon, carry, f.norm(obs))
+        return gmm_action(means, logits), carry
+
+    return init_carry_of(f.config), policy_fn
+
+
+def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS):
+    """(the configuration of least held-out NLL, one row per configuration: its fields, held-out
+    NLL, seconds), each fitted for `steps` Adam steps on the same split. No evaluation episodes."""
+    if not 1 <= len(configs) <= 8:
+        raise ValueError(f"tune takes 1 to 8 configurations, not {len(configs)}")
+    table = []
+    for cfg in configs:
+        t0 = time.perf_counter()
+        nll = fit(ds, cfg, steps, seed).heldout_nll
+        table.append({**dataclasses.asdict(cfg), "heldout_nll": nll, "fit_s": round(time.perf_counter() - t0, 1)})
+    scores = [r["heldout_nll"] if np.isfinite(r["heldout_nll"]) else np.inf for r in table]
+    return configs[int(np.argmin(scores))], table
+
+
+def _horizon(text: str) -> int | None:
+    if text == "episode":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither an integer nor 'episode'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (or 'episode'), not {value}")
+    return value
+
+
+def main(argv=None) -> int:
+    default = Config()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=("patrol", "cue", "patrol_signal"), default="patrol")
+    p.add_argument("--seed", type=int, default=0, help="training seed (split, initialisation and batches)")
+    p.add_argument("--steps", type=int, default=STEPS, help="Adam steps of the fit")
+    p.add_argument("--rnn-horizon", type=_horizon, default=default.rnn_horizon,
+                   help="training sequence length and rollout reset period, or 'episode' (whole demos, no reset)")
+    p.add_argument("--units", type=int, default=default.units, help="LSTM units per layer")
+    p.add_argument("--lr", type=float, default=default.lr, help="Adam learning rate")
+    p.add_argument("--batch", type=int, default=default.batch, help="sequences per Adam step")
+    p.add_argument("--episodes", type=int, default=32)
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--tune", action="store_true",
+                   help="choose among CONFIGS by held-out NLL (ignores --rnn-horizon, --units, --lr, --batch)")
+    p.add_argument("--tune-steps", type=int, default=TUNE_STEPS, help="Adam steps of each candidate with --tune")
+    p.add_argument("--runs", default=None, help="append the JSON line to this file")
+    a = p.parse_args(argv)
+    if min(a.steps, a.units, a.batch, a.episodes, a.tune_steps) < 1:
+        p.error("--steps, --units, --batch, --episodes and --tune-steps must be >= 1")
+    if not a.lr > 0:
+        p.error("--lr must be > 0")
+
+    import envs
+    from experiments.stage_policy import Policy, evaluate
+    from spffo_jax.evaluation import summary
+
+    ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
+    t0 = time.time()
+    tuning = None
+    cfg = Config(rnn_horizon=a.rnn_horizon, units=a.units, lr=a.lr, batch=a.batch)
+    if a.tune:
+        cfg, tuning = tune(ds, CONFIGS, a.seed, a.tune_steps)
+    tune_s = time.time() - t0
+    f = fit(ds, cfg, a.steps, a.seed)
+    fit_s = time.time() - t0 - tune_s
+    init_carry, policy_fn = policy(f)
+    pol = Policy(envs.make(a.task), policy_fn, f.params, init_carry)
+    success = {str(s): evaluate(pol, a.episodes, s) for s in a.eval_seeds}
+    prov = summary.provenance()
+    line = json.dumps({"method": "BC-RNN (LSTM, GMM)", "task": a.task, "seed": a.seed, "steps": a.steps,
+                       **dataclasses.asdict(cfg),
+                       "heldout_nll": round(f.heldout_nll, 4), "success": success, "episodes": a.episodes,
+                       "fit_s": round(fit_s), **({"tune_steps": a.tune_steps, "tune_s": round(tune_s),
+                                                  "tuning": tuning} if a.tune else {}),
+                       "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
+    print(line)
+    if a.runs:
+        with open(a.runs, "a") as fh:
+            fh.write(line + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""BC-RNN (experiments/bc_rnn.py): its GMM density, its rollout's LSTM resets, its masked loss,
+its training and tuning by held-out NLL, its CLI's refusals. Tiny shapes throughout."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import bc_rnn
+from spffo_jax.data import Demonstrations
+from spffo_jax.spffo.models import Normalizer
+
+
+def test_gmm_log_prob_is_the_mixture_density():
+    rng = np.random.default_rng(0)
+    means, stds = rng.normal(size=(3, 2)), rng.uniform(0.2, 1.5, (3, 2))
+    logits, action = rng.normal(size=3), rng.normal(size=2)
+    weights = np.exp(logits) / np.exp(logits).sum()
+    density = sum(w * np.prod(np.exp(-0.5 * ((action - m) / s) ** 2) / (s * np.sqrt(2 * np.pi)))
+                  for w, m, s in zip(weights, means, stds))
+    got = bc_rnn.gmm_log_prob(jnp.asarray(means), jnp.asarray(stds), jnp.asarray(logits), jnp.asarray(action))
+    np.testing.assert_allclose(float(got), np.log(density), rtol=1e-5)
+    # batched over leading axes, and the deterministic action is the most likely mode's mean
+    batch = bc_rnn.gmm_log_prob(jnp.stack([means] * 4), jnp.stack([stds] * 4), jnp.stack([logits] * 4),
+                                jnp.stack([action] * 4))
+    np.testing.assert_allclose(np.asarray(batch), np.log(density), rtol=1e-5)
+    np.testing.assert_allclose(bc_rnn.gmm_action(jnp.asarray(means * 5), jnp.asarray(logits)),
+                               np.clip(5 * means[np.argmax(logits)], -1, 1))
+
+
+def test_the_head_squashes_means_and_floors_stds():
+    model = bc_rnn.BCRNN(units=4, layers=2, act_dim=2, modes=5)
+    state = bc_rnn.zero_state(4, 2)
+    params = model.init(jax.random.PRNGKey(0), state, jnp.zeros(3), method=bc_rnn.BCRNN.step)
+    params = jax.tree.map(lambda p: 100.0 * p - 50.0, params)  # drive the head to its limits
+    _, (means, stds, logits) = model.apply(params, state, jnp.ones(3), method=bc_rnn.BCRNN.step)
+    assert means.shape == stds.shape == (5, 2) and logits.shape == (5,)
+    assert np.all(np.abs(means) <= 1) and np.all(stds >= bc_rnn.MIN_STD)
+
+
+def _policy(horizon, units=4, obs_dim=3):
+    cfg = bc_rnn.Config(rnn_horizon=horizon, units=units, layers=2, modes=2)
+    model = bc_rnn.model_of(cfg, 2)
+    params = model.init(jax.random.PRNGKey(1), bc_rnn.zero_state(units, 2), jnp.zeros(obs_dim),
+                        method=bc_rnn.BCRNN.step)
+    norm = Normalizer(np.zeros(obs_dim, np.float32), np.ones(obs_dim, np.float32))
+    fit = bc_rnn.Fit(model, params, norm, 0.0, cfg)
+    init_carry, policy_fn = bc_rnn.policy(fit)
+    step = jax.jit(lambda c, s: policy_fn(params, c, s, None))
+
+    def run(obs):
+        carry, out = init_carry(), []
+        for s in obs:
+            a, carry = step(carry, s)
+            out.append(np.asarray(a))
+        return np.stack(out), carry
+
+    return fit, run
+
+
+def test_the_rollout_resets_the_lstm_exactly_every_rnn_horizon_steps():
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (11, 3)) * 2.0)
+    fit, run = _policy(horizon=3)
+    whole, carry = run(obs)
+    assert int(carry[0]) == 11  # the step counter
+    for k in (1, 2, 3):  # a fresh policy started at k*H acts as the running one from there on
+        np.testing.assert_allclose(run(obs[3 * k:])[0], whole[3 * k:], rtol=1e-5, atol=1e-6)
+    for t in (1, 2, 4, 5, 7):  # ... and nowhere else: between resets the state remembers
+        assert not np.allclose(run(obs[t:])[0][0], whole[t], atol=1e-4), t
+    # the acting policy is the unroll the loss and the held-out NLL score
+    means, _, logits = bc_rnn.unroll(fit.model, fit.params, 3, jnp.asarray(obs))
+    np.testing.assert_allclose(jax.vmap(bc_rnn.gmm_action)(means, logits), whole, rtol=1e-5, atol=1e-6)
+
+
+def test_with_horizon_none_the_rollout_never_resets():
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(0), (11, 3)) * 2.0)
+    fit, run = _policy(horizon=None)
+    whole, _ = run(obs)
+    for t in (3, 6, 9, 10):
+        assert not np.allclose(run(obs[t:])[0][0], whole[t], atol=1e-4), t
+    means, _, logits = bc_rnn.unroll(fit.model, fit.params, None, jnp.asarray(obs))
+    np.testing.assert_allclose(jax.vmap(bc_rnn.gmm_action)(means, logits), whole, rtol=1e-5, atol=1e-6)
+
+
+def test_padded_steps_do_not_change_the_loss():
+    model = bc_rnn.BCRNN(units=4, layers=2, act_dim=2, modes=3)
+    params = model.init(jax.random.PRNGKey(0), bc_rnn.zero_state(4, 2), jnp.zeros(3), method=bc_rnn.BCRNN.step)
+    rng = np.random.default_rng(0)
+    x, act = rng.normal(size=(3, 6, 3)).astype(np.float32), rng.uniform(-1, 1, (3, 6, 2)).astype(np.float32)
+    mask = np.ones((3, 6), np.float32)
+    mask[0, 4:], mask[2, 2:] = 0, 0
+    pad = mask == 0
+    loss = float(bc_rnn.sequence_nll(model, params, None, x, act, mask))
+    x2, act2 = x.copy(), act.copy()
+    x2[pad], act2[pad] = 1e6, -1e6  # garbage where padded
+    assert float(bc_rnn.sequence_nll(model, params, None, x2, act2, mask)) == pytest.approx(loss, rel=1e-6)
+    # ... and the loss is the mean over valid steps: the valid rows alone, weighted by their length
+    per = [float(bc_rnn.sequence_nll(model, params, None, x[i:i + 1, :n], act[i:i + 1, :n], np.ones((1, n))))
+           for i, n in enumerate((4, 6, 2))]
+    assert loss == pytest.approx(np.dot(per, (4, 6, 2)) / 12, rel=1e-5)
+
+
+def test_sampled_windows_respect_the_demos_ends():
+    x = np.arange(2 * 5, dtype=np.float32).reshape(2, 5, 1) + 1
+    mask = np.array([[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]], np.float32)
+    sample = bc_rnn.Sampler(x, x.copy(), mask, horizon=4, batch=200, seed=0)
+    xb, _, mb = sample()
+    assert xb.shape == (200, 4, 1) and mb.shape == (200, 4)
+    starts = {float(v) for v in xb[:, 0, 0]}
+    assert starts == {1, 2, 3, 4, 5, 6, 7, 8}  # every valid step starts windows, no padded one
+    for xw, mw in zip(xb[..., 0], mb):  # a window is its demo from the start on, zero-padded past its end
+        d, t = divmod(int(xw[0]) - 1, 5)
+        np.testing.assert_array_equal(xw, np.pad(x[d, :, 0], (0, 4))[t:t + 4])
+        np.testing.assert_array_equal(mw, np.pad(mask[d], (0, 4))[t:t + 4])
+    assert bc_rnn.Sampler(x, x, mask, horizon=None, batch=200, seed=0)()[0].shape == (2, 5, 1)  # whole demos
+
+
+def _memory_task(n=40, t=8, seed=0):
+    """The action at every step is the sign of the first observation's flag, which later steps omit."""
+    rng = np.random.default_rng(seed)
+    flag = rng.choice([-1.0, 1.0], n)
+    obs = np.zeros((n, t, 2), np.float32)
+    obs[:, 0, 0] = flag
+    obs[:, :, 1] = rng.normal(size=(n, t))
+    act = np.repeat((0.5 * flag)[:, None, None], t, 1) * np.ones((1, 1, 2))
+    return Demonstrations.create(obs, act.astype(np.float32), np.ones((n, t), bool)), flag
+
+
+def test_training_lowers_the_held_out_nll_on_a_task_that_needs_memory():
+    ds, flag = _memory_task()
+    cfg = bc_rnn.Config(rnn_horizon=None, units=16, lr=1e-2, batch=16, modes=2)
+    before = bc_rnn.fit(ds, cfg, 1, seed=0)
+    after = bc_rnn.fit(ds, cfg, 150, seed=0)
+    assert np.isfinite(after.heldout_nll) and after.heldout_nll < before.heldout_nll - 1.0
+    # the fitted policy remembers the flag at the last step on the held-out demos
+    _, held = bc_rnn.split(len(flag), 0)
+    assert len(held) == 8
+    x = np.asarray(after.norm(np.asarray(ds.obs)[held]))
+    means, _, logits = jax.vmap(lambda o: bc_rnn.unroll(after.model, after.params, None, o))(x)
+    last = jax.vmap(bc_rnn.gmm_action)(means[:, -1], logits[:, -1])
+    np.testing.assert_array_equal(np.sign(np.asarray(last)[:, 0]), flag[held])
+
+
+def test_the_split_is_seeded_and_holds_out_a_fifth():
+    train, held = bc_rnn.split(20, 3)
+    assert len(held) == 4 and sorted({*train, *held}) == list(range(20)) and not set(train) & set(held)
+    assert np.array_equal(held, bc_rnn.split(20, 3)[1]) and not np.array_equal(held, bc_rnn.split(20, 4)[1])
+
+
+def test_tune_chooses_by_held_out_nll_alone(monkeypatch):
+    configs = tuple(bc_rnn.Config(rnn_horizon=h, units=4) for h in (10, 50, 200, None))
+    score = {10: 0.3, 50: -0.2, 200: float("nan"), None: 0.1}
+    calls = []
+
+    def fake_fit(ds, cfg, steps, seed):
+        calls.append((cfg, steps, seed))
+        return bc_rnn.Fit(None, None, None, score[cfg.rnn_horizon], cfg)
+
+    monkeypatch.setattr(bc_rnn, "fit", fake_fit)
+    best, table = bc_rnn.tune("demos", configs, seed=7, steps=13)
+    assert best == configs[1] and [c for c, _, _ in calls] == list(configs)
+    assert all(s == 13 and seed == 7 for _, s, seed in calls)
+    assert [r["rnn_horizon"] for r in table] == [10, 50, 200, None]
+    assert table[1]["heldout_nll"] == -0.2 and {"units", "lr", "fit_s"} <= set(table[0])
+    assert len(bc_rnn.CONFIGS) <= 8 and {c.rnn_horizon for c in bc_rnn.CONFIGS} == {10, 50, 200, None}
+    with pytest.raises(ValueError):
+        bc_rnn.tune("demos", configs * 3)
+
+
+def test_tune_on_real_fits_returns_the_least_held_out_nll():
+    ds, _ = _memory_task(n=20, t=6)
+    configs = (bc_rnn.Config(rnn_horizon=None, units=8, lr=1e-2, batch=8, modes=2),
+               bc_rnn.Config(rnn_horizon=2, units=8, lr=1e-2, batch=8, modes=2))
+    best, table = bc_rnn.tune(ds, configs, seed=0, steps=60)
+    scores = [r["heldout_nll"] for r in table]
+    assert best == configs[int(np.argmin(scores))]
+    assert best.rnn_horizon is None  # resetting every 2 steps forgets the flag; the whole episode keeps it
+    assert dataclasses.asdict(best) == {k: table[int(np.argmin(scores))][k] for k in dataclasses.asdict(best)}
+
+
+@pytest.mark.parametrize("args", [["--steps", "-5"], ["--steps", "0"], ["--rnn-horizon", "0"],
+                                  ["--rnn-horizon", "-3"], ["--rnn-horizon", "ten"], ["--units", "0"],
+                                  ["--lr", "0"], ["--task", "ant"]])
+def test_bad_cli_input_exits_with_code_2(args, capsys):
+    with pytest.raises(SystemExit) as e:
+        bc_rnn.main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "error:" in err[-1] and sum("error:" in x for x in err) == 1
