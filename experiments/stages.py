@@ -286,6 +286,24 @@ def recurrent_bc_row(task, data: Data, seeds, opts) -> list[Policy]:
     return policies
 
 
+BC_RNN = "BC-RNN (LSTM 2x400, GMM 5, reference)"
+
+
+def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
+    """BC-RNN as robomimic builds it (experiments/bc_rnn.py): per seed, its CONFIGS tuned by the
+    held-out NLL of that seed's validation split (TUNE_STEPS each, no evaluation episodes), then
+    the chosen one fitted for STEPS, on the demos with the stage dropped. A reference, as the GRU's."""
+    from experiments import bc_rnn  # imported here: it loads flax modules only this row needs
+
+    policies = []
+    for seed in seeds:
+        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS)
+        fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed)
+        init_carry, policy_fn = bc_rnn.policy(fit)
+        policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry))
+    return policies
+
+
 #: The learners of spffo_jax.pipeline.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -299,6 +317,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     DECISIONS: decision_spffo,
     LABELLED: labelled_spffo,
     RECURRENT: recurrent_bc_row,
+    BC_RNN: bc_rnn_row,
 }
 
 

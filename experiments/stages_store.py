@@ -14,9 +14,9 @@ import numpy as np
 
 from envs.registry import STAGED_NAMES
 from experiments import stages, stages_report
-from experiments.stages import (DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, METHODS, OPTION_LABELS,
-                                ORACLE, RECURRENT, Data, bc_config, learner_config, num_stages, variant_config,
-                                variant_fields)
+from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, METHODS,
+                                OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config, learner_config, num_stages,
+                                variant_config, variant_fields)
 from spffo_jax import data as D
 from spffo_jax.evaluation import summary
 from spffo_jax.pipeline import methods
@@ -51,7 +51,7 @@ def fit_config(name: str, task: str, opts, variant: dict | None = None):
 
 def row_settings(name: str, task: str, opts, variant: dict | None = None) -> dict:
     """Every setting of a row's fit, as the run store keys it: its Config (config.json's form),
-    the GRU reference's size and steps, nothing for the expert."""
+    the GRU reference's size and steps, BC-RNN's candidates and budgets, nothing for the expert."""
     from spffo_jax.pipeline import plan
 
     cfg = fit_config(name, task, opts, variant)
@@ -61,6 +61,13 @@ def row_settings(name: str, task: str, opts, variant: dict | None = None) -> dic
         from experiments import recurrent_bc
 
         return {"hidden": recurrent_bc.HIDDEN, "steps": recurrent_bc.STEPS}
+    if name == BC_RNN:
+        import dataclasses
+
+        from experiments import bc_rnn
+
+        return {"configs": [dataclasses.asdict(c) for c in bc_rnn.CONFIGS], "tune_steps": bc_rnn.TUNE_STEPS,
+                "steps": bc_rnn.STEPS}
     return {}
 
 
