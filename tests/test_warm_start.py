@@ -348,3 +348,50 @@ def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
         alone = spffo.fit(ds, cfg, seeds=[seed], progress=False, init_labels=labels)
         for a, b in zip(jax.tree.leaves(both.member(index)), jax.tree.leaves(alone.member(0))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def test_auto_starts_each_restart_from_its_own_start(monkeypatch):
+    """Config.init = "auto": restart r of each seed starts from AUTO_STARTS[r], drawn with that
+    seed, so it trains exactly as a fit handed those labels does at restart r; the random
+    restart as a random fit's."""
+    ds = synthetic.hidden_stage(num_trajectories=12, horizon=30, num_modes=2, seed=1, min_length=10)
+    kinds = [k for k in warm_start.AUTO_STARTS if k != "random"]
+
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None):  # a different labelling per start and seed
+        t = np.arange(train_ds.mask.shape[1])
+        return np.broadcast_to(((t // (2 + kinds.index(init))) + seed) % num_options, train_ds.mask.shape).astype(np.int32)
+
+    monkeypatch.setattr(warm_start, "labels_for", labels_for)
+    cfg = spffo.Config(restarts=4, num_options=2, hidden_sizes=(8,), batch_size=4, max_epochs=2, eval_every=1,
+                       patience=None, label_warmup_steps=5, init="auto")
+    assert warm_start.restart_starts("auto", 4) == warm_start.AUTO_STARTS
+    assert warm_start.restart_starts("linear_hmm", 3) == ("linear_hmm", "random", "random")
+    auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
+    plain = spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"})
+    rand = spffo.fit(ds, plain, seeds=[0, 1], progress=False)
+    train_idx = splits.of(ds, cfg).train
+    for i, seed in enumerate((0, 1)):
+        for r, kind in enumerate(warm_start.AUTO_STARTS):
+            if kind == "random":
+                np.testing.assert_allclose(auto.restart_scores[i, r], rand.restart_scores[i, r], rtol=1e-6)
+                continue
+            labels = np.zeros(ds.mask.shape, np.int32)
+            labels[train_idx] = labels_for(kind, ds.subset(train_idx), 2, seed)
+            given = spffo.fit(ds, plain, seeds=[seed], progress=False, init_labels=labels)
+            np.testing.assert_allclose(auto.restart_scores[i, r], given.restart_scores[0, r], rtol=1e-6)
+    assert len({round(float(s), 5) for s in auto.restart_scores[0]}) == 4  # four different starts
+
+
+def test_auto_starts_at_random_where_the_demos_cannot_make_a_start():
+    """A start these demos cannot make (decision_points with a single training demo) starts its
+    restart at random and says so; named alone, the same start is an error."""
+    ds = synthetic.hidden_stage(num_trajectories=3, horizon=30, num_modes=2, seed=1, min_length=10)
+    cfg = spffo.Config(restarts=4, num_options=2, hidden_sizes=(8,), batch_size=4, max_epochs=1, eval_every=1,
+                       patience=None, label_warmup_steps=5, init="auto", validation_fraction=0.34, test_fraction=0.34)
+    said = []
+    spffo.fit(ds, cfg, seeds=[0], progress=False, log=said.append)
+    assert any("no decision_points start" in s for s in said)
+    assert any("start from linear_hmm, random, piece_mixture, random" in s for s in said)
+    with pytest.raises(ValueError, match="decision_points"):
+        spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "decision_points"}),
+                  seeds=[0], progress=False)

@@ -116,15 +116,21 @@ def fit(
     train_idx = split.train
     train_ds = ds.subset(train_idx)
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
-    # Given labels start every restart of every seed; Config.init's start restart 0 of each seed,
-    # drawn with that seed (see Config.init).
-    warm, label_sets = np.ones(cfg.restarts, bool), np.zeros(len(seeds), np.int32)
+    # Given labels start every restart of every seed. Else each restart starts from its own
+    # Config.init start (warm_start.restart_starts), drawn with its seed (see Config.init): the
+    # label sets are seed-major, one per distinct start, and a restart names its offset in its
+    # seed's sets (-1: at random).
+    offsets, label_sets = np.zeros(cfg.restarts, np.int32), np.zeros(len(seeds), np.int32)
     sets = None if init_labels is None else [init_labels]
-    if init_labels is None and cfg.init != "random":
-        say(f"SPFFO: warm start of restart 0 of each seed from {cfg.init} labels of the {len(train_idx)} training demos")
-        sets = [_scatter(ds, train_idx, warm_start.labels_for(cfg.init, train_ds, cfg.num_options, seed, cfg.min_dwell))
-                for seed in seeds]
-        warm[1:], label_sets = False, np.arange(len(seeds), dtype=np.int32)
+    if init_labels is None:
+        starts, made = _start_labels(cfg, train_ds, seeds, say)
+        kinds = list(dict.fromkeys(k for k in starts if k != "random"))
+        offsets = np.asarray([kinds.index(k) if k != "random" else -1 for k in starts], np.int32)
+        label_sets = np.arange(len(seeds), dtype=np.int32) * len(kinds)
+        if kinds:
+            say(f"SPFFO: restarts of each seed start from {', '.join(starts)} "
+                f"(labels of the {len(train_idx)} training demos)")
+            sets = [_scatter(ds, train_idx, made[seed, k]) for seed in seeds for k in kinds]
     labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
@@ -135,10 +141,27 @@ def fit(
     out = loop.run(learner(cfg, train_ds, shape_batch, validation, normalizer), train,
                    loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds, out_dir=out_dir, resume=resume,
                    progress=progress, desc="SPFFO EM", evaluate=evaluate, evaluate_every=evaluate_every,
-                   callback=callback, devices=devices, log=log, init_inputs=label_sets, restart_inputs=warm)
+                   callback=callback, devices=devices, log=log, init_inputs=label_sets, restart_inputs=offsets)
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      split=split, validation=validation, test=test,
                      log_likelihood=lambda params, batch: log_likelihood_per_step(cfg, params, normalizer, batch))
+
+
+def _start_labels(cfg: Config, train_ds: Demonstrations, seeds, say) -> tuple[list[str], dict]:
+    """(each restart's start, {(seed, start): labels of train_ds}). Under init="auto" a start these
+    demos cannot make (decision_points on one demo, or with fewer decisions than options) is
+    replaced by a random one and said; a start named alone fails as it would."""
+    starts, made = list(warm_start.restart_starts(cfg.init, cfg.restarts)), {}
+    for kind in dict.fromkeys(k for k in starts if k != "random"):
+        try:
+            for seed in seeds:
+                made[seed, kind] = warm_start.labels_for(kind, train_ds, cfg.num_options, seed, cfg.min_dwell)
+        except ValueError as e:
+            if cfg.init != "auto":
+                raise ValueError(f"init {kind}: {e}") from e
+            say(f"SPFFO: no {kind} start ({e}): its restarts start at random")
+            starts = [k if k != kind else "random" for k in starts]
+    return starts, made
 
 
 def _scatter(ds: Demonstrations, idx, labels_of_subset) -> np.ndarray:

@@ -64,8 +64,11 @@ class Config:
     # observation leaves unexplained; "piece_mixture", a mixture of linear regressions with one
     # option per piece of min_dwell steps (10 without it): the start for options that persist;
     # "decision_points", each step labelled with its demo's next choice where demos disagree
-    # from the same state: the start for options that carry a rare choice; or "random". Labels
-    # given to `fit(..., init_labels=...)` override it and start every restart.
+    # from the same state: the start for options that carry a rare choice; "random"; or "auto":
+    # each restart its own start (warm_start.AUTO_STARTS: linear_hmm, decision_points,
+    # piece_mixture, random), the validation score choosing, so that no task has to be told
+    # which start suits it. Labels given to `fit(..., init_labels=...)` override it and start
+    # every restart.
     init: str = "linear_hmm"
     # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
     # posterior; EM refines from there. Without labels (init="random" and none given) it does

@@ -319,9 +319,11 @@ def learner(cfg: Config, train_ds: Demonstrations | None = None, shape_batch: Ba
     batch. A learner for `make_train_chunk` alone needs none of them."""
     step = _train_step_fn(cfg)
 
-    def init(key, inputs=(0, True)):  # (label set, warm): loop.run's per-seed and per-restart inputs
-        label_set, warm = inputs
-        return init_state(cfg, train_ds, key, shape_batch, normalizer, warm, label_set)
+    def init(key, inputs=(0, 0)):  # loop.run's per-seed and per-restart inputs: (the seed's first
+        # label set, this restart's offset from it; -1: no labels, a random start)
+        first, offset = inputs
+        return init_state(cfg, train_ds, key, shape_batch, normalizer, jnp.asarray(offset) >= 0,
+                          first + jnp.maximum(offset, 0))
 
     def score(state: TrainState):
         return heldout_score(cfg, state.params, state.normalizer, validation)

@@ -43,8 +43,16 @@ import numpy as np
 from spffo_jax import inference
 from spffo_jax.data import Demonstrations
 
-#: The values of Config.init: where restart 0 of each seed starts EM.
-INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture", "decision_points")
+#: The values of Config.init: where restart 0 of each seed starts EM ("auto": every restart
+#: its own start, AUTO_STARTS in turn).
+INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture", "decision_points", "auto")
+#: Config.init = "auto": restart r of each seed starts from AUTO_STARTS[r % 4], and the
+#: validation score chooses among them (loop.run), so no task needs to be told which start suits
+#: it. Why these: each is the start that reaches one kind of hidden variable and none reaches
+#: all (results/README.md): linear_hmm modes that switch with the state (the recovery
+#: benchmark), decision_points a choice remembered from far back (patrol), piece_mixture a
+#: variable that holds for long pieces (cue), random whatever none of them assumes.
+AUTO_STARTS = ("linear_hmm", "decision_points", "piece_mixture", "random")
 #: k-means seeds of each kind of cluster that `linear_hmm` runs EM from.
 LINEAR_HMM_INITS = 4
 
@@ -106,12 +114,23 @@ def _fill_empty(points: np.ndarray, labels: np.ndarray, nearest: np.ndarray, k: 
     return labels
 
 
+def restart_starts(init: str, restarts: int) -> tuple[str, ...]:
+    """The start of each of a seed's `restarts` restarts under Config.init = `init`: restart 0
+    from `init` and the others at random, or AUTO_STARTS in turn for "auto"."""
+    if init not in INITS:
+        raise ValueError(f"init: {init!r} is not one of {INITS}")
+    if init == "auto":
+        return tuple(AUTO_STARTS[r % len(AUTO_STARTS)] for r in range(restarts))
+    return (init,) + ("random",) * (restarts - 1)
+
+
 def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
                dwell: float | None = None) -> np.ndarray | None:
     """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
     `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one."""
-    if init not in INITS:
-        raise ValueError(f"init: {init!r} is not one of {INITS}")
+    if init not in INITS or init == "auto":
+        raise ValueError(f"init: {init!r} is not one of {tuple(i for i in INITS if i != 'auto')} "
+                         "(\"auto\" names one start per restart: restart_starts)")
     if init == "random":
         return None
     if init == "piece_mixture":
