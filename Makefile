@@ -17,7 +17,7 @@ SWEEP_SEEDS ?= 5
 TASKS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos stages clean
+.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos draws stages clean
 
 help: ## this list
 	@echo "spffo-jax: make <target> [VAR=value ...]"
@@ -94,6 +94,18 @@ demos: ## make the datasets of every task with an expert (TASKS="biped ant" for 
 
 stages: ## the staged memory tasks: success of every method (results/stages.md)
 	$(PY) experiments/stages.py $(ARGS)
+
+# Fresh draws of the staged tasks' demos, kept apart from the shipped ones for checking that a
+# recipe is not tuned to them: other generator seeds, fewer demos, more action noise. Their cards
+# are committed (data/demos/draws/<draw>/); the .npz files are regenerated bit for bit on the CPU.
+DRAWS = s1:1:0.3:2:3 s2:2:0.4:1:2
+draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2: seeds 1, 2; 2/3, 1/2 of the demos; noise 0.3, 0.4)
+	@for d in $(DRAWS); do set -- $$(echo $$d | tr : ' '); \
+	  for t in patrol cue patrol_signal; do \
+	    n=$$(case $$t in cue) echo 384;; *) echo 96;; esac); \
+	    $(PY) experiments/make_demos.py --tasks $$t --seed $$2 --staged-noise $$3 --num $$(( n * $$4 / $$5 )) \
+	      --out data/demos/draws/$$1 $(if $(MISSING),--missing) || exit 1; \
+	  done; done
 
 clean: ## remove runs/, caches and the built API page
 	rm -rf runs .pytest_cache .jax_cache docs/api

@@ -159,7 +159,7 @@ def biped_walk(results: Path) -> tuple:
     how = differs(results / "biped.md", DEFAULT)
     return (f"biped, SPFFO at {how} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
             f"fall-free {r['fall-free']}, speed / expert {r['speed / expert']}, Table 1 on "
-            f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps per seed; return {r['return']} ({size})",
+            f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps; return {r['return']} ({size})",
             _files("biped.md", "table2_runs.jsonl"))
 
 
@@ -195,8 +195,10 @@ def options_biped(results: Path) -> tuple:
     b = table(results / "biped.md", columns=("option accuracy", "run"))
     col = {m: c for m, c in b.column("option accuracy").items() if c and "marginal" not in m}
     ranked = sorted(col, key=lambda m: -mean(col[m]))
-    return (f"options against the biped's gait phase (held-out accuracy; Table 2 has option cells on "
-            f"{', '.join(tasks)} only)", ", ".join(f"{m} {_short(col[m])}" for m in ranked),
+    where = f"Table 2 has option cells on {', '.join(tasks)} only" if tasks else \
+        "results/biped.md's rows; Table 2 has no option cell"
+    return (f"options against the biped's gait phase (held-out accuracy; {where})",
+            ", ".join(f"{m} {_short(col[m])}" for m in ranked),
             _files("table2.md", "biped.md"))
 
 

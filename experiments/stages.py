@@ -304,6 +304,23 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
     return policies
 
 
+#: Rows of SPFFO fitted as a user would call it, `spffo.fit(demos, Config(**fields))`: none of the
+#: table's settings (K, epochs, pieces, split: the library's defaults), the fields below on top.
+LIBRARY = "SPFFO (library defaults)"
+AUTO = "SPFFO (library defaults, auto starts, std floor)"
+LIBRARY_ROWS = {LIBRARY: {}, AUTO: {"init": "auto", "min_std": FLOOR_STD}}
+
+
+def library_spffo(name: str) -> Callable[..., list[Policy]]:
+    def fit(task, data: Data, seeds, opts) -> list[Policy]:
+        method = methods.get("spffo")
+        result = method.fit(data.demos, method.config(**LIBRARY_ROWS[name]), seeds=seeds, progress=opts.progress)
+        return _deterministic_policies(method, result, task, data.demos)
+
+    fit.__doc__ = f"{name}: spffo.fit with Config({LIBRARY_ROWS[name]})"
+    return fit
+
+
 #: The learners of spffo_jax.pipeline.methods with a row here.
 LEARNERS = ("spffo", "spffo_plain", "pffo", "hips")
 #: Row name -> method; the learners' rows are named as in Table 2.
@@ -318,6 +335,7 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
     LABELLED: labelled_spffo,
     RECURRENT: recurrent_bc_row,
     BC_RNN: bc_rnn_row,
+    **{name: library_spffo(name) for name in LIBRARY_ROWS},
 }
 
 

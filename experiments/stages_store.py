@@ -14,9 +14,9 @@ import numpy as np
 
 from envs.registry import STAGED_NAMES
 from experiments import stages, stages_report
-from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, METHODS,
-                                OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config, learner_config, num_stages,
-                                variant_config, variant_fields)
+from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, LIBRARY_ROWS,
+                                METHODS, OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config, learner_config,
+                                num_stages, variant_config, variant_fields)
 from spffo_jax import data as D
 from spffo_jax.evaluation import summary
 from spffo_jax.pipeline import methods
@@ -46,6 +46,8 @@ def fit_config(name: str, task: str, opts, variant: dict | None = None):
         return learner_config(LEARNER_ROWS[name], task, opts)
     if name in (LABELLED, DWELL, FLOORED, DECISIONS):
         return variant_config(task, opts, variant_fields(name, task) if variant is None else variant)
+    if name in LIBRARY_ROWS:
+        return methods.get("spffo").config(**LIBRARY_ROWS[name])
     return None
 
 
@@ -75,6 +77,8 @@ def row_defaults(name: str, task: str) -> dict:
     """The defaults of a row's method: its Config with nothing given (one option per stage)."""
     from spffo_jax.pipeline import plan
 
+    if name in LIBRARY_ROWS:
+        return plan.config_json(methods.get("spffo").config())
     if name not in (*LEARNER_ROWS, "BC", ORACLE, LABELLED, DWELL, FLOORED, DECISIONS):
         return row_settings(name, task, None)
     method = methods.get(LEARNER_ROWS.get(name, "bc" if name in ("BC", ORACLE) else "spffo"))
