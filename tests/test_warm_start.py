@@ -395,3 +395,29 @@ def test_auto_starts_at_random_where_the_demos_cannot_make_a_start():
     with pytest.raises(ValueError, match="decision_points"):
         spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "decision_points"}),
                   seeds=[0], progress=False)
+
+
+def test_memory_window_is_the_span_a_choice_is_carried():
+    """train_window = "auto": trips of 65-180 steps (wait + walk) each end in a decision, so the
+    spans from one decision to the next are the trips' lengths: the window is their upper
+    quantile, and no demo with a decision means whole demos."""
+    ds, _ = _trips(seed=0)  # trips of a 5-39-step wait and a 60-139-step walk: 65-178 steps
+    window = warm_start.memory_window(ds)
+    assert 140 <= window <= 178, window
+    assert warm_start.memory_window(ds, quantile=0.5) < window
+    track = np.broadcast_to(np.arange(50)[None, :, None] / 50, (4, 50, 1))
+    agree = Demonstrations.create(track, 0.5 * track)  # every demo acts alike from each state: no decision
+    assert warm_start.memory_window(agree) is None
+
+
+def test_auto_train_window_fits_on_pieces_of_the_memory_span_and_names_them():
+    ds, _ = _trips(num_demos=8, horizon=400, seed=1)
+    cfg = spffo.Config(num_options=3, hidden_sizes=(8,), batch_size=8, max_epochs=1, eval_every=1, restarts=1,
+                       init="random", patience=None, train_window="auto")
+    said = []
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False, log=said.append)
+    expected = warm_start.memory_window(ds.subset(splits.of(ds, cfg).train))
+    assert result.cfg.train_window == expected and isinstance(expected, int)
+    assert any(f"pieces of {expected} steps" in s for s in said)
+    with pytest.raises(ValueError, match="train_window"):
+        spffo.Config(train_window="long")

@@ -115,6 +115,9 @@ def fit(
     split = splits.of(ds, cfg)
     train_idx = split.train
     train_ds = ds.subset(train_idx)
+    if cfg.train_window == "auto":  # the fit (and its saved config) then names the window it used
+        cfg = dataclasses.replace(cfg, train_window=warm_start.memory_window(train_ds))
+        say(f"SPFFO: pieces of {cfg.train_window or 'whole demos'} steps (train_window auto: the demos' memory spans)")
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
     # Given labels start every restart of every seed. Else each restart starts from its own
     # Config.init start (warm_start.restart_starts), drawn with its seed (see Config.init): the

@@ -20,7 +20,7 @@ def shared(cfg) -> dict[str, bool]:
         "restarts": cfg.restarts >= 1,
         "patience": cfg.patience is None or cfg.patience >= 1,
         "hidden_sizes": all(h >= 1 for h in cfg.hidden_sizes),
-        "train_window": cfg.train_window is None or cfg.train_window >= 1,
+        "train_window": cfg.train_window is None or (isinstance(cfg.train_window, int) and cfg.train_window >= 1),
         # training/split.py: a validation split, a test split or none, and something left to train on
         "validation_fraction": 0.0 < vf < 1.0 and vf + tf < 1.0,
         "test_fraction": 0.0 <= tf < 1.0 and vf + tf < 1.0,
