@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -282,8 +281,7 @@ def main(argv=None) -> int:
         p.error("--lr must be > 0")
 
     import envs
-    from experiments.stage_policy import Policy, evaluate
-    from spffo_jax.evaluation import summary
+    from experiments.stage_policy import Policy, emit, evaluate
 
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
     t0 = time.time()
@@ -297,17 +295,9 @@ def main(argv=None) -> int:
     init_carry, policy_fn = policy(f)
     pol = Policy(envs.make(a.task), policy_fn, f.params, init_carry)
     success = {str(s): evaluate(pol, a.episodes, s) for s in a.eval_seeds}
-    prov = summary.provenance()
-    line = json.dumps({"method": "BC-RNN (LSTM, GMM)", "task": a.task, "seed": a.seed, "steps": a.steps,
-                       **dataclasses.asdict(cfg),
-                       "heldout_nll": round(f.heldout_nll, 4), "success": success, "episodes": a.episodes,
-                       "fit_s": round(fit_s), **({"tune_steps": a.tune_steps, "tune_s": round(tune_s),
-                                                  "tuning": tuning} if a.tune else {}),
-                       "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
-    print(line)
-    if a.runs:
-        with open(a.runs, "a") as fh:
-            fh.write(line + "\n")
+    emit({"method": "BC-RNN (LSTM, GMM)", "task": a.task, "seed": a.seed, "steps": a.steps, **dataclasses.asdict(cfg),
+          "heldout_nll": round(f.heldout_nll, 4), "success": success, "episodes": a.episodes, "fit_s": round(fit_s),
+          **({"tune_steps": a.tune_steps, "tune_s": round(tune_s), "tuning": tuning} if a.tune else {})}, a.runs)
     return 0
 
 

@@ -21,7 +21,6 @@ and scoring), the commit and the device; ``--runs FILE`` appends it there.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -37,9 +36,8 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 import envs  # noqa: E402
-from experiments.stage_policy import Policy, evaluate  # noqa: E402
+from experiments.stage_policy import Policy, emit, evaluate  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
-from spffo_jax.evaluation import summary  # noqa: E402
 from spffo_jax.spffo.models import Normalizer  # noqa: E402
 
 
@@ -131,15 +129,9 @@ def main(argv=None) -> int:
     init_carry, policy_fn = policy(model, norm)
     pol = Policy(envs.make(a.task), policy_fn, params, init_carry)
     success = {str(s): evaluate(pol, a.episodes, s) for s in a.eval_seeds}
-    prov = summary.provenance()
-    line = json.dumps({"method": "recurrent BC (GRU)", "task": a.task, "seed": a.seed, "steps": a.steps,
-                       "hidden": a.hidden, "heldout_sq_error": round(heldout, 5), "success": success,
-                       "episodes": a.episodes, "fit_s": round(fit_s), "commit": prov["commit"], "device": prov["device"],
-                       "date": prov["date"]})
-    print(line)
-    if a.runs:
-        with open(a.runs, "a") as fh:
-            fh.write(line + "\n")
+    emit({"method": "recurrent BC (GRU)", "task": a.task, "seed": a.seed, "steps": a.steps, "hidden": a.hidden,
+          "heldout_sq_error": round(heldout, 5), "success": success, "episodes": a.episodes, "fit_s": round(fit_s)},
+         a.runs)
     return 0
 
 

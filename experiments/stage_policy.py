@@ -29,3 +29,19 @@ def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False)
                        init_carry=policy.init_carry, return_trajectory=True)
     rate = float(pointmass.episode_success(out.info, out.mask).mean())
     return (rate, out) if trajectory else rate
+
+
+def emit(record: dict, runs: str | None = None) -> str:
+    """One measured line of a staged-task reference or probe: `record` with the commit, device and
+    date, printed and, with `runs`, appended to that file (JSON lines)."""
+    import json
+
+    from spffo_jax.evaluation import summary
+
+    prov = summary.provenance()
+    line = json.dumps({**record, "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
+    print(line, flush=True)
+    if runs:
+        with open(runs, "a") as fh:
+            fh.write(line + "\n")
+    return line

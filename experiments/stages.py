@@ -307,8 +307,8 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
 #: Rows of SPFFO fitted as a user would call it, `spffo.fit(demos, Config(**fields))`: none of the
 #: table's settings (K, epochs, pieces, split: the library's defaults), the fields below on top.
 LIBRARY = "SPFFO (library defaults)"
-AUTO = "SPFFO (library defaults, auto starts, std floor)"
-LIBRARY_ROWS = {LIBRARY: {}, AUTO: {"init": "auto", "min_std": FLOOR_STD}}
+AUTO = "SPFFO (library defaults, auto starts and pieces, std floor)"
+LIBRARY_ROWS = {LIBRARY: {}, AUTO: {"init": "auto", "train_window": "auto", "min_std": FLOOR_STD}}
 
 
 def library_spffo(name: str) -> Callable[..., list[Policy]]:

@@ -1,0 +1,102 @@
+"""Which library defaults let SPFFO find the options that carry a staged task's stage.
+
+    .venv/bin/python experiments/defaults_study.py --task patrol --cfg '{"init": "auto", "min_std": 0.3}'
+    .venv/bin/python experiments/defaults_study.py --report          # results/defaults_study.md
+
+Each call fits `spffo.fit(demos, Config(**CFG))` (the library's defaults with CFG's fields on top:
+K = 4, 3000 epochs, the three-way split) on one staged task's demos, rolls its deterministic policy
+out in the MJX env (experiments/stage_policy.py) and appends one JSON line to
+results/defaults_study.jsonl: success per seed, how well its options match the stage on the
+held-out demos, every restart's validation score and which one each seed kept, with commit,
+device and date. Probes, not cells: results/stages.md's rows are the 5-seed table. `--data DIR`
+reads a fresh draw (`make draws`) instead of the shipped demos.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+from envs.registry import STAGED_NAMES  # noqa: E402
+from experiments import stages  # noqa: E402
+from experiments.stage_policy import emit, evaluate  # noqa: E402
+from spffo_jax import data as D  # noqa: E402
+from spffo_jax.pipeline import methods  # noqa: E402
+
+RUNS = REPO_ROOT / "results" / "defaults_study.jsonl"
+REPORT = REPO_ROOT / "results" / "defaults_study.md"
+
+
+def probe(task: str, fields: dict, seeds, episodes: int, data_dir: Path) -> dict:
+    method = methods.get("spffo")
+    path = Path(data_dir) / f"{task}.npz"
+    demos = D.Demonstrations.load(path)
+    t0 = time.time()
+    result = method.fit(demos, method.config(**fields), seeds=seeds, progress=False, log=lambda s: print(s, flush=True))
+    fit_s = time.time() - t0
+    policies = stages._deterministic_policies(method, result, task, demos)
+    where = Path(data_dir).resolve()
+    return {"task": task, "data": D.checksums(path),
+            "data_dir": str(where.relative_to(REPO_ROOT)) if where.is_relative_to(REPO_ROOT) else str(data_dir),
+            "cfg": fields, "window": result.cfg.train_window, "seeds": list(seeds), "episodes": episodes,
+            "success": [evaluate(p, episodes, s) for p, s in zip(policies, seeds)],
+            "option_match": [p.option_match for p in policies],
+            "chosen_restart": np.asarray(result.chosen_restart).tolist(),
+            "restart_scores": np.round(np.asarray(result.restart_scores), 4).tolist(), "fit_s": round(fit_s)}
+
+
+def report(rows: list[dict]) -> str:
+    lines = ["# SPFFO's library defaults on the staged tasks: probes", "",
+             "Written by `experiments/defaults_study.py --report` from `results/defaults_study.jsonl`. Each row: "
+             "`spffo.fit` with `Config()`'s defaults (K = 4, 3000 epochs, 4 restarts, the three-way split) and "
+             "the fields shown; success in % of the MJX episodes per seed; the options' match with the stage on "
+             "the held-out demos; each restart's validation score per step, the kept restart marked *. Restarts "
+             "under init auto: linear_hmm, decision_points, piece_mixture, random.", "",
+             "| task | demos | fields on top of the defaults | pieces | success % per seed | option match | "
+             "restart scores | device, commit |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        scores = "; ".join(", ".join(f"{v:.4f}{'*' if j == c else ''}" for j, v in enumerate(s))
+                           for s, c in zip(r["restart_scores"], r["chosen_restart"]))
+        match = ", ".join("" if m is None else f"{m:.2f}" for m in r["option_match"])
+        lines.append(f"| {r['task']} | {r.get('data_dir', 'data/demos')} | `{json.dumps(r['cfg'])}` | "
+                     f"{r.get('window') or 'whole demos'} | {', '.join(f'{100 * x:.0f}' for x in r['success'])} "
+                     f"({len(r['seeds'])} x {r['episodes']}) | {match} | {scores} | {r['device']}, {r['commit']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", choices=STAGED_NAMES, default="patrol")
+    p.add_argument("--cfg", default="{}", help="Config fields on top of the defaults, as JSON")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"), metavar="DIR")
+    p.add_argument("--runs", default=str(RUNS), metavar="FILE")
+    p.add_argument("--report", action="store_true", help="rewrite results/defaults_study.md from --runs only")
+    a = p.parse_args(argv)
+    if a.report:
+        rows = [json.loads(x) for x in Path(a.runs).read_text().splitlines() if x.strip()]
+        REPORT.write_text(report(rows))
+        return 0
+    try:
+        fields = json.loads(a.cfg)
+        methods.get("spffo").config(**fields)
+    except (ValueError, TypeError) as e:
+        p.error(f"--cfg: {e}")
+    if a.episodes < 1:
+        p.error("--episodes must be >= 1")
+    emit(probe(a.task, fields, a.seeds, a.episodes, Path(a.data)), a.runs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,29 @@
+"""experiments/defaults_study.py: the probes' report and its bad input."""
+
+import json
+
+import pytest
+
+from experiments import defaults_study
+
+
+def _row(**over):
+    row = {"task": "patrol", "data_dir": "data/demos", "cfg": {"init": "auto"}, "window": 148, "seeds": [0, 1],
+           "episodes": 16, "success": [1.0, 0.5], "option_match": [0.98, None], "chosen_restart": [1, 0],
+           "restart_scores": [[0.5, 0.6], [0.7, 0.4]], "fit_s": 10, "commit": "abc1234", "device": "cpu", "date": "d"}
+    return {**row, **over}
+
+
+def test_report_marks_each_seeds_kept_restart_and_names_the_pieces():
+    text = defaults_study.report([_row(), _row(window=None, task="cue")])
+    patrol = next(x for x in text.splitlines() if x.startswith("| patrol"))
+    assert "| 148 | 100, 50 (2 x 16) | 0.98,  | 0.5000, 0.6000*; 0.7000*, 0.4000 | cpu, abc1234 |" in patrol
+    assert "| whole demos |" in next(x for x in text.splitlines() if x.startswith("| cue"))
+
+
+@pytest.mark.parametrize("argv", [["--cfg", "{bad json"], ["--cfg", json.dumps({"init": "nope"})],
+                                  ["--episodes", "0"]])
+def test_bad_input_is_one_usage_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        defaults_study.main(argv)
+    assert e.value.code == 2 and "error:" in capsys.readouterr().err
