@@ -232,7 +232,7 @@ def memory_window(ds: Demonstrations, quantile: float = 0.98, neighbours: int = 
     """Config.train_window = "auto": the pieces' length from the demos' own memory spans, the
     `quantile` of the steps from a demo's start or one decision (decision_points' rule) to the
     next, or to the demo's end; None (whole demos) where no demo has a decision or the spans
-    reach the longest demo. Why: a piece
+    reach 90% of the longest demo. Why: a piece
     must hold the decision that sets an option and the stretch it is carried over, or its
     posterior there is the model's own guess (on patrol, 50-step pieces let the next target leak
     at the hub and failed every episode; 150 did not: results/README.md), while shorter pieces
@@ -240,15 +240,16 @@ def memory_window(ds: Demonstrations, quantile: float = 0.98, neighbours: int = 
     mask = np.asarray(ds.mask, bool)
     spread = action_spread(ds, neighbours)
     tp = np.quantile(spread[mask], top)
-    spans, covered = [], 0
+    spans = []
     for n, runs in enumerate(_decision_runs(mask, spread, low * tp, high * tp, max_gap)):
         ends = [0] + [int(r[-1]) for r in runs] + [int(mask[n].sum())]
         spans += list(np.diff(ends)) if runs else []
-        covered += sum(len(r) for r in runs)
-    if not spans or covered > 0.5 * mask.sum():  # no decision, or "decisions" everywhere: no span to carry
+    if not spans:
         return None
     window = int(np.ceil(np.quantile(spans, quantile)))
-    return None if window >= int(mask.sum(1).max()) else max(window, 2)
+    # pieces nearly as long as the longest demo gain nothing over whole demos (and a "decision"
+    # that spans a whole demo, where the demos disagree everywhere, is no memory span)
+    return None if window >= 0.9 * int(mask.sum(1).max()) else max(window, 2)
 
 
 def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,
