@@ -10,7 +10,7 @@ import pytest
 from spffo_jax import spffo
 from spffo_jax.data import Demonstrations, synthetic
 from spffo_jax.evaluation.metrics import option_recovery
-from spffo_jax.spffo import warm_start
+from spffo_jax.spffo import pieces, warm_start
 from spffo_jax.training import split as splits
 
 
@@ -402,12 +402,12 @@ def test_memory_window_is_the_span_a_choice_is_carried():
     spans from one decision to the next are the trips' lengths: the window is their upper
     quantile, and no demo with a decision means whole demos."""
     ds, _ = _trips(seed=0)  # trips of a 5-39-step wait and a 60-139-step walk: 65-178 steps
-    window = warm_start.memory_window(ds)
+    window = pieces.memory_window(ds)
     assert 140 <= window <= 178, window
-    assert warm_start.memory_window(ds, quantile=0.5) < window
+    assert pieces.memory_window(ds, quantile=0.5) < window
     track = np.broadcast_to(np.arange(50)[None, :, None] / 50, (4, 50, 1))
     agree = Demonstrations.create(track, 0.5 * track)  # every demo acts alike from each state: no decision
-    assert warm_start.memory_window(agree) is None
+    assert pieces.memory_window(agree) is None
 
 
 def test_auto_train_window_fits_on_pieces_of_the_memory_span_and_names_them():
@@ -416,7 +416,7 @@ def test_auto_train_window_fits_on_pieces_of_the_memory_span_and_names_them():
                        init="random", patience=None, train_window="auto")
     said = []
     result = spffo.fit(ds, cfg, seeds=[0], progress=False, log=said.append)
-    expected = warm_start.memory_window(ds.subset(splits.of(ds, cfg).train))
+    expected = pieces.memory_window(ds.subset(splits.of(ds, cfg).train))
     assert result.cfg.train_window == expected and isinstance(expected, int)
     assert any(f"pieces of {expected} steps" in s for s in said)
     with pytest.raises(ValueError, match="train_window"):

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from spffo_jax.data import Demonstrations
-from spffo_jax.spffo import features, warm_start
+from spffo_jax.spffo import features, pieces as pieces_lib, warm_start
 from spffo_jax.spffo.config import LABELS_THROUGHOUT, Config  # noqa: F401  (re-exported)
 from spffo_jax.spffo.models import ChainPotentials, Normalizer  # noqa: F401  (re-exported)
 from spffo_jax.spffo.objective import (  # noqa: F401  (the train step's public names)
@@ -116,7 +116,7 @@ def fit(
     train_idx = split.train
     train_ds = ds.subset(train_idx)
     if cfg.train_window == "auto":  # the fit (and its saved config) then names the window it used
-        cfg = dataclasses.replace(cfg, train_window=warm_start.memory_window(train_ds))
+        cfg = dataclasses.replace(cfg, train_window=pieces_lib.memory_window(train_ds))
         say(f"SPFFO: pieces of {cfg.train_window or 'whole demos'} steps (train_window auto: the demos' memory spans)")
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
     # Given labels start every restart of every seed. Else each restart starts from its own

@@ -50,7 +50,7 @@ class Config:
     # each starting its chain afresh; None trains on whole trajectories. With few long demos (the
     # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
     # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
-    train_window: int | str | None = None  # or "auto": warm_start.memory_window of the training demos
+    train_window: int | str | None = None  # or "auto": pieces.memory_window of the training demos
     # E-step by associative scan (True) or sequential scan (False); None picks by backend, K and
     # T (inference.choose_smoother): parallel on accelerators for small K, where its O(log T)
     # depth wins (results/bench_inference_gpu.md), sequential on CPU and for large K, where the

@@ -202,7 +202,7 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     choice = kmeans(act[clear], num_options, np.random.default_rng(seed))
     centres = np.stack([act[clear][choice == k].mean(0) for k in range(num_options)])
     out = np.zeros(mask.shape, np.int32)
-    for n, runs in enumerate(_decision_runs(mask, spread, low * tp, high * tp, max_gap)):
+    for n, runs in enumerate(decision_runs(mask, spread, low * tp, high * tp, max_gap)):
         events = []
         for r in runs:
             w = spread[n, r]
@@ -216,8 +216,9 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     return out
 
 
-def _decision_runs(mask, spread, lo, hi, max_gap) -> list[list[np.ndarray]]:
-    """Per demo, its decisions (decision_points' rule): runs of steps whose spread stays above
+def decision_runs(mask, spread, lo, hi, max_gap) -> list[list[np.ndarray]]:
+    """Per demo, its decisions (decision_points' rule; pieces.memory_window reads them too): runs
+    of steps whose spread stays above
     `lo` (gaps of up to `max_gap` steps bridged) and peaks above `hi`."""
     out = []
     for n in range(mask.shape[0]):
@@ -225,31 +226,6 @@ def _decision_runs(mask, spread, lo, hi, max_gap) -> list[list[np.ndarray]]:
         runs = np.split(steps, np.flatnonzero(np.diff(steps) > max_gap + 1) + 1) if steps.size else []
         out.append([r for r in runs if spread[n, r].max() >= hi])
     return out
-
-
-def memory_window(ds: Demonstrations, quantile: float = 0.98, neighbours: int = 30, top: float = 0.99,
-                  low: float = 0.2, high: float = 0.45, max_gap: int = 2) -> int | None:
-    """Config.train_window = "auto": the pieces' length from the demos' own memory spans, the
-    `quantile` of the steps from a demo's start or one decision (decision_points' rule) to the
-    next, or to the demo's end; None (whole demos) where no demo has a decision or the spans
-    reach 90% of the longest demo. Why: a piece
-    must hold the decision that sets an option and the stretch it is carried over, or its
-    posterior there is the model's own guess (on patrol, 50-step pieces let the next target leak
-    at the hub and failed every episode; 150 did not: results/README.md), while shorter pieces
-    than whole demos give more Adam steps per epoch."""
-    mask = np.asarray(ds.mask, bool)
-    spread = action_spread(ds, neighbours)
-    tp = np.quantile(spread[mask], top)
-    spans = []
-    for n, runs in enumerate(_decision_runs(mask, spread, low * tp, high * tp, max_gap)):
-        ends = [0] + [int(r[-1]) for r in runs] + [int(mask[n].sum())]
-        spans += list(np.diff(ends)) if runs else []
-    if not spans:
-        return None
-    window = int(np.ceil(np.quantile(spans, quantile)))
-    # pieces nearly as long as the longest demo gain nothing over whole demos (and a "decision"
-    # that spans a whole demo, where the demos disagree everywhere, is no memory span)
-    return None if window >= 0.9 * int(mask.sum(1).max()) else max(window, 2)
 
 
 def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,
