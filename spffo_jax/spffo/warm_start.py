@@ -218,8 +218,8 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
 
 def decision_runs(mask, spread, lo, hi, max_gap) -> list[list[np.ndarray]]:
     """Per demo, its decisions (decision_points' rule; pieces.memory_window reads them too): runs
-    of steps whose spread stays above
-    `lo` (gaps of up to `max_gap` steps bridged) and peaks above `hi`."""
+    of steps whose spread stays above `lo` (gaps of up to `max_gap` steps bridged) and peaks
+    above `hi`."""
     out = []
     for n in range(mask.shape[0]):
         steps = np.flatnonzero(mask[n] & (spread[n] > lo))
