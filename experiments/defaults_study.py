@@ -44,14 +44,35 @@ def probe(task: str, fields: dict, seeds, episodes: int, data_dir: Path) -> dict
     result = method.fit(demos, method.config(**fields), seeds=seeds, progress=False, log=lambda s: print(s, flush=True))
     fit_s = time.time() - t0
     policies = stages._deterministic_policies(method, result, task, demos)
-    where = Path(data_dir).resolve()
-    return {"task": task, "data": D.checksums(path),
-            "data_dir": str(where.relative_to(REPO_ROOT)) if where.is_relative_to(REPO_ROOT) else str(data_dir),
+    return {"task": task, "data": D.checksums(path), "data_dir": _where(data_dir),
             "cfg": fields, "window": result.cfg.train_window, "seeds": list(seeds), "episodes": episodes,
             "success": [evaluate(p, episodes, s) for p, s in zip(policies, seeds)],
             "option_match": [p.option_match for p in policies],
             "chosen_restart": np.asarray(result.chosen_restart).tolist(),
             "restart_scores": np.round(np.asarray(result.restart_scores), 4).tolist(), "fit_s": round(fit_s)}
+
+
+def starts(task: str, num_options: int, data_dir: Path) -> dict:
+    """How well each warm start's labels (drawn on the training split, seed 0, as a fit's restarts
+    draw them) match the stage success needs (stages.OPTION_LABELS), before any EM."""
+    from spffo_jax.evaluation.metrics import option_recovery
+    from spffo_jax.spffo import warm_start
+    from spffo_jax.training import split as splits
+
+    method = methods.get("spffo")
+    path = Path(data_dir) / f"{task}.npz"
+    demos = D.Demonstrations.load(path)
+    train = demos.subset(splits.of(demos, method.config()).train)
+    target = stages.OPTION_LABELS[task](train)
+    match = {k: round(option_recovery(warm_start.labels_for(k, train, num_options, 0), target, train.mask)["accuracy"], 3)
+             for k in warm_start.AUTO_STARTS if k != "random"}
+    return {"kind": "starts", "task": task, "data": D.checksums(path), "data_dir": _where(data_dir),
+            "num_options": num_options, "start_match": match}
+
+
+def _where(data_dir) -> str:
+    where = Path(data_dir).resolve()
+    return str(where.relative_to(REPO_ROOT)) if where.is_relative_to(REPO_ROOT) else str(data_dir)
 
 
 def report(rows: list[dict]) -> str:
@@ -63,6 +84,8 @@ def report(rows: list[dict]) -> str:
              "under init auto: linear_hmm, decision_points, piece_mixture, random.", "",
              "| task | demos | fields on top of the defaults | pieces | success % per seed | option match | "
              "restart scores | device, commit |", "|---|---|---|---|---|---|---|---|"]
+    start_rows = [r for r in rows if r.get("kind") == "starts"]
+    rows = [r for r in rows if r.get("kind") != "starts"]
     for r in rows:
         scores = "; ".join(", ".join(f"{v:.4f}{'*' if j == c else ''}" for j, v in enumerate(s))
                            for s, c in zip(r["restart_scores"], r["chosen_restart"]))
@@ -70,6 +93,12 @@ def report(rows: list[dict]) -> str:
         lines.append(f"| {r['task']} | {r.get('data_dir', 'data/demos')} | `{json.dumps(r['cfg'])}` | "
                      f"{r.get('window') or 'whole demos'} | {', '.join(f'{100 * x:.0f}' for x in r['success'])} "
                      f"({len(r['seeds'])} x {r['episodes']}) | {match} | {scores} | {r['device']}, {r['commit']} |")
+    if start_rows:
+        lines += ["", "How well each warm start's labels match the stage before any EM (the training split, seed 0; "
+                  "`--starts`):", "", "| task | demos | K | start: match | device, commit |", "|---|---|---|---|---|"]
+        lines += [f"| {r['task']} | {r['data_dir']} | {r['num_options']} | "
+                  f"{', '.join(f'{k} {v:.3f}' for k, v in r['start_match'].items())} | {r['device']}, {r['commit']} |"
+                  for r in start_rows]
     return "\n".join(lines) + "\n"
 
 
@@ -82,6 +111,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"), metavar="DIR")
     p.add_argument("--runs", default=str(RUNS), metavar="FILE")
     p.add_argument("--report", action="store_true", help="rewrite results/defaults_study.md from --runs only")
+    p.add_argument("--starts", type=int, default=None, metavar="K",
+                   help="no fit: how well each warm start's K-option labels match the stage")
     a = p.parse_args(argv)
     if a.report:
         rows = [json.loads(x) for x in Path(a.runs).read_text().splitlines() if x.strip()]
@@ -94,6 +125,11 @@ def main(argv=None) -> int:
         p.error(f"--cfg: {e}")
     if a.episodes < 1:
         p.error("--episodes must be >= 1")
+    if a.starts is not None:
+        if a.starts < 1:
+            p.error("--starts must be >= 1")
+        emit(starts(a.task, a.starts, Path(a.data)), a.runs)
+        return 0
     emit(probe(a.task, fields, a.seeds, a.episodes, Path(a.data)), a.runs)
     return 0
 

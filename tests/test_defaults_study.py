@@ -27,3 +27,11 @@ def test_bad_input_is_one_usage_error(argv, capsys):
     with pytest.raises(SystemExit) as e:
         defaults_study.main(argv)
     assert e.value.code == 2 and "error:" in capsys.readouterr().err
+
+
+def test_report_lists_the_starts_match_apart_from_the_fits():
+    starts = {"kind": "starts", "task": "patrol", "data_dir": "data/demos/draws/s1", "num_options": 4,
+              "start_match": {"linear_hmm": 0.4, "decision_points": 0.657}, "device": "cpu", "commit": "abc1234"}
+    text = defaults_study.report([_row(), starts])
+    assert sum(x.startswith("| patrol") for x in text.splitlines()) == 2
+    assert "| patrol | data/demos/draws/s1 | 4 | linear_hmm 0.400, decision_points 0.657 | cpu, abc1234 |" in text
