@@ -117,7 +117,8 @@ def fit(
     train_ds = ds.subset(train_idx)
     if cfg.train_window == "auto":  # the fit (and its saved config) then names the window it used
         cfg = dataclasses.replace(cfg, train_window=pieces_lib.memory_window(train_ds))
-        say(f"SPFFO: pieces of {cfg.train_window or 'whole demos'} steps (train_window auto: the demos' memory spans)")
+        pieces_of = f"pieces of {cfg.train_window} steps" if cfg.train_window else "whole demos"
+        say(f"SPFFO: {pieces_of} (train_window auto: the demos' memory spans)")
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
     # Given labels start every restart of every seed. Else each restart starts from its own
     # Config.init start (warm_start.restart_starts), drawn with its seed (see Config.init): the

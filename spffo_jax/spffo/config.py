@@ -98,10 +98,10 @@ class Config:
     min_std: float | None = None
 
     def __post_init__(self):
+        shared = training_checks.shared(self)
         checks = {
-            **training_checks.shared(self),
-            "train_window": self.train_window in (None, "auto") or (isinstance(self.train_window, int)
-                                                                    and self.train_window >= 1),
+            **shared,
+            "train_window": self.train_window == "auto" or shared["train_window"],
             "min_usage": self.min_usage is None or 0.0 <= self.min_usage * self.num_options <= 1.0,
             "head_smoothing": 0.0 <= self.head_smoothing <= 1.0,
             "label_warmup_steps": self.label_warmup_steps >= 0,

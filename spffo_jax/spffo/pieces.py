@@ -15,21 +15,15 @@ from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import warm_start
 
 
-def memory_window(ds: Demonstrations, quantile: float = 0.98, neighbours: int = 30, top: float = 0.99,
-                  low: float = 0.2, high: float = 0.45, max_gap: int = 2) -> int | None:
+def memory_window(ds: Demonstrations, quantile: float = 0.98) -> int | None:
     """Config.train_window = "auto": the pieces' length from the demos' own memory spans, the
-    `quantile` of the steps from a demo's start or one decision (decision_points' rule) to the
-    next, or to the demo's end; None (whole demos) where no demo has a decision or the spans
-    reach 90% of the longest demo. Why: a piece
-    must hold the decision that sets an option and the stretch it is carried over, or its
-    posterior there is the model's own guess (on patrol, 50-step pieces let the next target leak
-    at the hub and failed every episode; 150 did not: results/README.md), while shorter pieces
-    than whole demos give more Adam steps per epoch."""
+    `quantile` of the steps from a demo's start or one decision (warm_start.decision_runs) to
+    the next, or to the demo's end; None (whole demos) where no demo has a decision or the spans
+    reach 90% of the longest demo. On patrol, 50-step pieces let the next target leak at the hub
+    and failed every episode; 150 did not (results/README.md)."""
     mask = np.asarray(ds.mask, bool)
-    spread = warm_start.action_spread(ds, neighbours)
-    tp = np.quantile(spread[mask], top)
     spans = []
-    for n, runs in enumerate(warm_start.decision_runs(mask, spread, low * tp, high * tp, max_gap)):
+    for n, runs in enumerate(warm_start.decision_runs(ds)[2]):
         ends = [0] + [int(r[-1]) for r in runs] + [int(mask[n].sum())]
         spans += list(np.diff(ends)) if runs else []
     if not spans:

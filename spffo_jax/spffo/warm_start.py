@@ -193,8 +193,7 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     these labels at 0.86 (results/README.md)."""
     mask = np.asarray(ds.mask, bool)
     act = np.asarray(ds.act, np.float64)
-    spread = action_spread(ds, neighbours)
-    tp = np.quantile(spread[mask], top)
+    spread, tp, decisions = decision_runs(ds, neighbours, top, low, high, max_gap)
     clear = mask & (spread > tp)
     if clear.sum() < num_options:
         raise ValueError(f"decision_points: {int(clear.sum())} steps above the top spread quantile, "
@@ -202,7 +201,7 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     choice = kmeans(act[clear], num_options, np.random.default_rng(seed))
     centres = np.stack([act[clear][choice == k].mean(0) for k in range(num_options)])
     out = np.zeros(mask.shape, np.int32)
-    for n, runs in enumerate(decision_runs(mask, spread, low * tp, high * tp, max_gap)):
+    for n, runs in enumerate(decisions):
         events = []
         for r in runs:
             w = spread[n, r]
@@ -216,16 +215,21 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     return out
 
 
-def decision_runs(mask, spread, lo, hi, max_gap) -> list[list[np.ndarray]]:
-    """Per demo, its decisions (decision_points' rule; pieces.memory_window reads them too): runs
-    of steps whose spread stays above `lo` (gaps of up to `max_gap` steps bridged) and peaks
-    above `hi`."""
+def decision_runs(ds: Demonstrations, neighbours: int = 30, top: float = 0.99, low: float = 0.2,
+                  high: float = 0.45, max_gap: int = 2) -> tuple[np.ndarray, float, list[list[np.ndarray]]]:
+    """decision_points' rule (its docstring has the why of each threshold), shared with
+    pieces.memory_window: (action_spread [N, T], S its `top` quantile over valid steps, per demo
+    its decisions: runs of steps whose spread stays above `low` S, gaps of up to `max_gap` steps
+    bridged, and peaks above `high` S)."""
+    mask = np.asarray(ds.mask, bool)
+    spread = action_spread(ds, neighbours)
+    tp = float(np.quantile(spread[mask], top))
     out = []
     for n in range(mask.shape[0]):
-        steps = np.flatnonzero(mask[n] & (spread[n] > lo))
+        steps = np.flatnonzero(mask[n] & (spread[n] > low * tp))
         runs = np.split(steps, np.flatnonzero(np.diff(steps) > max_gap + 1) + 1) if steps.size else []
-        out.append([r for r in runs if spread[n, r].max() >= hi])
-    return out
+        out.append([r for r in runs if spread[n, r].max() >= high * tp])
+    return spread, tp, out
 
 
 def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,
