@@ -3,12 +3,14 @@ shared by the rows, the GRU reference (experiments/recurrent_bc.py) and the diag
 
 from __future__ import annotations
 
+import json
 from typing import Any, Callable, NamedTuple
 
 import jax
 
 import envs
 from envs import pointmass
+from spffo_jax.evaluation import summary
 
 
 class Policy(NamedTuple):
@@ -34,10 +36,6 @@ def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False)
 def emit(record: dict, runs: str | None = None) -> str:
     """One measured line of a staged-task reference or probe: `record` with the commit, device and
     date, printed and, with `runs`, appended to that file (JSON lines)."""
-    import json
-
-    from spffo_jax.evaluation import summary
-
     prov = summary.provenance()
     line = json.dumps({**record, "commit": prov["commit"], "device": prov["device"], "date": prov["date"]})
     print(line, flush=True)
