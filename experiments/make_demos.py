@@ -29,6 +29,7 @@ Deterministic: the same seed gives the same files. obs/act are stored as float16
 from __future__ import annotations
 
 import argparse
+import fractions
 import functools
 import importlib
 import json
@@ -252,7 +253,9 @@ def make_task(task: str, opts) -> dict:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    num, horizon = opts.num or DEFAULT_SIZE.get(task, (25, 0))[0], opts.horizon or DEFAULT_SIZE.get(task, (0, 1000))[1]
+    default_num = DEFAULT_SIZE.get(task, (25, 0))[0]
+    num = opts.num or int(default_num * getattr(opts, "num_fraction", 1))  # a Fraction: exact
+    horizon = opts.horizon or DEFAULT_SIZE.get(task, (0, 1000))[1]
     card_path = Path(opts.out) / f"{task}.json"
     card = {"task": task, "mechanism": _mechanism(task), "generator": "experiments/make_demos.py",
             "generator_version": GENERATOR_VERSION, "seed": opts.seed, "N": num, "T": horizon,
@@ -333,6 +336,8 @@ def main(argv=None) -> int:
                    help="default: the biped, every task with a saved expert, and the staged tasks")
     p.add_argument("--num", type=int, default=None,
                    help="trajectories per dataset (default 25: 20 train, 5 held out; staged tasks: DEFAULT_SIZE)")
+    p.add_argument("--num-fraction", type=fractions.Fraction, default=fractions.Fraction(1), metavar="A/B",
+                   help="without --num: this fraction of each task's default number of trajectories (make draws)")
     p.add_argument("--horizon", type=int, default=None, help="default 1000; staged tasks: DEFAULT_SIZE")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--biped-noise", type=float, default=0.05,
@@ -354,6 +359,8 @@ def main(argv=None) -> int:
     opts = p.parse_args(argv)
     if (opts.num is not None and opts.num < 2) or (opts.horizon is not None and opts.horizon < 2):
         p.error("--num and --horizon must be at least 2")
+    if not 0 < opts.num_fraction <= 1:
+        p.error(f"--num-fraction {opts.num_fraction}: a fraction in (0, 1]")
     for flag, noise in (("--biped-noise", opts.biped_noise), ("--staged-noise", opts.staged_noise)):
         if not 0.0 <= noise < 1.0:
             p.error(f"{flag} {noise}: a std in [0, 1) of the normalised action")

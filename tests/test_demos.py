@@ -84,7 +84,18 @@ def test_make_demos_rejects_a_task_without_expert(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         make_demos.main(["--tasks", "biped", "--biped-noise", "-0.1", "--out", str(tmp_path)])
     assert exc.value.code == 2 and "--biped-noise" in capsys.readouterr().err
+    for bad in ("3/2", "0", "half"):  # a share of the default number of demos, in (0, 1]
+        with pytest.raises(SystemExit) as exc:
+            make_demos.main(["--tasks", "cue", "--num-fraction", bad, "--out", str(tmp_path)])
+        assert exc.value.code == 2 and "--num-fraction" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_num_fraction_takes_that_share_of_the_default_demos_exactly(tmp_path):
+    """make draws' 2/3 of cue's 384 demos is 256 exactly, not a float's truncation."""
+    make_demos.main(["--tasks", "cue", "--num-fraction", "2/3", "--horizon", "20", "--out", str(tmp_path),
+                     "--bc-epochs", "0", "--no-progress"])
+    assert D.Demonstrations.load(tmp_path / "cue.npz").num_trajectories == 256
 
 
 SHIPPED = sorted((REPO / "data" / "demos").glob("*.npz"))
