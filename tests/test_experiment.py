@@ -225,6 +225,36 @@ def test_the_final_evaluation_uses_the_fitted_normaliser(run, demos, tmp_path):
     assert not np.allclose(np.asarray(same), np.asarray(shifted))  # the normaliser given is the one used
 
 
+def test_the_variants_stepped_in_one_batch_act_as_each_alone(run, demos):
+    """SPFFO's three variants share one scan (a switch over the variant index); each must see
+    exactly the rollout it gets on its own."""
+    from flax import serialization
+
+    from spffo_jax.evaluation import rollouts
+
+    ds = D.Demonstrations.load(demos)
+    m = methods.get("spffo")
+    config = json.loads((run / "config.json").read_text())["config"]
+    spec = m.spec(ds, m.config(num_options=config["num_options"], max_epochs=config["max_epochs"]))
+    blob = serialization.msgpack_restore((run / "model.msgpack").read_bytes())
+    params = jax.tree.map(jnp.asarray, blob["params"])
+    env = envs.make(TASK)
+    assert rollouts._same_start([init for init, _ in m.policies(spec).values()])
+    out = rollouts.make_evaluator(env, m, spec, ds, episodes=2, horizon=15, seed=12345, trajectories=True)(
+        params, spec.normalizer)
+    low, high = rollouts.action_range(ds)
+    for name, (init, policy) in m.policies(spec).items():
+        alone = envs.rollout(env, rollouts.clipped(policy, low, high), jax.tree.map(lambda x: x[1], params),
+                             jax.random.PRNGKey(12345), 2, 15, init_carry=init, return_trajectory=True)
+        np.testing.assert_allclose(np.asarray(out[name].act[1]), np.asarray(alone.act), atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(np.asarray(out[name].returns[1]), np.asarray(alone.returns), rtol=1e-5)
+    # The variants differ (else the test could not tell them apart)...
+    assert not np.allclose(np.asarray(out["deterministic"].act), np.asarray(out["stochastic"].act))
+    # ...and carries that start apart are not batched.
+    assert not rollouts._same_start([lambda: jnp.zeros(2), lambda: jnp.ones(2)])
+    assert not rollouts._same_start([lambda: jnp.zeros(2), lambda: jnp.zeros(3)])
+
+
 @pytest.mark.slow
 def test_the_biped_pipeline_with_constraints_and_gait_report(tmp_path):
     from experiments import make_demos

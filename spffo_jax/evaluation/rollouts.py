@@ -49,27 +49,51 @@ def make_evaluator(env, method, spec: FitResult, ds: Demonstrations, episodes: i
 
     One jitted program. Each rollout is `envs.Rollout` with fields [S, E, ...] (returns [S, E];
     with `trajectories`, obs [S, E, T, ds] and mask too, for the fidelity metrics).
+
+    Variants whose carries start alike (SPFFO's three do) step in one batch: a vmap over the
+    variant index of a `lax.switch` over their policies, so the env steps V x S x E episodes in
+    one scan instead of V scans one after another. On a GPU a step's cost hardly depends on the
+    batch, so this divides the evaluation's wall time by about V. Every variant sees the same
+    episodes (one key), as before.
     """
     import envs
 
     low, high = action_range(ds)
     key = jax.random.PRNGKey(seed)
+    names = list(method.policies(spec))
+    batched = len(names) > 1 and _same_start([init for init, _ in method.policies(spec).values()])
+
+    def one(fn, init_carry, p):
+        r = envs.rollout(env, fn, p, key, episodes, horizon, init_carry=init_carry, return_trajectory=trajectories)
+        return r if trajectories else r.returns
 
     @jax.jit
     def run(params, normalizer):
-        out = {}
-        for name, (init_carry, policy) in method.policies(spec._replace(normalizer=normalizer)).items():
-            fn = clipped(policy, low, high)
+        policies = method.policies(spec._replace(normalizer=normalizer))
+        fns = [clipped(policy, low, high) for _, policy in policies.values()]
+        if not batched:
+            return {name: jax.vmap(lambda p, fn=fn, init=init: one(fn, init, p))(params)
+                    for name, fn, (init, _) in zip(names, fns, policies.values())}
 
-            def one(p, fn=fn, init_carry=init_carry):
-                r = envs.rollout(env, fn, p, key, episodes, horizon, init_carry=init_carry,
-                                 return_trajectory=trajectories)
-                return r if trajectories else r.returns
+        def switched(p, carry, obs, k):
+            variant, p = p
+            return jax.lax.switch(variant, fns, p, carry, obs, k)
 
-            out[name] = jax.vmap(one)(params)
-        return out
+        init = policies[names[0]][0]
+        over_seeds = jax.vmap(lambda v, p: one(switched, init, (v, p)), in_axes=(None, 0))
+        out = jax.vmap(over_seeds, in_axes=(0, None))(jnp.arange(len(names)), params)
+        return {name: jax.tree.map(lambda x, i=i: x[i], out) for i, name in enumerate(names)}
 
     return run
+
+
+def _same_start(inits) -> bool:
+    """True when every variant's initial carry has the same structure, shapes and values."""
+    carries = [jax.tree.map(np.asarray, init() if init is not None else ()) for init in inits]
+    first = jax.tree.structure(carries[0])
+    return all(jax.tree.structure(c) == first and all(
+        a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(c), jax.tree.leaves(carries[0]))) for c in carries[1:])
 
 
 def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, episodes: int, steps: int,
