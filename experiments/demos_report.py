@@ -43,6 +43,25 @@ def _same_settings(previous: dict | None, card: dict) -> dict | None:
     return None
 
 
+def kept_phases(previous: dict | None, out: Path, phases) -> list[str]:
+    """The phases that --missing need not redo: a dataset whose file is in `out` with the checksum
+    its card (of the same settings) names, and the random return once the card has it. A carried
+    or shipped dataset is never overwritten by a regeneration that would differ from it (MJX on
+    another machine does not reproduce it bit for bit), only the missing files are made."""
+    if not previous:
+        return []
+    kept = []
+    for phase in phases:
+        entry = previous.get(phase)
+        if phase == "random":
+            if previous.get("random_return_mean") is not None:
+                kept.append(phase)
+        elif entry and entry.get("checksum") and (out / entry["file"]).exists() \
+                and D.checksums(out / entry["file"])[entry["file"]] == entry["checksum"]:
+            kept.append(phase)
+    return kept
+
+
 def _print_observability(task: str, obs: dict) -> None:
     print(f"  {task}: mode from the current obs, held-out accuracy {obs['accuracy']:.3f} vs majority "
           f"{obs['majority']:.3f}", flush=True)

@@ -53,7 +53,7 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
 from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests call it here)
-    _print_observability, _same_settings, record_checksum, update_cards, write_summary)
+    _print_observability, _same_settings, kept_phases, record_checksum, update_cards, write_summary)
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
@@ -267,6 +267,11 @@ def make_task(task: str, opts) -> dict:
     previous = _same_settings(json.loads(card_path.read_text()) if card_path.exists() else None, card)
     supp = task in SUPPLEMENTARY and not opts.no_supplementary
     phases = ["demos", "markov_control"] + (["supplementary"] if supp else []) + ["random"]
+    kept = kept_phases(previous, Path(opts.out), phases) if getattr(opts, "missing", False) else []
+    if kept:  # the card's entries for the files that are here (and the checks made on them) stand
+        card.update({k: v for k, v in previous.items() if k not in card})
+        print(f"  {task}: keeping {', '.join(kept)} (files here match the card's checksums)", flush=True)
+        phases = [phase for phase in phases if phase not in kept]
     bar = tqdm(phases, desc=task, unit="phase", disable=not opts.progress)
     for phase in bar:
         bar.set_postfix_str(phase)

@@ -98,6 +98,31 @@ def test_num_fraction_takes_that_share_of_the_default_demos_exactly(tmp_path):
     assert D.Demonstrations.load(tmp_path / "cue.npz").num_trajectories == 256
 
 
+def test_missing_makes_only_the_missing_files_and_keeps_those_here(tmp_path, capsys):
+    """A dataset carried to another machine must survive `--missing`: a regeneration there
+    would differ from it (MJX is not bit-reproducible across machines) and the card would then
+    name other demos than the runs read."""
+    args = ["--tasks", "cue", "--num", "4", "--horizon", "20", "--out", str(tmp_path), "--bc-epochs", "0", "--no-progress"]
+    make_demos.main(args)
+    card = json.loads((tmp_path / "cue.json").read_text())
+    demos = tmp_path / "cue.npz"
+    stamp = demos.stat().st_mtime_ns
+    (tmp_path / "cue_markov.npz").unlink()
+    make_demos.main(args + ["--missing"])
+    assert demos.stat().st_mtime_ns == stamp  # not rewritten
+    assert (tmp_path / "cue_markov.npz").exists()
+    again = json.loads((tmp_path / "cue.json").read_text())
+    assert again["demos"] == card["demos"] and again["markov_control"]["checksum"] == card["markov_control"]["checksum"]
+    assert again["mode_observability"] == card["mode_observability"] and "keeping demos, random" in capsys.readouterr().out
+    # A file that is not the card's (here: another draw) is made again, not kept.
+    make_demos.main(["--tasks", "cue", "--num", "4", "--horizon", "20", "--out", str(tmp_path / "other"),
+                     "--bc-epochs", "0", "--no-progress", "--seed", "5"])
+    (tmp_path / "other" / "cue.npz").replace(demos)
+    (tmp_path / "cue_markov.npz").unlink()
+    make_demos.main(args + ["--missing"])
+    assert D.checksums(demos)["cue.npz"] == card["demos"]["checksum"]
+
+
 SHIPPED = sorted((REPO / "data" / "demos").glob("*.npz"))
 
 
