@@ -326,7 +326,8 @@ def make_task(task: str, opts) -> dict:
             card["hidden_variable_check"] = bc_check(ds.subset(np.arange(ds.num_trajectories)), opts.bc_epochs, opts.seed)
         bar.write(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
                   f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB")
-    card["wall_s"] = time.perf_counter() - start
+    # wall_s stays the time of the files made first; what --missing added is timed apart
+    card["missing_wall_s" if kept else "wall_s"] = time.perf_counter() - start
     card_path.write_text(json.dumps(card, indent=2) + "\n")
     _print_observability(task, card["mode_observability"])
     if "hidden_variable_check" in card:
