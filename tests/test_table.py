@@ -3,6 +3,8 @@
 import csv
 import json
 
+import numpy as np
+
 from spffo_jax.reporting import cells as cells_lib
 from spffo_jax.reporting import figures, render, store
 from spffo_jax.reporting import tables as make_table
@@ -102,6 +104,9 @@ def test_runs_with_other_or_unrecorded_demos_fill_no_cell(tmp_path):
     assert "| SPFFO |" not in md.split("## Normalised")[0].split("|---|---|---|\n")[1]
     others = md.split("## Other rows in the store")[1]
     assert "differs from Table 2's SPFFO in other demos" in others and "ant.npz of unknown checksum" in others
+    # what the row measured is shown beside why no cell uses it (ddof 0, as the cells)
+    line = next(x for x in others.splitlines() if x.startswith("- SPFFO on ant"))
+    assert f"return {np.mean(FIVE):.1f} ± {np.std(FIVE):.1f}" in line
 
 
 def test_cells_survive_a_machine_without_their_runs(tmp_path):

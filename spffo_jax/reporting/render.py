@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import numpy as np
+
 from spffo_jax.reporting.store import DDOF, Cell, Selection, canonical, differences
 
 STD_NOTE = f"± is the population standard deviation over seeds (ddof {DDOF})"
@@ -80,7 +82,9 @@ def others(rows: list[dict], table_cells: list[Cell], label: Callable[[dict], st
     for r in rows:
         near = [c for c in table_cells if (c.method, c.task) == (r["method"], r["task"])]
         size = f"{len(r['seeds'])} seeds" + ("" if r.get("episodes") is None else f" x {r['episodes']} episodes")
-        lines.append(f"- {label(r)}, {size} ({provenance([r])})" + (_why(r, near) if near else ""))
+        ret = np.asarray(r.get("values", {}).get("return") or [], float)
+        value = f": return {ret.mean():.1f} ± {ret.std(ddof=DDOF):.1f}" if ret.size else ""
+        lines.append(f"- {label(r)}, {size}{value} ({provenance([r])})" + (_why(r, near) if near else ""))
     return lines
 
 
