@@ -43,6 +43,14 @@ def _same_settings(previous: dict | None, card: dict) -> dict | None:
     return None
 
 
+def complete(out: Path, task: str, files) -> bool:
+    """Whether `out` has all of a task's dataset `files` and a card not marked incomplete (a call
+    cut by its time limit leaves the card of the phases it finished, marked)."""
+    card = out / f"{task}.json"
+    return (all((out / f).exists() for f in files) and card.exists()
+            and "incomplete" not in json.loads(card.read_text()))
+
+
 def kept_phases(previous: dict | None, out: Path, phases) -> list[str]:
     """The phases that --missing need not redo: a dataset whose file is in `out` with the checksum
     its card (of the same settings) names, and the random return once the card has it. A carried

@@ -36,3 +36,19 @@ gpu_share_stop() {
   [ "$SPFFO_GPU_SHARING" = mps ] && [ "${SPFFO_MPS_OWNER:-}" = $$ ] && echo quit | nvidia-cuda-mps-control
   return 0
 }
+
+# The device tool returns at most 8 files of 16 MiB each. The rows (each run's summary.json,
+# config.json and eval.jsonl), the given cards and the logs go in OUT/rows.tar.gz, small whatever
+# the runs wrote; the figures and models follow in OUT/runs.tar.gz only while it stays under
+# 15 MiB (on 2026-12-24 five runs' directories packed to 26 MB and nothing came back).
+gpu_pack_runs() {
+  local out=$1; shift
+  find runs \( -name summary.json -o -name config.json -o -name eval.jsonl \) -print0 2> /dev/null |
+    tar czf "$out/rows.tar.gz" --null -T - "$@" "$out/logs" 2> /dev/null
+  tar czf "$out/runs.tar.gz" --exclude=checkpoints --exclude=metrics.jsonl --exclude=tensorboard \
+    --exclude='*.npz' runs 2> /dev/null
+  if [ "$(stat -c %s "$out/runs.tar.gz")" -gt $((15 << 20)) ]; then
+    echo "runs.tar.gz: $(du -h "$out/runs.tar.gz" | cut -f1), over 15 MiB: left out (rows.tar.gz has the rows)"
+    rm "$out/runs.tar.gz"
+  fi
+}

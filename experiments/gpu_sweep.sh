@@ -5,8 +5,8 @@
 # (the datasets drawn from the PPO/SAC experts are not shipped) gets them first from its expert,
 # `spffo demos --missing`, once per task however many chains need it. At the end the run
 # directories, without checkpoints, and the tasks' dataset cards (their checksums name the demos
-# the runs read) are packed into OUT/runs.tar.gz (the device tool returns few files); unpack it at
-# the repository root and run `make table`.
+# the runs read) are packed into OUT/rows.tar.gz, figures and models into OUT/runs.tar.gz while it
+# stays small (gpu_pack_runs); unpack them at the repository root and run `make table`.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_sweep.sh OUT SECONDS "ARGS" task:methods[:K] ...
 # e.g. bash experiments/gpu_sweep.sh $OUT 480 "--eval-episodes 64" ant:spffo,bc biped:spffo:8
@@ -34,5 +34,5 @@ echo "wall $(( $(date +%s) - start )) s"
 for f in "$out"/logs/*.log; do echo "== $f"; grep -E "return|error|Error" "$f" | tail -8 | cut -c1-300; done
 cards=$(printf 'data/demos/%s.json\n' $(printf '%s\n' "${tasks[@]}" | sort -u))
 # shellcheck disable=SC2086  # one card path per line
-tar czf "$out/runs.tar.gz" --exclude=checkpoints runs "$out/logs" $cards 2>/dev/null
+gpu_pack_runs "$out" $cards
 ls -la "$out"

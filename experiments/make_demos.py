@@ -53,7 +53,7 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
 from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests call it here)
-    _print_observability, _same_settings, kept_phases, record_checksum, update_cards, write_summary)
+    _print_observability, _same_settings, complete, kept_phases, record_checksum, update_cards, write_summary)
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
@@ -269,11 +269,13 @@ def make_task(task: str, opts) -> dict:
     phases = ["demos", "markov_control"] + (["supplementary"] if supp else []) + ["random"]
     kept = kept_phases(previous, Path(opts.out), phases) if getattr(opts, "missing", False) else []
     if kept:  # the card's entries for the files that are here (and the checks made on them) stand
-        card.update({k: v for k, v in previous.items() if k not in card})
+        card.update({k: v for k, v in previous.items() if k not in card and k != "incomplete"})
         print(f"  {task}: keeping {', '.join(kept)} (files here match the card's checksums)", flush=True)
         phases = [phase for phase in phases if phase not in kept]
     bar = tqdm(phases, desc=task, unit="phase", disable=not opts.progress)
-    for phase in bar:
+    for i, phase in enumerate(bar):
+        if i:  # the card of what is made so far: a call cut by its time limit keeps it, --missing goes on
+            card_path.write_text(json.dumps({**card, "incomplete": phases[i:]}, indent=2) + "\n")
         bar.set_postfix_str(phase)
         if phase == "supplementary":
             from experiments import make_supplementary  # imports this module's helpers: imported here, not at the top
@@ -382,7 +384,7 @@ def main(argv=None) -> int:
     if missing:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")
     if opts.missing:
-        tasks = [t for t in tasks if not all((Path(opts.out) / f).exists() for f in dataset_files(t))]
+        tasks = [t for t in tasks if not complete(Path(opts.out), t, dataset_files(t))]
     for task in tasks:
         make_task(task, opts)
     _summary(opts)

@@ -98,7 +98,7 @@ def test_num_fraction_takes_that_share_of_the_default_demos_exactly(tmp_path):
     assert D.Demonstrations.load(tmp_path / "cue.npz").num_trajectories == 256
 
 
-def test_missing_makes_only_the_missing_files_and_keeps_those_here(tmp_path, capsys):
+def test_missing_makes_only_the_missing_files_and_keeps_those_here(tmp_path, capsys, monkeypatch):
     """A dataset carried to another machine must survive `--missing`: a regeneration there
     would differ from it (MJX is not bit-reproducible across machines) and the card would then
     name other demos than the runs read."""
@@ -114,6 +114,24 @@ def test_missing_makes_only_the_missing_files_and_keeps_those_here(tmp_path, cap
     again = json.loads((tmp_path / "cue.json").read_text())
     assert again["demos"] == card["demos"] and again["markov_control"]["checksum"] == card["markov_control"]["checksum"]
     assert again["mode_observability"] == card["mode_observability"] and "keeping demos, random" in capsys.readouterr().out
+    # A call cut in a later phase leaves the card of the phases it finished, marked incomplete,
+    # and --missing finishes it without making the datasets again.
+    (tmp_path / "cue.json").unlink()
+
+    def cut(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(make_demos, "random_return", cut)
+    with pytest.raises(KeyboardInterrupt):
+        make_demos.main(args)
+    partial = json.loads((tmp_path / "cue.json").read_text())
+    assert partial["incomplete"] == ["random"] and partial["demos"]["checksum"] == card["demos"]["checksum"]
+    monkeypatch.undo()
+    stamp = demos.stat().st_mtime_ns
+    make_demos.main(args + ["--missing"])
+    done = json.loads((tmp_path / "cue.json").read_text())
+    assert "incomplete" not in done and done["random_return_mean"] == card["random_return_mean"]
+    assert demos.stat().st_mtime_ns == stamp and "keeping demos, markov_control" in capsys.readouterr().out
     # A file that is not the card's (here: another draw) is made again, not kept.
     make_demos.main(["--tasks", "cue", "--num", "4", "--horizon", "20", "--out", str(tmp_path / "other"),
                      "--bc-epochs", "0", "--no-progress", "--seed", "5"])
