@@ -138,3 +138,16 @@ def test_a_row_from_before_the_three_way_split_names_its_one_held_out_split_in_t
     new = _row(validation_fraction=0.2, test_fraction=0.2)  # made today: left as it is
     assert store.validate(new)["settings"] == new["settings"]
     assert store.select_all([new], today)[("A", "x")].rows == [new]
+
+
+def test_a_commit_named_by_the_caller_is_the_one_recorded(monkeypatch):
+    """A device machine may hold an older .git than the tree it runs: SPFFO_COMMIT wins."""
+    from spffo_jax.evaluation import summary
+
+    here = summary.commit()
+    summary.commit.cache_clear()  # cached per process: the variable is set before it starts
+    monkeypatch.setenv("SPFFO_COMMIT", "abc1234")
+    assert summary.commit() == "abc1234" and summary.provenance()["commit"] == "abc1234"
+    summary.commit.cache_clear()
+    monkeypatch.delenv("SPFFO_COMMIT")
+    assert summary.commit() == here

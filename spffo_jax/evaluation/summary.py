@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -31,7 +32,13 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 @functools.lru_cache(maxsize=1)
 def commit() -> str | None:
-    """The repository's commit (short), with '+dirty' if tracked files differ from it; None outside git."""
+    """The repository's commit (short), with '+dirty' if tracked files differ from it; None outside git.
+
+    SPFFO_COMMIT, when set, is taken as it is: a device machine's copy of the tree can carry an
+    older .git than the tree it runs (on 2026-12-24 runs of commit e132b8d recorded the session's
+    first commit), so the caller names the commit it sent."""
+    if os.environ.get("SPFFO_COMMIT"):
+        return os.environ["SPFFO_COMMIT"]
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
                               timeout=10)
