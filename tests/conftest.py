@@ -14,6 +14,12 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
+# The shared cache of precomputed constraint features (spffo/features.py): one fresh one per
+# test session, so that a test counting precomputes never reads an earlier session's.
+import tempfile  # noqa: E402
+
+os.environ["SPFFO_CACHE_DIR"] = tempfile.mkdtemp(prefix="spffo-test-cache-")
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

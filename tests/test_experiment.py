@@ -57,6 +57,12 @@ def test_summary_has_returns_scores_recovery_and_provenance(run):
     for key in ("commit", "device", "date", "run"):  # every stored result names its run, device and commit
         assert s[key], key
     assert "gait" not in s  # the biped's report only
+    # Where the time went: every phase timed, together nearly the whole run.
+    phases = s["phases_s"]
+    assert {"resolve_s", "before_loop_s", "compile_s", "evaluations_during_fit_s", "training_s", "fit_summary_s",
+            "final_evaluation_s", "model_and_figures_s"} <= set(phases) and min(phases.values()) >= 0
+    timed = sum(phases.values()) - phases["resolve_s"]
+    assert 0.8 * s["wall_time_s"] <= timed <= s["wall_time_s"] + 0.01
     # A staged task also scores success: per seed the fraction of its episodes that met the goal.
     sr = s["success_deterministic"]
     assert len(sr["per_seed"]) == 2 and sr["episodes_per_seed"] == 2

@@ -233,6 +233,31 @@ def test_precomputed_features_are_kept_for_a_resume(small_ds, small_cfg, tmp_pat
     np.testing.assert_allclose(np.asarray(batch.features["aligned"]["scaled"]["obs"]), 3.0 * np.asarray(batch.obs))
 
 
+def test_features_are_shared_by_runs_on_the_same_demos(small_ds, tmp_path, monkeypatch):
+    """A new run on the same demos reads the shared cache; an edited precompute module or
+    SPFFO_CACHE_DIR=off computes them again."""
+    monkeypatch.setenv("SPFFO_CACHE_DIR", str(tmp_path / "cache"))
+    calls = []
+
+    def precompute(obs, act, mask):
+        calls.append(obs.shape)
+        return {"scaled": {"obs": 3.0 * obs}}
+
+    task = [cons.Constraint("aligned", lambda inputs: jnp.zeros(()), precompute=precompute)]
+    features.train_batch(small_ds, task, tmp_path / "a")
+    assert len(calls) == 1 and len(list((tmp_path / "cache" / "features").glob("features-*.msgpack"))) == 1
+    batch = features.train_batch(small_ds, task, tmp_path / "b")  # another run: read, and kept for its resume
+    assert len(calls) == 1 and len(list((tmp_path / "b").glob("features-*.msgpack"))) == 1
+    np.testing.assert_allclose(np.asarray(batch.features["aligned"]["scaled"]["obs"]), 3.0 * np.asarray(batch.obs))
+    monkeypatch.setattr(features, "_source", lambda fn: b"an edited module")
+    features.train_batch(small_ds, task, tmp_path / "c")
+    assert len(calls) == 2
+    monkeypatch.setenv("SPFFO_CACHE_DIR", "off")
+    assert features.shared_dir() is None
+    features.train_batch(small_ds, task, tmp_path / "d")
+    assert len(calls) == 3 and len(list((tmp_path / "cache" / "features").glob("*"))) == 2
+
+
 def test_dual_ascent_projection():
     c_ineq = cons.Constraint("a", lambda x: x, step_size=0.5)
     c_eq = cons.Constraint("b", lambda x: x, equality=True, step_size=0.5)

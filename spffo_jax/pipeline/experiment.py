@@ -87,7 +87,7 @@ def fit(plan: Plan, evaluator, log):
     elif eval_path.exists():
         eval_path.unlink()
     start = time.time()
-    compiled = []
+    compiled, kept = [], len(rows)
 
     def evaluate(epoch, params):
         t0 = time.time()
@@ -113,16 +113,20 @@ def fit(plan: Plan, evaluator, log):
                              evaluate=evaluate, evaluate_every=plan.eval_every_epochs, callback=callback, log=log)
     if tb is not None:
         tb.close()
-    return result, rows
+    return result, rows, sum(r["eval_s"] for r in rows[kept:])
 
 
-def evaluate(plan: Plan, result, evaluator, log) -> dict:
+def evaluate(plan: Plan, result, evaluator, log, phases: dict) -> dict:
     """summary.json: the fit's summary, the final returns and scores of every variant (with the
-    fitted normaliser), fidelity to the demonstrations and, on the biped, the gait report."""
+    fitted normaliser), fidelity to the demonstrations and, on the biped, the gait report.
+    `phases` gets the seconds of the fit's summary, the final evaluation and the gait report."""
+    t0 = time.time()
     s = summary_lib.fit_summary(plan.method, result, plan.ds, plan.out)
+    phases["fit_summary_s"] = time.time() - t0  # held-out scores and option recovery (a Viterbi compile)
     log(f"final evaluation: {plan.episodes} episodes x {len(result.seeds)} seeds of {plan.horizon} steps...")
     t0 = time.time()
     final = jax.device_get(evaluator(result.params, result.normalizer))  # the fitted normaliser
+    phases["final_evaluation_s"] = time.time() - t0
     log(f"final evaluation done in {time.time() - t0:.0f} s")
     expert_r = plan.card.get("demos", {}).get("expert_return_mean", plan.ds.meta.get("expert_return_mean"))
     random_r = plan.card.get("random_return_mean")
@@ -139,6 +143,7 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
             done = pointmass.episode_success(info, r.mask)
             s[f"success_{name}"] = {**rollouts.over_seeds(done.mean(-1)), "episodes_per_seed": plan.episodes}
     s["fidelity"] = fidelity.report(plan.args.task, plan.ds, final["deterministic"])
+    t0 = time.time()
     if plan.args.task == "biped" and (plan.args.gait_episodes is None or plan.args.gait_episodes > 0):
         gait_episodes = plan.args.gait_episodes or (16 if jax.default_backend() == "cpu" else 64)
         policies = plan.method.policies(result)
@@ -149,6 +154,7 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
             s["gait_marginal"] = rollouts.gait_report(plan.env, policies["marginal"], result.params, plan.ds,
                                                         plan.out, label, gait_episodes, plan.horizon,
                                                         variant="marginal", log=log)
+        phases["gait_report_s"] = time.time() - t0
     s.update(task=plan.args.task, expert_return=expert_r, random_return=random_r, eval_horizon=plan.horizon,
              data_sha256=plan.checksums,
              option_decoder_eval=("the most likely option of the filtered chain (deterministic)"
@@ -156,13 +162,14 @@ def evaluate(plan: Plan, result, evaluator, log) -> dict:
     return s
 
 
-def write(plan: Plan, result, s: dict, rows: list[dict], start: float) -> None:
+def write(plan: Plan, result, s: dict, rows: list[dict], start: float, phases: dict) -> None:
+    """The model and the figures, then summary.json (last: its presence marks a finished run)
+    with the seconds of every phase."""
     from flax import serialization
 
     from spffo_jax.training import train as train_cli
 
-    s["wall_time_s"] = time.time() - start
-    (plan.out / "summary.json").write_text(json.dumps(s, indent=2))
+    t0 = time.time()
     if plan.method.module == "spffo_jax.spffo":
         train_cli.save_model(result, str(plan.out / "model.msgpack"))
         train_cli.plot_curves(result, str(plan.out / "curves.png"))
@@ -173,6 +180,10 @@ def write(plan: Plan, result, s: dict, rows: list[dict], start: float) -> None:
             {"params": result.params, "normalizer": result.normalizer._asdict()}))
     plot_eval(rows, s.get("expert_return"), s.get("random_return"), str(plan.out / "eval.png"), plan.args.task,
               s["method"])
+    phases["model_and_figures_s"] = time.time() - t0
+    s["wall_time_s"] = time.time() - start
+    s["phases_s"] = {k: round(v, 3) for k, v in phases.items()}
+    (plan.out / "summary.json").write_text(json.dumps(s, indent=2))
 
 
 def final_line(s: dict, out: Path) -> str:
@@ -200,11 +211,13 @@ def main(argv=None) -> int:
     except cli.UsageExit as e:
         return e.code
     log = print if args.progress else (lambda _msg: None)
+    t0 = time.time()
     try:
         plan = resolve(args)
     except UsageError as e:
         return cli.fail(str(e))
     start = time.time()
+    phases = {"resolve_s": start - t0}  # the demos read, the env built
     plan.out.mkdir(parents=True, exist_ok=True)
     config_path = plan.out / "config.json"
     if not (args.resume and config_path.exists()):
@@ -221,9 +234,18 @@ def main(argv=None) -> int:
     # One compiled program for every evaluation, trajectories included (the fidelity metrics need them).
     evaluator = rollouts.make_evaluator(plan.env, plan.method, spec, plan.ds, plan.episodes, plan.horizon, seed=12345,
                                           trajectories=True)
-    result, rows = fit(plan, evaluator, log)
-    s = evaluate(plan, result, evaluator, log)
-    write(plan, result, s, rows, start)
+    t0 = time.time()
+    result, rows, eval_s = fit(plan, evaluator, log)
+    fit_s = time.time() - t0
+    # The fit's wall time, split: what precedes its loop (warm starts, constraint features,
+    # batches), the first chunk's compile, the env evaluations between chunks, and the rest (the
+    # compiled chunks, checkpoints, metrics).
+    phases.update(before_loop_s=fit_s - result.wall_time_s, compile_s=result.compile_time_s,
+                  evaluations_during_fit_s=eval_s,
+                  training_s=result.wall_time_s - result.compile_time_s - eval_s)
+    s = evaluate(plan, result, evaluator, log, phases)
+    write(plan, result, s, rows, start, phases)
+    log("phases: " + ", ".join(f"{k[:-2].replace('_', ' ')} {v:.1f} s" for k, v in phases.items()))
     print(final_line(s, plan.out))
     return 0
 
