@@ -5,13 +5,16 @@ filmstrip of side-view stick figures and an animated GIF of the walk.
     draw_filmstrip(axes, qpos, frames)      # one stick figure per axis
     save_gif(qpos, "walk.gif", seconds=8)
 
-MuJoCo's OpenGL renderer needs a GL context (EGL or OSMesa), which our CPU machines lack, so
-the figures come from MuJoCo's forward kinematics (`mj_kinematics`, no GL) drawn with
-matplotlib: the trunk, both legs (thigh and shank) and both feet (heel to toe), seen from
-the side (x forward, z up), each frame centred on the pelvis.
+The stick figures need no GL: they come from MuJoCo's forward kinematics (`mj_kinematics`)
+drawn with matplotlib: the trunk, both legs (thigh and shank) and both feet (heel to toe), seen
+from the side (x forward, z up), each frame centred on the pelvis. Where MuJoCo has an offscreen
+GL context (MUJOCO_GL=egl on a GPU machine, osmesa in software), `save_video` and
+`save_rendered_filmstrip` draw the same episode with MuJoCo's renderer.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
@@ -99,3 +102,90 @@ def save_gif(qpos: np.ndarray, path: str, seconds: float = 8.0, fps: int = 10, d
     FuncAnimation(fig, update, frames=len(frames)).save(path, writer=PillowWriter(fps=fps), dpi=60)
     plt.close(fig)
     return len(frames)
+
+
+# --------------------------------------------------------------------------- rendered frames (GL)
+
+#: MuJoCo's offscreen backends. MuJoCo picks its GL backend when it is imported, so MUJOCO_GL
+#: must be set before the process starts: egl on a GPU machine, osmesa (software) on a CPU one.
+OFFSCREEN_GL = ("egl", "osmesa", "glx")
+
+
+def gl_backend() -> str | None:
+    """The offscreen GL backend MUJOCO_GL names, or None (then nothing here is tried: without
+    one MuJoCo falls back to GLFW, which needs a display)."""
+    value = os.environ.get("MUJOCO_GL", "").strip().lower()
+    return value if value in OFFSCREEN_GL else None
+
+
+def _render_model():
+    """The biped's model with a checkered floor and a sky, for pictures only (textures change no
+    physics): on a plain floor a camera that follows the pelvis shows no progress."""
+    import mujoco
+
+    xml = open(B.XML_PATH).read()
+    assets = ('<asset><texture name="grid" type="2d" builtin="checker" width="256" height="256" '
+              'rgb1="0.5 0.55 0.6" rgb2="0.36 0.4 0.45"/><material name="grid" texture="grid" texrepeat="2 2" '
+              'texuniform="true"/><texture name="sky" type="skybox" builtin="gradient" rgb1="0.55 0.7 0.85" '
+              'rgb2="0.95 0.95 0.95" width="64" height="64"/></asset>')
+    xml = xml.replace('<worldbody>', assets + '<worldbody>', 1)
+    xml = xml.replace('<geom name="floor" type="plane" size="0 0 0.05"',
+                      '<geom name="floor" type="plane" size="0 0 0.05" material="grid"', 1)
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def render_frames(qpos: np.ndarray, frames, width: int = 480, height: int = 360) -> np.ndarray:
+    """[F, height, width, 3] uint8 images of qpos[frames] from MuJoCo's renderer, a camera at the
+    biped's side following the pelvis. Needs gl_backend()."""
+    import mujoco
+
+    if gl_backend() is None:
+        raise RuntimeError("no offscreen GL: start the process with MUJOCO_GL=egl (GPU) or MUJOCO_GL=osmesa")
+    model = _render_model()
+    model.vis.global_.offwidth, model.vis.global_.offheight = max(width, 640), max(height, 480)
+    data = mujoco.MjData(model)
+    cam = mujoco.MjvCamera()
+    cam.type, cam.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, model.body("pelvis").id
+    cam.distance, cam.elevation, cam.azimuth, cam.lookat[:] = 2.4, -12.0, 90.0, (0.0, 0.0, 0.5)
+    images = []
+    with mujoco.Renderer(model, height, width) as renderer:
+        for i in frames:
+            data.qpos[:] = qpos[i]
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam)
+            images.append(renderer.render().copy())
+    return np.stack(images)
+
+
+def save_video(qpos: np.ndarray, stem: str, seconds: float = 8.0, fps: int = 25, dt: float = 0.02) -> str:
+    """The first `seconds` of qpos [T, nq] rendered at `fps`: stem.mp4 where OpenCV can encode
+    one (the GPU image has it), else an animated stem.gif of the same frames. Returns the path."""
+    stride = max(int(round(1.0 / (fps * dt))), 1)
+    images = render_frames(qpos, range(0, min(len(qpos), int(seconds / dt) + 1), stride))
+    try:
+        import cv2
+    except ImportError:
+        cv2 = None
+    if cv2 is not None:
+        path = stem + ".mp4"
+        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, images.shape[2:0:-1])
+        for image in images:
+            writer.write(image[..., ::-1])  # OpenCV writes BGR
+        writer.release()
+        return path
+    from PIL import Image
+
+    path = stem + ".gif"
+    first, *rest = [Image.fromarray(im).quantize(64) for im in images]
+    first.save(path, save_all=True, append_images=rest, duration=int(1000 / fps), loop=0)
+    return path
+
+
+def save_rendered_filmstrip(qpos: np.ndarray, path: str, times=(0.0, 0.4, 0.8, 1.2, 1.6, 2.0), dt: float = 0.02,
+                            width: int = 240, height: int = 300) -> str:
+    """One PNG of rendered frames side by side at `times` (seconds) of qpos [T, nq]."""
+    from PIL import Image
+
+    frames = [min(int(round(t / dt)), len(qpos) - 1) for t in times]
+    Image.fromarray(np.concatenate(list(render_frames(qpos, frames, width, height)), axis=1)).save(path, optimize=True)
+    return path

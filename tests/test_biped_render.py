@@ -55,3 +55,51 @@ def test_gif_and_filmstrip_are_written(tmp_path):
     assert [ax.get_title() for ax in axes] == ["t = 0.00 s", "t = 0.20 s", "t = 0.40 s"]
     assert all(len(ax.lines) == 1 + len(biped_render.SEGMENTS) for ax in axes)  # the ground and each segment
     plt.close(fig)
+
+
+def test_without_offscreen_gl_nothing_is_rendered_and_the_reason_is_said(tmp_path, monkeypatch):
+    from spffo_jax.evaluation import rollouts
+
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    assert biped_render.gl_backend() is None
+    with pytest.raises(RuntimeError, match="MUJOCO_GL"):
+        biped_render.render_frames(_poses(), [0])
+    said = []
+    got = rollouts._rendered_walk(_poses(), tmp_path, said.append)
+    assert got["video"] is None and "MUJOCO_GL" in got["reason"] and "MUJOCO_GL" in said[0]
+    assert not any(tmp_path.iterdir())
+
+
+_RENDER = """
+import sys, numpy as np
+from envs import biped_render
+from tests.test_biped_render import _poses
+q = _poses(30)
+q[:, 0] = np.linspace(0.0, 1.0, 30)  # walking forward: the floor moves under the followed pelvis
+frames = biped_render.render_frames(q, [0, 29], width=160, height=120)
+assert frames.shape == (2, 120, 160, 3) and frames.dtype == np.uint8
+assert frames.std() > 5 and np.abs(frames[0].astype(int) - frames[1]).mean() > 1  # a picture, and it changes
+print(biped_render.save_video(q, sys.argv[1] + "/walk", seconds=0.5, fps=10))
+print(biped_render.save_rendered_filmstrip(q, sys.argv[1] + "/strip.png", times=(0.0, 0.5), width=80, height=100))
+"""
+
+
+@pytest.mark.skipif(__import__("ctypes.util").util.find_library("OSMesa") is None,
+                    reason="no OSMesa here for software offscreen GL")
+def test_rendered_frames_video_and_filmstrip_with_software_gl(tmp_path):
+    """MuJoCo picks its GL backend at import, so the rendering runs in a process started with
+    MUJOCO_GL=osmesa."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", _RENDER, str(tmp_path)], cwd=root, capture_output=True, text=True,
+                          env={**os.environ, "MUJOCO_GL": "osmesa"}, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    video, strip = done.stdout.split()[-2:]
+    assert Path(video).stat().st_size > 1000 and Path(video).suffix in (".mp4", ".gif")
+    from PIL import Image
+
+    assert Image.open(strip).size == (160, 100)

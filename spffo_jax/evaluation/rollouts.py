@@ -134,8 +134,33 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
 
         alive = int(recs[0]["alive"][0].sum())
         biped_render.save_gif(recs[0]["qpos"][0, :alive], str(out / "biped_walk.gif"), title=label)
+        video = _rendered_walk(recs[0]["qpos"][0, :alive], out, log)
     keys = ("fall_free_fraction", "mean_speed_ratio", "table1_within_fraction", "torque_demand_within_fraction",
             "mean_steps_alive", "mean_speed")
     report = {k: over_seeds([r[k] for r in per_seed]) for k in keys}
     report.update(expert_speed=expert_speed, episodes_per_seed=episodes, seconds=steps * biped_gait.DT, variant=variant)
+    if variant == "deterministic":
+        report["rendered"] = video
     return report
+
+
+def _rendered_walk(qpos: np.ndarray, out: Path, log=None) -> dict:
+    """biped_walk.mp4 (or .gif without an encoder) and biped_walk_rendered.png, MuJoCo's rendered
+    frames of seed 0's first episode, where the process has offscreen GL (MUJOCO_GL); else, or
+    if rendering fails, the reason, and the stick figures stand alone."""
+    from envs import biped_render
+
+    if biped_render.gl_backend() is None:
+        why = "no offscreen GL (start with MUJOCO_GL=egl or MUJOCO_GL=osmesa to render the walk)"
+    else:
+        try:
+            video = biped_render.save_video(qpos, str(out / "biped_walk"))
+            strip = biped_render.save_rendered_filmstrip(qpos, str(out / "biped_walk_rendered.png"))
+            if log:
+                log(f"rendered walk ({biped_render.gl_backend()}): {Path(video).name}, {Path(strip).name}")
+            return {"video": Path(video).name, "filmstrip": Path(strip).name, "gl": biped_render.gl_backend()}
+        except Exception as e:  # a machine whose GL fails must still finish its run
+            why = f"rendering failed with MUJOCO_GL={biped_render.gl_backend()}: {type(e).__name__}: {e}"
+    if log:
+        log(f"no rendered walk: {why}")
+    return {"video": None, "reason": why}
