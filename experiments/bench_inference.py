@@ -169,8 +169,9 @@ def parse_args(argv=None):
     p.add_argument("--budget", type=float, default=2.0, help="seconds of timed calls per row beyond the minimum")
     p.add_argument("--loop-trajectories", type=int, default=None,
                    help="trajectories the per-trajectory python loops are timed on (default 4, 2 with --quick)")
-    p.add_argument("--max-seconds", type=float, default=3600.0,
-                   help="after this many seconds the remaining slow-loop rows are skipped (default 3600)")
+    p.add_argument("--max-seconds", type=float, default=420.0,
+                   help="after this many seconds the remaining slow-loop rows are skipped (default 420, so that "
+                        "make bench ends within 10 minutes on one GPU)")
     p.add_argument("--no-em", action="store_true", help="skip the EM train step")
     p.add_argument("--no-f64-check", dest="f64_check", action="store_false",
                    help="skip the float64 NumPy accuracy reference")
