@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from spffo_jax import data as D
 from spffo_jax.evaluation.observability import mode_observability
@@ -41,6 +42,23 @@ def _same_settings(previous: dict | None, card: dict) -> dict | None:
     if previous and all(previous.get(k) == card.get(k) for k in keys):
         return previous
     return None
+
+
+def bc_check(ds: D.Demonstrations, epochs: int, seed: int) -> dict:
+    """Held-out action log-likelihood per step: Markov BC vs the same BC given the mode."""
+    from spffo_jax import spffo
+
+    cfg = spffo.Config(num_options=1, max_epochs=epochs, patience=max(epochs // 5, 10), min_usage=None,
+                       seed=seed, eval_every=10)
+    markov = spffo.fit(ds, cfg, progress=False)
+    onehot = np.eye(int(ds.mode.max()) + 1, dtype=np.float32)[ds.mode]
+    with_mode = D.Demonstrations.create(np.concatenate([ds.obs.astype(np.float32), onehot], -1), ds.act,
+                                        ds.mask, ds.mode, ds.reward, ds.meta)
+    given = spffo.fit(with_mode, cfg, progress=False)
+    return {"markov_bc_heldout_loglik": float(markov.heldout_ll[0]),
+            "bc_with_mode_heldout_loglik": float(given.heldout_ll[0]),
+            "gap_per_step": float(given.heldout_ll[0] - markov.heldout_ll[0]),
+            "epochs": epochs, "held_out_trajectories": int(len(markov.validation_indices))}
 
 
 def complete(out: Path, task: str, files) -> bool:

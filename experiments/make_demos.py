@@ -53,7 +53,8 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
 from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests call it here)
-    _print_observability, _same_settings, complete, kept_phases, record_checksum, update_cards, write_summary)
+    _print_observability, _same_settings, bc_check, complete, kept_phases, record_checksum, update_cards,
+    write_summary)
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
@@ -216,23 +217,6 @@ def random_return(task: str, episodes: int, horizon: int, seed: int) -> tuple[fl
     r = np.asarray(out.returns)
     success = float(pointmass.episode_success(out.info, out.mask).mean()) if staged else None
     return float(r.mean()), float(r.std()), success
-
-
-def bc_check(ds: D.Demonstrations, epochs: int, seed: int) -> dict:
-    """Held-out action log-likelihood per step: Markov BC vs the same BC given the mode."""
-    from spffo_jax import spffo
-
-    cfg = spffo.Config(num_options=1, max_epochs=epochs, patience=max(epochs // 5, 10), min_usage=None,
-                       seed=seed, eval_every=10)
-    markov = spffo.fit(ds, cfg, progress=False)
-    onehot = np.eye(int(ds.mode.max()) + 1, dtype=np.float32)[ds.mode]
-    with_mode = D.Demonstrations.create(np.concatenate([ds.obs.astype(np.float32), onehot], -1), ds.act,
-                                        ds.mask, ds.mode, ds.reward, ds.meta)
-    given = spffo.fit(with_mode, cfg, progress=False)
-    return {"markov_bc_heldout_loglik": float(markov.heldout_ll[0]),
-            "bc_with_mode_heldout_loglik": float(given.heldout_ll[0]),
-            "gap_per_step": float(given.heldout_ll[0] - markov.heldout_ll[0]),
-            "epochs": epochs, "held_out_trajectories": int(len(markov.validation_indices))}
 
 
 def _mechanism(task: str) -> str:
