@@ -157,28 +157,32 @@ def render_frames(qpos: np.ndarray, frames, width: int = 480, height: int = 360)
     return np.stack(images)
 
 
-def save_video(qpos: np.ndarray, stem: str, seconds: float = 8.0, fps: int = 25, dt: float = 0.02) -> str:
-    """The first `seconds` of qpos [T, nq] rendered at `fps`: stem.mp4 where OpenCV can encode
-    one (the GPU image has it), else an animated stem.gif of the same frames. Returns the path."""
-    stride = max(int(round(1.0 / (fps * dt))), 1)
-    images = render_frames(qpos, range(0, min(len(qpos), int(seconds / dt) + 1), stride))
+def save_video(qpos: np.ndarray, mp4_path: str, gif_path: str, seconds: float = 8.0, fps: int = 25,
+               dt: float = 0.02) -> str:
+    """The first `seconds` of qpos [T, nq] rendered at `fps` into `mp4_path` where OpenCV can
+    encode one (the GPU image has it); else an animated GIF at `gif_path` of the first 4 s at
+    10 fps, 320 x 240, which stays under 1 MB. Returns the path written."""
     try:
         import cv2
     except ImportError:
         cv2 = None
+    if cv2 is None:
+        seconds, fps, size = min(seconds, 4.0), min(fps, 10), (320, 240)
+    else:
+        size = (480, 360)
+    stride = max(int(round(1.0 / (fps * dt))), 1)
+    images = render_frames(qpos, range(0, min(len(qpos), int(seconds / dt) + 1), stride), *size)
     if cv2 is not None:
-        path = stem + ".mp4"
-        writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, images.shape[2:0:-1])
+        writer = cv2.VideoWriter(mp4_path, cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
         for image in images:
             writer.write(image[..., ::-1])  # OpenCV writes BGR
         writer.release()
-        return path
+        return mp4_path
     from PIL import Image
 
-    path = stem + ".gif"
     first, *rest = [Image.fromarray(im).quantize(64) for im in images]
-    first.save(path, save_all=True, append_images=rest, duration=int(1000 / fps), loop=0)
-    return path
+    first.save(gif_path, save_all=True, append_images=rest, duration=int(1000 / fps), loop=0, optimize=True)
+    return gif_path
 
 
 def save_rendered_filmstrip(qpos: np.ndarray, path: str, times=(0.0, 0.4, 0.8, 1.2, 1.6, 2.0), dt: float = 0.02,

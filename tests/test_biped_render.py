@@ -79,8 +79,12 @@ q[:, 0] = np.linspace(0.0, 1.0, 30)  # walking forward: the floor moves under th
 frames = biped_render.render_frames(q, [0, 29], width=160, height=120)
 assert frames.shape == (2, 120, 160, 3) and frames.dtype == np.uint8
 assert frames.std() > 5 and np.abs(frames[0].astype(int) - frames[1]).mean() > 1  # a picture, and it changes
-print(biped_render.save_video(q, sys.argv[1] + "/walk", seconds=0.5, fps=10))
+print(biped_render.save_video(q, sys.argv[1] + "/walk.mp4", sys.argv[1] + "/walk.gif", seconds=0.5, fps=10))
 print(biped_render.save_rendered_filmstrip(q, sys.argv[1] + "/strip.png", times=(0.0, 0.5), width=80, height=100))
+from pathlib import Path
+from spffo_jax.evaluation import rollouts
+got = rollouts._rendered_walk(q, Path(sys.argv[1]))  # never over the stick figures' biped_walk.gif
+assert got["video"] in ("biped_walk.mp4", "biped_walk_rendered.gif") and got["filmstrip"] == "biped_walk_rendered.png"
 """
 
 
@@ -98,7 +102,7 @@ def test_rendered_frames_video_and_filmstrip_with_software_gl(tmp_path):
     done = subprocess.run([sys.executable, "-c", _RENDER, str(tmp_path)], cwd=root, capture_output=True, text=True,
                           env={**os.environ, "MUJOCO_GL": "osmesa"}, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    video, strip = done.stdout.split()[-2:]
+    video, strip = done.stdout.split()[:2]
     assert Path(video).stat().st_size > 1000 and Path(video).suffix in (".mp4", ".gif")
     from PIL import Image
 

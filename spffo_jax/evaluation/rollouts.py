@@ -145,7 +145,8 @@ def gait_report(env, policy, params, ds: Demonstrations, out: Path, label: str, 
 
 
 def _rendered_walk(qpos: np.ndarray, out: Path, log=None) -> dict:
-    """biped_walk.mp4 (or .gif without an encoder) and biped_walk_rendered.png, MuJoCo's rendered
+    """biped_walk.mp4 (biped_walk_rendered.gif without an encoder; biped_walk.gif is the stick
+    figures') and biped_walk_rendered.png, MuJoCo's rendered
     frames of seed 0's first episode, where the process has offscreen GL (MUJOCO_GL); else, or
     if rendering fails, the reason, and the stick figures stand alone."""
     from envs import biped_render
@@ -154,7 +155,7 @@ def _rendered_walk(qpos: np.ndarray, out: Path, log=None) -> dict:
         why = "no offscreen GL (start with MUJOCO_GL=egl or MUJOCO_GL=osmesa to render the walk)"
     else:
         try:
-            video = biped_render.save_video(qpos, str(out / "biped_walk"))
+            video = biped_render.save_video(qpos, str(out / "biped_walk.mp4"), str(out / "biped_walk_rendered.gif"))
             strip = biped_render.save_rendered_filmstrip(qpos, str(out / "biped_walk_rendered.png"))
             if log:
                 log(f"rendered walk ({biped_render.gl_backend()}): {Path(video).name}, {Path(strip).name}")
