@@ -52,9 +52,11 @@ def probe(task: str, fields: dict, seeds, episodes: int, data_dir: Path) -> dict
             "restart_scores": np.round(np.asarray(result.restart_scores), 4).tolist(), "fit_s": round(fit_s)}
 
 
-def starts(task: str, num_options: int, data_dir: Path) -> dict:
+def starts(task: str, num_options: int, data_dir: Path, decision: tuple[float, float] | None = None) -> dict:
     """How well each warm start's labels (drawn on the training split, seed 0, as a fit's restarts
-    draw them) match the stage success needs (stages.OPTION_LABELS), before any EM."""
+    draw them) match the stage success needs (stages.OPTION_LABELS), before any EM. `decision`
+    (low, high): decision_points' run thresholds as fractions of its top spread, in place of
+    warm_start's 0.2 and 0.45 (a diagnosis of that start on noisier demos, not a default)."""
     from spffo_jax.evaluation.metrics import option_recovery
     from spffo_jax.spffo import warm_start
     from spffo_jax.training import split as splits
@@ -64,10 +66,17 @@ def starts(task: str, num_options: int, data_dir: Path) -> dict:
     demos = D.Demonstrations.load(path)
     train = demos.subset(splits.of(demos, method.config()).train)
     target = stages.OPTION_LABELS[task](train)
-    match = {k: round(option_recovery(warm_start.labels_for(k, train, num_options, 0), target, train.mask)["accuracy"], 3)
+    low, high = decision or (0.2, 0.45)
+
+    def labels(kind):
+        if kind == "decision_points":
+            return warm_start.decision_points(train, num_options, 0, low=low, high=high)
+        return warm_start.labels_for(kind, train, num_options, 0)
+
+    match = {k: round(option_recovery(labels(k), target, train.mask)["accuracy"], 3)
              for k in warm_start.AUTO_STARTS if k != "random"}
     return {"kind": "starts", "task": task, "data": D.checksums(path), "data_dir": _where(data_dir),
-            "num_options": num_options, "start_match": match}
+            "num_options": num_options, "start_match": match, "decision": [low, high]}
 
 
 def _where(data_dir) -> str:
@@ -95,8 +104,11 @@ def report(rows: list[dict]) -> str:
                      f"({len(r['seeds'])} x {r['episodes']}) | {match} | {scores} | {r['device']}, {r['commit']} |")
     if start_rows:
         lines += ["", "How well each warm start's labels match the stage before any EM (the training split, seed 0; "
-                  "`--starts`):", "", "| task | demos | K | start: match | device, commit |", "|---|---|---|---|---|"]
+                  "`--starts`; decision runs: decision_points' thresholds as fractions of its top spread, "
+                  "`--decision`):", "", "| task | demos | K | decision runs (low, high) | start: match | device, commit |",
+                  "|---|---|---|---|---|---|"]
         lines += [f"| {r['task']} | {r['data_dir']} | {r['num_options']} | "
+                  f"{', '.join(f'{x:g}' for x in r.get('decision', (0.2, 0.45)))} | "
                   f"{', '.join(f'{k} {v:.3f}' for k, v in r['start_match'].items())} | {r['device']}, {r['commit']} |"
                   for r in start_rows]
     return "\n".join(lines) + "\n"
@@ -113,6 +125,9 @@ def main(argv=None) -> int:
     p.add_argument("--report", action="store_true", help="rewrite results/defaults_study.md from --runs only")
     p.add_argument("--starts", type=int, default=None, metavar="K",
                    help="no fit: how well each warm start's K-option labels match the stage")
+    p.add_argument("--decision", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="with --starts: decision_points' run thresholds, fractions of its top spread "
+                        "(default 0.2 0.45)")
     a = p.parse_args(argv)
     if a.report:
         rows = [json.loads(x) for x in Path(a.runs).read_text().splitlines() if x.strip()]
@@ -128,7 +143,9 @@ def main(argv=None) -> int:
     if a.starts is not None:
         if a.starts < 1:
             p.error("--starts must be >= 1")
-        emit(starts(a.task, a.starts, Path(a.data)), a.runs)
+        if a.decision is not None and not 0 < a.decision[0] <= a.decision[1] <= 1:
+            p.error(f"--decision {a.decision[0]:g} {a.decision[1]:g}: need 0 < LOW <= HIGH <= 1")
+        emit(starts(a.task, a.starts, Path(a.data), a.decision), a.runs)
         return 0
     emit(probe(a.task, fields, a.seeds, a.episodes, Path(a.data)), a.runs)
     return 0

@@ -22,7 +22,7 @@ def test_report_marks_each_seeds_kept_restart_and_names_the_pieces():
 
 
 @pytest.mark.parametrize("argv", [["--cfg", "{bad json"], ["--cfg", json.dumps({"init": "nope"})],
-                                  ["--episodes", "0"]])
+                                  ["--episodes", "0"], ["--starts", "4", "--decision", "0.6", "0.3"]])
 def test_bad_input_is_one_usage_error(argv, capsys):
     with pytest.raises(SystemExit) as e:
         defaults_study.main(argv)
@@ -34,4 +34,7 @@ def test_report_lists_the_starts_match_apart_from_the_fits():
               "start_match": {"linear_hmm": 0.4, "decision_points": 0.657}, "device": "cpu", "commit": "abc1234"}
     text = defaults_study.report([_row(), starts])
     assert sum(x.startswith("| patrol") for x in text.splitlines()) == 2
-    assert "| patrol | data/demos/draws/s1 | 4 | linear_hmm 0.400, decision_points 0.657 | cpu, abc1234 |" in text
+    # rows from before --decision ran at warm_start's thresholds, and say so
+    assert "| patrol | data/demos/draws/s1 | 4 | 0.2, 0.45 | linear_hmm 0.400, decision_points 0.657 | cpu, abc1234 |" in text
+    other = {**starts, "decision": [0.3, 0.6]}
+    assert "| 4 | 0.3, 0.6 | linear_hmm" in defaults_study.report([other])
