@@ -98,8 +98,8 @@ stages: ## the staged memory tasks: success of every method (results/stages.md)
 # Fresh draws of the staged tasks' demos, kept apart from the shipped ones for checking that a
 # recipe is not tuned to them: other generator seeds, fewer demos, more action noise. Their cards
 # are committed (data/demos/draws/<draw>/); the .npz files are regenerated bit for bit on the CPU.
-DRAWS = s1:1:0.3:2/3 s2:2:0.4:1/2
-draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2: seeds 1, 2; 2/3, 1/2 of the demos; noise 0.3, 0.4)
+DRAWS = s1:1:0.3:2/3 s2:2:0.4:1/2 s3:3:0.35:1/2
+draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2, s3: seeds 1, 2, 3; 2/3, 1/2, 1/2 of the demos; noise 0.3, 0.4, 0.35)
 	@for d in $(DRAWS); do set -- $$(echo $$d | tr : ' '); \
 	  $(PY) experiments/make_demos.py --tasks patrol cue patrol_signal --seed $$2 --staged-noise $$3 \
 	    --num-fraction $$4 --out data/demos/draws/$$1 $(if $(MISSING),--missing) || exit 1; \
