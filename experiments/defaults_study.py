@@ -31,6 +31,7 @@ from experiments import stages  # noqa: E402
 from experiments.stage_policy import emit, evaluate  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.pipeline import methods  # noqa: E402
+from spffo_jax.spffo.warm_start import DECISION_THRESHOLDS  # noqa: E402
 
 RUNS = REPO_ROOT / "results" / "defaults_study.jsonl"
 REPORT = REPO_ROOT / "results" / "defaults_study.md"
@@ -56,7 +57,7 @@ def starts(task: str, num_options: int, data_dir: Path, decision: tuple[float, f
     """How well each warm start's labels (drawn on the training split, seed 0, as a fit's restarts
     draw them) match the stage success needs (stages.OPTION_LABELS), before any EM. `decision`
     (low, high): decision_points' run thresholds as fractions of its top spread, in place of
-    warm_start's 0.2 and 0.45 (a diagnosis of that start on noisier demos, not a default)."""
+    warm_start.DECISION_THRESHOLDS (a diagnosis of that start on noisier demos, not a default)."""
     from spffo_jax.evaluation.metrics import option_recovery
     from spffo_jax.spffo import warm_start
     from spffo_jax.training import split as splits
@@ -66,7 +67,7 @@ def starts(task: str, num_options: int, data_dir: Path, decision: tuple[float, f
     demos = D.Demonstrations.load(path)
     train = demos.subset(splits.of(demos, method.config()).train)
     target = stages.OPTION_LABELS[task](train)
-    low, high = decision or (0.2, 0.45)
+    low, high = decision or DECISION_THRESHOLDS
 
     def labels(kind):
         if kind == "decision_points":
@@ -108,7 +109,7 @@ def report(rows: list[dict]) -> str:
                   "`--decision`):", "", "| task | demos | K | decision runs (low, high) | start: match | device, commit |",
                   "|---|---|---|---|---|---|"]
         lines += [f"| {r['task']} | {r['data_dir']} | {r['num_options']} | "
-                  f"{', '.join(f'{x:g}' for x in r.get('decision', (0.2, 0.45)))} | "
+                  f"{', '.join(f'{x:g}' for x in r.get('decision', DECISION_THRESHOLDS))} | "
                   f"{', '.join(f'{k} {v:.3f}' for k, v in r['start_match'].items())} | {r['device']}, {r['commit']} |"
                   for r in start_rows]
     return "\n".join(lines) + "\n"
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
                    help="no fit: how well each warm start's K-option labels match the stage")
     p.add_argument("--decision", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
                    help="with --starts: decision_points' run thresholds, fractions of its top spread "
-                        "(default 0.2 0.45)")
+                        f"(default {' '.join(f'{x:g}' for x in DECISION_THRESHOLDS)})")
     a = p.parse_args(argv)
     if a.report:
         rows = [json.loads(x) for x in Path(a.runs).read_text().splitlines() if x.strip()]

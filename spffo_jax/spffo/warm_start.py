@@ -53,6 +53,8 @@ INITS = ("random", "residual_clusters", "linear_hmm", "piece_mixture", "decision
 #: benchmark), decision_points a choice remembered from far back (patrol), piece_mixture a
 #: variable that holds for long pieces (cue), random whatever none of them assumes.
 AUTO_STARTS = ("linear_hmm", "decision_points", "piece_mixture", "random")
+#: decision_points' run thresholds, fractions of its top spread (decision_runs: low, high).
+DECISION_THRESHOLDS = (0.2, 0.45)
 #: k-means seeds of each kind of cluster that `linear_hmm` runs EM from.
 LINEAR_HMM_INITS = 4
 
@@ -172,7 +174,8 @@ def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
 
 
 def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbours: int = 30,
-                    top: float = 0.99, low: float = 0.2, high: float = 0.45, max_gap: int = 2) -> np.ndarray:
+                    top: float = 0.99, low: float = DECISION_THRESHOLDS[0], high: float = DECISION_THRESHOLDS[1],
+                    max_gap: int = 2) -> np.ndarray:
     """int [N, T] labels: each step labelled with the choice the demo makes at its *next*
     decision; 0 on padding. An option is then what must be remembered until the choice.
 
@@ -215,8 +218,9 @@ def decision_points(ds: Demonstrations, num_options: int, seed: int = 0, neighbo
     return out
 
 
-def decision_runs(ds: Demonstrations, neighbours: int = 30, top: float = 0.99, low: float = 0.2,
-                  high: float = 0.45, max_gap: int = 2) -> tuple[np.ndarray, float, list[list[np.ndarray]]]:
+def decision_runs(ds: Demonstrations, neighbours: int = 30, top: float = 0.99, low: float = DECISION_THRESHOLDS[0],
+                  high: float = DECISION_THRESHOLDS[1],
+                  max_gap: int = 2) -> tuple[np.ndarray, float, list[list[np.ndarray]]]:
     """decision_points' rule (its docstring has the why of each threshold), shared with
     pieces.memory_window: (action_spread [N, T], S its `top` quantile over valid steps, per demo
     its decisions: runs of steps whose spread stays above `low` S, gaps of up to `max_gap` steps
