@@ -76,6 +76,12 @@ def draw_filmstrip(axes, qpos: np.ndarray, frames, dt: float = 0.02) -> None:
         _draw(ax, pts, f"t = {frame * dt:.2f} s")
 
 
+def frame_steps(num_steps: int, seconds: float, fps: int, dt: float) -> np.ndarray:
+    """The steps an animation of the first `seconds` at `fps` shows, of an episode of `num_steps`
+    steps of `dt` seconds."""
+    return np.arange(0, min(num_steps, int(seconds / dt) + 1), max(int(round(1.0 / (fps * dt))), 1))
+
+
 def save_gif(qpos: np.ndarray, path: str, seconds: float = 8.0, fps: int = 10, dt: float = 0.02,
              title: str = "") -> int:
     """An animated GIF of the first `seconds` of qpos [T, nq] at `fps` frames per second
@@ -86,8 +92,7 @@ def save_gif(qpos: np.ndarray, path: str, seconds: float = 8.0, fps: int = 10, d
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    stride = max(int(round(1.0 / (fps * dt))), 1)
-    frames = np.arange(0, min(len(qpos), int(seconds / dt) + 1), stride)
+    frames = frame_steps(len(qpos), seconds, fps, dt)
     points = skeleton(np.asarray(qpos)[frames])
     fig, ax = plt.subplots(figsize=(3.2, 3.2))
 
@@ -170,8 +175,7 @@ def save_video(qpos: np.ndarray, mp4_path: str, gif_path: str, seconds: float = 
         seconds, fps, size = min(seconds, 4.0), min(fps, 10), (320, 240)
     else:
         size = (480, 360)
-    stride = max(int(round(1.0 / (fps * dt))), 1)
-    images = render_frames(qpos, range(0, min(len(qpos), int(seconds / dt) + 1), stride), *size)
+    images = render_frames(qpos, frame_steps(len(qpos), seconds, fps, dt), *size)
     if cv2 is not None:
         writer = cv2.VideoWriter(mp4_path, cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
         for image in images:

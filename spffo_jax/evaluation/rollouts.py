@@ -60,8 +60,9 @@ def make_evaluator(env, method, spec: FitResult, ds: Demonstrations, episodes: i
 
     low, high = action_range(ds)
     key = jax.random.PRNGKey(seed)
-    names = list(method.policies(spec))
-    batched = len(names) > 1 and _same_start([init for init, _ in method.policies(spec).values()])
+    outside = method.policies(spec)  # built once here for the names and the start carries
+    names = list(outside)
+    batched = len(names) > 1 and _same_start([init for init, _ in outside.values()])
 
     def one(fn, init_carry, p):
         r = envs.rollout(env, fn, p, key, episodes, horizon, init_carry=init_carry, return_trajectory=trajectories)
