@@ -12,6 +12,10 @@ Candidates, each computing gamma[T,K] and xi[T,K,K] of every trajectory:
                  not only above K = 8 (below it the library unrolls the product elementwise)
   jax_par_blkB   forward_backward_parallel(..., block_size=B) for B in 8, 16, 32, 64: B sequential
                  steps inside blocks, the associative scan over the T / B block totals only
+  jax_pallas     jit(spffo_jax.inference.forward_backward_pallas)          one Pallas (Triton) kernel, batched;
+                 on a CPU it runs in Pallas' interpreter (0.7-1x jax_seq there), which says nothing
+                 of the GPU program, so a CPU run skips it unless --candidates names it
+                 (experiments/bench_kernel_gpu.py tunes it on a GPU)
   dynamax        jit(vmap(dynamax hmm_smoother, compute_trans_probs=True))   scaled probability space
   dynamax_log    the same handed log-potentials, exponentiated inside the timed call
   numpy_loop     per-trajectory python loop over t in log space (how reference code does it)
@@ -43,9 +47,10 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from bench import report, spec  # noqa: E402
 from bench.candidates import (  # noqa: E402
     EM_VARIANTS, bench_em_step, bench_jax, dynamax_batched, dynamax_inputs, dynamax_log_batched, estimated_peak_bytes,
-    load_dynamax, load_inference, make_inputs, seq_or_par,
+    load_dynamax, load_inference, make_inputs, posterior_probs, seq_or_par,
 )
 from bench.loops import (  # noqa: E402
     bench_numpy_loop, bench_torch_loop, compare_with, load_torch, loop_subset, numpy_forward_backward,
@@ -54,9 +59,27 @@ from bench.loops import (  # noqa: E402
 from bench.machine import available_memory_bytes, machine_info  # noqa: E402
 from bench.report import format_progress, over_tolerance, write_outputs  # noqa: E402
 from bench.spec import (  # noqa: E402
-    CANDIDATES, DYNAMAX_CANDIDATES, FULL_SIZES, GAMMA_TOL, JAX_CANDIDATES, QUICK_SIZES, SLOW_LOOPS, guarded, log,
-    new_row,
+    DYNAMAX_CANDIDATES, FULL_SIZES, GAMMA_TOL, JAX_CANDIDATES, QUICK_SIZES, SLOW_LOOPS, guarded, log, new_row,
 )
+
+# The batched kernel candidate, registered with bench/ here: it takes the whole batch (no vmap),
+# so it is timed by its own loop in run_size rather than through candidates.load_inference.
+KERNEL_CANDIDATES = ("jax_pallas",)
+if "jax_pallas" not in spec.LABELS:  # once per process
+    spec.LABELS["jax_pallas"], spec.SHORT["jax_pallas"] = "JAX Pallas kernel", "pallas"
+    at = spec.RATIOS.index(("jax_par", "dynamax"))
+    spec.RATIOS[at:at] = [("jax_pallas", "jax_seq"), ("jax_pallas", "jax_par_blk32")]
+CANDIDATES = report.CANDIDATES = (*JAX_CANDIDATES, *KERNEL_CANDIDATES, *spec.CANDIDATES[len(JAX_CANDIDATES):])
+
+
+def load_kernel():
+    """forward_backward_pallas as a batched (gamma, xi) function, or (None, why) where this checkout
+    or this jax lacks it."""
+    try:
+        from spffo_jax.inference.kernel import forward_backward_pallas
+    except ImportError as err:
+        return None, f"not available: {type(err).__name__}: {err}"
+    return (lambda *args: posterior_probs(forward_backward_pallas(*args))), ""
 
 
 def run_size(size, key, opts, deps, rows, deadline) -> None:
@@ -97,6 +120,19 @@ def run_size(size, key, opts, deps, rows, deadline) -> None:
             add_f64_diff(row, out[0], truth64)
             if name == "jax_seq":
                 reference = out
+            del out
+        emit(row)
+
+    for name in KERNEL_CANDIDATES:
+        if name not in wanted:
+            continue
+        batched, why = load_kernel()
+        if batched is None:
+            emit(new_row(name, size, status="not available", note=why))
+            continue
+        row, out = guarded(name, size, lambda: bench_jax(name, size, batched, inputs, reference, opts))
+        if out is not None:
+            add_f64_diff(row, out[0], truth64)
             del out
         emit(row)
 
@@ -163,7 +199,8 @@ def parse_args(argv=None):
     p.add_argument("--out", default="results", help="output folder (default: results)")
     p.add_argument("--quick", action="store_true", help="a small grid for CPU smoke runs")
     p.add_argument("--sizes", nargs="+", type=parse_size, metavar="NxTxK", help="sizes to run, e.g. 64x1000x4")
-    p.add_argument("--candidates", nargs="+", choices=CANDIDATES, default=list(CANDIDATES))
+    p.add_argument("--candidates", nargs="+", choices=CANDIDATES, default=None,
+                   help="default: all, less jax_pallas on a CPU (interpreted there: slow)")
     p.add_argument("--repeats", type=int, default=20, help="most timed calls per row (default 20)")
     p.add_argument("--min-repeats", type=int, default=3, help="fewest timed calls per row (default 3)")
     p.add_argument("--budget", type=float, default=2.0, help="seconds of timed calls per row beyond the minimum")
@@ -180,6 +217,12 @@ def parse_args(argv=None):
     if opts.loop_trajectories is None:
         opts.loop_trajectories = 2 if opts.quick else 4
     opts.sizes = opts.sizes or (QUICK_SIZES if opts.quick else FULL_SIZES)
+    if opts.candidates is None:
+        opts.candidates = list(CANDIDATES)
+        if jax.default_backend() == "cpu":
+            opts.candidates = [c for c in CANDIDATES if c not in KERNEL_CANDIDATES]
+            log("jax_pallas skipped: on a CPU the Pallas kernel runs in its interpreter, which times the "
+                "interpreter, not the GPU program (name it in --candidates to time it anyway)")
     return opts
 
 

@@ -296,8 +296,8 @@ def forward_backward_pallas(
     unroll: steps per loop iteration; prefetch: load the next iteration's steps during this one.
     time_major: transpose to [T, N, ...] outside the kernel (coalesced step loads) or not.
     num_warps, num_stages: Triton's (None: its defaults, 4 warps). interpret: run the kernel in
-    Pallas' interpreter; None interprets unless JAX's default backend is a GPU (on a CPU,
-    jax.vmap(chain.forward_backward) is the faster choice: the interpreter is a fallback).
+    Pallas' interpreter; None interprets unless JAX's default backend is a GPU (on a CPU the
+    interpreter is a fallback, 0.7-1x the speed of jax.vmap(chain.forward_backward) there).
 
     Gradients: the VJP of ``jax.vmap(chain.forward_backward)``, recomputed in the backward pass,
     so only the forward pass is fast.
