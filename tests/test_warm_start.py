@@ -332,7 +332,7 @@ def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
     ds = synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=2, seed=3, min_length=20)
     drawn = []
 
-    def labels_for(init, train_ds, num_options, seed=0, dwell=None):
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None):
         drawn.append(seed)
         return np.full(train_ds.mask.shape, seed % num_options, np.int32)
 
@@ -357,7 +357,7 @@ def test_auto_starts_each_restart_from_its_own_start(monkeypatch):
     ds = synthetic.hidden_stage(num_trajectories=12, horizon=30, num_modes=2, seed=1, min_length=10)
     kinds = [k for k in warm_start.AUTO_STARTS if k != "random"]
 
-    def labels_for(init, train_ds, num_options, seed=0, dwell=None):  # a different labelling per start and seed
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None):  # a different labelling per start and seed
         t = np.arange(train_ds.mask.shape[1])
         return np.broadcast_to(((t // (2 + kinds.index(init))) + seed) % num_options, train_ds.mask.shape).astype(np.int32)
 
@@ -421,3 +421,27 @@ def test_auto_train_window_fits_on_pieces_of_the_memory_span_and_names_them():
     assert any(f"pieces of {expected} steps" in s for s in said)
     with pytest.raises(ValueError, match="train_window"):
         spffo.Config(train_window="long")
+
+
+def test_config_decision_thresholds_reach_the_start_and_the_pieces(monkeypatch):
+    """Config.decision_thresholds is what decision_points' runs and train_window="auto"'s memory
+    spans are cut with, in a fit; JSON's list is taken as the pair; a pair out of order or
+    outside (0, 1] is refused by name."""
+    ds, _ = _trips(num_demos=8, horizon=400, seed=1)
+    seen, real = [], warm_start.decision_runs
+
+    def decision_runs(d, neighbours=30, top=0.99, low=warm_start.DECISION_THRESHOLDS[0],
+                      high=warm_start.DECISION_THRESHOLDS[1], max_gap=2):
+        seen.append((low, high))
+        return real(d, neighbours, top, low, high, max_gap)
+
+    monkeypatch.setattr(warm_start, "decision_runs", decision_runs)
+    cfg = spffo.Config(num_options=3, hidden_sizes=(8,), batch_size=8, max_epochs=1, eval_every=1, restarts=1,
+                       init="decision_points", patience=None, train_window="auto", decision_thresholds=[0.3, 0.6])
+    assert cfg.decision_thresholds == (0.3, 0.6)
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False)
+    assert seen and set(seen) == {(0.3, 0.6)}, seen  # both the pieces and the labels
+    assert result.cfg.train_window == pieces.memory_window(ds.subset(splits.of(ds, cfg).train), decision=(0.3, 0.6))
+    for bad in [(0.6, 0.3), (0.0, 0.5), (0.3, 1.5), (0.3,)]:
+        with pytest.raises(ValueError, match="decision_thresholds"):
+            spffo.Config(decision_thresholds=bad)

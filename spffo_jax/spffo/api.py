@@ -116,7 +116,7 @@ def fit(
     train_idx = split.train
     train_ds = ds.subset(train_idx)
     if cfg.train_window == "auto":  # the fit (and its saved config) then names the window it used
-        cfg = dataclasses.replace(cfg, train_window=pieces_lib.memory_window(train_ds))
+        cfg = dataclasses.replace(cfg, train_window=pieces_lib.memory_window(train_ds, decision=cfg.decision_thresholds))
         pieces_of = f"pieces of {cfg.train_window} steps" if cfg.train_window else "whole demos"
         say(f"SPFFO: {pieces_of} (train_window auto: the demos' memory spans)")
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
@@ -159,7 +159,8 @@ def _start_labels(cfg: Config, train_ds: Demonstrations, seeds, say) -> tuple[li
     for kind in dict.fromkeys(k for k in starts if k != "random"):
         try:
             for seed in seeds:
-                made[seed, kind] = warm_start.labels_for(kind, train_ds, cfg.num_options, seed, cfg.min_dwell)
+                made[seed, kind] = warm_start.labels_for(kind, train_ds, cfg.num_options, seed, cfg.min_dwell,
+                                                          decision=cfg.decision_thresholds)
         except ValueError as e:
             if cfg.init != "auto":
                 raise ValueError(f"init {kind}: {e}") from e

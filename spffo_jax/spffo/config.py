@@ -77,6 +77,12 @@ class Config:
     # demos) a hidden-stage fit ended at 0.66 of the stage (held-out 0.43 per step), after 1000
     # at 0.93 (0.59) (results/README.md, option recovery). LABELS_THROUGHOUT never lets go.
     label_warmup_steps: int = 1000
+    # decision_points' run thresholds (low, high), fractions of its top action spread: a step is
+    # in a decision while the spread stays above low S, and a run counts if it peaks above high S
+    # (warm_start.decision_runs). They also set train_window="auto"'s memory spans. Noisier demos
+    # raise the spread of ordinary steps towards S, so low thresholds then cut noise into decisions
+    # (results/defaults_study.md: patrol's labels on fresh draws).
+    decision_thresholds: tuple[float, float] = warm_start.DECISION_THRESHOLDS
     # The M-step's pi_L term weighs each action dimension's log-density with its own
     # stop-gradient sigma^(2 nll_beta) (models.beta_weighted_log_prob). 0 is EM's Q. The E-step,
     # the held-out score and the reported likelihood stay exact whatever its value.
@@ -98,6 +104,8 @@ class Config:
     min_std: float | None = None
 
     def __post_init__(self):
+        if isinstance(self.decision_thresholds, list):  # from JSON
+            object.__setattr__(self, "decision_thresholds", tuple(self.decision_thresholds))
         shared = training_checks.shared(self)
         checks = {
             **shared,
@@ -107,6 +115,8 @@ class Config:
             "label_warmup_steps": self.label_warmup_steps >= 0,
             "init": self.init in warm_start.INITS,
             "nll_beta": 0.0 <= self.nll_beta <= 1.0,
+            "decision_thresholds": isinstance(self.decision_thresholds, tuple) and len(self.decision_thresholds) == 2
+            and 0.0 < self.decision_thresholds[0] <= self.decision_thresholds[1] <= 1.0,
             "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
             "min_std": self.min_std is None or np.exp(LOG_STD_MIN) <= self.min_std < np.exp(LOG_STD_MAX),
         }

@@ -127,9 +127,10 @@ def restart_starts(init: str, restarts: int) -> tuple[str, ...]:
 
 
 def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
-               dwell: float | None = None) -> np.ndarray | None:
+               dwell: float | None = None, decision: tuple[float, float] = DECISION_THRESHOLDS) -> np.ndarray | None:
     """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
-    `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one."""
+    `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one; `decision`
+    (Config.decision_thresholds) decision_points' (low, high)."""
     if init not in INITS or init == "auto":
         raise ValueError(f"init: {init!r} is not one of {tuple(i for i in INITS if i != 'auto')} "
                          "(\"auto\" names one start per restart: restart_starts)")
@@ -138,7 +139,7 @@ def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
     if init == "piece_mixture":
         return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10)
     if init == "decision_points":
-        return decision_points(ds, num_options, seed)
+        return decision_points(ds, num_options, seed, low=decision[0], high=decision[1])
     return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
 
 
