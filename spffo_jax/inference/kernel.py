@@ -38,7 +38,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as plgpu
+
+try:  # the Triton backend's barrier and compiler parameters; absent, the kernel runs interpreted only
+    from jax.experimental.pallas import triton as plgpu
+except ImportError:  # pragma: no cover
+    plgpu = None
 
 from spffo_jax.inference import chain
 from spffo_jax.inference.chain import Posterior
@@ -144,7 +148,7 @@ def _make_kernel(cfg: _Config, num_steps: int, tiny: float):
         if not cfg.interpret:
             # The way back reads alpha_ref rows that other threads of this program wrote:
             # __syncthreads makes those global writes visible to the whole block.
-            plgpu.debug_barrier()
+            getattr(plgpu, "debug_barrier", lambda: None)()
 
         # Backward (chain._scaled_backward, RTS form): g_{T-1} = alpha_{T-1} (still in
         # registers), g_{t-1}(i) = alpha_{t-1}(i) sum_j A_t[i, j] g_t(j) / pred_t(j), with
@@ -175,7 +179,7 @@ def _make_kernel(cfg: _Config, num_steps: int, tiny: float):
 
 
 def _compiler_params(cfg: _Config):
-    if cfg.interpret:
+    if cfg.interpret or plgpu is None:
         return None
     params = getattr(plgpu, "CompilerParams", None) or getattr(plgpu, "TritonCompilerParams")  # older jax's name
     return params(num_warps=cfg.num_warps, num_stages=cfg.num_stages)
