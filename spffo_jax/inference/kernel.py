@@ -10,8 +10,9 @@ Layout. A step of a block is one load per array: ``ref[t]`` of a time-major [T, 
 B contiguous rows (coalesced); ``ref[:, t]`` of the caller's [N, T, ...] array is B rows T*K*K
 floats apart (each row whole, 64 bytes at K = 4; the next step's row is adjacent, so a cache line
 serves several steps). ``time_major=True`` transposes inputs and outputs with XLA outside the
-kernel: one more read and write of log_trans, log_emit and log_xi, ~330 MB at 1024 x 1000 x K=4,
-~0.1 ms at an H100's ~3 TB/s. Which wins is measured (experiments/bench_kernel_gpu.py).
+kernel: one more read and write of log_trans, log_emit and log_xi, ~330 MB at 1024 x 1000 x K=4
+(~0.1 ms at an H100's ~3.3 TB/s, twice the floor), ~1.1 GB at K=8 (~0.33 ms). Which layout wins
+is measured (experiments/bench_kernel_gpu.py); False is the default until then.
 
 Latency. A step is a dependent chain (a K-term sum, log, max, exp): a program is bound by T
 step latencies, and a load waited for every step would cost more than the arithmetic. So the
@@ -22,7 +23,8 @@ Shapes. Triton wants power-of-two tensor sizes: B is one; a K that is not (1, 3,
 phantom options, impossible everywhere (-inf start, transitions, emissions: exact zero messages,
 the real options' arithmetic unchanged), at the cost of a padded copy of the inputs; K above
 `KERNEL_MAX_OPTIONS` raises (a step's [B, K, K] block must fit in registers). A batch that is not
-a multiple of B is padded with empty trajectories. T is free: one step is loaded at a time.
+a multiple of B is padded with empty trajectories (a copy of the inputs). T is free: one step is
+loaded at a time.
 
 Differentiation: a `jax.custom_vjp` whose backward pass is the VJP of the sequential reference
 ``jax.vmap(chain.forward_backward)``, recomputed from the inputs: the forward pass is fast, the
