@@ -78,27 +78,24 @@ def label(cfg: dict) -> str:
 
 
 def make_inputs(jax, jnp, key, n, t, k, ragged=False):
-    """bench_inference's inputs; ragged: lengths 1..T (one full, one single-step), -inf at 0 -> K-1."""
-    k1, k2, k3, k4 = jax.random.split(key, 4)
-    log_init = jax.nn.log_softmax(jax.random.normal(k1, (n, k)), axis=-1)
-    log_trans = jax.nn.log_softmax(2.0 * jax.random.normal(k2, (n, t, k, k)), axis=-1)
-    log_emit = -jax.random.uniform(k3, (n, t, k), minval=1.0, maxval=10.0)
-    mask = jnp.ones((n, t), bool)
+    """bench_inference's inputs (bench.candidates.make_inputs); ragged: lengths 1..T (one full, one
+    single-step) and -inf at 0 -> K-1."""
+    from bench.candidates import make_inputs as bench_inputs
+
+    log_init, log_trans, log_emit, mask = bench_inputs(key, n, t, k)
     if ragged:
-        lengths = jax.random.randint(k4, (n,), 1, t + 1).at[0].set(t).at[1].set(1)
+        lengths = jax.random.randint(jax.random.fold_in(key, 1), (n,), 1, t + 1).at[0].set(t).at[1].set(1)
         mask = jnp.arange(t)[None, :] < lengths[:, None]
         log_trans = log_trans.at[:, :, 0, k - 1].set(-jnp.inf)
     return jax.block_until_ready((log_init, log_trans, log_emit, mask))
 
 
 def time_calls(jax, fn, args, min_repeats=20, max_repeats=100, budget_s=1.5):
+    from bench.spec import time_repeated
+
     for _ in range(3):
         jax.block_until_ready(fn(*args))
-    times = []
-    while len(times) < min_repeats or (len(times) < max_repeats and sum(times) < budget_s):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
+    times = time_repeated(lambda: fn(*args), jax.block_until_ready, min_repeats, max_repeats, budget_s)
     start = time.perf_counter()
     for _ in range(20):  # one stream: the last call ends after the others; dropped outputs are freed
         out = fn(*args)
@@ -174,9 +171,9 @@ def _kernel(inference, cfg, probs=False):
 
 
 def _as_probs(fb):  # (gamma, xi) probabilities, as bench_inference times every candidate
-    import jax.numpy as jnp
+    from bench.candidates import posterior_probs
 
-    return lambda *args: tuple(jnp.exp(x) for x in fb(*args)[:2])
+    return lambda *args: posterior_probs(fb(*args))
 
 
 def run_size(jax, jnp, inference, size, deadline, smoke):
@@ -222,15 +219,14 @@ def run_size(jax, jnp, inference, size, deadline, smoke):
 
 
 def dynamax_row(jax, jnp, size, args, reps):
-    try:
-        from dynamax.hidden_markov_model.inference import hmm_smoother
-    except Exception as err:  # not installed (expected), or its imports fail
+    from bench.candidates import dynamax_batched, dynamax_inputs, load_dynamax
+
+    module, note = load_dynamax()
+    if module is None:  # not installed (expected on the GPU machine), or its imports fail
         say(event="measure", what="dynamax", N=size[0], T=size[1], K=size[2], config={}, status="not available",
-            error=f"{type(err).__name__}: {err}"[:200])
+            error=note[:200])
         return
-    probs = jax.block_until_ready((jnp.exp(args[0]), jnp.exp(args[1][:, 1:]), args[2]))  # prepared untimed
-    fn = jax.vmap(lambda *a: (lambda post: (post.smoothed_probs, post.trans_probs))(hmm_smoother(*a)))
-    measure(jax, jnp, "dynamax", size, {}, fn, probs, repeats=reps)
+    measure(jax, jnp, "dynamax", size, {}, dynamax_batched(module), dynamax_inputs(*args), repeats=reps)
 
 
 def timing_sizes(jax, smoke):
