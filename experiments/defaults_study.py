@@ -68,13 +68,8 @@ def starts(task: str, num_options: int, data_dir: Path, decision: tuple[float, f
     train = demos.subset(splits.of(demos, method.config()).train)
     target = stages.OPTION_LABELS[task](train)
     low, high = decision or DECISION_THRESHOLDS
-
-    def labels(kind):
-        if kind == "decision_points":
-            return warm_start.decision_points(train, num_options, 0, low=low, high=high)
-        return warm_start.labels_for(kind, train, num_options, 0)
-
-    match = {k: round(option_recovery(labels(k), target, train.mask)["accuracy"], 3)
+    match = {k: round(option_recovery(warm_start.labels_for(k, train, num_options, 0, decision=(low, high)), target,
+                                      train.mask)["accuracy"], 3)
              for k in warm_start.AUTO_STARTS if k != "random"}
     return {"kind": "starts", "task": task, "data": D.checksums(path), "data_dir": _where(data_dir),
             "num_options": num_options, "start_match": match, "decision": [low, high]}
@@ -144,8 +139,11 @@ def main(argv=None) -> int:
     if a.starts is not None:
         if a.starts < 1:
             p.error("--starts must be >= 1")
-        if a.decision is not None and not 0 < a.decision[0] <= a.decision[1] <= 1:
-            p.error(f"--decision {a.decision[0]:g} {a.decision[1]:g}: need 0 < LOW <= HIGH <= 1")
+        if a.decision is not None:
+            try:  # Config's check of the pair (0 < LOW <= HIGH <= 1), the one home of that rule
+                methods.get("spffo").config(decision_thresholds=tuple(a.decision))
+            except ValueError as e:
+                p.error(f"--decision: {e}")
         emit(starts(a.task, a.starts, Path(a.data), a.decision), a.runs)
         return 0
     emit(probe(a.task, fields, a.seeds, a.episodes, Path(a.data)), a.runs)
