@@ -2,8 +2,9 @@
 
 Every method's policies come from `methods.Method.policies(result)`; the evaluator compiles
 them once, all variants, seeds and episodes in one jitted program (a vmap over variants and
-seeds of a vmapped rollout; `make_evaluator`), with the parameters and the observation normaliser as inputs: evaluations during
-training pass the spec's normaliser, the final one the fitted result's own.
+seeds of a vmapped rollout; `make_evaluator`), with the parameters and the observation
+normaliser as inputs: evaluations during training pass the spec's normaliser, the final one the
+fitted result's own.
 Actions are clipped to the range of the demonstrated actions (the PPO experts act in [-1, 1]).
 """
 

@@ -116,7 +116,8 @@ def fit(
     train_idx = split.train
     train_ds = ds.subset(train_idx)
     if cfg.train_window == "auto":  # the fit (and its saved config) then names the window it used
-        cfg = dataclasses.replace(cfg, train_window=pieces_lib.memory_window(train_ds, decision=cfg.decision_thresholds))
+        window = pieces_lib.memory_window(train_ds, decision=cfg.decision_thresholds)
+        cfg = dataclasses.replace(cfg, train_window=window)
         pieces_of = f"pieces of {cfg.train_window} steps" if cfg.train_window else "whole demos"
         say(f"SPFFO: {pieces_of} (train_window auto: the demos' memory spans)")
     pieces = train_ds if cfg.train_window is None else train_ds.windows(cfg.train_window)
