@@ -47,7 +47,6 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from bench import report, spec  # noqa: E402
 from bench.candidates import (  # noqa: E402
     EM_VARIANTS, bench_em_step, bench_jax, dynamax_batched, dynamax_inputs, dynamax_log_batched, estimated_peak_bytes,
     load_dynamax, load_inference, make_inputs, posterior_probs, seq_or_par,
@@ -59,17 +58,9 @@ from bench.loops import (  # noqa: E402
 from bench.machine import available_memory_bytes, machine_info  # noqa: E402
 from bench.report import format_progress, over_tolerance, write_outputs  # noqa: E402
 from bench.spec import (  # noqa: E402
-    DYNAMAX_CANDIDATES, FULL_SIZES, GAMMA_TOL, JAX_CANDIDATES, QUICK_SIZES, SLOW_LOOPS, guarded, log, new_row,
+    CANDIDATES, DYNAMAX_CANDIDATES, FULL_SIZES, GAMMA_TOL, JAX_CANDIDATES, KERNEL_CANDIDATES, QUICK_SIZES, SLOW_LOOPS,
+    guarded, log, new_row,
 )
-
-# The batched kernel candidate, registered with bench/ here: it takes the whole batch (no vmap),
-# so it is timed by its own loop in run_size rather than through candidates.load_inference.
-KERNEL_CANDIDATES = ("jax_pallas",)
-if "jax_pallas" not in spec.LABELS:  # once per process
-    spec.LABELS["jax_pallas"], spec.SHORT["jax_pallas"] = "JAX Pallas kernel", "pallas"
-    at = spec.RATIOS.index(("jax_par", "dynamax"))
-    spec.RATIOS[at:at] = [("jax_pallas", "jax_seq"), ("jax_pallas", "jax_par_blk32")]
-CANDIDATES = report.CANDIDATES = (*JAX_CANDIDATES, *KERNEL_CANDIDATES, *spec.CANDIDATES[len(JAX_CANDIDATES):])
 
 
 def load_kernel():

@@ -11,8 +11,11 @@ QUICK_SIZES = [(64, 1000, 2), (64, 1000, 4), (64, 1000, 8), (256, 1000, 4), (16,
 
 BLOCK_SIZES = (8, 16, 32, 64)
 JAX_CANDIDATES = ("jax_seq", "jax_seq_log", "jax_par", "jax_par_reduce", *(f"jax_par_blk{b}" for b in BLOCK_SIZES))
+# The batched Pallas kernel takes the whole batch (no vmap), so bench_inference times it in a loop
+# of its own; on a CPU it runs in Pallas' interpreter and is left out unless named.
+KERNEL_CANDIDATES = ("jax_pallas",)
 DYNAMAX_CANDIDATES = ("dynamax", "dynamax_log")
-CANDIDATES = (*JAX_CANDIDATES, *DYNAMAX_CANDIDATES, "numpy_loop", "torch_loop", "torch_batched")
+CANDIDATES = (*JAX_CANDIDATES, *KERNEL_CANDIDATES, *DYNAMAX_CANDIDATES, "numpy_loop", "torch_loop", "torch_batched")
 SLOW_LOOPS = ("numpy_loop", "torch_loop", "torch_batched")
 LABELS = {
     "jax_seq": "JAX sequential (scaled)",
@@ -20,6 +23,7 @@ LABELS = {
     "jax_par": "JAX parallel",
     "jax_par_reduce": "JAX parallel (matmul form)",
     **{f"jax_par_blk{b}": f"JAX parallel, blocks of {b}" for b in BLOCK_SIZES},
+    "jax_pallas": "JAX Pallas kernel",
     "dynamax": "dynamax hmm_smoother",
     "dynamax_log": "dynamax, log-potential inputs",
     "numpy_loop": "NumPy loop",
@@ -28,7 +32,7 @@ LABELS = {
 }
 SHORT = {
     "jax_seq": "seq", "jax_seq_log": "seq-log", "jax_par": "parallel", "jax_par_reduce": "par-matmul",
-    **{f"jax_par_blk{b}": f"par-blk{b}" for b in BLOCK_SIZES},
+    **{f"jax_par_blk{b}": f"par-blk{b}" for b in BLOCK_SIZES}, "jax_pallas": "pallas",
     "dynamax": "dynamax", "dynamax_log": "dynamax-log", "numpy_loop": "numpy", "torch_loop": "torch", "torch_batched": "torch batched",
 }
 RATIOS = [  # (faster candidate, slower candidate): speed-up = time(slower) / time(faster)
@@ -38,6 +42,8 @@ RATIOS = [  # (faster candidate, slower candidate): speed-up = time(slower) / ti
     ("jax_par", "jax_seq"),
     ("jax_par", "jax_par_reduce"),
     *((f"jax_par_blk{b}", "jax_par") for b in BLOCK_SIZES),
+    ("jax_pallas", "jax_seq"),
+    ("jax_pallas", "jax_par_blk32"),
     ("jax_par", "dynamax"),
     ("jax_seq", "numpy_loop"),
     ("jax_seq", "torch_loop"),
