@@ -393,3 +393,17 @@ def test_parallel_pass_at_large_k_and_long_horizon():
     par, seq = compiled(*args), FB(*args)
     np.testing.assert_allclose(np.exp(np.asarray(par.log_gamma)), np.exp(np.asarray(seq.log_gamma)), atol=1e-4)
     np.testing.assert_allclose(float(par.log_likelihood), float(seq.log_likelihood), rtol=1e-5)
+
+
+@pytest.mark.parametrize("num_options,num_steps,seed", [(1, 3, 0), (2, 5, 1), (3, 6, 2)])
+def test_step_log_likelihoods_are_the_one_step_predictive_terms(num_options, num_steps, seed):
+    """log p(a_t | a_{0:t-1}) = log p(a_{0:t}) - log p(a_{0:t-1}), each prefix's likelihood by
+    brute force; the terms sum to log p(tau), and padded steps give 0."""
+    rng = np.random.default_rng(seed)
+    length = num_steps - 1
+    args = random_chain(rng, num_steps, num_options, emit_scale=5.0, length=length)
+    got = np.asarray(jax.jit(inference.step_log_likelihoods)(*map(jnp.asarray, args)))
+    prefix = [brute_force(*args[:3], np.arange(num_steps) <= t)[2] for t in range(length)]
+    np.testing.assert_allclose(got[:length], np.diff(prefix, prepend=0.0), rtol=1e-5, atol=1e-4)
+    assert got[length:].tolist() == [0.0] * (num_steps - length)
+    np.testing.assert_allclose(got.sum(), float(LL(*args)), rtol=1e-5, atol=1e-4)

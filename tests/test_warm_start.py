@@ -445,3 +445,51 @@ def test_config_decision_thresholds_reach_the_start_and_the_pieces(monkeypatch):
     for bad in [(0.6, 0.3), (0.0, 0.5), (0.3, 1.5), (0.3,)]:
         with pytest.raises(ValueError, match="decision_thresholds"):
             spffo.Config(decision_thresholds=bad)
+
+
+def test_decision_weights_split_the_score_between_decisions_and_the_rest():
+    """Config.decision_weight's step weights: `share` spread evenly over the steps of the demos'
+    decisions (the trips' turns), the rest over the other valid steps, none on padding; without
+    a decision every valid step weighs the same; a share outside (0, 1) is refused."""
+    ds, _ = _trips(seed=0)
+    mask = np.asarray(ds.mask, bool)
+    w = pieces.decision_weights(ds, 0.5)
+    inside = np.zeros_like(mask)
+    for n, runs in enumerate(warm_start.decision_runs(ds)[2]):
+        for r in runs:
+            inside[n, r] = True
+    assert 0 < inside.sum() < 0.1 * mask.sum()  # the 3-step turns of ~100-step trips
+    np.testing.assert_allclose(w[inside].sum(), 0.5, rtol=1e-5)
+    np.testing.assert_allclose(w[mask & ~inside].sum(), 0.5, rtol=1e-5)
+    assert np.ptp(w[inside]) == 0 and np.ptp(w[mask & ~inside]) == 0 and np.all(w[~mask] == 0)
+    track = np.broadcast_to(np.arange(50)[None, :, None] / 50, (4, 50, 1))
+    agree = Demonstrations.create(track, 0.5 * track)  # no decision anywhere
+    np.testing.assert_allclose(pieces.decision_weights(agree, 0.9), np.full((4, 50), 1 / 200), rtol=1e-6)
+    for bad in (0.0, 1.0, -0.2):
+        with pytest.raises(ValueError, match="share"):
+            pieces.decision_weights(ds, bad)
+        with pytest.raises(ValueError, match="decision_weight"):
+            spffo.Config(decision_weight=bad)
+
+
+def test_decision_weight_changes_the_selection_score_not_the_reported_likelihood():
+    """With Config.decision_weight the fit ranks by the weighed predictive terms of the
+    validation demos (its best_score is that score of the returned parameters) while the
+    held-out log-likelihood it reports stays the plain per-step one."""
+    from spffo_jax.spffo import objective
+    ds, _ = _trips(num_demos=8, horizon=400, seed=1)
+    cfg = spffo.Config(num_options=3, hidden_sizes=(8,), batch_size=8, max_epochs=2, eval_every=2, restarts=1,
+                       init="random", patience=None, decision_weight=0.5)
+    result = spffo.fit(ds, cfg, seeds=[0], progress=False)
+    split = splits.of(ds, cfg)
+    plain = objective.make_batch(ds, split.validation)
+    weighed = plain._replace(weights=jax.numpy.asarray(pieces.decision_weights(ds.subset(split.validation), 0.5)))
+    params = jax.tree.map(lambda x: x[0], result.params)
+    score = float(objective.heldout_score(cfg, params, result.normalizer, weighed))
+    ll = float(objective.log_likelihood_per_step(cfg, params, result.normalizer, plain))
+    np.testing.assert_allclose(float(result.selection_score[0]), score, rtol=1e-4)
+    np.testing.assert_allclose(float(result.heldout_ll[0]), ll, rtol=1e-4)
+    assert abs(score - ll) > 1e-3  # the two differ, so the check above tells them apart
+    # uniform weights give back the per-step log-likelihood: the weighed score is a reweighing
+    uniform = plain._replace(weights=plain.mask / plain.mask.sum())
+    np.testing.assert_allclose(float(objective.heldout_score(cfg, params, result.normalizer, uniform)), ll, rtol=1e-5)

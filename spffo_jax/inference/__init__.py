@@ -15,6 +15,7 @@ _HOMES = {
     "forward_backward_log": "chain",
     "forward_filter": "chain",
     "log_likelihood": "chain",
+    "step_log_likelihoods": "chain",
     "viterbi": "chain",
     "PARALLEL_MAX_OPTIONS": "parallel",
     "choose_smoother": "parallel",

@@ -37,6 +37,7 @@ __all__ = [
     "forward_backward_log",
     "forward_filter",
     "log_likelihood",
+    "step_log_likelihoods",
     "viterbi",
 ]
 
@@ -276,19 +277,37 @@ def forward_filter(
     log space: alpha_0 = pi_H(. | s_0, start) pi_L(a_0 | s_0, .) and
     alpha_t(o) = pi_L(a_t | s_t, o) sum_{o'} alpha_{t-1}(o') pi_H(o | s_t, o'), normalised each
     step; the log-normalisers sum to log p(tau). A padded step repeats the previous message."""
+    log_alphas, log_cs = _log_filter(log_init, log_trans, log_emit, mask)
+    return log_alphas, jnp.sum(log_cs)
+
+
+def step_log_likelihoods(
+    log_init: Float[Array, "K"],
+    log_trans: Float[Array, "T K K"],
+    log_emit: Float[Array, "T K"],
+    mask: Bool[Array, "T"],
+) -> Float[Array, "T"]:
+    """log p(a_t | a_{0:t-1}, s_{0:t}) of every step, 0 on padded steps: the one-step predictive
+    log-likelihoods, which sum to log p(tau). A score can then weigh steps unequally (the held-out
+    score's decision steps, spffo.objective.heldout_score) and stay a sum of exact terms."""
+    return _log_filter(log_init, log_trans, log_emit, mask)[1]
+
+
+def _log_filter(log_init, log_trans, log_emit, mask) -> tuple[Array, Array]:
+    """(normalised log alpha_t [T, K], log-normaliser of each step [T], 0 on padding)."""
     _check_shapes(log_init, log_trans, log_emit, mask)
     mask = jnp.asarray(mask, bool)
     log_alpha0, log_c0 = _normalize(log_init + log_emit[0])
 
-    def _step(carry, inputs):
-        log_alpha_prev, log_lik = carry
+    def _step(log_alpha_prev, inputs):
         trans_t, emit_t, valid = inputs
         log_alpha, log_c = _normalize(_lse(log_alpha_prev[:, None] + trans_t, axis=0) + emit_t)
         log_alpha = jnp.where(valid, log_alpha, log_alpha_prev)
-        return (log_alpha, log_lik + jnp.where(valid, log_c, 0.0)), log_alpha
+        return log_alpha, (log_alpha, jnp.where(valid, log_c, 0.0))
 
-    (_, log_lik), log_alphas = lax.scan(_step, (log_alpha0, log_c0), (log_trans[1:], log_emit[1:], mask[1:]))
-    return jnp.concatenate([log_alpha0[None], log_alphas]), log_lik
+    _, (log_alphas, log_cs) = lax.scan(_step, log_alpha0, (log_trans[1:], log_emit[1:], mask[1:]))
+    first = jnp.where(mask[0], log_c0, 0.0)
+    return jnp.concatenate([log_alpha0[None], log_alphas]), jnp.concatenate([first[None], log_cs])
 
 
 def _backward_messages(log_trans, log_emit, mask) -> Float[Array, "T K"]:

@@ -140,6 +140,10 @@ def fit(
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
     validation = make_batch(ds, split.validation)
+    if cfg.decision_weight is not None:
+        weights = pieces_lib.decision_weights(ds.subset(split.validation), cfg.decision_weight, cfg.decision_thresholds)
+        validation = validation._replace(weights=jax.numpy.asarray(weights))
+        say(f"SPFFO: the held-out score gives {cfg.decision_weight:g} of its weight to the validation demos' decisions")
     test = make_batch(ds, split.test) if len(split.test) else None
     normalizer = Normalizer.fit(train_ds.obs, train_ds.mask)
     shape_batch = jax.tree.map(lambda x: x[:2, :1], train)

@@ -102,6 +102,12 @@ class Config:
     # EM finds, and EM started there keeps them (results/README.md). The whole model uses it:
     # E-step, M-step, held-out score and the stochastic policy.
     min_std: float | None = None
+    # The held-out score's share of weight on the validation demos' decision steps (the steps of
+    # warm_start.decision_runs at decision_thresholds, found on those demos); the other valid steps
+    # share the rest. None weighs every step the same (the log-likelihood per step). It changes
+    # what early stopping and the restarts rank by, never the reported held-out or test
+    # log-likelihood (objective.heldout_score, pieces.decision_weights).
+    decision_weight: float | None = None
 
     def __post_init__(self):
         if isinstance(self.decision_thresholds, list):  # from JSON
@@ -118,6 +124,7 @@ class Config:
             "decision_thresholds": isinstance(self.decision_thresholds, tuple) and len(self.decision_thresholds) == 2
             and 0.0 < self.decision_thresholds[0] <= self.decision_thresholds[1] <= 1.0,
             "min_dwell": self.min_dwell is None or self.min_dwell >= 1.0,
+            "decision_weight": self.decision_weight is None or 0.0 < self.decision_weight < 1.0,
             "min_std": self.min_std is None or np.exp(LOG_STD_MIN) <= self.min_std < np.exp(LOG_STD_MAX),
         }
         training_checks.require(self, checks)

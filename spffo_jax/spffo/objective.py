@@ -43,6 +43,9 @@ class Batch(NamedTuple):
     # [B, L, T] int option labels of L warm starts (Config.label_warmup_steps): one per training
     # seed of Config.init, or one for every member; each member follows its own (TrainState.label_set).
     labels: Array | None = None
+    # [B, T] weights of the held-out score's steps, summing to 1 (pieces.decision_weights, with
+    # Config.decision_weight); None weighs every valid step the same.
+    weights: Array | None = None
 
 
 class TrainState(NamedTuple):
@@ -159,9 +162,20 @@ def log_likelihood_per_step(cfg: Config, params, normalizer: Normalizer, batch: 
     return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / jnp.maximum(jnp.sum(batch.mask), 1)
 
 
+def _score_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
+    """log p(a | s) per valid step, or with `batch.weights` (Config.decision_weight) the sum of
+    the steps' one-step predictive log-likelihoods weighed by them."""
+    if batch.weights is None:
+        return log_likelihood_per_step(cfg, params, normalizer, batch)
+    chain = potentials(cfg, params, normalizer, batch)
+    steps = jax.vmap(inference.step_log_likelihoods)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
+    return jnp.sum(steps * batch.weights)
+
+
 def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
     """What early stopping and the choice among restarts rank fits by (higher is better): the
-    log-likelihood per valid step of `batch`, minus, with cfg.min_dwell = D, DWELL_PENALTY x
+    log-likelihood per valid step of `batch` (with Config.decision_weight, its steps weighed by
+    the demos' decisions: `_score_log_likelihood`), minus, with cfg.min_dwell = D, DWELL_PENALTY x
     max(0, D r - DWELL_SLACK) for the posterior's switch rate r on `batch`.
 
     Why: the dwell prior costs likelihood (it forbids the motion-phase options EM prefers), so
@@ -171,11 +185,10 @@ def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> 
     switches three times as often as the prior allows, by 70 for motion phases (D r ~ 9 on cue).
     The slack keeps a fit that holds the prior in training but a little less on held-out
     trials from being stopped early for it (at slack 1 the cue fits stopped at epoch 410-580)."""
-    if cfg.min_dwell is None:  # the forward pass alone
-        return log_likelihood_per_step(cfg, params, normalizer, batch)
-    num_valid = jnp.maximum(jnp.sum(batch.mask), 1)
+    ll = _score_log_likelihood(cfg, params, normalizer, batch)
+    if cfg.min_dwell is None:
+        return ll
     post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
-    ll = jnp.sum(post.log_likelihood) / num_valid
     rate = cons.switch_rate(jnp.exp(post.log_xi), batch.mask)
     return ll - DWELL_PENALTY * jnp.maximum(0.0, cfg.min_dwell * rate - DWELL_SLACK)
 
