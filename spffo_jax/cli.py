@@ -141,6 +141,42 @@ COMMANDS = {
 }
 
 
+#: Commands that step MJX envs in large batches (evaluation rollouts, expert demos).
+MJX_COMMANDS = ("experiment", "sweep", "demos")
+
+
+def pin_if_lapack_can_deadlock(command: str, log=print) -> bool:
+    """Pin this process to one CPU core where jaxlib's LAPACK kernels can deadlock; True if pinned.
+
+    Why: jaxlib 0.10 splits a large batched LAPACK call (MJX's Cholesky factorisations) into
+    tasks on XLA's CPU thread pool and waits for them on a thread of that same pool. With two
+    threads, two such calls running side by side in one step take both threads, and no thread
+    is left to run their tasks: the process waits forever at 0% CPU. This happened to the biped's
+    5-seed x 64-episode evaluation on a 2-core machine. jaxlib 0.11 runs these calls inline
+    (open-source builds no longer split them), and with one thread jaxlib 0.10 does too, so on
+    jaxlib < 0.11 with at most 2 usable cores the MJX commands run on one core: slower, never
+    stuck. Must run before JAX creates its CPU client (the pool's size is fixed then).
+    SPFFO_LAPACK_PIN=0 turns it off."""
+    import os
+    from importlib.metadata import PackageNotFoundError, version
+
+    if command not in MJX_COMMANDS or os.environ.get("SPFFO_LAPACK_PIN", "1") == "0":
+        return False
+    if not hasattr(os, "sched_getaffinity"):
+        return False
+    try:
+        major, minor = (int(x) for x in version("jaxlib").split(".")[:2])
+    except (PackageNotFoundError, ValueError):
+        return False
+    cores = sorted(os.sched_getaffinity(0))
+    if (major, minor) >= (0, 11) or len(cores) > 2 or len(cores) < 2:
+        return False
+    os.sched_setaffinity(0, {cores[-1]})
+    log(f"spffo {command}: jaxlib {major}.{minor} on {len(cores)} cores: running on core {cores[-1]} only, as "
+        "jaxlib < 0.11's batched LAPACK calls can deadlock XLA's 2-thread pool (SPFFO_LAPACK_PIN=0 to run on both)")
+    return True
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     usage = "usage: spffo {" + ",".join(COMMANDS) + "} [options]   (spffo <command> --help for its options)\n\n" + \
@@ -154,6 +190,7 @@ def main(argv=None) -> int:
         return 2
     import importlib
 
+    pin_if_lapack_can_deadlock(command, log=lambda m: print(m, file=sys.stderr))
     module = importlib.import_module(COMMANDS[command][0])
     try:
         return int(module.main(rest) or 0)

@@ -94,3 +94,30 @@ def test_importing_the_envs_prints_no_warp_or_brax_notice_but_other_warnings_pas
     assert "warp" not in out.stdout and "warp" not in out.stderr
     assert "not actively being maintained" not in out.stderr
     assert "something else" in out.stderr  # the filter is narrow
+
+
+def test_mjx_commands_pin_to_one_core_where_jaxlib_lapack_can_deadlock(monkeypatch):
+    """jaxlib < 0.11 on 2 usable cores: experiment, sweep and demos run on one core (their MJX
+    Cholesky batches can deadlock XLA's 2-thread pool there); other commands, jaxlib 0.11, more
+    cores or SPFFO_LAPACK_PIN=0 leave the affinity alone."""
+    import importlib.metadata
+
+    pinned = []
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: pinned.append(set(cores)), raising=False)
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.10.2")
+    monkeypatch.delenv("SPFFO_LAPACK_PIN", raising=False)
+    said = []
+    for command in cli.MJX_COMMANDS:
+        assert cli.pin_if_lapack_can_deadlock(command, log=said.append)
+    assert pinned == [{1}] * len(cli.MJX_COMMANDS) and "SPFFO_LAPACK_PIN=0" in said[0]
+    assert not cli.pin_if_lapack_can_deadlock("train") and not cli.pin_if_lapack_can_deadlock("table")
+    monkeypatch.setenv("SPFFO_LAPACK_PIN", "0")
+    assert not cli.pin_if_lapack_can_deadlock("sweep")
+    monkeypatch.delenv("SPFFO_LAPACK_PIN")
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.11.2")
+    assert not cli.pin_if_lapack_can_deadlock("sweep")
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.10.2")
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert not cli.pin_if_lapack_can_deadlock("sweep")
+    assert pinned == [{1}] * len(cli.MJX_COMMANDS)
