@@ -51,4 +51,18 @@ gpu_pack_runs() {
     echo "runs.tar.gz: $(du -h "$out/runs.tar.gz" | cut -f1), over 15 MiB: left out (rows.tar.gz has the rows)"
     rm "$out/runs.tar.gz"
   fi
+  # Runs the call's limit cut (no summary.json): their checkpoints and metrics in OUT/resume.tar.gz,
+  # so that a later call on another machine continues them (carry the unpacked runs/<task>): on
+  # 2026-12-24 SPFFO's ant runs, cut twice, lost 890 s when the machine went back.
+  local cut
+  cut=$(find runs -name config.json -printf '%h\n' 2> /dev/null | while read -r d; do
+    [ -f "$d/summary.json" ] || echo "$d"; done)
+  if [ -n "$cut" ]; then
+    # shellcheck disable=SC2086  # one run directory per line
+    tar czf "$out/resume.tar.gz" $cut 2> /dev/null
+    if [ "$(stat -c %s "$out/resume.tar.gz")" -gt $((15 << 20)) ]; then
+      echo "resume.tar.gz: $(du -h "$out/resume.tar.gz" | cut -f1), over 15 MiB: left out"
+      rm "$out/resume.tar.gz"
+    fi
+  fi
 }
