@@ -150,14 +150,23 @@ def _store_row(results: Path, method: str, task: str, run: str) -> dict:
 
 
 def biped_walk(results: Path) -> tuple:
-    """SPFFO's biped run: its gait (biped.md, the per-seed Table 1 share from its store row) and
-    its return, which is not a Table 2 cell (other settings: biped.md's row definitions)."""
-    r = table(results / "biped.md", columns=("fall-free", "speed / expert")).row(DEFAULT)
-    gait = _store_row(results, "spffo", "biped", r["run"].strip("`"))["extra"]["gait"]
+    """SPFFO's biped run with the most seeds in biped.md: its gait (the per-seed Table 1 share from
+    its store row) and its return, with the settings in which it differs from Table 2's SPFFO
+    (the store row's against `cells.defaults`), since a 1-seed `make train` run may share the
+    report with a 5-seed sweep of other settings."""
+    from spffo_jax.reporting import cells
+
+    t = table(results / "biped.md", columns=("fall-free", "speed / expert"))
+    rows = [dict(zip(t.header, r)) for r in t.rows if r[0] == DEFAULT]
+    r = max(rows, key=lambda row: int(row["seeds x episodes (return; gait)"].split(" x ")[0]))
+    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"))
+    gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
     size = r["seeds x episodes (return; gait)"].split(";")[0]
-    how = differs(results / "biped.md", DEFAULT)
-    return (f"biped, SPFFO at {how} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
+    spec = {**cells.defaults("spffo", "biped"), **cells.TABLE2["settings"]}
+    how = ", ".join(f"{k} {v}" for k, v in sorted(stored["settings"].items())
+                    if k in spec and spec[k] != v and not isinstance(v, (list, dict)))
+    return (f"biped, SPFFO{f' at {how}' if how else ''} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
             f"fall-free {r['fall-free']}, speed / expert {r['speed / expert']}, Table 1 on "
             f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps; return {r['return']} ({size})",
             _files("biped.md", "table2_runs.jsonl"))
@@ -209,6 +218,8 @@ def fidelity(results: Path) -> tuple:
     parts = []
     for task in LOCOMOTION:
         col = {m: c for m, c in t.column(task).items() if c}
+        if not col:  # no cell on this task's current demos (rows on older demos do not count)
+            continue
         lead = min(col, key=lambda m: mean(col[m]))
         parts.append(f"{task} {lead} {mean(col[lead])}" + ("" if lead == DEFAULT else f", SPFFO {mean(col[DEFAULT])}"))
     return (f"closest to the demos: W1 of speed or gait phase ({seeds} seeds x {episodes} episodes)",
