@@ -155,13 +155,19 @@ def pin_if_lapack_can_deadlock(command: str, log=print) -> bool:
     5-seed x 64-episode evaluation on a 2-core machine. jaxlib 0.11 runs these calls inline
     (open-source builds no longer split them), and with one thread jaxlib 0.10 does too, so on
     jaxlib < 0.11 with at most 2 usable cores the MJX commands run on one core: slower, never
-    stuck. Must run before JAX creates its CPU client (the pool's size is fixed then).
+    stuck. Only before JAX creates its CPU client (the pool's size is fixed then): a process that
+    already runs JAX is left as it is.
     SPFFO_LAPACK_PIN=0 turns it off."""
     import os
     from importlib.metadata import PackageNotFoundError, version
 
     if command not in MJX_COMMANDS or os.environ.get("SPFFO_LAPACK_PIN", "1") == "0":
         return False
+    if "jax" in sys.modules:  # a caller that already runs JAX (a test, a notebook): too late to help
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return False
     if not hasattr(os, "sched_getaffinity"):
         return False
     try:

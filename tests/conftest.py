@@ -27,6 +27,9 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+# The CPU client now, so that a test calling `spffo experiment` in-process finds JAX running and
+# leaves this worker's cores alone (cli.pin_if_lapack_can_deadlock pins only a fresh process).
+jax.devices()
 
 
 # Where a module's time is XLA compiling MJX programs that then run a few steps, LLVM's

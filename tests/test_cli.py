@@ -105,8 +105,11 @@ def test_mjx_commands_pin_to_one_core_where_jaxlib_lapack_can_deadlock(monkeypat
     pinned = []
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     monkeypatch.setattr(os, "sched_setaffinity", lambda pid, cores: pinned.append(set(cores)), raising=False)
+    from jax._src import xla_bridge
+
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.10.2")
     monkeypatch.delenv("SPFFO_LAPACK_PIN", raising=False)
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)  # as in a fresh `spffo` process
     said = []
     for command in cli.MJX_COMMANDS:
         assert cli.pin_if_lapack_can_deadlock(command, log=said.append)
@@ -121,3 +124,6 @@ def test_mjx_commands_pin_to_one_core_where_jaxlib_lapack_can_deadlock(monkeypat
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
     assert not cli.pin_if_lapack_can_deadlock("sweep")
     assert pinned == [{1}] * len(cli.MJX_COMMANDS)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)  # JAX already running here
+    assert not cli.pin_if_lapack_can_deadlock("sweep") and pinned == [{1}] * len(cli.MJX_COMMANDS)
