@@ -162,12 +162,9 @@ def log_likelihood_per_step(cfg: Config, params, normalizer: Normalizer, batch: 
     return jnp.sum(marginal_log_likelihood(cfg, params, normalizer, batch)) / jnp.maximum(jnp.sum(batch.mask), 1)
 
 
-def _score_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
-    """log p(a | s) per valid step, or with `batch.weights` (Config.decision_weight) the sum of
-    the steps' one-step predictive log-likelihoods weighed by them."""
-    if batch.weights is None:
-        return log_likelihood_per_step(cfg, params, normalizer, batch)
-    chain = potentials(cfg, params, normalizer, batch)
+def _weighed_log_likelihood(chain: ChainPotentials, batch: Batch) -> Float[Array, ""]:
+    """The sum of the steps' one-step predictive log-likelihoods weighed by `batch.weights`
+    (Config.decision_weight)."""
     steps = jax.vmap(inference.step_log_likelihoods)(chain.log_init, chain.log_trans, chain.log_emit, batch.mask)
     return jnp.sum(steps * batch.weights)
 
@@ -175,7 +172,7 @@ def _score_log_likelihood(cfg: Config, params, normalizer: Normalizer, batch: Ba
 def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> Float[Array, ""]:
     """What early stopping and the choice among restarts rank fits by (higher is better): the
     log-likelihood per valid step of `batch` (with Config.decision_weight, its steps weighed by
-    the demos' decisions: `_score_log_likelihood`), minus, with cfg.min_dwell = D, DWELL_PENALTY x
+    the demos' decisions: `_weighed_log_likelihood`), minus, with cfg.min_dwell = D, DWELL_PENALTY x
     max(0, D r - DWELL_SLACK) for the posterior's switch rate r on `batch`.
 
     Why: the dwell prior costs likelihood (it forbids the motion-phase options EM prefers), so
@@ -185,10 +182,14 @@ def heldout_score(cfg: Config, params, normalizer: Normalizer, batch: Batch) -> 
     switches three times as often as the prior allows, by 70 for motion phases (D r ~ 9 on cue).
     The slack keeps a fit that holds the prior in training but a little less on held-out
     trials from being stopped early for it (at slack 1 the cue fits stopped at epoch 410-580)."""
-    ll = _score_log_likelihood(cfg, params, normalizer, batch)
+    if cfg.min_dwell is None and batch.weights is None:  # the forward pass alone
+        return log_likelihood_per_step(cfg, params, normalizer, batch)
+    chain = potentials(cfg, params, normalizer, batch)
     if cfg.min_dwell is None:
-        return ll
-    post = e_step(cfg, potentials(cfg, params, normalizer, batch), batch.mask)
+        return _weighed_log_likelihood(chain, batch)
+    post = e_step(cfg, chain, batch.mask)
+    ll = (jnp.sum(post.log_likelihood) / jnp.maximum(jnp.sum(batch.mask), 1) if batch.weights is None
+          else _weighed_log_likelihood(chain, batch))
     rate = cons.switch_rate(jnp.exp(post.log_xi), batch.mask)
     return ll - DWELL_PENALTY * jnp.maximum(0.0, cfg.min_dwell * rate - DWELL_SLACK)
 
