@@ -124,15 +124,6 @@ def needs(path: Path, nth: int = 0) -> tuple:
     return _count(seeds), int(episodes)
 
 
-def differs(path: Path, row: str) -> str:
-    """'init random, restarts 1': the settings in which a report's row differs from its method's
-    Table 2 row, as the row-definition table the report opens with names them ('differs from
-    Table 2's SPFFO in init random (linear_hmm), restarts 1 (4)'; '' where it does not)."""
-    how = table(path, columns=("row", "settings")).row(row)["settings"]
-    pairs = re.findall(r"(\w+) (\S+) \(\S+\)", how.split(" in ", 1)[1]) if " in " in how else []
-    return ", ".join(f"{k} {v}" for k, v in pairs)
-
-
 def _setting(path: Path, row: str, name: str) -> str:
     """The value of setting `name` in a row of a report's row-definition table."""
     how = table(path, columns=("row", "method", "settings that differ from the method's defaults")).row(row)
@@ -154,7 +145,7 @@ def biped_walk(results: Path) -> tuple:
     its store row) and its return, with the settings in which it differs from Table 2's SPFFO
     (the store row's against `cells.defaults`), since a 1-seed `make train` run may share the
     report with a 5-seed sweep of other settings."""
-    from spffo_jax.reporting import cells
+    from spffo_jax.reporting import cells, render, store
 
     t = table(results / "biped.md", columns=("fall-free", "speed / expert"))
     rows = [dict(zip(t.header, r)) for r in t.rows if r[0] == DEFAULT]
@@ -163,9 +154,9 @@ def biped_walk(results: Path) -> tuple:
     gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
     size = r["seeds x episodes (return; gait)"].split(";")[0]
-    spec = {**cells.defaults("spffo", "biped"), **cells.TABLE2["settings"]}
-    how = ", ".join(f"{k} {v}" for k, v in sorted(stored["settings"].items())
-                    if k in spec and spec[k] != v and not isinstance(v, (list, dict)))
+    defaults = cells.defaults("spffo", "biped")
+    diff = store.differences({**defaults, **stored["settings"]}, {**defaults, **cells.TABLE2["settings"]})
+    how = render.describe(diff) if diff else ""
     return (f"biped, SPFFO{f' at {how}' if how else ''} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
             f"fall-free {r['fall-free']}, speed / expert {r['speed / expert']}, Table 1 on "
             f"{100 * min(kept):.3f}-{100 * max(kept):.3f}% of steps; return {r['return']} ({size})",
