@@ -154,7 +154,7 @@ def pin_if_lapack_can_deadlock(command: str, log=print) -> bool:
     is left to run their tasks: the process waits forever at 0% CPU. This happened to the biped's
     5-seed x 64-episode evaluation on a 2-core machine. jaxlib 0.11 runs these calls inline
     (open-source builds no longer split them), and with one thread jaxlib 0.10 does too, so on
-    jaxlib < 0.11 with at most 2 usable cores the MJX commands run on one core: slower, never
+    jaxlib < 0.11 with 2 usable cores the MJX commands run on one core: slower, never
     stuck. Only before JAX creates its CPU client (the pool's size is fixed then): a process that
     already runs JAX is left as it is.
     SPFFO_LAPACK_PIN=0 turns it off."""
@@ -175,7 +175,7 @@ def pin_if_lapack_can_deadlock(command: str, log=print) -> bool:
     except (PackageNotFoundError, ValueError):
         return False
     cores = sorted(os.sched_getaffinity(0))
-    if (major, minor) >= (0, 11) or len(cores) > 2 or len(cores) < 2:
+    if (major, minor) >= (0, 11) or len(cores) != 2:  # one core: the pool has one thread already
         return False
     os.sched_setaffinity(0, {cores[-1]})
     log(f"spffo {command}: jaxlib {major}.{minor} on {len(cores)} cores: running on core {cores[-1]} only, as "
