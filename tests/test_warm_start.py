@@ -176,6 +176,22 @@ def test_linear_hmm_on_too_few_pieces_uses_the_global_residuals():
     assert labels.shape == ds.mask.shape and labels[ds.mask].max() < 3
 
 
+def test_linear_hmm_seeds_share_their_common_starts_through_the_memo(monkeypatch):
+    """Seed s starts EM from k-means seeds s .. s + inits - 1 of each kind: with one memo, seeds
+    0, 1, 2 run each of the inits + 2 k-means seeds once per kind, and each gets the labels it
+    gets alone."""
+    ds = synthetic.switching_linear(num_trajectories=8, horizon=40, num_modes=2, seed=1, min_length=30)
+    alone = [warm_start.linear_hmm(ds, 2, seed=s, inits=2) for s in range(3)]
+    runs = []
+    em = warm_start._linear_hmm_em
+    monkeypatch.setattr(warm_start, "_linear_hmm_em", lambda *a: runs.append(1) or em(*a))
+    memo = {}
+    shared = [warm_start.linear_hmm(ds, 2, seed=s, inits=2, memo=memo) for s in range(3)]
+    assert len(runs) == len(memo) == 2 * (2 + 2)
+    for a, b in zip(alone, shared):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_piece_mixture_gives_each_piece_one_option():
     """The dwell's warm start: one label per `window`-step piece (the whole trajectory when
     window >= T); 0 on padding."""
@@ -316,9 +332,10 @@ def test_linear_hmm_with_one_option_is_one_linear_regression():
     first E-step on (its one transition row sums to 1; it summed to the stay probability 0.95)."""
     ds = synthetic.switching_linear(num_trajectories=6, horizon=30, num_modes=2, seed=0, min_length=20)
     mask, x, act = design = warm_start._design(ds)
-    coef, var = warm_start._weighted_regression(x[mask], act[mask], np.ones(int(mask.sum())), 1e-3,
-                                                warm_start._var_floor(act[mask]))
-    exact = warm_start._log_density(x[mask], act[mask], coef, var).sum()
+    xv, yv = x[mask], act[mask]  # the ridge regression's likelihood, written out
+    coef = np.linalg.solve(xv.T @ xv + 1e-3 * (len(xv) + 1.0) * np.eye(xv.shape[1]), xv.T @ yv)
+    var = ((yv - xv @ coef) ** 2).mean(0) + warm_start._var_floor(yv)
+    exact = -0.5 * (((yv - xv @ coef) ** 2 / var).sum() + len(xv) * np.log(2 * np.pi * var).sum())
     labels, ll = warm_start._linear_hmm_em(design, 1, np.zeros(mask.shape, np.int32), iters=1, ridge=1e-3,
                                            stay=0.95, tol=1e-5)
     assert (labels == 0).all()
@@ -332,7 +349,7 @@ def test_each_training_seed_warm_starts_from_its_own_labels(monkeypatch):
     ds = synthetic.switching_linear(num_trajectories=12, horizon=30, num_modes=2, seed=3, min_length=20)
     drawn = []
 
-    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None):
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None, memo=None):
         drawn.append(seed)
         return np.full(train_ds.mask.shape, seed % num_options, np.int32)
 
@@ -357,7 +374,7 @@ def test_auto_starts_each_restart_from_its_own_start(monkeypatch):
     ds = synthetic.hidden_stage(num_trajectories=12, horizon=30, num_modes=2, seed=1, min_length=10)
     kinds = [k for k in warm_start.AUTO_STARTS if k != "random"]
 
-    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None):  # a different labelling per start and seed
+    def labels_for(init, train_ds, num_options, seed=0, dwell=None, decision=None, memo=None):  # a different labelling per start and seed
         t = np.arange(train_ds.mask.shape[1])
         return np.broadcast_to(((t // (2 + kinds.index(init))) + seed) % num_options, train_ds.mask.shape).astype(np.int32)
 

@@ -163,9 +163,10 @@ def _start_labels(cfg: Config, train_ds: Demonstrations, seeds, say) -> tuple[li
     starts, made = list(warm_start.restart_starts(cfg.init, cfg.restarts)), {}
     for kind in dict.fromkeys(k for k in starts if k != "random"):
         try:
+            memo = {}  # one start's EMs, shared by the seeds
             for seed in seeds:
                 made[seed, kind] = warm_start.labels_for(kind, train_ds, cfg.num_options, seed, cfg.min_dwell,
-                                                          decision=cfg.decision_thresholds)
+                                                          decision=cfg.decision_thresholds, memo=memo)
         except ValueError as e:
             if cfg.init != "auto":
                 raise ValueError(f"init {kind}: {e}") from e

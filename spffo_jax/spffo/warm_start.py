@@ -127,10 +127,12 @@ def restart_starts(init: str, restarts: int) -> tuple[str, ...]:
 
 
 def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
-               dwell: float | None = None, decision: tuple[float, float] = DECISION_THRESHOLDS) -> np.ndarray | None:
+               dwell: float | None = None, decision: tuple[float, float] = DECISION_THRESHOLDS,
+               memo: dict | None = None) -> np.ndarray | None:
     """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
     `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one; `decision`
-    (Config.decision_thresholds) decision_points' (low, high)."""
+    (Config.decision_thresholds) decision_points' (low, high); `memo` linear_hmm's, to share
+    its EMs between the seeds of one fit."""
     if init not in INITS or init == "auto":
         raise ValueError(f"init: {init!r} is not one of {tuple(i for i in INITS if i != 'auto')} "
                          "(\"auto\" names one start per restart: restart_starts)")
@@ -140,7 +142,9 @@ def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
         return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10)
     if init == "decision_points":
         return decision_points(ds, num_options, seed, low=decision[0], high=decision[1])
-    return (residual_clusters if init == "residual_clusters" else linear_hmm)(ds, num_options, seed)
+    if init == "linear_hmm":
+        return linear_hmm(ds, num_options, seed, memo=memo)
+    return residual_clusters(ds, num_options, seed)
 
 
 def action_spread(ds: Demonstrations, neighbours: int = 30) -> np.ndarray:
@@ -260,10 +264,8 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
         resp = np.zeros((count.size, num_options))
         resp[piece, start] = 1.0  # a piece's steps share their window cluster
         for _ in range(iters):
-            piece_ll = np.zeros((count.size, num_options))
-            for j in range(num_options):  # M-step of option j's regression, then each piece's log-likelihood
-                coef, var = _weighted_regression(xv, yv, resp[piece, j], ridge, floor)
-                np.add.at(piece_ll[:, j], piece, _log_density(xv, yv, coef, var))
+            piece_ll = np.zeros((count.size, num_options))  # the M-step, then each piece's log-likelihood
+            np.add.at(piece_ll, piece, _regressions(xv, yv, resp[piece], ridge, floor)[2])
             log_joint = piece_ll + np.log(resp.mean(0) + 1e-9)
             ll = float(np.logaddexp.reduce(log_joint, axis=1).sum())
             new = np.exp(log_joint - log_joint.max(1, keepdims=True))
@@ -280,21 +282,29 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
 
 
 def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = LINEAR_HMM_INITS, iters: int = 60,
-               ridge: float = 1e-3, stay: float = 0.95, tol: float = 1e-5, window: int = 10) -> np.ndarray:
+               ridge: float = 1e-3, stay: float = 0.95, tol: float = 1e-5, window: int = 10,
+               memo: dict | None = None) -> np.ndarray:
     """int [N, T] labels in [0, num_options): the smoothed most likely option of each step
     under a switching linear regression fitted by EM, kept from the start of highest
     likelihood among `inits` k-means seeds (seed, seed + 1, ...) of each of two kinds of
     clusters: `residual_clusters` and `window_clusters`; 0 on padding. Two seeds of each were
     not enough at K = 5 with 13 demos (point mass: 0.60 and 0.78 of the mode, against 1.00
-    with four; results/recovery_labels.md)."""
+    with four; results/recovery_labels.md). `memo`, a dict kept over calls on the same demos
+    and settings, holds each EM by (kind, k-means seed): seeds s and s + 1 share inits - 1 of
+    their starts, so 5 seeds run 2 x 8 EMs instead of 2 x 20, with the same labels."""
     kinds = [residual_clusters]
     pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # window_clusters' points (valid steps first)
     if pieces >= num_options:  # too few pieces to cluster (a handful of short demos): the global residuals only
         kinds.append(lambda d, k, s: window_clusters(d, k, s, window))
-    starts = [f(ds, num_options, seed + i) for f in kinds for i in range(inits)]
-    design = _design(ds)
-    fits = [_linear_hmm_em(design, num_options, labels, iters, ridge, stay, tol) for labels in starts]
-    return max(fits, key=lambda f: f[1])[0]
+    memo = {} if memo is None else memo
+    design = None
+    for kind, f in enumerate(kinds):
+        for i in range(inits):
+            if (kind, seed + i) not in memo:
+                design = _design(ds) if design is None else design
+                memo[kind, seed + i] = _linear_hmm_em(design, num_options, f(ds, num_options, seed + i), iters, ridge,
+                                                      stay, tol)
+    return max((memo[kind, seed + i] for kind in range(len(kinds)) for i in range(inits)), key=lambda f: f[1])[0]
 
 
 def window_clusters(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10) -> np.ndarray:
@@ -321,11 +331,24 @@ def window_clusters(ds: Demonstrations, num_options: int, seed: int = 0, window:
 
 
 @jax.jit
-@functools.partial(jax.vmap, in_axes=(None, None, 0, 0))
 def _smooth(log_init, log_trans, log_emit, mask):
-    """The library's E-step with one [K, K] transition matrix for every step."""
-    return inference.forward_backward(log_init, jnp.broadcast_to(log_trans, log_emit.shape[:1] + log_trans.shape),
-                                      log_emit, mask)
+    """The library's E-step with one [K, K] transition matrix for every step of every demo:
+    (gamma [N, T, K], expected transition counts [K, K], log-likelihood), the counts summed
+    where they are made, so that the [N, T, K, K] pairwise posteriors never reach the host."""
+    def one(emit, valid):
+        return inference.forward_backward(log_init, jnp.broadcast_to(log_trans, emit.shape[:1] + log_trans.shape),
+                                          emit, valid)
+
+    post = jax.vmap(one)(log_emit, mask)
+    return jnp.exp(post.log_gamma), jnp.exp(post.log_xi).sum((0, 1)), post.log_likelihood.sum()
+
+
+def _on_host(*arrays):
+    """The arrays (float64 as float32) on the CPU backend, where `_smooth` then runs: the EM is a
+    host loop of small E-steps, and on a GPU each pays a kernel launch per scan step."""
+    cpu = jax.devices("cpu")[0]
+    return [jax.device_put(np.asarray(a, np.float32 if np.asarray(a).dtype == np.float64 else None), cpu)
+            for a in arrays]
 
 
 def _design(ds):
@@ -351,16 +374,18 @@ def _var_floor(yv):
     return 1e-6 * max(float(yv.var(0).max()), 1e-12)
 
 
-def _weighted_regression(xv, yv, w, ridge, floor):
-    """(coef, var): weighted ridge least squares of yv on xv, and the weighted residual variance."""
-    gram = (xv * w[:, None]).T @ xv + ridge * (w.sum() + 1.0) * np.eye(xv.shape[-1])
-    coef = np.linalg.solve(gram, (xv * w[:, None]).T @ yv)
-    return coef, (w[:, None] * (yv - xv @ coef) ** 2).sum(0) / max(w.sum(), 1e-9) + floor
-
-
-def _log_density(x, y, coef, var):
-    """log N(y; x coef, diag var), summed over action dimensions."""
-    return -0.5 * ((y - x @ coef) ** 2 / var + np.log(2 * np.pi * var)).sum(-1)
+def _regressions(xv, yv, gamma, ridge, floor):
+    """(coef [K, D, A], var [K, A], log-density [n, K]): option j's weighted ridge least squares
+    of yv on xv with weights gamma[:, j], its weighted residual variance, and log N(y; x coef,
+    diag var) of every step under it. Every option's moments come from one matrix product (a
+    loop over the options, K products of their own, spent most of the EM's time)."""
+    (n, d), k = xv.shape, gamma.shape[1]
+    moments = ((xv.T[None] * gamma.T[:, None, :]).reshape(k * d, n) @ np.concatenate([xv, yv], 1)).reshape(k, d, -1)
+    total = gamma.sum(0)
+    coef = np.linalg.solve(moments[..., :d] + (ridge * (total + 1.0))[:, None, None] * np.eye(d), moments[..., d:])
+    sq = (yv[:, None, :] - (xv @ coef.transpose(1, 0, 2).reshape(d, -1)).reshape(n, k, -1)) ** 2  # [n, K, A]
+    var = np.einsum("nk,nka->ka", gamma, sq) / np.maximum(total, 1e-9)[:, None] + floor
+    return coef, var, -0.5 * (sq / var + np.log(2 * np.pi * var)).sum(-1)
 
 
 def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
@@ -375,17 +400,12 @@ def _linear_hmm_em(design, k, labels, iters, ridge, stay, tol):
     first = np.full(k, 1.0 / k)
     best_ll, ll = -np.inf, -np.inf
     for _ in range(iters):
-        log_emit = np.empty(mask.shape + (k,))
-        for j in range(k):  # M-step of option j's regression
-            coef, var = _weighted_regression(xv, yv, gamma[:, j], ridge, floor)
-            log_emit[..., j] = _log_density(x, act, coef, var)
-        post = _smooth(jnp.log(jnp.asarray(first, jnp.float32)), jnp.log(jnp.asarray(trans, jnp.float32)),
-                       jnp.asarray(np.where(mask[..., None], log_emit, 0.0), jnp.float32), jnp.asarray(mask))
-        g = np.exp(np.asarray(post.log_gamma, np.float64))
-        gamma = g[mask]
-        counts = np.exp(np.asarray(post.log_xi, np.float64)).sum((0, 1)) + 1e-3
+        log_emit = np.zeros(mask.shape + (k,))
+        log_emit[mask] = _regressions(xv, yv, gamma, ridge, floor)[2]  # the M-step, and the E-step's emissions
+        g, counts, ll = (np.asarray(v, np.float64) for v in _smooth(*_on_host(np.log(first), np.log(trans),
+                                                                               log_emit, mask)))
+        gamma, counts, ll = g[mask], counts + 1e-3, float(ll)
         trans, first = counts / counts.sum(1, keepdims=True), (g[:, 0].sum(0) + 1e-3) / (g[:, 0].sum() + 1e-3 * k)
-        ll = float(np.asarray(post.log_likelihood).sum())
         if ll - best_ll < tol * abs(ll):
             break
         best_ll = ll
