@@ -51,18 +51,23 @@ gpu_pack_runs() {
     echo "runs.tar.gz: $(du -h "$out/runs.tar.gz" | cut -f1), over 15 MiB: left out (rows.tar.gz has the rows)"
     rm "$out/runs.tar.gz"
   fi
-  # Runs the call's limit cut (no summary.json): their checkpoints and metrics in OUT/resume.tar.gz,
-  # so that a later call on another machine continues them (carry the unpacked runs/<task>): on
-  # 2026-12-24 SPFFO's ant runs, cut twice, lost 890 s when the machine went back.
-  local cut
-  cut=$(find runs -name config.json -printf '%h\n' 2> /dev/null | while read -r d; do
-    [ -f "$d/summary.json" ] || echo "$d"; done)
-  if [ -n "$cut" ]; then
-    # shellcheck disable=SC2086  # one run directory per line
-    tar czf "$out/resume.tar.gz" $cut 2> /dev/null
-    if [ "$(stat -c %s "$out/resume.tar.gz")" -gt $((15 << 20)) ]; then
-      echo "resume.tar.gz: $(du -h "$out/resume.tar.gz" | cut -f1), over 15 MiB: left out"
-      rm "$out/resume.tar.gz"
+  # Runs the call's limit cut (no summary.json): each in OUT/resume-<task>-<method>-<run>.tar.gz
+  # with its files and its latest complete checkpoint alone (orbax keeps two), so that a later
+  # call on another machine continues it (carry the unpacked run directory). On 2026-12-24 three
+  # cut SPFFO runs on ant, both checkpoints each, packed to 55 MB in one file and did not come back.
+  local d step name
+  find runs -name config.json -printf '%h\n' 2> /dev/null | while read -r d; do
+    [ -f "$d/summary.json" ] && continue
+    step=$(find "$d/checkpoints" -mindepth 1 -maxdepth 1 -type d -regex '.*/[0-9]+' -printf '%f\n' 2> /dev/null |
+      sort -n | tail -1)
+    name=resume-$(echo "${d#runs/}" | tr '/' '-').tar.gz
+    # shellcheck disable=SC2046  # one file per line, no spaces in run paths
+    tar czf "$out/$name" $(find "$d" -maxdepth 1 -type f) ${step:+"$d/checkpoints/$step"} 2> /dev/null
+    if [ "$(stat -c %s "$out/$name")" -gt $((15 << 20)) ]; then
+      echo "$name: $(du -h "$out/$name" | cut -f1), over 15 MiB: left out"
+      rm "$out/$name"
     fi
-  fi
+  done
+  # The logs are in rows.tar.gz: as files of their own they would count against the 8 that return.
+  rm -rf "$out/logs"
 }
