@@ -107,10 +107,11 @@ def spec_fit(**fields) -> spffo.Config:
     return spffo.Config(**{**SPEC["settings"], **fields})
 
 
-def fit_config(k: int, restarts=None, max_epochs=None, init=None) -> spffo.Config:
-    """The fit of an instance: the spec's fit with K options, the CLI's overrides on top."""
+def fit_config(k: int, restarts=None, max_epochs=None, init=None, fields=None) -> spffo.Config:
+    """The fit of an instance: the spec's fit with K options, the CLI's overrides on top (`fields`:
+    --config's Config fields, then --restarts, --max-epochs and --init)."""
     given = {"restarts": restarts, "max_epochs": max_epochs, "init": init}
-    return spec_fit(num_options=k, **{f: v for f, v in given.items() if v is not None})
+    return spec_fit(**{**(fields or {}), "num_options": k, **{f: v for f, v in given.items() if v is not None}})
 
 
 def fit_settings(cfg) -> dict:
@@ -143,9 +144,9 @@ def fit_key(settings: dict) -> str:
     return json.dumps(store.canonical({k: v for k, v in settings.items() if k not in ("num_options", "N", "T")}))
 
 
-def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None) -> dict:
+def run_instance(family, k, n, t, seed, restarts=None, max_epochs=None, init=None, fields=None) -> dict:
     ds = instance(family, k, n, t, seed)
-    cfg = fit_config(k, restarts, max_epochs, init)
+    cfg = fit_config(k, restarts, max_epochs, init, fields)
     t0 = time.time()
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     wall = time.time() - t0
@@ -291,6 +292,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-epochs", type=int, default=None, help="override Config.max_epochs (default: the default)")
     p.add_argument("--init", choices=warm_start.INITS, default=None,
                    help="override Config.init (default: the default); the table shows one init's rows")
+    p.add_argument("--config", default="{}", metavar="JSON",
+                   help="Config fields on top of the default fit, e.g. '{\"init\": \"auto\", \"min_std\": 0.3}' "
+                        "(a candidate default): its rows are another fit, counted against the goal apart from the table")
     p.add_argument("--runs-file", default=None, help="default OUT/recovery_runs.jsonl")
     p.add_argument("--shard", default="0/1", metavar="I/N",
                    help="run every N-th instance from the I-th: N processes share a machine (and one runs file)")
@@ -308,6 +312,7 @@ def main(argv=None) -> int:
         assert 0 <= shard < num_shards
     except (ValueError, AssertionError):
         p.error(f"--shard must be I/N with 0 <= I < N; got {opts.shard!r}")
+    fields = _config_fields(p, opts.config)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     if opts.labels:
@@ -320,7 +325,7 @@ def main(argv=None) -> int:
     # Instance seeds outermost: a run cut short has covered every cell a few times, not some cells fully.
     todo = [(f, k, n, t, s) for s in range(grid["instances"]) for f in opts.families for k in grid["K"]
             for n in grid["N"] for t in grid["T"]]
-    config = (fit_key(fit_settings(fit_config(2, opts.restarts, opts.max_epochs, opts.init))),)  # K is the cell's
+    config = (fit_key(fit_settings(fit_config(2, opts.restarts, opts.max_epochs, opts.init, fields))),)  # K: the cell's
     t0 = time.time()
     if opts.table_only:
         queue = []
@@ -330,7 +335,7 @@ def main(argv=None) -> int:
         queue = deadline_queue(todo, done, config, [flat(r) for r in rows], opts, num_shards, t0)
     for i, (f, k, n, t, s) in queue:
         start = time.time()
-        row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init)
+        row = run_instance(f, k, n, t, s, opts.restarts, opts.max_epochs, opts.init, fields)
         # The whole instance (generation, labelled fit, oracle, compiles) and how many processes
         # shared the machine, and how (experiments/gpu_recovery.sh): what a later call's estimate
         # needs, which wall_s (the fit) is not.
@@ -344,6 +349,22 @@ def main(argv=None) -> int:
             report(rows, out)
     report(store.read(runs_file) if num_shards > 1 else rows, out)
     return 0
+
+
+def _config_fields(p: argparse.ArgumentParser, text: str) -> dict:
+    """--config's fields, checked by building the fit they make (K = 2): a bad name or value is an
+    error before any instance runs."""
+    try:
+        fields = json.loads(text)
+        if not isinstance(fields, dict):
+            raise ValueError(f"need a JSON object of Config fields, got {type(fields).__name__}")
+        grid = {"num_options", "N", "T"} & set(fields)
+        if grid:
+            raise ValueError(f"{', '.join(sorted(grid))}: set by the grid, not by --config")
+        fit_config(2, fields=fields)
+    except (ValueError, TypeError) as e:
+        p.error(f"--config {text!r}: {e}")
+    return fields
 
 
 def report(rows: list[dict], out: Path) -> None:

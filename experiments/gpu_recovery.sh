@@ -16,13 +16,14 @@
 # compiles (what that saves on the GPU was not measured).
 # Only jax, flax, optax and numpy are needed: no wheels.
 # Usage (on the GPU machine):
-#   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID]
+#   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID [CONFIG]]
+# (CONFIG: bench_recovery's --config, Config fields of a candidate default fit, as JSON)
 # e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 560 5 full` in a 600-s device call: 5 of
 # the largest cell, K=5 N=256 T=1000, about 330 s each on one H200 through MPS (8 processes together
 # finished none in 550 s; with 14 the scheduler starts none of that cell and runs the smaller ones);
 # OUT being the folder that comes back, a call cut short still returns every instance it finished.
 set -u
-out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}
+out=${1:?out dir}; limit=${2:?seconds}; shards=${3:?shards}; grid=${4:-cpu}; config=${5:-"{}"}
 mkdir -p "$out/recovery"
 # shellcheck source=experiments/gpu_share.sh
 . "$(dirname "$0")/gpu_share.sh"
@@ -33,7 +34,7 @@ nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv -l 20 > "$out/re
 smi=$!
 pids=()
 for ((i = 0; i < shards; i++)); do
-  timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" \
+  timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --config "$config" \
     --shard "$i/$shards" --deadline $((limit - 15)) --claims "$out/recovery/claims.$$" > "$out/recovery/shard$i.log" 2>&1 &
   pids+=($!)
 done

@@ -1,6 +1,8 @@
 """The recovery benchmark's report: what its headline counts, and the figure drawn from the same rows."""
 
 
+import json
+
 import pytest
 
 from experiments import bench_recovery, recovery_schedule
@@ -132,3 +134,37 @@ def test_deadline_claims_share_the_instances_in_order_and_skip_what_cannot_finis
     assert got == [todo[1], todo[2], todo[4], None]
     assert recovery_schedule.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[0]  # time enough
     assert recovery_schedule.claim_next(todo, set(), config, tmp_path, 1000.0, cost) == todo[3]  # the rest taken
+
+
+@pytest.mark.parametrize("config, says", [('{"bogus": 1}', "bogus"), ('{"num_options": 3}', "set by the grid"),
+                                          ("[1]", "JSON object"), ('{"min_std": -1}', "min_std"), ("{init", "--config")])
+def test_a_bad_config_is_an_error_before_any_instance_runs(tmp_path, capsys, config, says):
+    with pytest.raises(SystemExit):
+        bench_recovery.main(["--out", str(tmp_path), "--grid", "smoke", "--config", config])
+    assert says in capsys.readouterr().err and not (tmp_path / "recovery_runs.jsonl").exists()
+
+
+def test_a_candidate_configs_instances_are_its_own_fit_counted_apart(tmp_path, monkeypatch):
+    """--config's fields reach the instance's fit and its stored settings; the table keeps the
+    default fit's rows, and the candidate is counted against the goal in its own line."""
+    from spffo_jax.reporting import store
+
+    candidate = {"init": "auto", "min_std": 0.3, "decision_thresholds": [0.3, 0.6]}
+    fitted = []
+
+    def run_instance(f, k, n, t, s, restarts, max_epochs, init, fields):
+        cfg = bench_recovery.fit_config(k, restarts, max_epochs, init, fields)
+        fitted.append(cfg)
+        return _store_rows([dict(ROWS[0], K=k, N=n, T=t, instance=s, recovery=0.95)], **fields)[0]
+
+    monkeypatch.setattr(bench_recovery, "run_instance", run_instance)
+    runs = tmp_path / "recovery_runs.jsonl"
+    for r in _store_rows(ROWS):
+        store.add(runs, r)
+    assert bench_recovery.main(["--out", str(tmp_path), "--grid", "smoke", "--families", "point_mass",
+                                "--config", json.dumps(candidate)]) == 0
+    assert [(c.init, c.min_std, tuple(c.decision_thresholds), c.num_options) for c in fitted] == [
+        ("auto", 0.3, (0.3, 0.6), 2)]
+    text = (tmp_path / "recovery.md").read_text()
+    assert "Measured: 3/4 (75%)" in text  # the default fit's rows alone
+    assert "- decision_thresholds [0.3, 0.6], init auto, min_std 0.3: 1 instances" in text.split("Other fits")[1]
