@@ -34,7 +34,6 @@ Actions with very different units need scaling by their user first.
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
