@@ -34,7 +34,6 @@ Actions with very different units need scaling by their user first.
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -288,9 +287,8 @@ def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int =
     likelihood among `inits` k-means seeds (seed, seed + 1, ...) of each of two kinds of
     clusters: `residual_clusters` and `window_clusters`; 0 on padding. Two seeds of each were
     not enough at K = 5 with 13 demos (point mass: 0.60 and 0.78 of the mode, against 1.00
-    with four; results/recovery_labels.md). `memo`, a dict kept over calls on the same demos
-    and settings, holds each EM by (kind, k-means seed): seeds s and s + 1 share inits - 1 of
-    their starts, so 5 seeds run 2 x 8 EMs instead of 2 x 20, with the same labels."""
+    with four; results/recovery_labels.md). `memo`, a dict kept over calls on the same demos and
+    settings, holds each EM by (kind, k-means seed): 5 seeds then run 2 x 8 EMs, not 2 x 20."""
     kinds = [residual_clusters]
     pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # window_clusters' points (valid steps first)
     if pieces >= num_options:  # too few pieces to cluster (a handful of short demos): the global residuals only
@@ -344,10 +342,10 @@ def _smooth(log_init, log_trans, log_emit, mask):
 
 def _on_host(*arrays):
     """The arrays (float64 as float32) on the CPU backend, where `_smooth` then runs: the EM is a
-    host loop of small E-steps, and on a GPU each pays a kernel launch per scan step."""
-    cpu = jax.devices("cpu")[0]
-    return [jax.device_put(np.asarray(a, np.float32 if np.asarray(a).dtype == np.float64 else None), cpu)
-            for a in arrays]
+    host loop of small E-steps, each a kernel launch per scan step on a GPU (ant's 15 x 1000 x 4:
+    14.9 ms on an H100, 5.3 ms on its host's CPU, results/timing.md)."""
+    return [jax.device_put(np.asarray(a, np.float32 if np.asarray(a).dtype == np.float64 else None),
+                           jax.devices("cpu")[0]) for a in arrays]
 
 
 def _design(ds):
