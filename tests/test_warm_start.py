@@ -510,3 +510,14 @@ def test_decision_weight_changes_the_selection_score_not_the_reported_likelihood
     # uniform weights give back the per-step log-likelihood: the weighed score is a reweighing
     uniform = plain._replace(weights=plain.mask / plain.mask.sum())
     np.testing.assert_allclose(float(objective.heldout_score(cfg, params, result.normalizer, uniform)), ll, rtol=1e-5)
+
+
+def test_piece_mixture_seeds_share_their_common_starts_through_the_memo():
+    """As linear_hmm's: seeds 0, 1, 2 with 2 k-means seeds each run 4 EMs, and each gets the
+    labels it gets alone."""
+    ds = synthetic.switching_linear(num_trajectories=8, horizon=40, num_modes=2, seed=1, min_length=30)
+    memo = {}
+    shared = [warm_start.piece_mixture(ds, 2, seed=s, inits=2, memo=memo) for s in range(3)]
+    assert sorted(memo) == [0, 1, 2, 3]
+    for s, labels in enumerate(shared):
+        np.testing.assert_array_equal(labels, warm_start.piece_mixture(ds, 2, seed=s, inits=2))

@@ -129,15 +129,15 @@ def labels_for(init: str, ds: Demonstrations, num_options: int, seed: int = 0,
                memo: dict | None = None) -> np.ndarray | None:
     """The warm start `init` (one of INITS) of `ds`: int [N, T] labels, or None for "random".
     `dwell` (Config.min_dwell) is piece_mixture's piece length, 10 steps without one; `decision`
-    (Config.decision_thresholds) decision_points' (low, high); `memo` linear_hmm's, to share
-    its EMs between the seeds of one fit."""
+    (Config.decision_thresholds) decision_points' (low, high); `memo` linear_hmm's or
+    piece_mixture's, to share their EMs between the seeds of one fit."""
     if init not in INITS or init == "auto":
         raise ValueError(f"init: {init!r} is not one of {tuple(i for i in INITS if i != 'auto')} "
                          "(\"auto\" names one start per restart: restart_starts)")
     if init == "random":
         return None
     if init == "piece_mixture":
-        return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10)
+        return piece_mixture(ds, num_options, seed, int(dwell) if dwell else 10, memo=memo)
     if init == "decision_points":
         return decision_points(ds, num_options, seed, low=decision[0], high=decision[1])
     if init == "linear_hmm":
@@ -240,7 +240,8 @@ def decision_runs(ds: Demonstrations, neighbours: int = 30, top: float = 0.99, l
 
 
 def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: int = 10,
-                  inits: int = LINEAR_HMM_INITS, iters: int = 100, ridge: float = 1e-3) -> np.ndarray:
+                  inits: int = LINEAR_HMM_INITS, iters: int = 100, ridge: float = 1e-3,
+                  memo: dict | None = None) -> np.ndarray:
     """int [N, T] labels: one option per `window`-step piece (the whole trajectory when window >= T),
     from a mixture of linear regressions over pieces, a_t ~ N(W_k [s_t, 1], diag var_k) for every
     step of a piece of option k, fitted by EM from `inits` k-means seeds of `window_clusters`
@@ -251,32 +252,39 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
     however sticky it is made (on the cue demos, its stay fixed at 0.999 in a prototype: 0.36 of
     the cue). Here a
     piece cannot switch, so the only way to explain more is to sort the pieces: on cue, whole
-    trials, 0.98 of the cue from window_clusters' 0.66 (results/README.md)."""
+    trials, 0.98 of the cue from window_clusters' 0.66 (results/README.md). `memo`: as linear_hmm's,
+    each EM by k-means seed."""
     mask, x, act = _design(ds)
     piece, count = _pieces(mask, window)
-    xv, yv = x[mask], act[mask]
-    floor = _var_floor(yv)
-    best, best_ll = None, -np.inf
+    memo = {} if memo is None else memo
     for i in range(inits):
-        start = window_clusters(ds, num_options, seed + i, window)[mask]
-        resp = np.zeros((count.size, num_options))
-        resp[piece, start] = 1.0  # a piece's steps share their window cluster
-        for _ in range(iters):
-            piece_ll = np.zeros((count.size, num_options))  # the M-step, then each piece's log-likelihood
-            np.add.at(piece_ll, piece, _regressions(xv, yv, resp[piece], ridge, floor)[2])
-            log_joint = piece_ll + np.log(resp.mean(0) + 1e-9)
-            ll = float(np.logaddexp.reduce(log_joint, axis=1).sum())
-            new = np.exp(log_joint - log_joint.max(1, keepdims=True))
-            new /= new.sum(1, keepdims=True)
-            converged = np.abs(new - resp).max() < 1e-6
-            resp = new
-            if converged:
-                break
-        if ll > best_ll:
-            best, best_ll = resp.argmax(1), ll
+        if seed + i not in memo:
+            memo[seed + i] = _piece_mixture_em(ds, x[mask], act[mask], piece, count, num_options, seed + i, window,
+                                               iters, ridge)
+    best = max((memo[seed + i] for i in range(inits)), key=lambda f: f[1])[0]
     out = np.zeros(mask.shape, np.int32)
     out[mask] = best[piece]
     return out
+
+
+def _piece_mixture_em(ds, xv, yv, piece, count, num_options, seed, window, iters, ridge):
+    """(option of each piece, log-likelihood) of piece_mixture's EM from one k-means seed."""
+    floor = _var_floor(yv)
+    start = window_clusters(ds, num_options, seed, window)[np.asarray(ds.mask, bool)]
+    resp = np.zeros((count.size, num_options))
+    resp[piece, start] = 1.0  # a piece's steps share their window cluster
+    for _ in range(iters):
+        piece_ll = np.zeros((count.size, num_options))  # the M-step, then each piece's log-likelihood
+        np.add.at(piece_ll, piece, _regressions(xv, yv, resp[piece], ridge, floor)[2])
+        log_joint = piece_ll + np.log(resp.mean(0) + 1e-9)
+        ll = float(np.logaddexp.reduce(log_joint, axis=1).sum())
+        new = np.exp(log_joint - log_joint.max(1, keepdims=True))
+        new /= new.sum(1, keepdims=True)
+        converged = np.abs(new - resp).max() < 1e-6
+        resp = new
+        if converged:
+            break
+    return resp.argmax(1), ll
 
 
 def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int = LINEAR_HMM_INITS, iters: int = 60,
