@@ -178,12 +178,13 @@ def returns(results: Path) -> tuple:
         got = {m: c for m, c in col.items() if mean(c) is not None}
         if got:
             lead = max(got, key=lambda m: mean(got[m]))
-            sizes = sorted({_size(c) or spec for c in got.values()}, key=lambda s: -int(s.split(" x ")[1]))
-            parts.append(f"{task}{only} {len(got)} cells of {' / '.join(sizes)}: {lead} first, {got[lead]}")
+            other = [_size(c) for c in got.values() if _size(c) not in (None, spec)]
+            apart = ", ".join(f"{other.count(z)} at {z}" for z in sorted(set(other)))  # cells off the spec's size
+            parts.append(f"{task}{only} {len(got)}{f' ({apart})' if apart else ''}: {lead} {got[lead]}")
             spffo += [m for m in got if m.startswith(DEFAULT)]
         elif col and all(c == "not rerun" for c in col.values()):
             parts.append(f"{task} not rerun")
-    return (f"return, Table 2 (spec: {seeds} seeds x {episodes} episodes)",
+    return (f"Table 2 return: cells per task, the best (spec: {seeds} seeds x {episodes} episodes)",
             "; ".join(parts + ([] if spffo else [f"no {DEFAULT} cell"])), _files("table2.md"))
 
 
