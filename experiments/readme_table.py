@@ -131,12 +131,13 @@ def _setting(path: Path, row: str, name: str) -> str:
 
 
 # --------------------------------------------------------------------------------- the rows
-def _store_row(results: Path, method: str, task: str, run: str) -> dict:
-    """The run store's row of `run` (table2_runs.jsonl, read through spffo_jax.reporting.store)."""
+def _store_row(results: Path, method: str, task: str, run: str, episodes: int) -> dict:
+    """The run store's row of `run` with `episodes` per seed (table2_runs.jsonl, read through
+    spffo_jax.reporting.store): a run directory rerun with other settings holds two rows."""
     from spffo_jax.reporting import store
 
     (row,) = [r for r in store.read(results / "table2_runs.jsonl")
-              if (r["method"], r["task"], r.get("run")) == (method, task, run)]
+              if (r["method"], r["task"], r.get("run"), r["episodes"]) == (method, task, run, episodes)]
     return row
 
 
@@ -149,8 +150,11 @@ def biped_walk(results: Path) -> tuple:
 
     t = table(results / "biped.md", columns=("fall-free", "speed / expert"))
     rows = [dict(zip(t.header, r)) for r in t.rows if r[0] == DEFAULT]
-    r = max(rows, key=lambda row: int(row["seeds x episodes (return; gait)"].split(" x ")[0]))
-    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"))
+    def size_of(row):  # (seeds, episodes) of its return
+        return tuple(int(x) for x in row["seeds x episodes (return; gait)"].split(";")[0].split(" x "))
+
+    r = max(rows, key=size_of)
+    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"), size_of(r)[1])
     gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
     size = r["seeds x episodes (return; gait)"].split(";")[0]
