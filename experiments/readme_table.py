@@ -150,14 +150,15 @@ def biped_walk(results: Path) -> tuple:
 
     t = table(results / "biped.md", columns=("fall-free", "speed / expert"))
     rows = [dict(zip(t.header, r)) for r in t.rows if r[0] == DEFAULT]
-    def size_of(row):  # (seeds, episodes) of its return
-        return tuple(int(x) for x in row["seeds x episodes (return; gait)"].split(";")[0].split(" x "))
 
-    r = max(rows, key=size_of)
-    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"), size_of(r)[1])
+    def size_of(row):  # "5 x 64", the seeds x episodes of its return
+        return row["seeds x episodes (return; gait)"].split(";")[0]
+
+    r = max(rows, key=lambda row: tuple(int(x) for x in size_of(row).split(" x ")))  # most seeds, then episodes
+    size = size_of(r)
+    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"), int(size.split(" x ")[1]))
     gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
-    size = r["seeds x episodes (return; gait)"].split(";")[0]
     defaults = cells.defaults("spffo", "biped")
     diff = store.differences({**defaults, **stored["settings"]}, {**defaults, **cells.TABLE2["settings"]})
     how = render.describe(diff) if diff else ""

@@ -256,11 +256,10 @@ def piece_mixture(ds: Demonstrations, num_options: int, seed: int = 0, window: i
     each EM by k-means seed."""
     mask, x, act = _design(ds)
     piece, count = _pieces(mask, window)
-    memo = {} if memo is None else memo
+    xv, yv, memo = x[mask], act[mask], {} if memo is None else memo
     for i in range(inits):
         if seed + i not in memo:
-            memo[seed + i] = _piece_mixture_em(ds, x[mask], act[mask], piece, count, num_options, seed + i, window,
-                                               iters, ridge)
+            memo[seed + i] = _piece_mixture_em(ds, xv, yv, piece, count, num_options, seed + i, window, iters, ridge)
     best = max((memo[seed + i] for i in range(inits)), key=lambda f: f[1])[0]
     out = np.zeros(mask.shape, np.int32)
     out[mask] = best[piece]
@@ -301,12 +300,10 @@ def linear_hmm(ds: Demonstrations, num_options: int, seed: int = 0, inits: int =
     pieces = int(np.ceil(np.asarray(ds.mask).sum(1) / window).sum())  # window_clusters' points (valid steps first)
     if pieces >= num_options:  # too few pieces to cluster (a handful of short demos): the global residuals only
         kinds.append(lambda d, k, s: window_clusters(d, k, s, window))
-    memo = {} if memo is None else memo
-    design = None
+    memo, design = {} if memo is None else memo, _design(ds)
     for kind, f in enumerate(kinds):
         for i in range(inits):
             if (kind, seed + i) not in memo:
-                design = _design(ds) if design is None else design
                 memo[kind, seed + i] = _linear_hmm_em(design, num_options, f(ds, num_options, seed + i), iters, ridge,
                                                       stay, tol)
     return max((memo[kind, seed + i] for kind in range(len(kinds)) for i in range(inits)), key=lambda f: f[1])[0]
