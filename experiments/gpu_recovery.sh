@@ -17,7 +17,8 @@
 # Only jax, flax, optax and numpy are needed: no wheels.
 # Usage (on the GPU machine):
 #   bash experiments/gpu_recovery.sh OUT SECONDS SHARDS [GRID [CONFIG]]
-# (CONFIG: bench_recovery's --config, Config fields of a candidate default fit, as JSON)
+# (CONFIG: bench_recovery's --config, Config fields of a candidate default fit, as JSON;
+# FAMILIES="a b" in the environment: only those families, so that two machines can share a grid)
 # e.g. `PYTHONPATH=$PWD bash experiments/gpu_recovery.sh $OUT 560 5 full` in a 600-s device call: 5 of
 # the largest cell, K=5 N=256 T=1000, about 330 s each on one H200 through MPS (8 processes together
 # finished none in 550 s; with 14 the scheduler starts none of that cell and runs the smaller ones);
@@ -34,7 +35,7 @@ nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv -l 20 > "$out/re
 smi=$!
 pids=()
 for ((i = 0; i < shards; i++)); do
-  timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --config "$config" \
+  timeout "$limit" python3 experiments/bench_recovery.py --out "$out/recovery" --grid "$grid" --config "$config" ${FAMILIES:+--families $FAMILIES} \
     --shard "$i/$shards" --deadline $((limit - 15)) --claims "$out/recovery/claims.$$" > "$out/recovery/shard$i.log" 2>&1 &
   pids+=($!)
 done

@@ -113,6 +113,12 @@ def test_bad_inputs_exit_2_and_write_nothing(demos, tmp_path, capsys):
         assert says in capsys.readouterr().err
     assert main("--task", TASK, "--data", str(demos), "--baseline-config", '{"nope": 1}') == 2
     assert "nope: not a field of SPFFO's Config" in capsys.readouterr().err
+    (tmp_path / "fields.json").write_text('{"nope": 1}')  # @FILE: the same fields, read from a file
+    assert main("--task", TASK, "--data", str(demos), "--baseline-config", f"@{tmp_path / 'fields.json'}") == 2
+    assert "nope: not a field of SPFFO's Config" in capsys.readouterr().err
+    (tmp_path / "fields.json").unlink()  # the test's own file: what is left below is what the runs wrote
+    assert main("--task", TASK, "--data", str(demos), "--baseline-config", f"@{tmp_path / 'no.json'}") == 2
+    assert "no.json: No such file" in capsys.readouterr().err
     assert main("--task", TASK, "--data", str(demos), "--train-window", "-1") == 2
     assert "--train-window must be" in capsys.readouterr().err
     assert main("--task", TASK, "--method", "dvl", "--data", str(demos), "--train-window", "50") == 2

@@ -53,7 +53,8 @@ class Args:
     episode_length: int | None = cli.arg(help="evaluation horizon, steps >= 1 (default: the dataset's)")
     gait_episodes: int | None = cli.arg(help="biped: episodes per seed of the gait report (default 16 on CPU, "
                                              "64 on GPU; 0 skips it)")
-    baseline_config: str | None = cli.arg(help="JSON of Config fields of the method, e.g. '{\"num_envs\": 64}'",
+    baseline_config: str | None = cli.arg(help="JSON of Config fields of the method, e.g. '{\"num_envs\": 64}', "
+                                               "or @FILE holding it",
                                           metavar="JSON")
     hidden: tuple[int, ...] | None = cli.arg(help="SPFFO's MLP hidden sizes (default 64 64)", metavar="H")
     train_window: int | None = cli.arg(help=f"train on pieces of this many steps (default {BIPED_TRAIN_WINDOW} on "

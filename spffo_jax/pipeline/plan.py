@@ -115,8 +115,14 @@ def method_config(method: methods.Method, args: Args):
             if value:
                 raise UsageError(f"{flag} is SPFFO's; give {method.label}'s Config fields with --baseline-config")
     if args.baseline_config:
+        text = args.baseline_config
+        if text.startswith("@"):  # a file: JSON with quotes and spaces survives no shell or make layer
+            try:
+                text = Path(text[1:]).read_text()
+            except OSError as e:
+                raise UsageError(f"--baseline-config {args.baseline_config}: {e.strerror}") from None
         try:
-            extra = json.loads(args.baseline_config)
+            extra = json.loads(text)
         except json.JSONDecodeError as e:
             raise UsageError(f"--baseline-config is not JSON: {e}") from None
         if not isinstance(extra, dict):
