@@ -1,30 +1,39 @@
 #!/usr/bin/env bash
-# One device call's share of experiments/stages.py: one process per method, side by side on the
-# one GPU (tiny fits are latency-bound, so several share it well), each on every TASK at the
-# seeds 0-4, all appending to OUT/stages/stages_runs.jsonl. Each (task, method) is appended as
-# it finishes, so a call cut by the timeout keeps every finished row: append the returned lines
-# to results/stages_runs.jsonl and rebuild stages.md (`python experiments/stages.py --table-only`).
-# Usage (on the GPU machine, wheels installed; STAGES_ARGS: more flags of stages.py, e.g. cue's
-# --option-window 150, and each call's processes write under OUT/stages/<TAG>m<i>):
-#   [STAGES_ARGS=...] [TAG=...] bash experiments/gpu_stages.sh OUT SECONDS "TASK ..." METHOD ...
-# e.g. bash experiments/gpu_stages.sh $OUT 500 "patrol_signal patrol" SPFFO BC
-# Two calls side by side (patrol's pieces of 50 steps, cue's of 150) then share OUT:
-#   bash experiments/gpu_stages.sh $OUT 500 patrol PFFO & TAG=cue STAGES_ARGS="--option-window 150" \
-#     bash experiments/gpu_stages.sh $OUT 500 cue PFFO; wait
+# One device call of staged-task rows (experiments/stages.py): one process per spec
+# TASK:ROW[:SEEDS] on the one GPU (tiny fits are latency-bound, so several share it well: MPS and
+# one compilation cache, experiments/gpu_share.sh), each in OUT/stages/p<i>, its row written when
+# its fits and rollouts end; OUT/stages/stages_runs.jsonl gathers them. ROW is a row name of
+# stages.py (spaces allowed, no colon); SEEDS comma-separated (default: the table's 0-4);
+# STAGES_ARGS: more flags of stages.py for every process (e.g. --episodes 32).
+# A cell needs seeds 0-4, and rows of disjoint seeds of one cell combine, so a cell can be split
+# over processes: the processes of one task share its compiled programs through the cache.
+# Everything comes back as OUT/stages.tar.gz (rows, paths, logs: one returned file). Then, here:
+#   tar xzf stages.tar.gz -C /tmp && cat /tmp/stages/stages_runs.jsonl >> results/stages_runs.jsonl
+#   make stages ARGS=--table-only
+# A process the limit cuts loses its row (a row is written when its cell's fits end): give each
+# a few seeds rather than all five where the call is short.
+# Usage (on the GPU machine, wheels installed):
+#   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (robomimic, reference)" ...
 set -u
-out=${1:?out dir}; limit=${2:?seconds}; tasks=${3:?tasks}; shift 3
-extra=${STAGES_ARGS:-}; tag=${TAG:-}
-mkdir -p "$out/stages"
-export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+out=${1:?out dir}; limit=${2:?seconds}; shift 2
+[ $# -gt 0 ] || { echo "gpu_stages: no TASK:ROW[:SEEDS] given" >&2; exit 2; }
+mkdir -p "$out/stages/logs"
+# shellcheck source=experiments/gpu_share.sh
+. "$(dirname "$0")/gpu_share.sh"
+gpu_share_start
+echo "gpu_stages: $# processes, $SPFFO_GPU_SHARING, ${limit} s"
 start=$(date +%s)
 i=0
-for method in "$@"; do
+for spec in "$@"; do
+  IFS=: read -r task row seeds <<< "$spec"
+  # shellcheck disable=SC2086  # the seeds and STAGES_ARGS are lists of words
+  timeout "$limit" python3 experiments/stages.py --tasks "$task" --methods "$row" ${seeds:+--seeds ${seeds//,/ }} \
+    ${STAGES_ARGS:-} --out "$out/stages/p$i" > "$out/stages/logs/$i-$task.log" 2>&1 &
   i=$((i + 1))
-  # shellcheck disable=SC2086  # TASKS and STAGES_ARGS are lists
-  timeout "$limit" python3 experiments/stages.py --tasks $tasks --methods "$method" --seeds 0 1 2 3 4 \
-    --episodes 32 $extra --out "$out/stages/${tag}m$i" > "$out/stages/${tag}m$i.log" 2>&1 &
 done
 wait
+gpu_share_stop
 echo "wall $(( $(date +%s) - start )) s"
-cat "$out"/stages/*m*/stages_runs.jsonl > "$out/stages/stages_runs.jsonl" 2>/dev/null
-for ((j = 1; j <= i; j++)); do grep -v -i warn "$out/stages/${tag}m$j.log" | tail -4 | cut -c1-200; done
+cat "$out"/stages/p*/stages_runs.jsonl > "$out/stages/stages_runs.jsonl" 2> /dev/null
+for f in "$out"/stages/logs/*.log; do echo "== $f"; grep -E "success|rror" "$f" | tail -3 | cut -c1-300; done
+tar czf "$out/stages.tar.gz" -C "$out" stages && rm -rf "$out/stages"
