@@ -185,7 +185,7 @@ def main(argv=None) -> int:
     for family in [] if opts.table_only else opts.families:
         for data_seed in opts.data_seeds:
             want = store.canonical(fit_settings(family, data_seed, probe_config(opts.max_epochs)))
-            if any(r["task"] == family and store.canonical({**defaults("spffo", family), **r["settings"]}) == want and
+            if any(r["task"] == family and store.canonical(store.fill(r["settings"], defaults("spffo", family))) == want and
                    set(r["seeds"]) >= set(range(opts.members)) for r in rows):
                 continue  # this dataset's probe is stored with these settings: not again
             row = store.add(rows_path, probe(family, data_seed, opts.members, opts.max_epochs))

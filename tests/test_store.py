@@ -57,6 +57,21 @@ def test_a_default_given_explicitly_lands_in_the_same_cell_as_one_omitted():
     assert sel.values("r") == [1.0, 2.0, 3.0] and sel.complete
 
 
+def test_a_row_from_before_a_default_changed_keeps_the_former_default():
+    """A row omits a setting that did not exist when it ran; where that setting's default has
+    changed since (store.FORMER_DEFAULTS: init was "linear_hmm"), the row ran at the former value.
+    So it fills no cell of today's default, and does fill the cell that names the former value."""
+    today = {**DEFAULTS, "init": "auto"}
+    old = dict(_row(), settings={"max_epochs": 1000, "restarts": 4})  # stored before `init` existed
+    spec = {**SPEC, "rows": [{"row": "A", "method": "a"}, {"row": "A, former start", "method": "a",
+                                                        "settings": {"init": "linear_hmm"}}]}
+    cells = store.cells(spec, lambda method, task: today, data_of=lambda method, task: {"x.npz": "abc"})
+    sel = store.select_all([old], cells)
+    assert sel[("A", "x")].values("r") == [] and sel[("A, former start", "x")].values("r") == [0.0, 1.0, 2.0]
+    assert store.key(old, 0, today) == store.key(dict(old, settings={**today, "init": "linear_hmm"}), 0)
+    assert "init" not in store.fill({"restarts": 1}, {"restarts": 4})  # only the method's own settings
+
+
 def test_a_seed_measured_again_keeps_its_later_line_and_commit_is_not_keyed():
     first, again = _row(values=[1.0, 2.0, 3.0]), dict(_row(seeds=(0,), values=[9.0]), commit="def5678")
     sel = _sel([first, again])

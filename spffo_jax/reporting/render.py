@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from spffo_jax.reporting.store import DDOF, Cell, Selection, canonical, differences
+from spffo_jax.reporting.store import DDOF, Cell, Selection, canonical, differences, fill
 
 STD_NOTE = f"± is the population standard deviation over seeds (ddof {DDOF})"
 
@@ -89,7 +89,7 @@ def others(rows: list[dict], table_cells: list[Cell], label: Callable[[dict], st
 
 
 def _why(row: dict, near: list[Cell]) -> str:
-    filled = canonical({**near[0].defaults, **row["settings"]})
+    filled = canonical(fill(row["settings"], near[0].defaults))
     best = min(near, key=lambda c: (len(differences(filled, c.settings)), c.episodes != row.get("episodes")))
     diff = differences(filled, best.settings)
     parts = [", ".join(f"{k} {_short(v)} ({_short(best.settings.get(k))})" for k, v in diff.items())] if diff else []

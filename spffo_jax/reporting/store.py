@@ -188,9 +188,24 @@ def canonical(value):
     raise StoreError(f"{value!r} is not a setting JSON can hold")
 
 
+#: Settings whose default has changed, with the value they had before: a row stored before a
+#: setting existed omits it and ran as that value, not as today's default. SPFFO's start, std
+#: floor, pieces and restart score became init "auto", min_std 0.3, train_window "auto",
+#: decision thresholds (0.3, 0.6) and decision_weight 0.5 on 2026-12-25; every row that omits
+#: one of them ran before it existed, at the value below.
+FORMER_DEFAULTS = {"init": "linear_hmm", "min_std": None, "train_window": None, "decision_thresholds": [0.2, 0.45],
+                   "decision_weight": None}
+
+
+def fill(settings: dict, defaults: dict) -> dict:
+    """A row's `settings` with what it omits filled in: FORMER_DEFAULTS where the method has the
+    setting (the row predates it), else the method's `defaults`."""
+    return {**defaults, **{k: v for k, v in FORMER_DEFAULTS.items() if k in defaults}, **settings}
+
+
 def configuration(row: dict, defaults: dict | None = None) -> dict:
-    """What a row's result depends on besides its seed, the `defaults` filled in."""
-    return canonical({"method": row["method"], "task": row["task"], "settings": {**(defaults or {}), **row["settings"]},
+    """What a row's result depends on besides its seed, the `defaults` filled in (`fill`)."""
+    return canonical({"method": row["method"], "task": row["task"], "settings": fill(row["settings"], defaults or {}),
                       "data": row.get("data", {}), "episodes": row.get("episodes")})
 
 
@@ -316,7 +331,7 @@ def _matches(row: dict, cell: Cell) -> bool:
     """The row's configuration is the cell's; a dataset whose checksum is unknown (not recorded,
     or a file not here) matches none, not even another unknown one."""
     return row["method"] == cell.method and row["task"] == cell.task and None not in cell.data.values() and \
-        canonical({**cell.defaults, **row["settings"]}) == cell.settings and canonical(row.get("data", {})) == cell.data
+        canonical(fill(row["settings"], cell.defaults)) == cell.settings and canonical(row.get("data", {})) == cell.data
 
 
 def select(rows: list[dict], cell: Cell) -> Selection:
