@@ -22,10 +22,13 @@ def memory_window(ds: Demonstrations, quantile: float = 0.98,
     """Config.train_window = "auto": the pieces' length from the demos' own memory spans, the
     `quantile` of the steps from a demo's start or one decision (warm_start.decision_runs) to
     the next, or to the demo's end; None (whole demos) where no demo has a decision or the spans
-    reach 90% of the longest demo. `decision`: the runs' (low, high), Config.decision_thresholds.
+    reach 90% of the longest demo, or with fewer than two demos (decision_runs takes neighbours from
+    other demos). `decision`: the runs' (low, high), Config.decision_thresholds.
     On patrol, 50-step pieces let the next target leak at the hub and failed every episode; 150
     did not (results/README.md)."""
     mask = np.asarray(ds.mask, bool)
+    if (mask.sum(1) > 0).sum() < 2:
+        return None
     spans = []
     for n, runs in enumerate(warm_start.decision_runs(ds, low=decision[0], high=decision[1])[2]):
         ends = [0] + [int(r[-1]) for r in runs] + [int(mask[n].sum())]
