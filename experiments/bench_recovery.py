@@ -211,6 +211,14 @@ def others(rows: list[dict]) -> list[str]:
     return lines
 
 
+def starts(cfg) -> str:
+    """Where the fit's restarts start, in words."""
+    if cfg.init == "auto":
+        return f"restart r from the r-th of {', '.join(warm_start.AUTO_STARTS)} (linear_hmm with " \
+               f"{warm_start.LINEAR_HMM_INITS} k-means starts), the validation score choosing"
+    return f"init {cfg.init} for restart 0 (with {warm_start.LINEAR_HMM_INITS} k-means starts) and random for the others"
+
+
 def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()) -> None:
     """recovery.md from the instances of the table (flat rows) and the store rows no cell uses."""
     ok = [r for r in rows if r["oracle"] >= IDENTIFIABLE]
@@ -224,9 +232,8 @@ def write(rows: list[dict], path: Path, note: str = "", earlier: list[dict] = ()
           "| row | method | settings that differ from the method's defaults |", "|---|---|---|",
           f"| every (family, K, N, T) | SPFFO | num_options K (the generator's modes){', ' + split if split else ''} |", "",
           f"Every cell needs instances {render.span(SPEC['seeds'])} (the instance seed; N demos of T steps); "
-          f"every other setting is the default: {default.restarts} restarts per seed, init {default.init} for "
-          f"restart 0 (with {warm_start.LINEAR_HMM_INITS} k-means starts) and random for the others, label warm-up "
-          f"{default.label_warmup_steps} steps, at most {default.max_epochs} epochs.", "",
+          f"every other setting is the default: {default.restarts} restarts per seed, {starts(default)}, label "
+          f"warm-up {default.label_warmup_steps} steps, at most {default.max_epochs} epochs.", "",
           f"Written by `experiments/bench_recovery.py` from the rows of `recovery_runs.jsonl` of these settings "
           f"({len(rows)} instances; device {', '.join(sorted({r['device'] for r in rows}))}; commit "
           f"{', '.join(sorted({str(r['commit']) for r in rows}))}). "

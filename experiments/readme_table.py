@@ -35,6 +35,7 @@ LOCOMOTION = ("biped", "ant", "halfcheetah")
 STAGED = ("patrol", "cue", "patrol_signal")
 DEFAULT = "SPFFO"
 TUNED = "SPFFO (decision-point start, std floor)"
+LIBRARY = "SPFFO (library defaults)"  # experiments/stages.py: spffo.fit with Config() as it is
 GRU = "BC with memory (GRU, reference)"
 NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 
@@ -53,9 +54,13 @@ class Table(NamedTuple):
         raise KeyError(f"no row {first!r} in the table under {self.heading!r}")
 
     def column(self, name: str) -> dict:
-        """{first cell: cell of `name`} over the rows."""
+        """{first cell: cell of `name`} over the rows; of rows with one name the first, as `row`
+        (biped.md lists a method's Table 2 run first and its runs of other settings after it)."""
         i = self.header.index(name)
-        return {r[0]: r[i] for r in self.rows}
+        out = {}
+        for r in self.rows:
+            out.setdefault(r[0], r[i])
+        return out
 
 
 def _cells(line: str) -> list:
@@ -154,13 +159,18 @@ def biped_walk(results: Path) -> tuple:
     def size_of(row):  # "5 x 64", the seeds x episodes of its return
         return row["seeds x episodes (return; gait)"].split(";")[0]
 
-    r = max(rows, key=lambda row: tuple(int(x) for x in size_of(row).split(" x ")))  # most seeds, then episodes
+    defaults = cells.defaults("spffo", "biped")
+
+    def described(row):  # (its store row, the settings in which it differs from Table 2's SPFFO)
+        got = _store_row(results, "spffo", "biped", row["run"].strip("`"), int(size_of(row).split(" x ")[1]))
+        return got, store.differences(store.fill(got["settings"], defaults), {**defaults, **cells.TABLE2["settings"]})
+
+    # most seeds, then episodes, then the run at today's settings
+    r = max(rows, key=lambda row: (*(int(x) for x in size_of(row).split(" x ")), not described(row)[1]))
     size = size_of(r)
-    stored = _store_row(results, "spffo", "biped", r["run"].strip("`"), int(size.split(" x ")[1]))
+    stored, diff = described(r)
     gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
-    defaults = cells.defaults("spffo", "biped")
-    diff = store.differences({**defaults, **stored["settings"]}, {**defaults, **cells.TABLE2["settings"]})
     how = render.describe(diff) if diff else ""
     return (f"biped, SPFFO{f' at {how}' if how else ''} ({size.split(' x ')[0]} seeds x {gait['episodes_per_seed']} episodes)",
             f"fall-free {r['fall-free']}, speed / expert {r['speed / expert']}, Table 1 on "
@@ -218,7 +228,8 @@ def fidelity(results: Path) -> tuple:
         if not col:  # no cell on this task's current demos (rows on older demos do not count)
             continue
         lead = min(col, key=lambda m: mean(col[m]))
-        parts.append(f"{task} {lead} {mean(col[lead])}" + ("" if lead == DEFAULT else f", SPFFO {mean(col[DEFAULT])}"))
+        parts.append(f"{task} {lead} {mean(col[lead])}" + ("" if lead == DEFAULT else
+                                                            f", SPFFO {mean(col[DEFAULT])}" if DEFAULT in col else ""))
     return (f"closest to the demos: W1 of speed or gait phase ({seeds} seeds x {episodes} episodes)",
             "; ".join(parts), _files("table2.md"))
 
@@ -233,7 +244,15 @@ def staged(results: Path, method: str, label: str, others: tuple) -> tuple:
 
 
 def staged_default(results: Path) -> tuple:
-    return staged(results, DEFAULT, "SPFFO, default init", (("BC", "BC"),))
+    """SPFFO fitted as a user calls it (stages.py's library-default row), beside BC; until that
+    row has cells, what stands in for it (the one-seed probes) and where."""
+    t = table(results / "stages.md", columns=STAGED)
+    if LIBRARY in [r[0] for r in t.rows]:
+        return staged(results, LIBRARY, "SPFFO, library defaults", (("BC", "BC"),))
+    seeds, episodes = needs(results / "stages.md")
+    return (f"success %, patrol / cue / patrol_signal ({seeds} seeds x {episodes} episodes)",
+            f"SPFFO, library defaults: not run at {seeds} seeds yet (one-seed probes: `results/defaults_study.md`); "
+            f"BC: {' / '.join(str(mean(t.row('BC')[s])) for s in STAGED)}", _files("stages.md"))
 
 
 def staged_tuned(results: Path) -> tuple:
@@ -261,7 +280,8 @@ def recovery_benchmark(results: Path) -> tuple:
     got = [_fraction(r[column]) for r in rows]
     passed, total = sum(a for a, _ in got), sum(b for _, b in got)
     w = min(rows, key=lambda r: _share(r[column]))
-    return ("option recovery of the default fit on generated non-Markov problems",
+    grid = "; ".join(f"{x} {', '.join(sorted({r[x] for r in rows}, key=int))}" for x in ("N", "T"))  # what was run
+    return (f"option recovery of the default fit on generated non-Markov problems ({grid})",
             f"{column.split(' (')[0]} on {passed}/{total} identifiable instances ({round(100 * passed / total)}%"
             f"{f'; goal {goal.group(2)}' if goal else ''}); "
             f"worst cell {w['family']} K={w['K']} N={w['N']} T={w['T']}: {w[column]}",
@@ -282,8 +302,9 @@ def restarts(results: Path) -> tuple:
              for r in rows]
     seeds = d["recovery per seed"].split(", ")
     got = f"{seeds[0]} on all {len(seeds)} seeds" if len(set(seeds)) == 1 else d["recovery per seed"]
+    start = d["init"].split(" (")[0]  # the fit default_seeds.md ran: its own column, not today's default
     return (f"bad EM optima: {passed}, best held-out of R random starts kept",
-            f"R = {d['restarts']}: {', '.join(parts)}; default (warm start): {got}, {d['problem']} data seed "
+            f"R = {d['restarts']}: {', '.join(parts)}; {start} warm start: {got}, {d['problem']} data seed "
             f"{d['data seed']} only", _files("restarts.md", "default_seeds.md"))
 
 

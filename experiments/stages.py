@@ -44,6 +44,7 @@ from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from spffo_jax.pipeline import methods  # noqa: E402
 from spffo_jax.reporting import store  # noqa: E402
+from spffo_jax.spffo.warm_start import DECISION_THRESHOLDS  # noqa: E402
 
 from experiments import stages_report  # noqa: E402
 from experiments.stage_policy import Policy, evaluate  # noqa: E402,F401  (stages.Policy, stages.evaluate)
@@ -140,11 +141,20 @@ def registry(key: str) -> Callable[..., list[Policy]]:
     return fit
 
 
+#: SPFFO's rows of the harness (the learners' and the variants') keep the fit they were measured
+#: with: Config's defaults before 2026-12-25, when auto starts and pieces, the std floor and the
+#: decision-weighted score became the library's. SPFFO as a user calls it now is LIBRARY's row.
+HARNESS_SPFFO = {"init": "linear_hmm", "min_std": None, "decision_thresholds": DECISION_THRESHOLDS,
+                 "decision_weight": None}
+
+
 def learner_config(key: str, task: str, opts):
     """The Config of a learner's row: one option per stage, the run's epochs, patience, pieces
-    (--option-window) and nll_beta where its Config has the field."""
+    (--option-window) and nll_beta where its Config has the field; SPFFO's at HARNESS_SPFFO."""
     method = methods.get(key)
     fields = dict(max_epochs=opts.max_epochs, patience=opts.patience, train_window=opts.option_window, **SPLIT)
+    if method.module == "spffo_jax.spffo":
+        fields.update(HARNESS_SPFFO)
     if method.has_options:
         fields["num_options"] = num_stages(task)
     if _takes_nll_beta(method):
@@ -193,7 +203,7 @@ def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None
 
 def variant_config(task: str, opts, fields: dict):
     """SPFFO's Config as the learners' rows have it, one initialisation, `fields` on top."""
-    return methods.get("spffo").config(**{**dict(num_options=num_stages(task), max_epochs=opts.max_epochs,
+    return methods.get("spffo").config(**{**HARNESS_SPFFO, **dict(num_options=num_stages(task), max_epochs=opts.max_epochs,
                                                  patience=opts.patience, train_window=opts.option_window,
                                                  nll_beta=opts.nll_beta, restarts=1, **SPLIT), **fields})
 
@@ -307,8 +317,7 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
 #: Rows of SPFFO fitted as a user would call it, `spffo.fit(demos, Config(**fields))`: none of the
 #: table's settings (K, epochs, pieces, split: the library's defaults), the fields below on top.
 LIBRARY = "SPFFO (library defaults)"
-AUTO = "SPFFO (library defaults, auto starts and pieces, std floor)"
-LIBRARY_ROWS = {LIBRARY: {}, AUTO: {"init": "auto", "train_window": "auto", "min_std": FLOOR_STD}}
+LIBRARY_ROWS = {LIBRARY: {}}
 
 
 def library_spffo(name: str) -> Callable[..., list[Policy]]:

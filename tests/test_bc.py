@@ -16,7 +16,8 @@ def markov_ds():
 
 
 def test_spffo_with_one_option_has_exactly_the_bc_likelihood(markov_ds):
-    cfg = spffo.Config(restarts=1, num_options=1, hidden_sizes=(16,), min_usage=None)
+    # min_std None: the default std floor (0.3) is SPFFO's, BC's heads have none
+    cfg = spffo.Config(restarts=1, num_options=1, hidden_sizes=(16,), min_usage=None, min_std=None)
     state = spffo.init_state(cfg, markov_ds, jax.random.PRNGKey(0))
     model = bc.GaussianPolicy(markov_ds.act_dim, (16,))
     bc_params = model.init(jax.random.PRNGKey(1), jnp.zeros((1, markov_ds.obs_dim)))
@@ -34,7 +35,8 @@ def test_bc_learns_and_matches_spffo_k1(markov_ds):
     untrained = bc.fit(markov_ds, bc.Config(hidden_sizes=(32,), max_epochs=1, eval_every=1, learning_rate=1e-9))
     assert np.all(res.test_ll > untrained.test_ll[0] + 1.0)  # it learned, by a wide margin
     k1 = spffo.fit(markov_ds, spffo.Config(restarts=1, num_options=1, hidden_sizes=(32,), max_epochs=400, eval_every=20,
-                                           patience=None, learning_rate=3e-3, min_usage=None), seeds=[0, 1],
+                                           patience=None, learning_rate=3e-3, min_usage=None, min_std=None),
+                   seeds=[0, 1],
                    progress=False)
     assert abs(float(np.mean(res.test_ll)) - float(np.mean(k1.test_ll))) < 0.15
     params, _, policy = bc.make_policy(res)

@@ -149,7 +149,7 @@ def test_a_candidate_configs_instances_are_its_own_fit_counted_apart(tmp_path, m
     default fit's rows, and the candidate is counted against the goal in its own line."""
     from spffo_jax.reporting import store
 
-    candidate = {"init": "auto", "min_std": 0.3, "decision_thresholds": [0.3, 0.6]}
+    candidate = {"init": "linear_hmm", "min_std": 0.2, "decision_thresholds": [0.2, 0.5]}
     fitted = []
 
     def run_instance(f, k, n, t, s, restarts, max_epochs, init, fields):
@@ -164,7 +164,7 @@ def test_a_candidate_configs_instances_are_its_own_fit_counted_apart(tmp_path, m
     assert bench_recovery.main(["--out", str(tmp_path), "--grid", "smoke", "--families", "point_mass",
                                 "--config", json.dumps(candidate)]) == 0
     assert [(c.init, c.min_std, tuple(c.decision_thresholds), c.num_options) for c in fitted] == [
-        ("auto", 0.3, (0.3, 0.6), 2)]
+        ("linear_hmm", 0.2, (0.2, 0.5), 2)]
     text = (tmp_path / "recovery.md").read_text()
     assert "Measured: 3/4 (75%)" in text  # the default fit's rows alone
-    assert "- decision_thresholds [0.3, 0.6], init auto, min_std 0.3: 1 instances" in text.split("Other fits")[1]
+    assert "- decision_thresholds [0.2, 0.5], init linear_hmm, min_std 0.2: 1 instances" in text.split("Other fits")[1]

@@ -1,5 +1,6 @@
 """spffo.load_model: a run that `spffo train` wrote, read back, acts as the fit that wrote it."""
 
+import dataclasses
 import json
 
 import jax
@@ -48,7 +49,10 @@ def test_load_model_acts_as_the_fit(saved_run, where):
     run_dir, fitted, data = saved_run
     model = spffo.load_model(run_dir if where == "dir" else run_dir / "model.msgpack")
     assert model.seeds == fitted.seeds == (0, 1)
-    assert model.cfg == fitted.cfg and (model.obs_dim, model.act_dim) == (fitted.obs_dim, fitted.act_dim)
+    # train_window: the run's config.json keeps "auto" as asked, the fit names the pieces it cut
+    assert model.cfg.train_window == "auto" and fitted.cfg.train_window != "auto"
+    assert dataclasses.replace(model.cfg, train_window=None) == dataclasses.replace(fitted.cfg, train_window=None)
+    assert (model.obs_dim, model.act_dim) == (fitted.obs_dim, fitted.act_dim)
     np.testing.assert_array_equal(model.test_indices, fitted.test_indices)
     obs = np.asarray(spffo.Demonstrations.load(data).obs[0])
     for index in (0, 1):

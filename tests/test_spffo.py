@@ -601,6 +601,7 @@ def test_min_std_floors_every_head_and_the_e_steps_emissions(small_ds, small_cfg
     """Config.min_std raises the floor of pi_L's std for the whole model: the heads' log-std is
     at least log(min_std) everywhere, the means do not move, the E-step's emissions are the
     floored densities, and None keeps the model bit for bit."""
+    small_cfg = dataclasses.replace(small_cfg, min_std=None)  # the unfloored model (the default floors at 0.3)
     params, norm = jax.tree.map(lambda x: x[0], two_epoch_fit.params), two_epoch_fit.normalizer
     obs = jnp.asarray(small_ds.obs[:4])
     _, _, log_std = spffo.heads(small_cfg, small_ds.act_dim, params, norm, obs)

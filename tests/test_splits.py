@@ -58,7 +58,7 @@ def dwell_fit():
     switches more often than that), two restarts per seed."""
     ds = synthetic.switching_linear(num_trajectories=20, horizon=30, num_modes=2, seed=1, min_length=20)
     cfg = spffo.Config(num_options=2, hidden_sizes=(8,), batch_size=4, max_epochs=6, eval_every=2, patience=None,
-                       restarts=2, min_dwell=1000.0, init="random")
+                       restarts=2, min_dwell=1000.0, init="random", decision_weight=None)  # the dwell penalty alone
     return ds, cfg, spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
 
 

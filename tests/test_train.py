@@ -136,7 +136,7 @@ def test_init_reaches_the_config_and_a_bad_one_is_refused():
 
     args = train.parse_args(["--data", "d.npz", "--out", "o", "--init", "residual_clusters"])
     assert train.config_from_args(args).init == "residual_clusters"
-    assert train.config_from_args(train.parse_args(["--data", "d.npz", "--out", "o"])).init == "linear_hmm"
+    assert train.config_from_args(train.parse_args(["--data", "d.npz", "--out", "o"])).init == "auto"
     from spffo_jax import cli
 
     with pytest.raises(cli.UsageExit) as e:

@@ -130,13 +130,12 @@ def test_labels_for_names_the_bad_init():
         warm_start.labels_for("kmeans", ds, 2)
 
 
-def test_default_init_warm_starts_restart_zero_only():
-    """Config.init's labels start restart 0 of each seed and the other restarts start at random
-    (held out, the likelihood chooses); labels given to fit start every restart."""
+def test_one_start_warm_starts_restart_zero_only():
+    """A named Config.init's labels start restart 0 of each seed and the other restarts start at
+    random (held out, the likelihood chooses); labels given to fit start every restart."""
     ds = synthetic.hidden_stage(num_trajectories=12, horizon=30, num_modes=2, seed=1, min_length=10)
     cfg = spffo.Config(restarts=2, num_options=2, hidden_sizes=(8,), batch_size=4, max_epochs=2, eval_every=1,
-                       patience=None, label_warmup_steps=5)
-    assert spffo.Config().init == "linear_hmm"
+                       patience=None, label_warmup_steps=5, init="linear_hmm")
     auto = spffo.fit(ds, cfg, seeds=[0, 1], progress=False)
     rand = spffo.fit(ds, spffo.Config(**{**cfg.to_json(), "task_constraints": (), "init": "random"}),
                      seeds=[0, 1], progress=False)
@@ -425,6 +424,7 @@ def test_memory_window_is_the_span_a_choice_is_carried():
     track = np.broadcast_to(np.arange(50)[None, :, None] / 50, (4, 50, 1))
     agree = Demonstrations.create(track, 0.5 * track)  # every demo acts alike from each state: no decision
     assert pieces.memory_window(agree) is None
+    assert pieces.memory_window(ds.subset([0])) is None  # one demo: no neighbours, so no decision
 
 
 def test_auto_train_window_fits_on_pieces_of_the_memory_span_and_names_them():
@@ -500,7 +500,8 @@ def test_decision_weight_changes_the_selection_score_not_the_reported_likelihood
     result = spffo.fit(ds, cfg, seeds=[0], progress=False)
     split = splits.of(ds, cfg)
     plain = objective.make_batch(ds, split.validation)
-    weighed = plain._replace(weights=jax.numpy.asarray(pieces.decision_weights(ds.subset(split.validation), 0.5)))
+    weighed = plain._replace(weights=jax.numpy.asarray(pieces.decision_weights(ds.subset(split.validation), 0.5,
+                                                                                cfg.decision_thresholds)))
     params = jax.tree.map(lambda x: x[0], result.params)
     score = float(objective.heldout_score(cfg, params, result.normalizer, weighed))
     ll = float(objective.log_likelihood_per_step(cfg, params, result.normalizer, plain))

@@ -50,7 +50,8 @@ class Config:
     # each starting its chain afresh; None trains on whole trajectories. With few long demos (the
     # biped's 20 x 1000 steps) one batch of 64 is the whole training set and an epoch is one Adam
     # step; 100-step pieces make it three steps for the same work. Held-out scores use whole ones.
-    train_window: int | str | None = None  # or "auto": pieces.memory_window of the training demos
+    # "auto" (the default): pieces.memory_window of the training demos, None without decisions.
+    train_window: int | str | None = "auto"
     # E-step by associative scan (True) or sequential scan (False); None picks by backend, K and
     # T (inference.choose_smoother): parallel on accelerators for small K, where its O(log T)
     # depth wins (results/bench_inference_gpu.md), sequential on CPU and for large K, where the
@@ -68,8 +69,10 @@ class Config:
     # each restart its own start (warm_start.AUTO_STARTS: linear_hmm, decision_points,
     # piece_mixture, random), the validation score choosing, so that no task has to be told
     # which start suits it. Labels given to `fit(..., init_labels=...)` override it and start
-    # every restart.
-    init: str = "linear_hmm"
+    # every restart. "auto" is the default since 2026-12-25: with min_std, train_window="auto",
+    # decision_thresholds and decision_weight below it won 11 of 12 staged demo sets at one seed
+    # (results/defaults_study.md), and kept the recovery grid and the biped (results/README.md).
+    init: str = "auto"
     # Adam steps whose M-step weighs Q with the warm start's labels instead of the E-step's
     # posterior; EM refines from there. Without labels (init="random" and none given) it does
     # nothing. (Steps, not epochs: the step counter is what the train step sees.) Long enough
@@ -81,8 +84,9 @@ class Config:
     # in a decision while the spread stays above low S, and a run counts if it peaks above high S
     # (warm_start.decision_runs). They also set train_window="auto"'s memory spans. Noisier demos
     # raise the spread of ordinary steps towards S, so low thresholds then cut noise into decisions
-    # (results/defaults_study.md: patrol's labels on fresh draws).
-    decision_thresholds: tuple[float, float] = warm_start.DECISION_THRESHOLDS
+    # (results/defaults_study.md: patrol's labels on fresh draws), hence a default above the
+    # detector's own (warm_start.DECISION_THRESHOLDS, tuned on the shipped demos).
+    decision_thresholds: tuple[float, float] = (0.3, 0.6)
     # The M-step's pi_L term weighs each action dimension's log-density with its own
     # stop-gradient sigma^(2 nll_beta) (models.beta_weighted_log_prob). 0 is EM's Q. The E-step,
     # the held-out score and the reported likelihood stay exact whatever its value.
@@ -100,14 +104,17 @@ class Config:
     # options for phases (held-out 3.46 -> 4.78 per step); with the floor at 0.2-0.3 (the
     # demos' action std is 0.21-0.29) the next-target options score higher than the options
     # EM finds, and EM started there keeps them (results/README.md). The whole model uses it:
-    # E-step, M-step, held-out score and the stochastic policy.
-    min_std: float | None = None
+    # E-step, M-step, held-out score and the stochastic policy. The default 0.3 is three times
+    # the recovery families' action noise, which still separates their modes.
+    min_std: float | None = 0.3
     # The held-out score's share of weight on the validation demos' decision steps (the steps of
     # warm_start.decision_runs at decision_thresholds, found on those demos); the other valid steps
     # share the rest. None weighs every step the same (the log-likelihood per step). It changes
     # what early stopping and the restarts rank by, never the reported held-out or test
-    # log-likelihood (objective.heldout_score, pieces.decision_weights).
-    decision_weight: float | None = None
+    # log-likelihood (objective.heldout_score, pieces.decision_weights). Why 0.5 by default: on
+    # patrol's fresh draw the restart that carried the stage lost by the plain score to a random
+    # one that did not (results/README.md, 6h).
+    decision_weight: float | None = 0.5
 
     def __post_init__(self):
         if isinstance(self.decision_thresholds, list):  # from JSON
