@@ -204,8 +204,8 @@ def others(rows: list[dict]) -> list[str]:
         g = [r for r in rows if fit_key(r["settings"]) == key]
         fl = [flat(r) for r in g]
         ok = [r for r in fl if r["oracle"] >= IDENTIFIABLE]
-        diff = store.differences({k: v for k, v in g[0]["settings"].items() if k not in ("num_options", "N", "T")},
-                                 default)
+        filled = store.fill(g[0]["settings"], default)  # what the row omits: the value it ran at
+        diff = store.differences({k: v for k, v in filled.items() if k not in ("num_options", "N", "T")}, default)
         lines.append(f"- {render.describe(diff)}: {len(g)} instances ({render.provenance(g)}), "
                      f">= 0.9 on {sum(r['recovery'] >= 0.9 for r in ok)}/{len(ok)} identifiable")
     return lines
