@@ -156,10 +156,12 @@ def test_the_dwell_prior_reaches_the_config_and_a_bad_one_is_refused():
 
 
 def test_the_std_floor_reaches_the_config():
+    from spffo_jax import spffo
     from spffo_jax.training import train
 
     base = ["--data", "d.npz", "--out", "o"]
-    assert train.config_from_args(train.parse_args(base + ["--min-std", "0.3"])).min_std == 0.3
-    assert train.config_from_args(train.parse_args(base)).min_std is None
+    assert train.config_from_args(train.parse_args(base + ["--min-std", "0.2"])).min_std == 0.2
+    assert train.config_from_args(train.parse_args(base)).min_std == spffo.Config().min_std == 0.3  # the library's
+    assert train.config_from_args(train.parse_args(base + ["--no-std-floor"])).min_std is None
     with pytest.raises(ValueError, match="min_std=0.0"):
         train.config_from_args(train.parse_args(base + ["--min-std", "0"]))

@@ -108,7 +108,7 @@ def fit(
     chunk; `callback(epoch, summary)` after every chunk (loop.run). `init_labels` (int [N, T],
     options in [0, K) per step of `ds`, e.g. `warm_start.residual_clusters`) replace the E-step's
     posterior for the first `cfg.label_warmup_steps` Adam steps of every restart: a warm start
-    that EM refines. Without them, `cfg.init` (default "linear_hmm") warm-starts restart 0.
+    that EM refines. Without them, `cfg.init` chooses the starts (default "auto": each restart its own).
     """
     seeds = tuple(int(s) for s in (seeds if seeds is not None else (cfg.seed,)))
     say = log or (print if progress else (lambda _msg: None))

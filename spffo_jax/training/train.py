@@ -42,10 +42,12 @@ class Args:
     seeds: tuple[int, ...] = cli.arg((_DEFAULTS.seed,), help="training seeds, fitted at once (a vmap axis)")
     restarts: int = cli.arg(_DEFAULTS.restarts, help="initialisations per seed; each seed keeps the best-scored one "
                                                      "on the validation split")
-    init: str = cli.arg(_DEFAULTS.init, help="where restart 0 starts EM (the others start at random): "
-                                             "linear_hmm (a switching linear regression's options), "
+    init: str = cli.arg(_DEFAULTS.init, help="where EM starts: auto (restart r from linear_hmm, decision_points, "
+                                             "piece_mixture, random in turn, the validation score choosing), or "
+                                             "restart 0 from linear_hmm (a switching linear regression's options), "
                                              "residual_clusters, piece_mixture (one option per piece of "
-                                             "--min-dwell steps), or random (spffo_jax/spffo/warm_start.py)",
+                                             "--min-dwell steps), decision_points, and the others at random; or "
+                                             "random (spffo_jax/spffo/warm_start.py)",
                         choices=warm_start.INITS)
     max_epochs: int = cli.arg(_DEFAULTS.max_epochs, help="training epochs")
     hidden: tuple[int, ...] = cli.arg(_DEFAULTS.hidden_sizes, help="MLP hidden sizes", metavar="H")
@@ -63,8 +65,8 @@ class Args:
     no_usage_constraint: bool = cli.arg(False, help="switch the option-usage constraint off")
     min_dwell: float | None = cli.arg(help="dwell prior: the posterior's options last at least this many steps "
                                            "on average (a constraint; default none)", metavar="STEPS")
-    min_std: float | None = cli.arg(help="floor of every pi_L head's std, in action units (default none: e^-5)",
-                                    metavar="STD")
+    min_std: float = cli.arg(_DEFAULTS.min_std, help="floor of every pi_L head's std, in action units", metavar="STD")
+    no_std_floor: bool = cli.arg(False, help="no floor on the heads' std but their own e^-5")
     inference: str = cli.arg("auto", help="E-step: lax.scan, lax.associative_scan, or by backend",
                              choices=("auto", "sequential", "parallel"))
     resume: bool = cli.arg(False, help="continue from the checkpoints in --out (same settings)")
@@ -93,7 +95,7 @@ def config_from_args(args: Args) -> spffo.Config:
         test_fraction=args.test_fraction,
         min_usage=None if args.no_usage_constraint else args.min_usage,
         min_dwell=args.min_dwell,
-        min_std=args.min_std,
+        min_std=None if args.no_std_floor else args.min_std,
         parallel_inference={"auto": None, "sequential": False, "parallel": True}[args.inference],
     )
 
