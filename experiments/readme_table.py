@@ -166,9 +166,9 @@ def biped_walk(results: Path) -> tuple:
         return got, store.differences(store.fill(got["settings"], defaults), {**defaults, **cells.TABLE2["settings"]})
 
     # most seeds, then episodes, then the run at today's settings
-    r = max(rows, key=lambda row: (*(int(x) for x in size_of(row).split(" x ")), not described(row)[1]))
+    r, stored, diff = max(((row, *described(row)) for row in rows),
+                          key=lambda d: (*(int(x) for x in size_of(d[0]).split(" x ")), not d[2]))
     size = size_of(r)
-    stored, diff = described(r)
     gait = stored["extra"]["gait"]
     kept = gait["table1_within_fraction"]["per_seed"]
     how = render.describe(diff) if diff else ""
@@ -228,8 +228,8 @@ def fidelity(results: Path) -> tuple:
         if not col:  # no cell on this task's current demos (rows on older demos do not count)
             continue
         lead = min(col, key=lambda m: mean(col[m]))
-        parts.append(f"{task} {lead} {mean(col[lead])}" + ("" if lead == DEFAULT else
-                                                            f", SPFFO {mean(col[DEFAULT])}" if DEFAULT in col else ""))
+        parts.append(f"{task} {lead} {mean(col[lead])}" + ("" if lead == DEFAULT or DEFAULT not in col else
+                                                            f", SPFFO {mean(col[DEFAULT])}"))
     return (f"closest to the demos: W1 of speed or gait phase ({seeds} seeds x {episodes} episodes)",
             "; ".join(parts), _files("table2.md"))
 

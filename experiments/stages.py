@@ -44,7 +44,6 @@ from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from spffo_jax.pipeline import methods  # noqa: E402
 from spffo_jax.reporting import store  # noqa: E402
-from spffo_jax.spffo.warm_start import DECISION_THRESHOLDS  # noqa: E402
 
 from experiments import stages_report  # noqa: E402
 from experiments.stage_policy import Policy, evaluate  # noqa: E402,F401  (stages.Policy, stages.evaluate)
@@ -144,8 +143,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
 #: SPFFO's rows of the harness (the learners' and the variants') keep the fit they were measured
 #: with: Config's defaults before 2026-12-25, when auto starts and pieces, the std floor and the
 #: decision-weighted score became the library's. SPFFO as a user calls it now is LIBRARY's row.
-HARNESS_SPFFO = {"init": "linear_hmm", "min_std": None, "decision_thresholds": DECISION_THRESHOLDS,
-                 "decision_weight": None}
+HARNESS_SPFFO = {k: v for k, v in store.FORMER_DEFAULTS.items() if k != "train_window"}  # the harness sets its pieces
 
 
 def learner_config(key: str, task: str, opts):
