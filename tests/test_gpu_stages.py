@@ -1,4 +1,4 @@
-"""experiments/gpu_stages.sh: one process per TASK:ROW[:SEEDS] spec, whose rows come back in one
+"""experiments/gpu_stages.sh: one process per TASK:ROW[:SEEDS[:DATA]] spec, whose rows come back in one
 file. Run here with a stand-in for experiments/stages.py that records how it was called."""
 import json
 import shutil
@@ -14,7 +14,8 @@ a = sys.argv[1:]
 out = Path(a[a.index("--out") + 1]); out.mkdir(parents=True, exist_ok=True)
 rest = a[a.index("--seeds") + 1:] if "--seeds" in a else None
 seeds = None if rest is None else rest[:next(i for i, x in enumerate(rest) if x.startswith("--"))]
-row = {"task": a[a.index("--tasks") + 1], "method": a[a.index("--methods") + 1], "seeds": seeds, "argv": a}
+data = a[a.index("--data") + 1] if "--data" in a else None
+row = {"task": a[a.index("--tasks") + 1], "method": a[a.index("--methods") + 1], "seeds": seeds, "data": data, "argv": a}
 (out / "stages_runs.jsonl").open("a").write(json.dumps(row) + "\\n")
 print("success 100 %")
 """
@@ -30,17 +31,18 @@ def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
     (bin_dir / "python3").symlink_to(sys.executable)
     env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "MPS": "0", "STAGES_ARGS": "--episodes 4"}
     subprocess.run(["bash", "experiments/gpu_stages.sh", "out", "60", "patrol:SPFFO (library defaults):0,1",
-                    "cue:BC"], cwd=tmp_path, env=env, check=True, capture_output=True)
+                    "cue:BC", "cue:BC:3:data/demos/draws/s1"], cwd=tmp_path, env=env, check=True, capture_output=True)
     out = tmp_path / "out"
     assert [p.name for p in out.iterdir()] == ["stages.tar.gz"]  # one of the 8 files a call returns
     with tarfile.open(out / "stages.tar.gz") as tar:
         rows = [json.loads(line) for line in tar.extractfile("stages/stages_runs.jsonl").read().splitlines()]
         logs = [m.name for m in tar.getmembers() if m.name.startswith("stages/logs/")]
-    rows.sort(key=lambda r: r["task"])
-    assert [(r["task"], r["method"], r["seeds"]) for r in rows] == [
-        ("cue", "BC", None), ("patrol", "SPFFO (library defaults)", ["0", "1"])]  # no seeds: stages.py's own
+    rows.sort(key=lambda r: (r["task"], r["seeds"] or []))
+    assert [(r["task"], r["method"], r["seeds"], r["data"]) for r in rows] == [
+        ("cue", "BC", None, None), ("cue", "BC", ["3"], "data/demos/draws/s1"),  # no seeds: stages.py's own
+        ("patrol", "SPFFO (library defaults)", ["0", "1"], None)]  # no DATA: stages.py's data/demos
     assert all(r["argv"][-4:-2] == ["--episodes", "4"] for r in rows)
-    assert len(logs) == 2
+    assert len(logs) == 3
 
 
 def test_no_spec_is_an_error(tmp_path):
