@@ -17,7 +17,7 @@ SWEEP_SEEDS ?= 5
 TASKS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos draws stages clean
+.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos draws stages stages-draws clean
 
 help: ## this list
 	@echo "spffo-jax: make <target> [VAR=value ...]"
@@ -104,6 +104,9 @@ draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2, s3: seed
 	  $(PY) experiments/make_demos.py --tasks patrol cue patrol_signal --seed $$2 --staged-noise $$3 \
 	    --num-fraction $$4 --out data/demos/draws/$$1 $(if $(MISSING),--missing) || exit 1; \
 	done
+
+stages-draws: ## the staged tasks on the shipped demos beside the fresh draws, from the stored rows (results/stages_draws.md)
+	$(PY) experiments/stages_draws.py $(ARGS)
 
 clean: ## remove runs/, caches and the built API page
 	rm -rf runs .pytest_cache .jax_cache docs/api

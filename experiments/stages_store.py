@@ -87,10 +87,18 @@ def row_defaults(name: str, task: str) -> dict:
 
 def data_files(name: str, task: str, data_dir) -> dict:
     """{file: sha256} of the demos a row fits on: the Markov control for the oracle, none for the
-    scripted expert."""
+    scripted expert. A file that is not there (a fresh draw's .npz is not in git: `make draws`)
+    takes the checksum its card records, so a table of stored rows needs only the cards."""
     if name == "Expert":
         return {}
-    return D.checksums(Path(data_dir) / f"{task}{'_markov' if name == ORACLE else ''}.npz")
+    path = Path(data_dir) / f"{task}{'_markov' if name == ORACLE else ''}.npz"
+    sums = D.checksums(path)
+    card = Path(data_dir) / f"{task}.json"
+    if sums[path.name] is None and card.exists():
+        import json
+
+        sums[path.name] = json.loads(card.read_text())["markov_control" if name == ORACLE else "demos"]["checksum"]
+    return sums
 
 
 def table_cells(data_dir) -> list:
