@@ -14,6 +14,10 @@ log-likelihood of the demo action on subsequences of `rnn_horizon` steps (robomi
 seq_length) that start at any valid step of a training demo (the steps past a demo's end are
 padded and masked out), each from a zero LSTM state, Adam (robomimic's lr 1e-4 by default),
 batches of `batch` (100) sequences. `rnn_horizon=None` ("episode"): whole demos, never reset.
+The batches are drawn on the device and CHUNK Adam steps are one compiled scan, and tuning
+trains the candidates that differ in lr alone side by side (vmapped): on a GPU a whole-episode
+step is latency-bound (the LSTM's steps are sequential), so a Python loop of jitted steps or one
+candidate at a time left the device idle (one seed's tuning and fit did not end in 555 s).
 
 Acting as robomimic's rollout does: the LSTM state is reset to zero every `rnn_horizon` steps
 (a step counter in the carry; at steps 0, H, 2H, ...), never with None; the action is the mean of
@@ -162,29 +166,34 @@ def split(n: int, seed: int, fraction: float = 0.2) -> tuple[np.ndarray, np.ndar
     return np.setdiff1d(np.arange(n), held), held
 
 
-class Sampler:
-    """Batches of training sequences: `rnn_horizon`-step windows starting at a uniform valid step
-    of a training demo (robomimic's sampling of seq_length; steps past the end: padded, mask 0), or
-    with None whole demos."""
+def windows(x, act, mask, horizon: int | None, batch: int):
+    """`sample(key) -> (x, act, mask)` batches of training sequences, drawn on the device so that a
+    whole chunk of Adam steps is one program: `horizon`-step windows starting at a uniform valid
+    step of a training demo (robomimic's sampling of seq_length; steps past a demo's end padded,
+    mask 0), or with None `min(batch, demos)` whole demos drawn without replacement."""
+    x, act, mask = (jnp.asarray(a) for a in (x, act, mask))
+    if horizon is None:
+        batch = min(batch, x.shape[0])
 
-    def __init__(self, x, act, mask, horizon: int | None, batch: int, seed: int):
-        self.horizon, self.rng = horizon, np.random.default_rng(seed)
-        self.batch = batch if horizon is not None else min(batch, len(x))
-        if horizon is None:
-            self.x, self.act, self.mask = x, act, mask
-            return
-        pad = [(0, 0), (0, horizon)]
-        self.x, self.act = (np.pad(a, pad + [(0, 0)]) for a in (x, act))
-        self.mask = np.pad(mask, pad)
-        self.starts = np.argwhere(mask > 0)  # (demo, step) of every valid step
+        def whole(key):
+            b = jax.random.permutation(key, x.shape[0])[:batch]
+            return x[b], act[b], mask[b]
 
-    def __call__(self):
-        if self.horizon is None:
-            b = self.rng.choice(len(self.x), self.batch, replace=False)
-            return self.x[b], self.act[b], self.mask[b]
-        d, t = self.starts[self.rng.integers(len(self.starts), size=self.batch)].T
-        t = t[:, None] + np.arange(self.horizon)
-        return self.x[d[:, None], t], self.act[d[:, None], t], self.mask[d[:, None], t]
+        return whole
+    pad = [(0, 0), (0, horizon)]
+    xp, ap = (jnp.pad(a, pad + [(0, 0)]) for a in (x, act))
+    mp = jnp.pad(mask, pad)
+    starts = jnp.asarray(np.argwhere(np.asarray(mask) > 0), jnp.int32)  # (demo, step) of every valid step
+
+    def window(d, t):
+        return (jax.lax.dynamic_slice_in_dim(xp[d], t, horizon), jax.lax.dynamic_slice_in_dim(ap[d], t, horizon),
+                jax.lax.dynamic_slice_in_dim(mp[d], t, horizon))
+
+    def sample(key):
+        d, t = starts[jax.random.randint(key, (batch,), 0, starts.shape[0])].T
+        return jax.vmap(window)(d, t)
+
+    return sample
 
 
 class Fit(NamedTuple):
@@ -195,30 +204,64 @@ class Fit(NamedTuple):
     config: Config
 
 
-def fit(ds: D.Demonstrations, cfg: Config, steps: int, seed: int) -> Fit:
-    """BC-RNN on the training part of `split(len(ds), seed)`; the held-out NLL on the rest."""
+CHUNK = 500  # Adam steps per compiled program: a fit is a few calls of one scan, not a Python loop of steps
+
+
+def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None) -> list[Fit]:
+    """BC-RNNs of `configs` that differ in the learning rate alone, trained side by side (vmapped:
+    one program, the same initialisation and batches) on the training part of
+    `split(len(ds), seed)`; each one's held-out NLL on the rest. Adam is scale_by_adam times -lr,
+    which is optax.adam(lr) exactly."""
+    configs = tuple(configs)
+    shape = {dataclasses.replace(c, lr=0.0) for c in configs}
+    if len(shape) != 1:
+        raise ValueError(f"fit_group trains configurations that differ in lr only, not {configs}")
+    cfg = configs[0]
     obs, act = np.asarray(ds.obs, np.float32), np.asarray(ds.act, np.float32)
     mask = np.asarray(ds.mask, np.float32)
     train, held = split(len(obs), seed)
     norm = Normalizer.fit(obs[train], mask[train])
     x = np.asarray(norm(obs))
     model = model_of(cfg, act.shape[-1])
-    params = model.init(jax.random.PRNGKey(seed), zero_state(cfg.units, cfg.layers), x[0, 0], method=BCRNN.step)
-    opt = optax.adam(cfg.lr)
-    loss = jax.jit(lambda p, xb, ab, mb: sequence_nll(model, p, cfg.rnn_horizon, xb, ab, mb))
+    one = model.init(jax.random.PRNGKey(seed), zero_state(cfg.units, cfg.layers), x[0, 0], method=BCRNN.step)
+    params = jax.tree.map(lambda p: jnp.stack([p] * len(configs)), one)
+    lrs = jnp.asarray([c.lr for c in configs], jnp.float32)
+    opt = optax.scale_by_adam()
+    nll = lambda p, xb, ab, mb: sequence_nll(model, p, cfg.rnn_horizon, xb, ab, mb)  # noqa: E731
+    sample = windows(x[train], act[train], mask[train], cfg.rnn_horizon, cfg.batch)
 
-    @jax.jit
-    def update(p, state, xb, ab, mb):
-        grad = jax.grad(lambda q: sequence_nll(model, q, cfg.rnn_horizon, xb, ab, mb))(p)
-        change, state = opt.update(grad, state, p)
-        return optax.apply_updates(p, change), state
+    def adam_step(carry, _):
+        p, state, key = carry
+        key, sub = jax.random.split(key)
+        xb, ab, mb = sample(sub)
+        grads = jax.vmap(jax.grad(nll), in_axes=(0, None, None, None))(p, xb, ab, mb)
+        updates, state = jax.vmap(opt.update)(grads, state, p)
+        p = jax.tree.map(lambda q, u: q - lrs.reshape((-1,) + (1,) * (u.ndim - 1)) * u, p, updates)
+        return (p, state, key), None
 
-    state = opt.init(params)
-    sample = Sampler(x[train], act[train], mask[train], cfg.rnn_horizon, cfg.batch, seed)
-    for _ in range(steps):
-        params, state = update(params, state, *sample())
-    heldout = float(loss(params, x[held], act[held], mask[held])) if len(held) else float("nan")
-    return Fit(model, params, norm, heldout, cfg)
+    run = jax.jit(lambda carry, n: jax.lax.scan(adam_step, carry, None, length=n)[0], static_argnums=1)
+    carry = (params, jax.vmap(opt.init)(params), jax.random.PRNGKey(seed + 1))
+    done, t0 = 0, time.perf_counter()
+    while done < steps:
+        n = min(CHUNK, steps - done)
+        carry = jax.block_until_ready(run(carry, n))
+        done += n
+        if log is not None:
+            log(f"bc_rnn: horizon {cfg.rnn_horizon}, lr {[c.lr for c in configs]}: {done}/{steps} steps, "
+                f"{time.perf_counter() - t0:.0f} s")
+    params = carry[0]
+    if len(held):
+        held_nll = np.asarray(jax.jit(jax.vmap(nll, in_axes=(0, None, None, None)))(
+            params, x[held], act[held], mask[held]))
+    else:
+        held_nll = np.full(len(configs), np.nan)
+    return [Fit(model, jax.tree.map(lambda p, i=i: p[i], params), norm, float(held_nll[i]), c)
+            for i, c in enumerate(configs)]
+
+
+def fit(ds: D.Demonstrations, cfg: Config, steps: int, seed: int, log=None) -> Fit:
+    """BC-RNN on the training part of `split(len(ds), seed)`; the held-out NLL on the rest."""
+    return fit_group(ds, (cfg,), steps, seed, log)[0]
 
 
 def policy(f: Fit):
@@ -231,16 +274,24 @@ def policy(f: Fit):
     return init_carry_of(f.config), policy_fn
 
 
-def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS):
+def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS, log=None):
     """(the configuration of least held-out NLL, one row per configuration: its fields, held-out
-    NLL, seconds), each fitted for `steps` Adam steps on the same split. No evaluation episodes."""
+    NLL, seconds), each fitted for `steps` Adam steps on the same split. No evaluation episodes.
+    Configurations that differ in lr alone train side by side (`fit_group`); a row's seconds are
+    its group's."""
     if not 1 <= len(configs) <= 8:
         raise ValueError(f"tune takes 1 to 8 configurations, not {len(configs)}")
-    table = []
-    for cfg in configs:
+    groups: dict = {}
+    for i, cfg in enumerate(configs):
+        groups.setdefault(dataclasses.replace(cfg, lr=0.0), []).append(i)
+    rows: dict = {}
+    for members in groups.values():
         t0 = time.perf_counter()
-        nll = fit(ds, cfg, steps, seed).heldout_nll
-        table.append({**dataclasses.asdict(cfg), "heldout_nll": nll, "fit_s": round(time.perf_counter() - t0, 1)})
+        fits = fit_group(ds, [configs[i] for i in members], steps, seed, log)
+        for i, f in zip(members, fits):
+            rows[i] = {**dataclasses.asdict(configs[i]), "heldout_nll": f.heldout_nll,
+                       "fit_s": round(time.perf_counter() - t0, 1)}
+    table = [rows[i] for i in range(len(configs))]
     scores = [r["heldout_nll"] if np.isfinite(r["heldout_nll"]) else np.inf for r in table]
     return configs[int(np.argmin(scores))], table
 
@@ -284,13 +335,14 @@ def main(argv=None) -> int:
     from experiments.stage_policy import Policy, emit, evaluate
 
     ds = D.Demonstrations.load(REPO_ROOT / "data" / "demos" / f"{a.task}.npz")
+    progress = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731  (stdout: the JSON line)
     t0 = time.time()
     tuning = None
     cfg = Config(rnn_horizon=a.rnn_horizon, units=a.units, lr=a.lr, batch=a.batch)
     if a.tune:
-        cfg, tuning = tune(ds, CONFIGS, a.seed, a.tune_steps)
+        cfg, tuning = tune(ds, CONFIGS, a.seed, a.tune_steps, log=progress)
     tune_s = time.time() - t0
-    f = fit(ds, cfg, a.steps, a.seed)
+    f = fit(ds, cfg, a.steps, a.seed, log=progress)
     fit_s = time.time() - t0 - tune_s
     init_carry, policy_fn = policy(f)
     pol = Policy(envs.make(a.task), policy_fn, f.params, init_carry)

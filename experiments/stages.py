@@ -305,8 +305,9 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
 
     policies = []
     for seed in seeds:
-        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS)
-        fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed)
+        log = (lambda line: print(f"{task} seed {seed} {line}", flush=True)) if opts.progress else None
+        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log)
+        fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed, log=log)
         init_carry, policy_fn = bc_rnn.policy(fit)
         policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry))
     return policies

@@ -105,8 +105,8 @@ def test_padded_steps_do_not_change_the_loss():
 def test_sampled_windows_respect_the_demos_ends():
     x = np.arange(2 * 5, dtype=np.float32).reshape(2, 5, 1) + 1
     mask = np.array([[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]], np.float32)
-    sample = bc_rnn.Sampler(x, x.copy(), mask, horizon=4, batch=200, seed=0)
-    xb, _, mb = sample()
+    sample = jax.jit(bc_rnn.windows(x, x.copy(), mask, horizon=4, batch=200))
+    xb, _, mb = (np.asarray(a) for a in sample(jax.random.PRNGKey(0)))
     assert xb.shape == (200, 4, 1) and mb.shape == (200, 4)
     starts = {float(v) for v in xb[:, 0, 0]}
     assert starts == {1, 2, 3, 4, 5, 6, 7, 8}  # every valid step starts windows, no padded one
@@ -114,7 +114,8 @@ def test_sampled_windows_respect_the_demos_ends():
         d, t = divmod(int(xw[0]) - 1, 5)
         np.testing.assert_array_equal(xw, np.pad(x[d, :, 0], (0, 4))[t:t + 4])
         np.testing.assert_array_equal(mw, np.pad(mask[d], (0, 4))[t:t + 4])
-    assert bc_rnn.Sampler(x, x, mask, horizon=None, batch=200, seed=0)()[0].shape == (2, 5, 1)  # whole demos
+    whole = bc_rnn.windows(x, x, mask, horizon=None, batch=200)(jax.random.PRNGKey(0))[0]
+    assert whole.shape == (2, 5, 1) and {float(v) for v in whole[:, 0, 0]} == {1, 6}  # whole demos, each once
 
 
 def _memory_task(n=40, t=8, seed=0):
@@ -154,11 +155,11 @@ def test_tune_chooses_by_held_out_nll_alone(monkeypatch):
     score = {10: 0.3, 50: -0.2, 200: float("nan"), None: 0.1}
     calls = []
 
-    def fake_fit(ds, cfg, steps, seed):
-        calls.append((cfg, steps, seed))
-        return bc_rnn.Fit(None, None, None, score[cfg.rnn_horizon], cfg)
+    def fake_fit_group(ds, group, steps, seed, log=None):
+        calls.extend((cfg, steps, seed) for cfg in group)
+        return [bc_rnn.Fit(None, None, None, score[cfg.rnn_horizon], cfg) for cfg in group]
 
-    monkeypatch.setattr(bc_rnn, "fit", fake_fit)
+    monkeypatch.setattr(bc_rnn, "fit_group", fake_fit_group)
     best, table = bc_rnn.tune("demos", configs, seed=7, steps=13)
     assert best == configs[1] and [c for c, _, _ in calls] == list(configs)
     assert all(s == 13 and seed == 7 for _, s, seed in calls)
@@ -170,10 +171,12 @@ def test_tune_chooses_by_held_out_nll_alone(monkeypatch):
 
 
 def test_tune_on_real_fits_returns_the_least_held_out_nll():
-    ds, _ = _memory_task(n=20, t=6)
-    configs = (bc_rnn.Config(rnn_horizon=None, units=8, lr=1e-2, batch=8, modes=2),
-               bc_rnn.Config(rnn_horizon=2, units=8, lr=1e-2, batch=8, modes=2))
-    best, table = bc_rnn.tune(ds, configs, seed=0, steps=60)
+    # One mode: a GMM of two would model the forgotten flag as a two-peaked action and lose only
+    # log 2 per step, within what a few held-out demos' noise can swing (measured on 4 seeds).
+    ds, _ = _memory_task(n=40, t=6)
+    configs = (bc_rnn.Config(rnn_horizon=None, units=8, lr=1e-2, batch=8, modes=1),
+               bc_rnn.Config(rnn_horizon=2, units=8, lr=1e-2, batch=8, modes=1))
+    best, table = bc_rnn.tune(ds, configs, seed=0, steps=150)
     scores = [r["heldout_nll"] for r in table]
     assert best == configs[int(np.argmin(scores))]
     assert best.rnn_horizon is None  # resetting every 2 steps forgets the flag; the whole episode keeps it
@@ -189,3 +192,37 @@ def test_bad_cli_input_exits_with_code_2(args, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "error:" in err[-1] and sum("error:" in x for x in err) == 1
+
+
+def test_a_group_of_learning_rates_trains_as_each_alone():
+    ds, _ = _memory_task(n=10, t=5)
+    group = [bc_rnn.Config(rnn_horizon=2, units=4, lr=lr, batch=4, modes=2) for lr in (1e-2, 3e-3)]
+    together = bc_rnn.fit_group(ds, group, 7, seed=1)
+    for cfg, f in zip(group, together):
+        alone = bc_rnn.fit(ds, cfg, 7, seed=1)
+        assert f.config == cfg and f.heldout_nll == pytest.approx(alone.heldout_nll, rel=1e-4)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), f.params, alone.params)
+    assert together[0].heldout_nll != pytest.approx(together[1].heldout_nll, rel=1e-6)  # the lr mattered
+    # seven steps in chunks of three are the same seven steps
+    chunked = bc_rnn.CHUNK
+    try:
+        bc_rnn.CHUNK = 3
+        again = bc_rnn.fit(ds, group[0], 7, seed=1)
+    finally:
+        bc_rnn.CHUNK = chunked
+    assert again.heldout_nll == pytest.approx(together[0].heldout_nll, rel=1e-4)
+    with pytest.raises(ValueError, match="differ in lr only"):
+        bc_rnn.fit_group(ds, [group[0], dataclasses.replace(group[1], rnn_horizon=3)], 1, seed=0)
+
+
+def test_tune_trains_each_horizon_once_with_its_learning_rates(monkeypatch):
+    groups = []
+
+    def fake_fit_group(ds, group, steps, seed, log=None):
+        groups.append([c.lr for c in group])
+        return [bc_rnn.Fit(None, None, None, c.lr, c) for c in group]
+
+    monkeypatch.setattr(bc_rnn, "fit_group", fake_fit_group)
+    best, table = bc_rnn.tune("demos", bc_rnn.CONFIGS, seed=0, steps=1)
+    assert groups == [[1e-4, 1e-3]] * 4 and best.lr == 1e-4
+    assert [(r["rnn_horizon"], r["lr"]) for r in table] == [(c.rnn_horizon, c.lr) for c in bc_rnn.CONFIGS]
