@@ -17,7 +17,7 @@ SWEEP_SEEDS ?= 5
 TASKS ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos draws stages stages-draws clean
+.PHONY: help install test test-all train sweep sweep-all table readme-table docs bench bench-envs bench-recovery demos draws variants stages stages-draws stages-hard clean
 
 help: ## this list
 	@echo "spffo-jax: make <target> [VAR=value ...]"
@@ -105,8 +105,22 @@ draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2, s3: seed
 	    --num-fraction $$4 --out data/demos/draws/$$1 $(if $(MISSING),--missing) || exit 1; \
 	done
 
+# Harder variants of the staged demos, for results/stages_hard.md: patrol with 8, 16 and 32 demos
+# (the first demos of the shipped set: the same generator seed), and patrol_long (envs/registry.py:
+# a 30 m stem, 3000-step episodes, memory spans of 620-655 steps). Cards committed
+# (data/demos/variants/<variant>/), the .npz files regenerated bit for bit on the CPU.
+VARIANTS = patrol_n8:patrol:8 patrol_n16:patrol:16 patrol_n32:patrol:32 patrol_long:patrol_long:96
+variants: ## the harder variants of the staged demos (data/demos/variants/: patrol with 8, 16, 32 demos; patrol_long)
+	@for v in $(VARIANTS); do set -- $$(echo $$v | tr : ' '); \
+	  $(PY) experiments/make_demos.py --tasks $$2 --num $$3 --seed 0 --out data/demos/variants/$$1 \
+	    $(if $(MISSING),--missing) || exit 1; \
+	done
+
 stages-draws: ## the staged tasks on the shipped demos beside the fresh draws, from the stored rows (results/stages_draws.md)
-	$(PY) experiments/stages_draws.py $(ARGS)
+	$(PY) experiments/stages_sets.py draws $(ARGS)
+
+stages-hard: ## the staged tasks' harder variants and their checks, from the stored rows (results/stages_hard.md)
+	$(PY) experiments/stages_sets.py hard $(ARGS)
 
 clean: ## remove runs/, caches and the built API page
 	rm -rf runs .pytest_cache .jax_cache docs/api

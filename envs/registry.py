@@ -4,7 +4,8 @@
 ``STAGED_NAMES`` are the point-mass memory tasks (``envs/patrol.py``, ``envs/cue.py``,
 ``envs/patrol_signal.py``),
 whose hidden stage is needed for success and barely visible in the state;
-``ALL_NAMES`` is both. ``make`` accepts any of ``ALL_NAMES``.
+``VARIANT_NAMES`` are harder variants of a staged task with an env of their own;
+``ALL_NAMES`` is all three. ``make`` accepts any of ``ALL_NAMES``.
 
 Every env returned follows Brax's ``Env`` API on the MJX backend
 (``reset(rng) -> State``, ``step(state, action) -> State``, ``observation_size``,
@@ -45,13 +46,32 @@ NAMES: tuple[str, ...] = (
 
 #: The staged memory tasks: not Table 2 columns. Each sets its own episode_length.
 STAGED_NAMES: tuple[str, ...] = ("patrol", "cue", "patrol_signal")
-ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES
+#: Harder variants of a staged task that need an env of their own (results/stages_hard.md), with
+#: no dataset in data/demos: their demos are made under data/demos/variants/ (`make variants`).
+#: patrol_long: patrol on a 30 m stem (the shipped 1.5 m), 3000-step episodes, so that the
+#: leg must be remembered over 620-655 steps (shipped: 39-186).
+VARIANT_NAMES: tuple[str, ...] = ("patrol_long",)
+ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES + VARIANT_NAMES
+#: The env module of each staged task and variant (its MECHANISM, expert and path scorers).
+STAGED_MODULES: dict[str, str] = {"patrol": "patrol", "cue": "cue", "patrol_signal": "patrol_signal",
+                                  "patrol_long": "patrol"}
 
 
 def _make_patrol(**overrides: Any) -> Env:
     from envs.patrol import Patrol
 
     return Patrol(**overrides)
+
+
+#: patrol_long's trident and horizon (VARIANT_NAMES).
+LONG_STEM, LONG_EPISODE = 30.0, 3000
+
+
+def _make_patrol_long(**overrides: Any) -> Env:
+    from envs.patrol import Patrol
+    from envs.pointmass import Maze
+
+    return Patrol(**{"maze": Maze(stem=LONG_STEM), "episode_length": LONG_EPISODE, **overrides})
 
 
 def _make_patrol_signal(**overrides: Any) -> Env:
@@ -97,12 +117,13 @@ _FACTORIES: dict[str, Callable[..., Env]] = {
     "patrol": _make_patrol,
     "cue": _make_cue,
     "patrol_signal": _make_patrol_signal,
+    "patrol_long": _make_patrol_long,
 }
 assert set(_FACTORIES) == set(ALL_NAMES)
 
 
 def make(name: str, **overrides: Any) -> Env:
-    """Build task ``name`` (one of ``ALL_NAMES``: ``NAMES`` or ``STAGED_NAMES``) on MJX.
+    """Build task ``name`` (one of ``ALL_NAMES``: ``NAMES``, ``STAGED_NAMES``, ``VARIANT_NAMES``) on MJX.
 
     ``overrides`` go to the env's constructor (e.g. ``ctrl_cost_weight=...``,
     ``n_frames=...``, ``terminate_when_unhealthy=False``). The returned env carries

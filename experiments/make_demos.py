@@ -48,7 +48,10 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import commands  # noqa: E402
-from envs.registry import ALL_NAMES, STAGED_NAMES  # noqa: E402
+from envs.registry import ALL_NAMES, LONG_EPISODE, STAGED_MODULES, STAGED_NAMES, VARIANT_NAMES  # noqa: E402
+
+#: The scripted point-mass tasks: the staged ones and their variants with an env of their own.
+STAGED = STAGED_NAMES + VARIANT_NAMES
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
@@ -61,7 +64,7 @@ BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing,
 #: (N, T) of the staged tasks' datasets: patrol 500 steps (about 6 target visits), a cue trial
 #: ends at its goal (30-60 steps clean, longer where the noise lengthens the creep; the horizon
 #: is envs/cue.py's 150); N keeps each pair of files under about 1 MB.
-DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 500)}
+DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 500), "patrol_long": (96, LONG_EPISODE)}
 
 
 def _compact(x: np.ndarray) -> np.ndarray:
@@ -211,7 +214,7 @@ def random_return(task: str, episodes: int, horizon: int, seed: int) -> tuple[fl
     from envs import pointmass
 
     env = _task_env(task)
-    staged = task in STAGED_NAMES
+    staged = task in STAGED
     out = envs.rollout(env, _uniform_policy, jnp.zeros(env.action_size), jax.random.PRNGKey(seed), episodes, horizon,
                        return_trajectory=staged)
     r = np.asarray(out.returns)
@@ -220,8 +223,8 @@ def random_return(task: str, episodes: int, horizon: int, seed: int) -> tuple[fl
 
 
 def _mechanism(task: str) -> str:
-    if task in STAGED_NAMES:
-        return importlib.import_module(f"envs.{task}").MECHANISM
+    if task in STAGED:
+        return importlib.import_module(f"envs.{STAGED_MODULES[task]}").MECHANISM
     return commands.describe(task)
 
 
@@ -246,7 +249,7 @@ def make_task(task: str, opts) -> dict:
             "shipped": task in SHIPPED}
     if task == "biped":
         card["dart_noise"] = opts.biped_noise
-    elif task in STAGED_NAMES:
+    elif task in STAGED:
         card["dart_noise"] = opts.staged_noise
     previous = _same_settings(json.loads(card_path.read_text()) if card_path.exists() else None, card)
     supp = task in SUPPLEMENTARY and not opts.no_supplementary
@@ -283,9 +286,10 @@ def make_task(task: str, opts) -> dict:
         if task == "biped":
             traj = biped_trajectories(num, horizon, seed, markov, opts.biped_noise)
             card["expert"] = "envs/biped_expert.py (model-based gait-clock controller, default ExpertParams)"
-        elif task in STAGED_NAMES:
+        elif task in STAGED:
             traj = staged_trajectories(task, num, horizon, seed, markov, opts.staged_noise)
-            card["expert"] = f"envs/{task}.py (scripted, reads the true stage; executed with DART noise)"
+            card["expert"] = (f"envs/{STAGED_MODULES[task]}.py (scripted, reads the true stage; executed with DART "
+                              f"noise){'' if task in STAGED_NAMES else f'; the env of envs/registry.py {task!r}'}")
         else:
             traj = ppo_trajectories(task, num, horizon, seed, markov, opts.experts)
             expert_card = json.loads((Path(opts.experts) / f"{task}.json").read_text())
@@ -363,7 +367,7 @@ def main(argv=None) -> int:
         return 0
     tasks = opts.tasks or (["biped"] + [t for t in envs.NAMES if (Path(opts.experts) / f"{t}.msgpack").exists()]
                            + list(STAGED_NAMES))
-    scripted = ("biped",) + STAGED_NAMES
+    scripted = ("biped",) + STAGED
     missing = [t for t in tasks if t not in scripted and not (Path(opts.experts) / f"{t}.msgpack").exists()]
     if missing:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")

@@ -37,7 +37,7 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import patrol, pointmass  # noqa: E402
-from envs.registry import STAGED_NAMES  # noqa: E402
+from envs.registry import STAGED_NAMES, VARIANT_NAMES  # noqa: E402
 from spffo_jax import data as D, spffo  # noqa: E402
 from spffo_jax.baselines import bc  # noqa: E402
 from spffo_jax.evaluation.metrics import option_recovery  # noqa: E402
@@ -353,7 +353,8 @@ def main(argv=None) -> int:
 
     opts_default = SPEC["settings"]
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", choices=STAGED_NAMES, default=list(STAGED_NAMES))
+    p.add_argument("--tasks", nargs="+", choices=STAGED_NAMES + VARIANT_NAMES, default=list(STAGED_NAMES),
+                   help="the staged tasks (default), or a variant with an env of its own (with --data its demos)")
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     p.add_argument("--seeds", nargs="+", type=int, default=SPEC["seeds"])
     p.add_argument("--episodes", type=int, default=SPEC["episodes"], help="evaluation episodes per seed")

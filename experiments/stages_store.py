@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import jax
 import numpy as np
 
-from envs.registry import STAGED_NAMES
+from envs.registry import STAGED_NAMES, VARIANT_NAMES
 from experiments import stages, stages_report
 from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, LIBRARY_ROWS,
                                 METHODS, OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config, learner_config,
@@ -26,13 +26,23 @@ from spffo_jax.reporting import store
 #: seeds 0-4 x 32 MJX episodes each, with the options below, which are also the CLI's defaults.
 #: On cue the learners' pieces are its whole trials (150 steps).
 TASK_OPTIONS = {"cue": {"option_window": 150}}
-SPEC = {"title": "stages.md", "seeds": list(range(5)), "episodes": 32,
-        "settings": {"max_epochs": 1500, "patience": 300, "train_window": 50, "option_window": 50, "nll_beta": 0.5,
-                     **store.LEGACY_SPLIT},
-        "columns": [{"column": t, "task": t, "settings": TASK_OPTIONS.get(t, {})} for t in STAGED_NAMES],
-        "rows": [{"row": name, "method": name,
-                  **({"columns": list(DWELL_PRIOR)} if name in (DWELL, FLOORED) else
-                     {"columns": list(OPTION_LABELS)} if name == LABELLED else {})} for name in METHODS]}
+
+
+def spec_of(tasks) -> dict:
+    """The table's spec with a column per task of `tasks`."""
+    return {"title": "stages.md", "seeds": list(range(5)), "episodes": 32,
+            "settings": {"max_epochs": 1500, "patience": 300, "train_window": 50, "option_window": 50,
+                         "nll_beta": 0.5, **store.LEGACY_SPLIT},
+            "columns": [{"column": t, "task": t, "settings": TASK_OPTIONS.get(t, {})} for t in tasks],
+            "rows": [{"row": name, "method": name,
+                      **({"columns": list(DWELL_PRIOR)} if name in (DWELL, FLOORED) else
+                         {"columns": list(OPTION_LABELS)} if name == LABELLED else {})} for name in METHODS]}
+
+
+SPEC = spec_of(STAGED_NAMES)
+#: The cells of the other demo sets (experiments/stages_sets.py): the staged tasks and the variants
+#: with an env of their own (envs.registry.VARIANT_NAMES), each with the staged tasks' settings.
+SETS_SPEC = spec_of(STAGED_NAMES + VARIANT_NAMES)
 LEARNER_ROWS = {methods.get(k).label: k for k in LEARNERS}
 
 
@@ -101,10 +111,10 @@ def data_files(name: str, task: str, data_dir) -> dict:
     return sums
 
 
-def table_cells(data_dir) -> list:
+def table_cells(data_dir, spec: dict = SPEC) -> list:
     from spffo_jax.reporting import store
 
-    return store.cells(SPEC, row_defaults, lambda name, task, over: row_settings(name, task, SimpleNamespace(**over)),
+    return store.cells(spec, row_defaults, lambda name, task, over: row_settings(name, task, SimpleNamespace(**over)),
                        lambda name, task: data_files(name, task, data_dir))
 
 

@@ -18,7 +18,7 @@ import pytest
 
 import envs
 from envs import cue, patrol, pointmass
-from envs.registry import ALL_NAMES, NAMES, STAGED_NAMES
+from envs.registry import ALL_NAMES, NAMES, STAGED_NAMES, VARIANT_NAMES
 from experiments import make_demos
 from spffo_jax import data as D
 from spffo_jax.evaluation.observability import mode_observability
@@ -46,9 +46,16 @@ def runs():
     return _Runs()
 
 
+def p_stem():
+    return envs.make("patrol").maze.stem
+
+
 def test_registry_keeps_table2_names_and_adds_the_staged_tasks():
     assert len(NAMES) == 9 and "patrol" not in NAMES and "cue" not in NAMES
-    assert STAGED_NAMES == ("patrol", "cue", "patrol_signal") and ALL_NAMES == NAMES + STAGED_NAMES
+    assert STAGED_NAMES == ("patrol", "cue", "patrol_signal") and ALL_NAMES == NAMES + STAGED_NAMES + VARIANT_NAMES
+    long = envs.make("patrol_long")  # a variant: patrol on a 20x longer stem, episodes to match
+    assert (long.observation_size, long.action_size, long.episode_length) == (4, 2, 3000)
+    assert long.maze.stem == 20 * p_stem() and long.num_stages == 3
     assert envs.NAMES == NAMES
     p, c = envs.make("patrol"), envs.make("cue", episode_length=50)
     assert (p.observation_size, p.action_size, p.episode_length) == (4, 2, 500)
@@ -532,3 +539,16 @@ def test_the_decision_point_row_starts_from_the_next_choice_with_the_floor(monke
     assert "min_dwell" not in seen  # no dwell prior: patrol has none
     assert stages.DECISIONS in stages.METHODS
     assert stages.variant_fields(stages.DECISIONS, "cue") == seen and stages.variant_fields("BC", "cue") == {}
+
+
+@pytest.mark.slow
+def test_patrol_long_expert_remembers_the_leg_over_hundreds_of_steps():
+    """The long variant's point: its memory spans reach 500-1500 steps, and its expert still makes
+    the required visits in order within an episode."""
+    from experiments.stage_policy import Policy, evaluate
+
+    env = pointmass.StageObservation(envs.make("patrol_long"))
+    params, init_carry, fn = env.expert
+    rate, out = evaluate(Policy(env, fn, params, init_carry), 4, 0, trajectory=True)
+    spans = [s for xy in np.asarray(out.info["pos"]) for s in patrol.memory_spans(xy, env.env.maze)]
+    assert rate == 1.0 and 500 <= min(spans) and max(spans) <= 1500
