@@ -27,6 +27,8 @@ import sys
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
@@ -159,6 +161,41 @@ def per_seed(columns, sel: dict) -> list[str]:
     return lines
 
 
+def demos_curves(columns, sel: dict) -> dict:
+    """{row: [(demos, mean success, std)]} of every row measured at 5 seeds on at least two of the
+    columns of patrol (the few-demo variants, with the shipped demos' cell as the full set)."""
+    points: dict = {}
+    for c in columns:
+        n = (card(c.folder, c.task) or {}).get("N")
+        for r in SPEC["rows"]:
+            s = _cell(sel, c, r["row"])
+            if c.task == "patrol" and n and s is not None and s.complete and r["row"] != "Expert":
+                stat = s.stat("success")
+                points.setdefault(r["row"], []).append((n, 100 * stat["mean"], 100 * stat["std"]))
+    return {row: sorted(pts) for row, pts in points.items() if len(pts) >= 2}
+
+
+def demos_figure(path: Path, curves: dict) -> None:
+    """Success against the number of demos, one line per row (mean ± std over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for row, pts in curves.items():
+        n, mean, std = (np.asarray(v) for v in zip(*pts))
+        ax.errorbar(n, mean, yerr=std, marker="o", capsize=3, label=row)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("demonstrations (patrol)")
+    ax.set_ylabel("success, % (mean ± std over 5 seeds)")
+    ax.set_ylim(-5, 105)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def folders(root: Path) -> list[Path]:
     return sorted(d for d in root.iterdir() if d.is_dir() and any(d.glob("*.json"))) if root.exists() else []
 
@@ -202,8 +239,14 @@ def write_hard(path: Path, shipped_runs: Path, hard_runs: Path, variants_dir: Pa
     columns = [Column(d.name, d, cards[d]["task"]) for d in order]
     set_rows = store.read(hard_runs)
     sel = selections(columns, store.read(shipped_runs), set_rows)
+    shipped_patrol = Column("patrol (shipped)", SHIPPED, "patrol")  # the full-data end of the curves
+    sel.update(selections([shipped_patrol], store.read(shipped_runs), set_rows))
     verdicts = {c.name: checks(c, sel) for c in columns}
     lines = table(columns, sel)
+    curves = demos_curves([shipped_patrol, *columns], sel)
+    figure = path.with_name(path.stem + "_demos.png")
+    if curves:  # only measured cells are drawn
+        demos_figure(figure, curves)
     text = ["# The staged tasks, harder variants", "",
             "Success in percent of 32 MJX episodes per seed, mean ± population std over seeds (ddof 0; 5 seeds "
             "unless marked), with the settings of `stages.md`'s row of the same name (its definitions); SPFFO's "
@@ -218,7 +261,12 @@ def write_hard(path: Path, shipped_runs: Path, hard_runs: Path, variants_dir: Pa
         passed, lines_c = verdicts[c.name]
         state = {True: "passes", False: "FAILS", None: "checks not all measured"}[passed]
         text += [f"- **{c.name}** ({c.task}; {card_facts(c)}): {state}", *(f"  - {x}" for x in lines_c)]
-    text += ["", *lines, "", "Per seed:", "", *(per_seed(columns, sel) or ["- none"]), "",
+    text += ["", *lines, ""]
+    if curves:
+        text += [f"![success against the number of demos]({figure.name})", "",
+                 f"`{figure.name}`: success on patrol against the number of demos (the variants' cells and the "
+                 "shipped 96 demos' `stages.md` cell), each row measured at 5 seeds on at least two of them.", ""]
+    text += ["Per seed:", "", *(per_seed(columns, sel) or ["- none"]), "",
              "Rows of `stages_hard_runs.jsonl` no cell uses (other settings, seeds or episodes):", "",
              *_unused(set_rows, sel), ""]
     path.write_text("\n".join(text))

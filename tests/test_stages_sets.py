@@ -95,3 +95,27 @@ def test_random_target_success_follows_the_envs_definition():
     assert stages_sets.random_target_success("patrol") == (1 / 3) ** 3
     assert stages_sets.random_target_success("patrol_signal") == (1 / 3) ** 3
     assert stages_sets.random_target_success("cue") == 1 / 3
+
+
+def test_the_demos_figure_draws_measured_cells_only(tmp_path):
+    shipped_card = json.loads((REPO / "data/demos/patrol.json").read_text())
+    variants = tmp_path / "variants"
+    (variants / "n8").mkdir(parents=True)
+    c8 = {**shipped_card, "N": 8, "demos": {**shipped_card["demos"], "checksum": "8" * 64}}
+    (variants / "n8" / "patrol.json").write_text(json.dumps(c8))
+    shipped, runs = tmp_path / "shipped.jsonl", tmp_path / "hard.jsonl"
+    shipped.write_text("")
+    runs.write_text("")
+    stages_sets.write_hard(tmp_path / "hard.md", shipped, runs, variants)
+    assert not (tmp_path / "hard_demos.png").exists()  # nothing measured, nothing drawn
+    shipped_bc = {**_variant_row("BC", shipped_card, [0.0] * 5)}
+    shipped.write_text(json.dumps(shipped_bc) + "\n")
+    runs.write_text(json.dumps(_variant_row("BC", c8, [0.25] * 5)) + "\n")
+    stages_sets.write_hard(tmp_path / "hard.md", shipped, runs, variants)
+    assert (tmp_path / "hard_demos.png").stat().st_size > 1000
+    cells = stages_sets.demos_curves([stages_sets.Column("s", stages_sets.SHIPPED, "patrol"),
+                                      stages_sets.Column("n8", variants / "n8", "patrol")],
+                                     stages_sets.selections([stages_sets.Column("s", stages_sets.SHIPPED, "patrol"),
+                                                             stages_sets.Column("n8", variants / "n8", "patrol")],
+                                                            [shipped_bc], [_variant_row("BC", c8, [0.25] * 5)]))
+    assert cells == {"BC": [(8, 25.0, 0.0), (96, 0.0, 0.0)]}
