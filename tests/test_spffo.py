@@ -625,3 +625,30 @@ def test_config_rejects_a_std_floor_outside_the_models_range():
     for bad in (0.0, -0.1, 1e-4, 10.0):
         with pytest.raises(ValueError, match="min_std"):
             spffo.Config(restarts=1, min_std=bad)
+
+
+def test_a_resume_past_the_label_warmup_makes_no_starts_and_reaches_the_same_fit(small_ds, small_cfg, tmp_path,
+                                                                                   monkeypatch):
+    """The starts' labels steer only the first label_warmup_steps Adam steps: a resume whose
+    checkpoint is past them does not make them again (minutes on ant) and ends where the
+    uninterrupted run ends; a resume inside the warm-up makes them."""
+    from spffo_jax.spffo import warm_start
+
+    cfg = dataclasses.replace(small_cfg, init="linear_hmm", label_warmup_steps=2, max_epochs=4, eval_every=2,
+                              train_window=None, min_std=None, decision_weight=None)
+    longer = dataclasses.replace(cfg, max_epochs=8)
+    whole = spffo.fit(small_ds, longer, out_dir=tmp_path / "whole", progress=False)
+    spffo.fit(small_ds, cfg, out_dir=tmp_path / "cut", progress=False)
+    made = []
+    real = warm_start.labels_for
+    monkeypatch.setattr(warm_start, "labels_for", lambda *a, **k: made.append(a[0]) or real(*a, **k))
+    resumed = spffo.fit(small_ds, longer, out_dir=tmp_path / "cut", resume=True, progress=False)
+    assert made == []
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), resumed.params, whole.params)
+    np.testing.assert_allclose(resumed.heldout_ll, whole.heldout_ll, rtol=1e-5)
+    # inside the warm-up (1000 steps), the resume makes the labels it still needs
+    inside = dataclasses.replace(cfg, label_warmup_steps=1000)
+    spffo.fit(small_ds, inside, out_dir=tmp_path / "inside", progress=False)
+    spffo.fit(small_ds, dataclasses.replace(inside, max_epochs=8), out_dir=tmp_path / "inside", resume=True,
+              progress=False)
+    assert made == ["linear_hmm", "linear_hmm"]  # the fit's, and its resume's again

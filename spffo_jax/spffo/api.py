@@ -128,14 +128,23 @@ def fit(
     offsets, label_sets = np.zeros(cfg.restarts, np.int32), np.zeros(len(seeds), np.int32)
     sets = None if init_labels is None else [init_labels]
     if init_labels is None:
-        starts, made = _start_labels(cfg, train_ds, seeds, say)
+        if resume and _past_label_warmup(cfg, out_dir, pieces.num_trajectories):
+            # The labels steer only the first label_warmup_steps Adam steps, and the restored
+            # states are past them: placeholders of the same shape keep the compiled programs
+            # and the results, without making the starts again (minutes on ant).
+            starts, made = list(warm_start.restart_starts(cfg.init, cfg.restarts)), None
+            say("SPFFO: resumed past the label warm-up, so the starts' labels are not made again")
+        else:
+            starts, made = _start_labels(cfg, train_ds, seeds, say)
         kinds = list(dict.fromkeys(k for k in starts if k != "random"))
         offsets = np.asarray([kinds.index(k) if k != "random" else -1 for k in starts], np.int32)
         label_sets = np.arange(len(seeds), dtype=np.int32) * len(kinds)
-        if kinds:
+        if kinds and made is not None:
             say(f"SPFFO: restarts of each seed start from {', '.join(starts)} "
                 f"(labels of the {len(train_idx)} training demos)")
-            sets = [_scatter(ds, train_idx, made[seed, k]) for seed in seeds for k in kinds]
+        if kinds:
+            sets = [np.zeros(ds.mask.shape, np.int32) if made is None else _scatter(ds, train_idx, made[seed, k])
+                    for seed in seeds for k in kinds]
     labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
@@ -154,6 +163,22 @@ def fit(
     return from_loop(out, method=METHOD, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
                      split=split, validation=validation, test=test,
                      log_likelihood=lambda params, batch: log_likelihood_per_step(cfg, params, normalizer, batch))
+
+
+def _past_label_warmup(cfg: Config, out_dir, num_pieces: int) -> bool:
+    """Whether `out_dir`'s latest checkpoint is past every restart's label warm-up: its epoch
+    times the Adam steps per epoch (loop.make_chunk's batches of the pieces) reaches
+    cfg.label_warmup_steps."""
+    path = None if out_dir is None else os.path.join(out_dir, "checkpoints")
+    if path is None or not os.path.isdir(path):
+        return False
+    from spffo_jax.training import checkpoint
+
+    epoch = checkpoint.Checkpointer(path).latest()
+    if epoch is None:
+        return False
+    steps_per_epoch = 1 if cfg.batch_size is None else num_pieces // min(cfg.batch_size, num_pieces)
+    return epoch * steps_per_epoch >= cfg.label_warmup_steps
 
 
 def _start_labels(cfg: Config, train_ds: Demonstrations, seeds, say) -> tuple[list[str], dict]:
