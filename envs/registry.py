@@ -49,7 +49,8 @@ STAGED_NAMES: tuple[str, ...] = ("patrol", "cue", "patrol_signal")
 #: Harder variants of a staged task that need an env of their own (results/stages_hard.md), with
 #: no dataset in data/demos: their demos are made under data/demos/variants/ (`make variants`).
 #: patrol_long: patrol on a 30 m stem (the shipped 1.5 m), 3000-step episodes, so that the
-#: leg must be remembered over 620-655 steps (shipped: 39-186).
+#: leg must be remembered over 500-1500 steps (the expert's spans, a slow test of tests/test_stages.py;
+#: shipped: 39-186).
 VARIANT_NAMES: tuple[str, ...] = ("patrol_long",)
 ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES + VARIANT_NAMES
 #: The env module of each staged task and variant (its MECHANISM, expert and path scorers).

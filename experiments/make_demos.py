@@ -49,9 +49,6 @@ if str(REPO_ROOT) not in sys.path:
 import envs  # noqa: E402
 from envs import commands  # noqa: E402
 from envs.registry import ALL_NAMES, LONG_EPISODE, STAGED_MODULES, STAGED_NAMES, VARIANT_NAMES  # noqa: E402
-
-#: The scripted point-mass tasks: the staged ones and their variants with an env of their own.
-STAGED = STAGED_NAMES + VARIANT_NAMES
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
@@ -61,6 +58,8 @@ from experiments.demos_report import (  # noqa: E402,F401  (update_cards: tests 
 
 GENERATOR_VERSION = 1
 BIPED_PHASE_BINS = 4  # mode = quarter of the gait cycle: early/late left swing, early/late right swing
+#: The scripted point-mass tasks: the staged ones and their variants with an env of their own.
+STAGED = STAGED_NAMES + VARIANT_NAMES
 #: (N, T) of the staged tasks' datasets: patrol 500 steps (about 6 target visits), a cue trial
 #: ends at its goal (30-60 steps clean, longer where the noise lengthens the creep; the horizon
 #: is envs/cue.py's 150); N keeps each pair of files under about 1 MB.
