@@ -55,16 +55,14 @@ def random_target_success(task: str) -> float:
     """Success of a policy that picks a target uniformly at random at every choice, from the env's
     definition: patrol's first visit is free and each of the other n_required - 1 must be the
     successor (1 in NUM_TARGETS); cue's one choice is 1 in NUM_CUES."""
-    import envs
-
-    env = envs.make(task)
     if task == "cue":
         from envs.cue import NUM_CUES
 
         return 1.0 / NUM_CUES
+    import envs
     from envs.patrol import NUM_TARGETS
 
-    return (1.0 / NUM_TARGETS) ** (env.n_required - 1)
+    return (1.0 / NUM_TARGETS) ** (envs.make(task).n_required - 1)
 
 
 def card(folder: Path, task: str) -> dict | None:
@@ -241,9 +239,8 @@ def write_hard(path: Path, shipped_runs: Path, hard_runs: Path, variants_dir: Pa
     order = sorted(cards, key=lambda d: (cards[d]["task"], cards[d]["N"]))  # patrol_n8 before patrol_n16
     columns = [Column(d.name, d, cards[d]["task"]) for d in order]
     set_rows = store.read(hard_runs)
-    sel = selections(columns, store.read(shipped_runs), set_rows)
     shipped_patrol = Column("patrol (shipped)", SHIPPED, "patrol")  # the full-data end of the curves
-    sel.update(selections([shipped_patrol], store.read(shipped_runs), set_rows))
+    sel = selections([shipped_patrol, *columns], store.read(shipped_runs), set_rows)
     verdicts = {c.name: checks(c, sel) for c in columns}
     lines = table(columns, sel)
     curves = demos_curves([shipped_patrol, *columns], sel)

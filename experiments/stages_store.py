@@ -5,6 +5,7 @@ cell it fills are built by the same functions."""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -105,8 +106,6 @@ def data_files(name: str, task: str, data_dir) -> dict:
     sums = D.checksums(path)
     card = Path(data_dir) / f"{task}.json"
     if sums[path.name] is None and card.exists():
-        import json
-
         sums[path.name] = json.loads(card.read_text())["markov_control" if name == ORACLE else "demos"]["checksum"]
     return sums
 

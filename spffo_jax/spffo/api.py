@@ -128,23 +128,23 @@ def fit(
     offsets, label_sets = np.zeros(cfg.restarts, np.int32), np.zeros(len(seeds), np.int32)
     sets = None if init_labels is None else [init_labels]
     if init_labels is None:
-        if resume and _past_label_warmup(cfg, out_dir, pieces.num_trajectories):
-            # The labels steer only the first label_warmup_steps Adam steps, and the restored
-            # states are past them: placeholders of the same shape keep the compiled programs
-            # and the results, without making the starts again (minutes on ant).
-            starts, made = list(warm_start.restart_starts(cfg.init, cfg.restarts)), None
-            say("SPFFO: resumed past the label warm-up, so the starts' labels are not made again")
-        else:
-            starts, made = _start_labels(cfg, train_ds, seeds, say)
+        # The labels steer only the first label_warmup_steps Adam steps: a resume whose restored
+        # states are past them gets all-zero label sets, one per start, which the train step reads
+        # but never uses, instead of making the starts again (minutes on ant). Results are the
+        # uninterrupted run's (tests/test_spffo.py).
+        past = resume and _past_label_warmup(cfg, out_dir, pieces.num_trajectories)
+        starts, made = ((list(warm_start.restart_starts(cfg.init, cfg.restarts)), None) if past
+                        else _start_labels(cfg, train_ds, seeds, say))
         kinds = list(dict.fromkeys(k for k in starts if k != "random"))
         offsets = np.asarray([kinds.index(k) if k != "random" else -1 for k in starts], np.int32)
         label_sets = np.arange(len(seeds), dtype=np.int32) * len(kinds)
-        if kinds and made is not None:
+        if kinds and past:
+            say("SPFFO: resumed past the label warm-up, so the starts' labels are not made again")
+            sets = [np.zeros(ds.mask.shape, np.int32)] * (len(seeds) * len(kinds))
+        elif kinds:
             say(f"SPFFO: restarts of each seed start from {', '.join(starts)} "
                 f"(labels of the {len(train_idx)} training demos)")
-        if kinds:
-            sets = [np.zeros(ds.mask.shape, np.int32) if made is None else _scatter(ds, train_idx, made[seed, k])
-                    for seed in seeds for k in kinds]
+            sets = [_scatter(ds, train_idx, made[seed, k]) for seed in seeds for k in kinds]
     labels = None if sets is None else jax.numpy.stack([_label_pieces(ds, cfg, s, train_idx) for s in sets], axis=1)
     train = features.train_batch(pieces, constraint_set(cfg), out_dir, log=say if progress or log else None)
     train = train._replace(labels=labels)
