@@ -12,14 +12,19 @@
 # Everything comes back as OUT/stages.tar.gz (rows, paths, logs: one returned file). Then, here:
 #   tar xzf stages.tar.gz -C /tmp && cat /tmp/stages/stages_runs.jsonl >> results/stages_runs.jsonl
 #   make stages ARGS=--table-only
-# A process the limit cuts loses its row (a row is written when its cell's fits end): give each
-# a few seeds rather than all five where the call is short.
+# Every fit of the library's learners checkpoints under CKPT (default runs/stages_checkpoints, in
+# the repository, so that a call can carry it; stages.py --checkpoints): a process the limit cuts
+# loses its row but not its fit. Its checkpoints come back as OUT/stages_checkpoints.tar.gz; unpack
+# it at the repository root, carry runs/stages_checkpoints in the next call with the same specs,
+# and each fit goes on from its last checkpoint. The GRU and BC-RNN references fit in one program
+# per seed with no checkpoint: give each process one seed.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (robomimic, reference)" ...
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shift 2
 [ $# -gt 0 ] || { echo "gpu_stages: no TASK:ROW[:SEEDS[:DATA]] given" >&2; exit 2; }
-mkdir -p "$out/stages/logs"
+ckpt=${CKPT:-runs/stages_checkpoints}
+mkdir -p "$out/stages/logs" "$ckpt"
 # shellcheck source=experiments/gpu_share.sh
 . "$(dirname "$0")/gpu_share.sh"
 gpu_share_start
@@ -30,7 +35,7 @@ for spec in "$@"; do
   IFS=: read -r task row seeds data <<< "$spec"
   # shellcheck disable=SC2086  # the seeds and STAGES_ARGS are lists of words
   timeout "$limit" python3 experiments/stages.py --tasks "$task" --methods "$row" ${seeds:+--seeds ${seeds//,/ }} ${data:+--data $data} \
-    ${STAGES_ARGS:-} --out "$out/stages/p$i" > "$out/stages/logs/$i-$task.log" 2>&1 &
+    --checkpoints "$ckpt" ${STAGES_ARGS:-} --out "$out/stages/p$i" > "$out/stages/logs/$i-$task.log" 2>&1 &
   i=$((i + 1))
 done
 wait
@@ -39,3 +44,6 @@ echo "wall $(( $(date +%s) - start )) s"
 cat "$out"/stages/p*/stages_runs.jsonl > "$out/stages/stages_runs.jsonl" 2> /dev/null
 for f in "$out"/stages/logs/*.log; do echo "== $f"; grep -E "success|rror" "$f" | tail -3 | cut -c1-300; done
 tar czf "$out/stages.tar.gz" -C "$out" stages && rm -rf "$out/stages"
+# the fits' checkpoints, not their feature caches (remade from the demos): what a next call resumes
+[ -n "$(ls -A "$ckpt")" ] && tar czf "$out/stages_checkpoints.tar.gz" --exclude='features-*' "$ckpt"
+du -sh "$ckpt" "$out"/*.tar.gz

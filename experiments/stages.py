@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import hashlib
+import re
 import sys
 import time
 from pathlib import Path
@@ -80,8 +82,30 @@ def bc_config(opts) -> bc.Config:
                      nll_beta=opts.nll_beta, **SPLIT)
 
 
-def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
-    result = bc.fit(ds, bc_config(opts), seeds=seeds)
+#: Epochs between SPFFO's checkpoints under --checkpoints: ten chunks, not one. An orbax save of a
+#: small fit took 40 ms on the 2-core CPU, paid after every chunk otherwise; a cut process loses
+#: at most these epochs.
+CHECKPOINT_EPOCHS = 100
+
+
+def checkpointed(opts, task: str, row: str, seeds, cfg, ds: D.Demonstrations, spffo_fit: bool = False) -> dict:
+    """The host loop's out_dir and resume for a row's fit under --checkpoints DIR, {} without it:
+    one directory per (task, row, seeds, Config, demos), so that a process cut by a device call's
+    time limit goes on from its last checkpoint in the next call (loop.run: the same parameters
+    as an uninterrupted fit), and a fit of other settings or other demos never resumes another's."""
+    root = getattr(opts, "checkpoints", None)
+    if not root:
+        return {}
+    key = hashlib.sha256(repr(cfg).encode() + np.ascontiguousarray(ds.obs).tobytes()
+                         + np.ascontiguousarray(ds.act).tobytes()).hexdigest()[:12]
+    name = "s" + "-".join(str(int(s)) for s in seeds) + f"-{key}"
+    return {"out_dir": str(Path(root) / task / re.sub(r"[^A-Za-z0-9]+", "_", row).strip("_") / name),
+            "resume": True, **({"checkpoint_every": CHECKPOINT_EPOCHS} if spffo_fit else {})}
+
+
+def _bc_policies(ds: D.Demonstrations, env, seeds, opts, task: str, row: str) -> list[Policy]:
+    cfg = bc_config(opts)
+    result = bc.fit(ds, cfg, seeds=seeds, **checkpointed(opts, task, row, seeds, cfg, ds))
     _, init_carry, policy_fn = bc.make_policy(result)
     return [Policy(env, policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry)
             for i in range(len(seeds))]
@@ -89,12 +113,12 @@ def _bc_policies(ds: D.Demonstrations, env, seeds, opts) -> list[Policy]:
 
 def flat_bc(task, data: Data, seeds, opts) -> list[Policy]:
     """BC on the demos: a Markov policy of the observation alone."""
-    return _bc_policies(data.demos, envs.make(task), seeds, opts)
+    return _bc_policies(data.demos, envs.make(task), seeds, opts, task, "BC")
 
 
 def oracle(task, data: Data, seeds, opts) -> list[Policy]:
     """BC on the Markov control (obs + stage one-hot), acting with the env's own true stage."""
-    return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts)
+    return _bc_policies(data.markov, pointmass.StageObservation(envs.make(task)), seeds, opts, task, ORACLE)
 
 
 def options_observability(options: np.ndarray, demos: D.Demonstrations) -> dict:
@@ -133,7 +157,10 @@ def registry(key: str) -> Callable[..., list[Policy]]:
 
     def fit(task, data: Data, seeds, opts) -> list[Policy]:
         method = methods.get(key)
-        result = method.fit(data.demos, learner_config(key, task, opts), seeds=seeds, progress=opts.progress)
+        cfg = learner_config(key, task, opts)
+        result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
+                            **checkpointed(opts, task, method.label, seeds, cfg, data.demos,
+                                           spffo_fit=method.module == "spffo_jax.spffo"))
         return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{key} through spffo_jax.pipeline.methods"
@@ -185,17 +212,18 @@ def labelled_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     if task not in OPTION_LABELS:
         raise SystemExit(f"{LABELLED}: no option labels for {task} (only {', '.join(OPTION_LABELS)})")
     # one initialisation (_spffo_variant): restarts choose among EM's optima, and with the options given there is none
-    return _spffo_variant(task, data, seeds, opts, variant_fields(LABELLED, task),
+    return _spffo_variant(task, data, seeds, opts, variant_fields(LABELLED, task), LABELLED,
                           init_labels=OPTION_LABELS[task](data.demos))
 
 
-def _spffo_variant(task, data: Data, seeds, opts, fields: dict, init_labels=None) -> list[Policy]:
+def _spffo_variant(task, data: Data, seeds, opts, fields: dict, row: str, init_labels=None) -> list[Policy]:
     """SPFFO fitted as the learners' rows are (one option per stage, the run's epochs, patience,
     pieces and nll_beta), with one initialisation per seed and `fields` of Config on top (they
     may replace any of those)."""
     method = methods.get("spffo")
-    result = method.fit(data.demos, variant_config(task, opts, fields), seeds=seeds, progress=opts.progress,
-                        init_labels=init_labels)
+    cfg = variant_config(task, opts, fields)
+    result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels,
+                        **checkpointed(opts, task, row, seeds, cfg, data.demos, spffo_fit=True))
     return _deterministic_policies(method, result, task, data.demos)
 
 
@@ -221,7 +249,7 @@ def dwell_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     trial), one initialisation per seed. One restart: under the prior the held-out likelihood
     still ranks a fit whose options ignore the cue above one that carries it
     (results/README.md), so a choice among restarts by it would undo what the prior does."""
-    return _spffo_variant(task, data, seeds, opts, variant_fields(DWELL, task))
+    return _spffo_variant(task, data, seeds, opts, variant_fields(DWELL, task), DWELL)
 
 
 FLOORED = "SPFFO (dwell prior, std floor)"
@@ -233,7 +261,7 @@ def floored_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     floor buys nothing, so the likelihood stops paying options for precision on steps where
     nothing is at stake; on cue, seed 3, the dwell row's options matched the cue at 0.40 (25%),
     with the floor at 1.00 (100%) (results/README.md)."""
-    return _spffo_variant(task, data, seeds, opts, variant_fields(FLOORED, task))
+    return _spffo_variant(task, data, seeds, opts, variant_fields(FLOORED, task), FLOORED)
 
 
 DECISIONS = "SPFFO (decision-point start, std floor)"
@@ -259,7 +287,7 @@ def decision_spffo(task, data: Data, seeds, opts) -> list[Policy]:
     the start: with the floor the options that carry the next target score above EM's motion
     phases, and EM started near them keeps them, but no start that clusters what happens at a
     step comes near (results/README.md); the next choice does."""
-    return _spffo_variant(task, data, seeds, opts, variant_fields(DECISIONS, task))
+    return _spffo_variant(task, data, seeds, opts, variant_fields(DECISIONS, task), DECISIONS)
 
 
 def variant_fields(name: str, task: str) -> dict:
@@ -322,7 +350,9 @@ LIBRARY_ROWS = {LIBRARY: {}}
 def library_spffo(name: str) -> Callable[..., list[Policy]]:
     def fit(task, data: Data, seeds, opts) -> list[Policy]:
         method = methods.get("spffo")
-        result = method.fit(data.demos, method.config(**LIBRARY_ROWS[name]), seeds=seeds, progress=opts.progress)
+        cfg = method.config(**LIBRARY_ROWS[name])
+        result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
+                            **checkpointed(opts, task, name, seeds, cfg, data.demos, spffo_fit=True))
         return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{name}: spffo.fit with Config({LIBRARY_ROWS[name]})"
@@ -379,6 +409,10 @@ def main(argv=None) -> int:
     p.add_argument("--table-only", action="store_true",
                    help="fit and roll out nothing: rewrite OUT/stages.md (and, with --figure, the figure) from "
                         "OUT/stages_runs.jsonl, e.g. after appending the lines of a run made elsewhere")
+    p.add_argument("--checkpoints", default=None, metavar="DIR",
+                   help="checkpoint every fit of the library's learners (BC, the oracle, SPFFO's rows, PFFO, HIPS) "
+                        "under DIR, one folder per task, row, seeds, settings and demos, and resume from what is "
+                        "there: a process cut by a time limit goes on where it stopped (experiments/gpu_stages.sh)")
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--out", default=str(REPO_ROOT / "results"))
     opts = p.parse_args(argv)

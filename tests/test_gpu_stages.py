@@ -8,9 +8,13 @@ import tarfile
 from pathlib import Path
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-STUB = """import json, sys
+STUB = """import json, os, sys
 from pathlib import Path
 a = sys.argv[1:]
+if os.environ.get("STUB_FITS"):  # a fit's checkpoint and feature cache, as stages.py --checkpoints writes them
+    fit = Path(a[a.index("--checkpoints") + 1]) / a[a.index("--tasks") + 1] / "row" / "s0-key"
+    fit.mkdir(parents=True, exist_ok=True)
+    (fit / "checkpoints").write_text("state"); (fit / "features-x.msgpack").write_text("cache")
 out = Path(a[a.index("--out") + 1]); out.mkdir(parents=True, exist_ok=True)
 rest = a[a.index("--seeds") + 1:] if "--seeds" in a else None
 seeds = None if rest is None else rest[:next(i for i, x in enumerate(rest) if x.startswith("--"))]
@@ -43,6 +47,25 @@ def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
         ("patrol", "SPFFO (library defaults)", ["0", "1"], None)]  # no DATA: stages.py's data/demos
     assert all(r["argv"][-4:-2] == ["--episodes", "4"] for r in rows)
     assert len(logs) == 3
+
+
+def test_the_fits_checkpoints_come_back_for_the_next_call_without_feature_caches(tmp_path):
+    (tmp_path / "experiments").mkdir()
+    for name in ("gpu_stages.sh", "gpu_share.sh"):
+        shutil.copy(EXPERIMENTS / name, tmp_path / "experiments" / name)
+    (tmp_path / "experiments" / "stages.py").write_text(STUB)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python3").symlink_to(sys.executable)
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "MPS": "0", "STUB_FITS": "1"}
+    subprocess.run(["bash", "experiments/gpu_stages.sh", "out", "60", "patrol:PFFO:0", "cue:BC"], cwd=tmp_path,
+                   env=env, check=True, capture_output=True)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["stages.tar.gz", "stages_checkpoints.tar.gz"]
+    with tarfile.open(tmp_path / "out" / "stages_checkpoints.tar.gz") as tar:
+        files = sorted(m.name for m in tar.getmembers() if m.isfile())
+    # unpacked at the repository root, it is the folder the next call carries and resumes from
+    assert files == ["runs/stages_checkpoints/cue/row/s0-key/checkpoints",
+                     "runs/stages_checkpoints/patrol/row/s0-key/checkpoints"]
 
 
 def test_no_spec_is_an_error(tmp_path):

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 import types
 
+import jax
 import numpy as np
 import pytest
 
@@ -520,7 +521,7 @@ def test_the_std_floor_row_is_the_dwell_row_with_the_floor(monkeypatch):
     from experiments import stages
 
     seen = {}
-    monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields: seen.update(fields))
+    monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields, row: seen.update(fields))
     stages.floored_spffo("cue", None, (0,), None)
     assert seen == {"min_dwell": stages.DWELL_PRIOR["cue"], "init": stages.DWELL_INIT, "min_std": stages.FLOOR_STD}
     assert stages.FLOORED in stages.METHODS
@@ -532,13 +533,69 @@ def test_the_decision_point_row_starts_from_the_next_choice_with_the_floor(monke
     from experiments import stages
 
     seen = {}
-    monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields: seen.update(fields))
+    monkeypatch.setattr(stages, "_spffo_variant", lambda task, data, seeds, opts, fields, row: seen.update(fields))
     stages.decision_spffo("patrol", None, (0,), None)
     assert seen == {"init": "decision_points", "label_warmup_steps": stages.DECISION_WARMUP, "min_std": stages.FLOOR_STD,
                     "train_window": stages.DECISION_WINDOW}
     assert "min_dwell" not in seen  # no dwell prior: patrol has none
     assert stages.DECISIONS in stages.METHODS
     assert stages.variant_fields(stages.DECISIONS, "cue") == seen and stages.variant_fields("BC", "cue") == {}
+
+
+def _act_synthetic(n=20, t=12, seed=0):
+    """Demos whose action is a function of the observation, for fits that must learn something."""
+    ds = _synthetic(False, n, t, seed)
+    return dataclasses.replace(ds, act=np.asarray(ds.obs[..., :1] * 0.5, np.float32))
+
+
+def test_a_checkpointed_row_resumes_its_own_fit_and_no_other(tmp_path, monkeypatch):
+    """stages.py --checkpoints: a row's fit checkpoints under a folder of its task, row, seeds,
+    settings and demos; the same row run again resumes there (the same parameters, no epoch
+    trained again), while other seeds, settings or demos start fits of their own."""
+    from experiments import stages
+
+    results, real = [], stages.bc.fit
+    monkeypatch.setattr(stages.bc, "fit", lambda *a, **k: results.append(real(*a, **k)) or results[-1])
+    opts = types.SimpleNamespace(max_epochs=20, patience=None, train_window=None, nll_beta=0.5,
+                                 checkpoints=str(tmp_path))
+    ds, env = _act_synthetic(), envs.make("cue")
+    first = stages._bc_policies(ds, env, (0, 1), opts, "cue", "BC")
+    again = stages._bc_policies(ds, env, (0, 1), opts, "cue", "BC")
+    assert [r.resumed_from for r in results] == [0, 20]
+    for a, b in zip(first, again):
+        assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)))
+    stages._bc_policies(ds, env, (0,), opts, "cue", "BC")  # other seeds
+    stages._bc_policies(ds, env, (0, 1), types.SimpleNamespace(**{**vars(opts), "max_epochs": 10}), "cue", "BC")
+    stages._bc_policies(_act_synthetic(seed=1), env, (0, 1), opts, "cue", "BC")  # other demos
+    assert [r.resumed_from for r in results[2:]] == [0, 0, 0]
+    assert len(list((tmp_path / "cue" / "BC").iterdir())) == 4
+    assert stages.checkpointed(types.SimpleNamespace(checkpoints=None), "cue", "BC", (0,), None, ds) == {}
+
+
+def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp_path):
+    """An orbax save per 10-epoch chunk would be paid 300 times in a default fit: SPFFO's rows
+    pass checkpoint_every, and the library-defaults row passes its checkpoint folder at all."""
+    from experiments import stages
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    class Fake:
+        def config(self, **fields):
+            return types.SimpleNamespace(**fields)
+
+        def fit(self, ds, cfg, seeds, **run):
+            seen.update(run)
+            raise Stop
+
+    monkeypatch.setattr(stages.methods, "get", lambda key: Fake())
+    with pytest.raises(Stop):
+        stages.METHODS[stages.LIBRARY]("patrol", stages.Data(_act_synthetic(), None), (0,),
+                                       types.SimpleNamespace(progress=False, checkpoints=str(tmp_path)))
+    assert seen["resume"] is True and seen["checkpoint_every"] == stages.CHECKPOINT_EPOCHS
+    assert Path(seen["out_dir"]).parent == tmp_path / "patrol" / "SPFFO_library_defaults"
 
 
 @pytest.mark.slow
