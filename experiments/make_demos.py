@@ -312,7 +312,15 @@ def make_task(task: str, opts) -> dict:
         if not markov:
             card["mode_observability"] = card[phase].pop("mode_observability")
         if not markov and opts.bc_epochs > 0:
-            card["hidden_variable_check"] = bc_check(ds.subset(np.arange(ds.num_trajectories)), opts.bc_epochs, opts.seed)
+            check = (previous or {}).get("hidden_variable_check")
+            if check and check.get("epochs") == opts.bc_epochs and (previous or {}).get(phase, {}).get("checksum") \
+                    == card[phase]["checksum"]:
+                # the card's check was made on these very bytes: on patrol_long it took most of an hour
+                card["hidden_variable_check"] = check
+                bar.write(f"  {task}: the same bytes as the card's demos, so its hidden-variable check stands")
+            else:
+                card["hidden_variable_check"] = bc_check(ds.subset(np.arange(ds.num_trajectories)), opts.bc_epochs,
+                                                         opts.seed)
         bar.write(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
                   f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB")
     # wall_s stays the time of the files made first; what --missing added is timed apart

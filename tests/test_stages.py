@@ -267,6 +267,29 @@ def test_make_demos_tiny_staged_run(tmp_path, runs):
     assert card["markov_control"]["mode_observability"]["accuracy"] > 0.95  # the one-hot names it
 
 
+def test_a_regeneration_of_the_cards_bytes_keeps_its_hidden_variable_check(tmp_path, runs, monkeypatch):
+    """make variants on a fresh machine: the .npz is regenerated bit for bit, and the card's BC check
+    (most of an hour on patrol_long) is of those bytes, so it stands; other bytes are checked again."""
+    runs.get("cue", noise=0.2)
+    args = ["--tasks", "cue", "--num", str(EPISODES), "--horizon", "150", "--bc-epochs", "20", "--out", str(tmp_path)]
+    def fake(made):
+        return lambda ds, epochs, seed: {"epochs": epochs, "made": made, "markov_bc_heldout_loglik": 0.0,
+                                         "bc_with_mode_heldout_loglik": 0.0}
+
+    monkeypatch.setattr(make_demos, "bc_check", fake("first"))
+    make_demos.main(args)
+    (tmp_path / "cue.npz").unlink()
+    monkeypatch.setattr(make_demos, "bc_check", lambda *a: pytest.fail("checked the same bytes again"))
+    make_demos.main(args)
+    assert json.loads((tmp_path / "cue.json").read_text())["hidden_variable_check"]["made"] == "first"
+    card = json.loads((tmp_path / "cue.json").read_text())
+    card["demos"]["checksum"] = "0" * 64  # the card now describes other bytes
+    (tmp_path / "cue.json").write_text(json.dumps(card))
+    monkeypatch.setattr(make_demos, "bc_check", fake("again"))
+    make_demos.main(args)
+    assert json.loads((tmp_path / "cue.json").read_text())["hidden_variable_check"]["made"] == "again"
+
+
 def test_cards_only_updates_observability_and_nothing_else(tmp_path):
     ds = _synthetic(True, n=10, t=20)
     ds.save(tmp_path / "toy.npz")
