@@ -44,6 +44,14 @@ echo "wall $(( $(date +%s) - start )) s"
 cat "$out"/stages/p*/stages_runs.jsonl > "$out/stages/stages_runs.jsonl" 2> /dev/null
 for f in "$out"/stages/logs/*.log; do echo "== $f"; grep -E "success|rror" "$f" | tail -3 | cut -c1-300; done
 tar czf "$out/stages.tar.gz" -C "$out" stages && rm -rf "$out/stages"
-# the fits' checkpoints, not their feature caches (remade from the demos): what a next call resumes
-[ -n "$(ls -A "$ckpt")" ] && tar czf "$out/stages_checkpoints.tar.gz" --exclude='features-*' "$ckpt"
+# What a next call resumes: each fit's latest checkpoint. Not its older one, its feature cache
+# (remade from the demos) or its metrics.jsonl (a resumed fit's history then starts at the
+# checkpoint, which no row reads): on patrol_long the metrics were 11-17 MB of a 5-seed fit's 21.
+if [ -n "$(ls -A "$ckpt")" ]; then
+  skip=(--exclude='features-*' --exclude=metrics.jsonl)
+  while IFS= read -r d; do
+    for old in $(ls "$d" | grep -E '^[0-9]+$' | sort -n | head -n -1); do skip+=(--exclude="$d/$old"); done
+  done < <(find "$ckpt" -type d -name checkpoints)
+  tar czf "$out/stages_checkpoints.tar.gz" "${skip[@]}" "$ckpt"
+fi
 du -sh "$ckpt" "$out"/*.tar.gz

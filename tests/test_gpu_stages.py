@@ -14,7 +14,9 @@ a = sys.argv[1:]
 if os.environ.get("STUB_FITS"):  # a fit's checkpoint and feature cache, as stages.py --checkpoints writes them
     fit = Path(a[a.index("--checkpoints") + 1]) / a[a.index("--tasks") + 1] / "row" / "s0-key"
     fit.mkdir(parents=True, exist_ok=True)
-    (fit / "checkpoints").write_text("state"); (fit / "features-x.msgpack").write_text("cache")
+    for step in ("90", "100"):
+        (fit / "checkpoints" / step).mkdir(parents=True, exist_ok=True); (fit / "checkpoints" / step / "state").write_text(step)
+    (fit / "features-x.msgpack").write_text("cache"); (fit / "metrics.jsonl").write_text("{}")
 out = Path(a[a.index("--out") + 1]); out.mkdir(parents=True, exist_ok=True)
 rest = a[a.index("--seeds") + 1:] if "--seeds" in a else None
 seeds = None if rest is None else rest[:next(i for i, x in enumerate(rest) if x.startswith("--"))]
@@ -49,7 +51,7 @@ def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
     assert len(logs) == 3
 
 
-def test_the_fits_checkpoints_come_back_for_the_next_call_without_feature_caches(tmp_path):
+def test_the_fits_latest_checkpoints_come_back_for_the_next_call_and_nothing_else(tmp_path):
     (tmp_path / "experiments").mkdir()
     for name in ("gpu_stages.sh", "gpu_share.sh"):
         shutil.copy(EXPERIMENTS / name, tmp_path / "experiments" / name)
@@ -64,8 +66,8 @@ def test_the_fits_checkpoints_come_back_for_the_next_call_without_feature_caches
     with tarfile.open(tmp_path / "out" / "stages_checkpoints.tar.gz") as tar:
         files = sorted(m.name for m in tar.getmembers() if m.isfile())
     # unpacked at the repository root, it is the folder the next call carries and resumes from
-    assert files == ["runs/stages_checkpoints/cue/row/s0-key/checkpoints",
-                     "runs/stages_checkpoints/patrol/row/s0-key/checkpoints"]
+    assert files == ["runs/stages_checkpoints/cue/row/s0-key/checkpoints/100/state",
+                     "runs/stages_checkpoints/patrol/row/s0-key/checkpoints/100/state"]
 
 
 def test_no_spec_is_an_error(tmp_path):
