@@ -109,7 +109,7 @@ draws: ## the fresh draws of the staged demos (data/demos/draws/s1, s2, s3: seed
 # (the first demos of the shipped set: the same generator seed), and patrol_long (envs/registry.py:
 # a 30 m stem, 3000-step episodes, memory spans of 500-1500 steps). Cards committed
 # (data/demos/variants/<variant>/), the .npz files regenerated bit for bit on the CPU.
-VARIANTS = patrol_n8:patrol:8 patrol_n16:patrol:16 patrol_n32:patrol:32 patrol_long:patrol_long:96
+VARIANTS = patrol_n8:patrol:8 patrol_n16:patrol:16 patrol_n32:patrol:32 patrol_long:patrol_long:96 patrol_far:patrol_far:96
 variants: ## the harder variants of the staged demos (data/demos/variants/: patrol with 8, 16, 32 demos; patrol_long)
 	@for v in $(VARIANTS); do set -- $$(echo $$v | tr : ' '); \
 	  $(PY) experiments/make_demos.py --tasks $$2 --num $$3 --seed 0 --out data/demos/variants/$$1 \

@@ -68,7 +68,7 @@ class Patrol(P.PointMassEnv):
 
     def __init__(self, episode_length: int = 500, n_required: int = 4, maze: P.Maze = P.Maze(),
                  visit_radius: float = 0.1, hub_radius: float = 0.15, park_radius: float = 0.1,
-                 creep_speed: float = 0.05, **kwargs):
+                 creep_speed: float = 0.05, scale: float = 1.0, **kwargs):
         super().__init__(**kwargs)
         if maze.num_ends != NUM_TARGETS:
             raise ValueError(f"patrol has {NUM_TARGETS} targets, the maze has {maze.num_ends} ends")
@@ -79,6 +79,12 @@ class Patrol(P.PointMassEnv):
         self.maze = maze
         self.visit_radius, self.hub_radius, self.park_radius = visit_radius, hub_radius, park_radius
         self.creep_speed = float(creep_speed)
+        # The expert's lengths (braking distances, U-turn radius, switching tolerances) times
+        # `scale`, its speeds unchanged: with a maze and radii `scale` times the shipped ones the
+        # same patrol, slowed down in time `scale` times (patrol_far, envs/registry.py).
+        if not scale > 0:
+            raise ValueError(f"scale {scale}: need a length factor > 0")
+        self.scale = float(scale)
 
     def reset(self, rng: jax.Array) -> State:
         """At rest on a random spot of the hub's disc, the first leg uniform over the targets."""
@@ -133,12 +139,12 @@ V_TURN, R_TURN = 0.5, 0.07
 RAMP = 4.0  # 1/s: leaving the hub, the speed grows with the height above the hub's edge
 
 
-def leave_speed(y, creep: float):
+def leave_speed(y, creep: float, scale: float = 1.0):
     """Cruise speed on the way out, a function of the height alone: a creep of ``creep`` m/s
     up to the hub's edge (y = park radius), then a ramp to 1 m/s. Because it depends on the
     state only, a Markov policy can copy the wait; a wait at rest for a random time it could
     not (the mean of staying and going is a push the damping cancels: BC parked for good)."""
-    return jnp.clip(creep + RAMP * (y - 0.1), creep, 1.0)
+    return jnp.clip(creep + RAMP / scale * (y - 0.1 * scale), creep, 1.0)
 
 
 def _uturn(pos, centre, speed=V_TURN, radius=R_TURN, gain=4.0):
@@ -167,13 +173,14 @@ def _expert_policy(env: Patrol, params, carry, obs, key):
     def turn_geometry(k):
         u = (ends[k] - j) / jnp.linalg.norm(ends[k] - j)
         right = jnp.stack([u[1], -u[0]])
-        return u, right, ends[k] + R_TURN * right  # arm direction, its right normal, U-turn centre
+        return u, right, ends[k] + R_TURN * env.scale * right  # arm direction, its right normal, U-turn centre
 
+    k = env.scale  # every length below; 1.0 multiplies exactly, so the shipped demos are unchanged
     u, right, centre = turn_geometry(target)
-    near_j = jnp.linalg.norm(pos - j) < 0.1
-    go = {OUT_STEM: near_j, OUT_ARM: jnp.dot(pos - ends[target], u) >= -0.02,
+    near_j = jnp.linalg.norm(pos - j) < 0.1 * k
+    go = {OUT_STEM: near_j, OUT_ARM: jnp.dot(pos - ends[target], u) >= -0.02 * k,
           UTURN: (jnp.dot(pos - centre, right) > 0) & (jnp.dot(pos - centre, u) <= 0), IN_ARM: near_j,
-          IN_STEM: jnp.linalg.norm(pos - park) < 0.03}
+          IN_STEM: jnp.linalg.norm(pos - park) < 0.03 * k}
     switch = jnp.select([phase == p for p in go], list(go.values()), False)
     new_phase = jnp.where(switch, (phase + 1) % 5, phase)
     target = jnp.where(switch & (phase == OUT_STEM), leg, target)  # the leg chooses the arm at J
@@ -181,14 +188,14 @@ def _expert_policy(env: Patrol, params, carry, obs, key):
     # The next parking spot is drawn on leaving a target; its height sets the next wait.
     park = jnp.where(switch & (phase == UTURN), hub + P.disc_sample(key, env.park_radius), park)
     # Segment (a -> b, cruise speed, speed at b, braking distance) of each phase but the U-turn.
-    lane = ends[target] + 2 * R_TURN * right
+    lane = ends[target] + 2 * R_TURN * k * right
     a = jnp.stack([park, j, j, lane, j])[new_phase]
     b = jnp.stack([j, ends[target], ends[target], j, park])[new_phase]
-    v_cruise = jnp.where(new_phase == OUT_STEM, leave_speed(pos[1] - hub[1], env.creep_speed), 1.0)
+    v_cruise = jnp.where(new_phase == OUT_STEM, leave_speed(pos[1] - hub[1], env.creep_speed, k), 1.0)
     v_end = jnp.asarray([V_PASS, V_TURN, V_TURN, V_PASS, 0.0])[new_phase]
-    slow = jnp.asarray([SLOW_J, 0.15, 0.15, SLOW_J, 0.3])[new_phase]
-    act = P.track(pos, vel, a, b, jnp.minimum(v_end, v_cruise), v_cruise=v_cruise, slow=slow)
-    act = jnp.where(new_phase == UTURN, _uturn(pos, centre), act)
+    slow = jnp.asarray([SLOW_J * k, 0.15 * k, 0.15 * k, SLOW_J * k, 0.3 * k])[new_phase]
+    act = P.track(pos, vel, a, b, jnp.minimum(v_end, v_cruise), v_cruise=v_cruise, slow=slow, lookahead=0.15 * k)
+    act = jnp.where(new_phase == UTURN, _uturn(pos, centre, radius=R_TURN * k, gain=4.0 / k), act)
     return act, {"phase": new_phase, "park": park, "target": target, "started": jnp.asarray(True)}
 
 

@@ -50,12 +50,15 @@ STAGED_NAMES: tuple[str, ...] = ("patrol", "cue", "patrol_signal")
 #: no dataset in data/demos: their demos are made under data/demos/variants/ (`make variants`).
 #: patrol_long: patrol on a 30 m stem (the shipped 1.5 m), 3000-step episodes, so that the
 #: leg must be remembered over 500-1500 steps (the expert's spans, a slow test of tests/test_stages.py;
-#: shipped: 39-186).
-VARIANT_NAMES: tuple[str, ...] = ("patrol_long",)
+#: shipped: 39-186). Its oracle failed its check (results/stages_hard.md: normalised by the stem's
+#: spread, J is too small for BC's MLP to resolve), so patrol_far carries the leg as long with the
+#: shipped proportions: every length FAR_SCALE times the shipped one, speeds unchanged, episodes
+#: FAR_SCALE times longer (the expert's spans about FAR_SCALE times the shipped ones).
+VARIANT_NAMES: tuple[str, ...] = ("patrol_long", "patrol_far")
 ALL_NAMES: tuple[str, ...] = NAMES + STAGED_NAMES + VARIANT_NAMES
 #: The env module of each staged task and variant (its MECHANISM, expert and path scorers).
 STAGED_MODULES: dict[str, str] = {"patrol": "patrol", "cue": "cue", "patrol_signal": "patrol_signal",
-                                  "patrol_long": "patrol"}
+                                  "patrol_long": "patrol", "patrol_far": "patrol"}
 
 
 def _make_patrol(**overrides: Any) -> Env:
@@ -66,6 +69,8 @@ def _make_patrol(**overrides: Any) -> Env:
 
 #: patrol_long's trident and horizon (VARIANT_NAMES).
 LONG_STEM, LONG_EPISODE = 30.0, 3000
+#: patrol_far's factor: the shipped patrol with every length 10 times longer, 5000-step episodes.
+FAR_SCALE = 10
 
 
 def _make_patrol_long(**overrides: Any) -> Env:
@@ -73,6 +78,15 @@ def _make_patrol_long(**overrides: Any) -> Env:
     from envs.pointmass import Maze
 
     return Patrol(**{"maze": Maze(stem=LONG_STEM), "episode_length": LONG_EPISODE, **overrides})
+
+
+def _make_patrol_far(**overrides: Any) -> Env:
+    from envs.patrol import Patrol
+    from envs.pointmass import Maze
+
+    k = FAR_SCALE  # every length of patrol times k, its speeds unchanged: k times slower
+    return Patrol(**{"maze": Maze(stem=1.5 * k, arm=0.35 * k), "visit_radius": 0.1 * k, "hub_radius": 0.15 * k,
+                     "park_radius": 0.1 * k, "scale": k, "episode_length": 500 * k, **overrides})
 
 
 def _make_patrol_signal(**overrides: Any) -> Env:
@@ -119,6 +133,7 @@ _FACTORIES: dict[str, Callable[..., Env]] = {
     "cue": _make_cue,
     "patrol_signal": _make_patrol_signal,
     "patrol_long": _make_patrol_long,
+    "patrol_far": _make_patrol_far,
 }
 assert set(_FACTORIES) == set(ALL_NAMES)
 

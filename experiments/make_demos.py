@@ -48,7 +48,7 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import commands  # noqa: E402
-from envs.registry import ALL_NAMES, LONG_EPISODE, STAGED_MODULES, STAGED_NAMES, VARIANT_NAMES  # noqa: E402
+from envs.registry import ALL_NAMES, FAR_SCALE, LONG_EPISODE, STAGED_MODULES, STAGED_NAMES, VARIANT_NAMES  # noqa: E402
 from spffo_jax import data as D  # noqa: E402
 from spffo_jax.evaluation.observability import mode_observability  # noqa: E402
 from experiments import expert_bars  # noqa: E402
@@ -63,7 +63,8 @@ STAGED = STAGED_NAMES + VARIANT_NAMES
 #: (N, T) of the staged tasks' datasets: patrol 500 steps (about 6 target visits), a cue trial
 #: ends at its goal (30-60 steps clean, longer where the noise lengthens the creep; the horizon
 #: is envs/cue.py's 150); N keeps each pair of files under about 1 MB.
-DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 500), "patrol_long": (96, LONG_EPISODE)}
+DEFAULT_SIZE = {"patrol": (96, 500), "cue": (384, 150), "patrol_signal": (96, 500), "patrol_long": (96, LONG_EPISODE),
+                "patrol_far": (96, 500 * FAR_SCALE)}
 
 
 def _compact(x: np.ndarray) -> np.ndarray:

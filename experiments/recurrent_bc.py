@@ -21,6 +21,8 @@ and scoring), the commit and the device; ``--runs FILE`` appends it there.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -30,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import serialization
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -70,8 +73,18 @@ class RecurrentBC(nn.Module):
         return jax.lax.scan(lambda h, s: self.step(h, s), h0, obs)[1]
 
 
-def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: float = 3e-3, batch: int = 32):
-    """(model, params, the observation Normalizer, held-out squared error per step)."""
+#: Adam steps between the fit's checkpoints (with checkpoint_dir): on patrol_long's 3000-step demos
+#: one seed did not finish in a 535-s device call, and a cut fit lost everything.
+SAVE_EVERY = 250
+
+
+def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: float = 3e-3, batch: int = 32,
+        checkpoint_dir=None):
+    """(model, params, the observation Normalizer, held-out squared error per step). With
+    `checkpoint_dir`, the parameters, Adam's state and the batch generator's state are saved
+    every SAVE_EVERY steps (one file, replaced atomically), and a call with the same folder goes
+    on from there: the result is the uninterrupted fit's. The folder must be this fit's own
+    (the same demos, steps, seed and sizes; stages.py keys it so)."""
     obs, act = np.asarray(ds.obs, np.float32), np.asarray(ds.act, np.float32)
     mask = np.asarray(ds.mask, np.float32)
     norm = Normalizer.fit(obs, ds.mask)
@@ -92,10 +105,25 @@ def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: f
         return optax.apply_updates(p, change), state, value
 
     state, rng = opt.init(params), np.random.default_rng(seed)
+    done, path = 0, None if checkpoint_dir is None else Path(checkpoint_dir) / "gru_fit.msgpack"
+    if path is not None and path.exists():
+        saved = serialization.msgpack_restore(path.read_bytes())
+        params = serialization.from_state_dict(params, saved["params"])
+        state = serialization.from_state_dict(state, saved["opt_state"])
+        rng.bit_generator.state = json.loads(saved["rng"])
+        done = int(saved["done"])
     train = np.flatnonzero(~held)
-    for _ in range(steps):
+    for i in range(done, steps):
         b = rng.choice(train, min(batch, len(train)), replace=False)
         params, state, _ = update(params, state, x[b], act[b], mask[b])
+        if path is not None and ((i + 1) % SAVE_EVERY == 0 or i + 1 == steps):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            blob = serialization.msgpack_serialize({"params": serialization.to_state_dict(params),
+                                                    "opt_state": serialization.to_state_dict(state),
+                                                    "rng": json.dumps(rng.bit_generator.state), "done": i + 1})
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
     heldout = float(loss(params, x[held], act[held], mask[held]))
     return model, params, norm, heldout
 

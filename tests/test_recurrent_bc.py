@@ -34,3 +34,23 @@ def test_fit_lowers_the_held_out_error_on_a_tiny_dataset():
     _, _, _, err_short = recurrent_bc.fit(ds, steps=1, seed=0, hidden=8, batch=4)
     _, _, _, err_long = recurrent_bc.fit(ds, steps=150, seed=0, hidden=8, batch=4)
     assert np.isfinite(err_long) and err_long < 0.5 * err_short
+
+
+def test_a_fit_cut_at_a_checkpoint_goes_on_to_the_uninterrupted_fit(tmp_path, monkeypatch):
+    """A device call's time limit may kill the fit: resumed from its folder it reaches the same
+    parameters as a fit never interrupted (its Adam state and batch draws restored too)."""
+    from spffo_jax.data import synthetic
+
+    ds = synthetic.switching_linear(num_trajectories=10, horizon=20, num_modes=2, seed=0)
+    monkeypatch.setattr(recurrent_bc, "SAVE_EVERY", 4)
+    whole = recurrent_bc.fit(ds, steps=12, seed=0, hidden=8, batch=4)[1]
+    cut = tmp_path / "fit"
+    recurrent_bc.fit(ds, steps=8, seed=0, hidden=8, batch=4, checkpoint_dir=cut)  # "killed" after step 8
+    saved = (cut / "gru_fit.msgpack").read_bytes()
+    resumed = recurrent_bc.fit(ds, steps=12, seed=0, hidden=8, batch=4, checkpoint_dir=cut)[1]
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert (cut / "gru_fit.msgpack").read_bytes() != saved  # it went on and saved step 12
+    again = recurrent_bc.fit(ds, steps=12, seed=0, hidden=8, batch=4, checkpoint_dir=cut)[1]  # done: no step more
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

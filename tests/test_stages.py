@@ -621,6 +621,36 @@ def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp
     assert Path(seen["out_dir"]).parent == tmp_path / "patrol" / "SPFFO_library_defaults"
 
 
+def test_patrol_far_is_patrol_with_every_length_scaled_and_its_speeds_kept():
+    from envs.registry import FAR_SCALE
+
+    far, shipped = envs.make("patrol_far"), envs.make("patrol")
+    k = FAR_SCALE
+    np.testing.assert_allclose(far.maze.ends, k * shipped.maze.ends, rtol=1e-6)
+    assert (far.visit_radius, far.hub_radius, far.park_radius, far.scale) == pytest.approx(
+        (k * shipped.visit_radius, k * shipped.hub_radius, k * shipped.park_radius, k))
+    assert far.episode_length == k * shipped.episode_length and far.creep_speed == shipped.creep_speed
+    with pytest.raises(ValueError, match="scale 0"):
+        patrol.Patrol(scale=0)
+
+
+@pytest.mark.slow
+def test_patrol_far_expert_remembers_the_leg_over_hundreds_of_steps():
+    """The far variant's point: the shipped task's proportions (its oracle copies the expert), with
+    memory spans around 500 steps and none past 1500, and the expert's visits in order, with and
+    without DART noise on its actions."""
+    from experiments.stage_policy import Policy, evaluate
+
+    env = pointmass.StageObservation(envs.make("patrol_far"))
+    params, init_carry, fn = env.expert
+    rate, out = evaluate(Policy(env, fn, params, init_carry), 4, 0, trajectory=True)
+    spans = [s for p in np.asarray(out.info["pos"]) for s in patrol.memory_spans(p, env.env.maze,
+                                                                                   hub_radius=env.env.hub_radius)]
+    assert rate == 1.0 and np.median(spans) >= 500 and max(spans) <= 1500
+    noisy = make_demos.staged_trajectories("patrol_far", 4, env.env.episode_length, 0, True, 0.2)
+    assert noisy["success"].all()
+
+
 @pytest.mark.slow
 def test_patrol_long_expert_remembers_the_leg_over_hundreds_of_steps():
     """The long variant's point: its memory spans reach 500-1500 steps, and its expert still makes
