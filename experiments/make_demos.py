@@ -324,6 +324,10 @@ def make_task(task: str, opts) -> dict:
                                                          opts.seed)
         bar.write(f"[{time.perf_counter() - start:6.0f}s] {name}: return {meta['expert_return_mean']:.1f} "
                   f"± {meta['expert_return_std']:.1f}, {path.stat().st_size / 1e6:.2f} MB")
+    if "demos" in kept and opts.bc_epochs > 0 and "hidden_variable_check" not in card:
+        # a card made with --bc-epochs 0 is finished on the files it names (on a GPU: minutes, not an hour)
+        ds = D.Demonstrations.load(Path(opts.out) / card["demos"]["file"])
+        card["hidden_variable_check"] = bc_check(ds, opts.bc_epochs, opts.seed)
     # wall_s stays the time of the files made first; what --missing added is timed apart
     card["missing_wall_s" if kept else "wall_s"] = time.perf_counter() - start
     card_path.write_text(json.dumps(card, indent=2) + "\n")
@@ -380,11 +384,17 @@ def main(argv=None) -> int:
     if missing:
         p.error(f"no expert in {opts.experts} for {', '.join(missing)}: train with experiments/train_experts.py")
     if opts.missing:
-        tasks = [t for t in tasks if not complete(Path(opts.out), t, dataset_files(t))]
+        tasks = [t for t in tasks if not (complete(Path(opts.out), t, dataset_files(t)) and _checked(opts, t))]
     for task in tasks:
         make_task(task, opts)
     _summary(opts)
     return 0
+
+
+def _checked(opts, task: str) -> bool:
+    """Whether the task's card has the hidden-variable check this run would make (none with --bc-epochs 0)."""
+    card = Path(opts.out) / f"{task}.json"
+    return opts.bc_epochs == 0 or "hidden_variable_check" in json.loads(card.read_text())
 
 
 def dataset_files(task: str) -> list[str]:

@@ -227,7 +227,8 @@ def write_draws(path: Path, shipped_runs: Path, draw_runs: Path, draws_dir: Path
         tables += [f"## {task}", "", *lines, ""]
         text += [f"## {task}", "", *(f"- {c.name}: {card_facts(c)}" for c in mine), "", *lines, "",
                  "Per seed on the draws:", "", *(per_seed(mine, sel) or ["- none"]), ""]
-    text += ["Rows of `stages_draws_runs.jsonl` no cell uses (other settings, seeds or episodes):", "",
+    text += ["Rows of `stages_draws_runs.jsonl` no cell uses (other settings, seeds or episodes, or each seed "
+             "measured again in a later row):", "",
              *_unused(set_rows, sel), ""]
     path.write_text("\n".join(text))
     return tables
@@ -267,7 +268,8 @@ def write_hard(path: Path, shipped_runs: Path, hard_runs: Path, variants_dir: Pa
                  f"`{figure.name}`: success on patrol against the number of demos (the variants' cells and the "
                  "shipped 96 demos' `stages.md` cell), each row measured at 5 seeds on at least two of them.", ""]
     text += ["Per seed:", "", *(per_seed(columns, sel) or ["- none"]), "",
-             "Rows of `stages_hard_runs.jsonl` no cell uses (other settings, seeds or episodes):", "",
+             "Rows of `stages_hard_runs.jsonl` no cell uses (other settings, seeds or episodes, or each seed "
+             "measured again in a later row):", "",
              *_unused(set_rows, sel), ""]
     path.write_text("\n".join(text))
     return lines

@@ -290,6 +290,23 @@ def test_a_regeneration_of_the_cards_bytes_keeps_its_hidden_variable_check(tmp_p
     assert json.loads((tmp_path / "cue.json").read_text())["hidden_variable_check"]["made"] == "again"
 
 
+def test_missing_finishes_a_card_made_without_its_hidden_variable_check(tmp_path, runs, monkeypatch):
+    """A card made with --bc-epochs 0 (the check takes an hour on the CPU for the long variants)
+    gets its check from --missing on the files it names, which are kept as they are."""
+    runs.get("cue", noise=0.2)
+    args = ["--tasks", "cue", "--num", str(EPISODES), "--horizon", "150", "--out", str(tmp_path)]
+    make_demos.main(args + ["--bc-epochs", "0"])
+    before = (tmp_path / "cue.npz").read_bytes()
+    assert "hidden_variable_check" not in json.loads((tmp_path / "cue.json").read_text())
+    seen = []
+    monkeypatch.setattr(make_demos, "bc_check", lambda ds, epochs, seed: seen.append(ds.obs.shape) or {
+        "epochs": epochs, "markov_bc_heldout_loglik": 0.0, "bc_with_mode_heldout_loglik": 0.0})
+    monkeypatch.setattr(make_demos, "staged_trajectories", lambda *a, **k: pytest.fail("made the demos again"))
+    make_demos.main(args + ["--bc-epochs", "20", "--missing"])
+    assert seen == [(4, 150, 7)] and (tmp_path / "cue.npz").read_bytes() == before
+    assert json.loads((tmp_path / "cue.json").read_text())["hidden_variable_check"]["epochs"] == 20
+
+
 def test_cards_only_updates_observability_and_nothing_else(tmp_path):
     ds = _synthetic(True, n=10, t=20)
     ds.save(tmp_path / "toy.npz")
