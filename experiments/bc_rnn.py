@@ -3,6 +3,7 @@
     .venv/bin/python experiments/bc_rnn.py --task patrol --seed 0
     .venv/bin/python experiments/bc_rnn.py --task cue --rnn-horizon episode --lr 1e-3 --steps 5000
     .venv/bin/python experiments/bc_rnn.py --task patrol --tune --tune-steps 1000 --runs /tmp/bc_rnn.jsonl
+    .venv/bin/python experiments/bc_rnn.py --task patrol --tune --checkpoints runs/bc_rnn  # resumable
 
 What: BC-RNN of robomimic (Mandlekar et al., CoRL 2021; its `BC_RNN_GMM` with the
 `RNNGMMActorNetwork`), written here from the paper's description, not copied: observations
@@ -32,6 +33,13 @@ best-known recurrent BC of the robot-learning literature, as its authors build i
 answer does not hang on our own GRU's design. Not a learner of the library: in
 `experiments/stages.py` it is the reference row `stages.BC_RNN`.
 
+Resumable: with a checkpoint folder (``--checkpoints DIR``; `experiments/stages.py` passes one per
+task, row, seed and demos), a fit saves its training state after every chunk and a later call goes
+on from it, so that a process cut by a device call's time limit loses at most a chunk and ends as
+an uninterrupted fit would, bit for bit. The state is one file per fit: parameters and Adam's two
+moments in float32, 23 MB per configuration of 2 x 400 (47 MB for a tuning group of two lrs); a
+finished fit keeps its parameters alone (8 MB), a finished tuning group its held-out NLLs alone.
+
 Validation: a seeded split of the demos (`split`: a fifth held out). `tune` chooses among up to 8
 configurations (`CONFIGS`) by the held-out NLL alone, never by evaluation episodes. Prints one
 JSON line (the held-out NLL, the success per evaluation seed, the fit's seconds, the commit and
@@ -42,7 +50,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
+import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -53,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import serialization
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -62,6 +74,7 @@ from spffo_jax import data as D  # noqa: E402
 from spffo_jax.spffo.models import Normalizer  # noqa: E402
 
 MIN_STD = 1e-4  # robomimic's GMM min_std
+UNROLL = 1  # time steps per iteration of `unroll`'s loop: 4 and 8 were slower on the CPU (compute-bound there)
 STEPS = 10_000  # Adam steps of a fit (robomimic trains far longer: 2000 epochs x 100 steps)
 TUNE_STEPS = 2_000  # Adam steps of each candidate in `tune`
 
@@ -98,14 +111,23 @@ class BCRNN(nn.Module):
         self.logits = nn.Dense(self.modes)
 
     def step(self, state, s):
+        state, x = self.recur(state, s)
+        return state, self.head(x)
+
+    def recur(self, state, s):
+        """The LSTM's step alone: (state, the top layer's output)."""
         x, new = s, []
         for cell, c in zip(self.cells, state):
             c, x = cell(c, x)
             new.append(c)
-        shape = (self.modes, self.act_dim)
+        return tuple(new), x
+
+    def head(self, x):
+        """The mixture from the top layer's output x [..., units]: means, stds [..., M, da], logits [..., M]."""
+        shape = x.shape[:-1] + (self.modes, self.act_dim)
         means = jnp.tanh(self.mean(x).reshape(shape))
         stds = nn.softplus(self.scale(x).reshape(shape)) + MIN_STD
-        return tuple(new), (means, stds, self.logits(x))
+        return means, stds, self.logits(x)
 
 
 def zero_state(units: int, layers: int):
@@ -147,9 +169,21 @@ def step(model: BCRNN, params, horizon: int | None, carry, s):
 
 
 def unroll(model: BCRNN, params, horizon: int | None, x):
-    """The policy's outputs over a sequence x [T, ds] from a fresh carry, resets as in a rollout."""
-    carry = (jnp.zeros((), jnp.int32), zero_state(model.units, model.layers))
-    return jax.lax.scan(lambda c, s: step(model, params, horizon, c, s), carry, x)[1]
+    """The policy's outputs over a sequence x [T, ds] from a fresh carry, resets as in a rollout:
+    `step`'s, with the head applied to the whole sequence after the time loop, not in it. The
+    loop's steps are sequential, so on a GPU each costs its kernels' latency, and the head is 3 of
+    a step's 7 matrix products. (Taking the first layer's input projection out of the loop too
+    was slower on the CPU: the [T, B, 4 x units] it makes costs more than it saves there.)"""
+    t = jnp.arange(x.shape[0])
+    fresh = t % horizon == 0 if horizon is not None else jnp.zeros(x.shape[0], bool)
+
+    def body(state, inputs):
+        s, reset = inputs
+        state = jax.tree.map(lambda z: jnp.where(reset, jnp.zeros_like(z), z), state)
+        return model.apply(params, state, s, method=BCRNN.recur)
+
+    top = jax.lax.scan(body, zero_state(model.units, model.layers), (x, fresh), unroll=UNROLL)[1]
+    return model.apply(params, top, method=BCRNN.head)
 
 
 def sequence_nll(model: BCRNN, params, horizon: int | None, x, act, mask):
@@ -202,16 +236,39 @@ class Fit(NamedTuple):
     norm: Normalizer
     heldout_nll: float  # per valid step of the held-out demos, the state reset as in a rollout
     config: Config
+    seconds: float = math.nan  # the fit's time, summed over the calls that trained it (a resumed fit's too)
 
 
 CHUNK = 500  # Adam steps per compiled program: a fit is a few calls of one scan, not a Python loop of steps
 
 
-def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None) -> list[Fit]:
+def checkpoint_folder(root, ds: D.Demonstrations, configs, steps: int, seed: int) -> Path:
+    """Where `fit_group` keeps its checkpoint under `root`: a folder named by a hash of all that
+    its result depends on (configurations, steps, seed, CHUNK, the demos' bytes), so that a fit
+    never resumes from the state of a fit of other settings or other demos."""
+    arrays = [np.ascontiguousarray(a) for a in (ds.obs, ds.act, ds.mask)]
+    h = hashlib.sha256(repr((tuple(configs), steps, seed, CHUNK, [(a.dtype.str, a.shape) for a in arrays])).encode())
+    for a in arrays:
+        h.update(a.tobytes())
+    return Path(root) / h.hexdigest()[:16]
+
+
+def _write(path: Path, data: bytes):
+    """Atomically: a process cut mid-write leaves the previous file whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None, checkpoint_dir=None) -> list[Fit]:
     """BC-RNNs of `configs` that differ in the learning rate alone, trained side by side (vmapped:
     one program, the same initialisation and batches) on the training part of
     `split(len(ds), seed)`; each one's held-out NLL on the rest. Adam is scale_by_adam times -lr,
-    which is optax.adam(lr) exactly."""
+    which is optax.adam(lr) exactly. With `checkpoint_dir`, the training state (parameters, Adam
+    state, PRNG key, steps done) is saved after every chunk in `checkpoint_folder`, one file
+    overwritten (its parameters alone once done), and a call of the same fit goes on from it, bit
+    for bit as if never cut."""
     configs = tuple(configs)
     shape = {dataclasses.replace(c, lr=0.0) for c in configs}
     if len(shape) != 1:
@@ -241,11 +298,20 @@ def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None) ->
 
     run = jax.jit(lambda carry, n: jax.lax.scan(adam_step, carry, None, length=n)[0], static_argnums=1)
     carry = (params, jax.vmap(opt.init)(params), jax.random.PRNGKey(seed + 1))
-    done, t0 = 0, time.perf_counter()
+    done, before, t0 = 0, 0.0, time.perf_counter()
+    path = None if checkpoint_dir is None else checkpoint_folder(checkpoint_dir, ds, configs, steps, seed) / "carry.msgpack"
+    if path is not None and path.exists():
+        saved = serialization.msgpack_restore(path.read_bytes())
+        done, before = int(saved["done"]), float(saved["seconds"])
+        carry = serialization.from_state_dict(carry, saved["carry"]) if done < steps else \
+            (serialization.from_state_dict(params, saved["params"]),)
     while done < steps:
         n = min(CHUNK, steps - done)
         carry = jax.block_until_ready(run(carry, n))
         done += n
+        if path is not None:  # saved before the log line, so that whatever stops the process then loses nothing
+            state = {"carry": carry} if done < steps else {"params": carry[0]}  # a finished fit needs no Adam state
+            _write(path, serialization.to_bytes({**state, "done": done, "seconds": before + time.perf_counter() - t0}))
         if log is not None:
             log(f"bc_rnn: horizon {cfg.rnn_horizon}, lr {[c.lr for c in configs]}: {done}/{steps} steps, "
                 f"{time.perf_counter() - t0:.0f} s")
@@ -255,13 +321,14 @@ def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None) ->
             params, x[held], act[held], mask[held]))
     else:
         held_nll = np.full(len(configs), np.nan)
-    return [Fit(model, jax.tree.map(lambda p, i=i: p[i], params), norm, float(held_nll[i]), c)
+    seconds = before + time.perf_counter() - t0
+    return [Fit(model, jax.tree.map(lambda p, i=i: p[i], params), norm, float(held_nll[i]), c, seconds)
             for i, c in enumerate(configs)]
 
 
-def fit(ds: D.Demonstrations, cfg: Config, steps: int, seed: int, log=None) -> Fit:
+def fit(ds: D.Demonstrations, cfg: Config, steps: int, seed: int, log=None, checkpoint_dir=None) -> Fit:
     """BC-RNN on the training part of `split(len(ds), seed)`; the held-out NLL on the rest."""
-    return fit_group(ds, (cfg,), steps, seed, log)[0]
+    return fit_group(ds, (cfg,), steps, seed, log, checkpoint_dir=checkpoint_dir)[0]
 
 
 def policy(f: Fit):
@@ -274,11 +341,14 @@ def policy(f: Fit):
     return init_carry_of(f.config), policy_fn
 
 
-def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS, log=None):
+def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS, log=None,
+         checkpoint_dir=None):
     """(the configuration of least held-out NLL, one row per configuration: its fields, held-out
     NLL, seconds), each fitted for `steps` Adam steps on the same split. No evaluation episodes.
     Configurations that differ in lr alone train side by side (`fit_group`); a row's seconds are
-    its group's."""
+    its group's. With `checkpoint_dir`, each group's fit checkpoints there and, once it ends, its rows
+    (tuned.json) replace its training state, which nothing needs then: a resumed tune trains no
+    finished group again and goes on with a cut one from its last chunk."""
     if not 1 <= len(configs) <= 8:
         raise ValueError(f"tune takes 1 to 8 configurations, not {len(configs)}")
     groups: dict = {}
@@ -286,11 +356,18 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
         groups.setdefault(dataclasses.replace(cfg, lr=0.0), []).append(i)
     rows: dict = {}
     for members in groups.values():
-        t0 = time.perf_counter()
-        fits = fit_group(ds, [configs[i] for i in members], steps, seed, log)
-        for i, f in zip(members, fits):
-            rows[i] = {**dataclasses.asdict(configs[i]), "heldout_nll": f.heldout_nll,
-                       "fit_s": round(time.perf_counter() - t0, 1)}
+        group = [configs[i] for i in members]
+        folder = None if checkpoint_dir is None else checkpoint_folder(checkpoint_dir, ds, group, steps, seed)
+        if folder is not None and (folder / "tuned.json").exists():
+            results = json.loads((folder / "tuned.json").read_text())
+        else:
+            fits = fit_group(ds, group, steps, seed, log, checkpoint_dir=checkpoint_dir)
+            results = [{"heldout_nll": f.heldout_nll, "fit_s": round(f.seconds, 1)} for f in fits]
+            if folder is not None:
+                _write(folder / "tuned.json", json.dumps(results).encode())
+                (folder / "carry.msgpack").unlink(missing_ok=True)
+        for i, r in zip(members, results):
+            rows[i] = {**dataclasses.asdict(configs[i]), **r}
     table = [rows[i] for i in range(len(configs))]
     scores = [r["heldout_nll"] if np.isfinite(r["heldout_nll"]) else np.inf for r in table]
     return configs[int(np.argmin(scores))], table
@@ -325,6 +402,8 @@ def main(argv=None) -> int:
                    help="choose among CONFIGS by held-out NLL (ignores --rnn-horizon, --units, --lr, --batch)")
     p.add_argument("--tune-steps", type=int, default=TUNE_STEPS, help="Adam steps of each candidate with --tune")
     p.add_argument("--runs", default=None, help="append the JSON line to this file")
+    p.add_argument("--checkpoints", default=None, metavar="DIR",
+                   help="checkpoint the tuning and the fit under DIR after every chunk, and resume from there")
     a = p.parse_args(argv)
     if min(a.steps, a.units, a.batch, a.episodes, a.tune_steps) < 1:
         p.error("--steps, --units, --batch, --episodes and --tune-steps must be >= 1")
@@ -340,9 +419,9 @@ def main(argv=None) -> int:
     tuning = None
     cfg = Config(rnn_horizon=a.rnn_horizon, units=a.units, lr=a.lr, batch=a.batch)
     if a.tune:
-        cfg, tuning = tune(ds, CONFIGS, a.seed, a.tune_steps, log=progress)
+        cfg, tuning = tune(ds, CONFIGS, a.seed, a.tune_steps, log=progress, checkpoint_dir=a.checkpoints)
     tune_s = time.time() - t0
-    f = fit(ds, cfg, a.steps, a.seed, log=progress)
+    f = fit(ds, cfg, a.steps, a.seed, log=progress, checkpoint_dir=a.checkpoints)
     fit_s = time.time() - t0 - tune_s
     init_carry, policy_fn = policy(f)
     pol = Policy(envs.make(a.task), policy_fn, f.params, init_carry)

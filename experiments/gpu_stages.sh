@@ -16,8 +16,9 @@
 # the repository, so that a call can carry it; stages.py --checkpoints): a process the limit cuts
 # loses its row but not its fit. Its checkpoints come back as OUT/stages_checkpoints.tar.gz; unpack
 # it at the repository root, carry runs/stages_checkpoints in the next call with the same specs,
-# and each fit goes on from its last checkpoint. The GRU and BC-RNN references fit in one program
-# per seed with no checkpoint: give each process one seed.
+# and each fit goes on from its last checkpoint. The GRU reference fits in one program per seed
+# with no checkpoint; BC-RNN checkpoints every chunk, but its state is large (47 MB per seed while
+# it tunes, 23 MB while it fits, 8 MB once fitted: experiments/bc_rnn.py). Give each process one seed.
 # Usage (on the GPU machine, wheels installed):
 #   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (robomimic, reference)" ...
 set -u

@@ -328,14 +328,18 @@ BC_RNN = "BC-RNN (LSTM 2x400, GMM 5, reference)"
 def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
     """BC-RNN as robomimic builds it (experiments/bc_rnn.py): per seed, its CONFIGS tuned by the
     held-out NLL of that seed's validation split (TUNE_STEPS each, no evaluation episodes), then
-    the chosen one fitted for STEPS, on the demos with the stage dropped. A reference, as the GRU's."""
+    the chosen one fitted for STEPS, on the demos with the stage dropped. A reference, as the GRU's.
+    Under --checkpoints, each seed's tuning and fit checkpoint every chunk in the folder
+    `checkpointed` names for its task, row, seed, settings and demos, and resume from there."""
     from experiments import bc_rnn  # imported here: it loads flax modules only this row needs
 
     policies = []
     for seed in seeds:
         log = (lambda line: print(f"{task} seed {seed} {line}", flush=True)) if opts.progress else None
-        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log)
-        fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed, log=log)
+        settings = (bc_rnn.CONFIGS, bc_rnn.TUNE_STEPS, bc_rnn.STEPS)
+        folder = checkpointed(opts, task, BC_RNN, (seed,), settings, data.demos).get("out_dir")
+        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log, checkpoint_dir=folder)
+        fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed, log=log, checkpoint_dir=folder)
         init_carry, policy_fn = bc_rnn.policy(fit)
         policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry))
     return policies

@@ -1,8 +1,12 @@
 """BC-RNN (experiments/bc_rnn.py): its GMM density, its rollout's LSTM resets, its masked loss,
-its training and tuning by held-out NLL, its CLI's refusals. Tiny shapes throughout."""
+its training and tuning by held-out NLL, their checkpoints and resumption, its CLI's refusals.
+Tiny shapes throughout."""
 
 import dataclasses
+import re
+import types
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,6 +88,36 @@ def test_with_horizon_none_the_rollout_never_resets():
     np.testing.assert_allclose(jax.vmap(bc_rnn.gmm_action)(means, logits), whole, rtol=1e-5, atol=1e-6)
 
 
+def _stepped(model, params, horizon, x):
+    """`step` scanned over x [T, ds]: the policy's outputs with the head inside the time loop."""
+    carry = (jnp.zeros((), jnp.int32), bc_rnn.zero_state(model.units, model.layers))
+    return jax.lax.scan(lambda c, s: bc_rnn.step(model, params, horizon, c, s), carry, x)[1]
+
+
+@pytest.mark.parametrize("horizon", [3, None])
+@pytest.mark.parametrize("unroll", [1, 4])
+def test_unroll_is_the_stepped_policy(horizon, unroll, monkeypatch):
+    monkeypatch.setattr(bc_rnn, "UNROLL", unroll)
+    model = bc_rnn.BCRNN(units=8, layers=2, act_dim=2, modes=3)
+    params = model.init(jax.random.PRNGKey(2), bc_rnn.zero_state(8, 2), jnp.zeros(3), method=bc_rnn.BCRNN.step)
+    params = jax.tree.map(lambda p: 3.0 * p, params)  # gates away from their linear middle
+    x = jax.random.normal(jax.random.PRNGKey(3), (11, 3)) * 2.0
+    got, want = bc_rnn.unroll(model, params, horizon, x), _stepped(model, params, horizon, x)
+    for g, w in zip(got, want):
+        assert g.shape == w.shape
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_a_fit_is_that_of_the_stepped_policy(monkeypatch):
+    ds, _ = _memory_task(n=10, t=6)
+    cfg = bc_rnn.Config(rnn_horizon=4, units=8, lr=1e-2, batch=4, modes=2)
+    fast = bc_rnn.fit(ds, cfg, 20, seed=0)
+    monkeypatch.setattr(bc_rnn, "unroll", _stepped)
+    stepped = bc_rnn.fit(ds, cfg, 20, seed=0)
+    assert fast.heldout_nll == pytest.approx(stepped.heldout_nll, rel=1e-5, abs=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), fast.params, stepped.params)
+
+
 def test_padded_steps_do_not_change_the_loss():
     model = bc_rnn.BCRNN(units=4, layers=2, act_dim=2, modes=3)
     params = model.init(jax.random.PRNGKey(0), bc_rnn.zero_state(4, 2), jnp.zeros(3), method=bc_rnn.BCRNN.step)
@@ -155,7 +189,7 @@ def test_tune_chooses_by_held_out_nll_alone(monkeypatch):
     score = {10: 0.3, 50: -0.2, 200: float("nan"), None: 0.1}
     calls = []
 
-    def fake_fit_group(ds, group, steps, seed, log=None):
+    def fake_fit_group(ds, group, steps, seed, log=None, checkpoint_dir=None):
         calls.extend((cfg, steps, seed) for cfg in group)
         return [bc_rnn.Fit(None, None, None, score[cfg.rnn_horizon], cfg) for cfg in group]
 
@@ -218,7 +252,7 @@ def test_a_group_of_learning_rates_trains_as_each_alone():
 def test_tune_trains_each_horizon_once_with_its_learning_rates(monkeypatch):
     groups = []
 
-    def fake_fit_group(ds, group, steps, seed, log=None):
+    def fake_fit_group(ds, group, steps, seed, log=None, checkpoint_dir=None):
         groups.append([c.lr for c in group])
         return [bc_rnn.Fit(None, None, None, c.lr, c) for c in group]
 
@@ -226,3 +260,121 @@ def test_tune_trains_each_horizon_once_with_its_learning_rates(monkeypatch):
     best, table = bc_rnn.tune("demos", bc_rnn.CONFIGS, seed=0, steps=1)
     assert groups == [[1e-4, 1e-3]] * 4 and best.lr == 1e-4
     assert [(r["rnn_horizon"], r["lr"]) for r in table] == [(c.rnn_horizon, c.lr) for c in bc_rnn.CONFIGS]
+
+
+class Cut(Exception):
+    """What a device call's time limit does to a fit: it stops between two chunks."""
+
+
+def _cut_after(chunks):
+    """A log that stops the fit at its `chunks`-th progress line (its checkpoint is saved by then)."""
+    lines = []
+
+    def log(line):
+        lines.append(line)
+        if len(lines) == chunks:
+            raise Cut
+
+    return log
+
+
+def _progress(lines):
+    """The 'done/steps' of each progress line."""
+    return [re.search(r"(\d+/\d+) steps", line).group(1) for line in lines]
+
+
+def _assert_same_params(a, b):
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+
+
+def test_a_cut_fit_resumes_to_the_uninterrupted_result_bit_for_bit(tmp_path, monkeypatch):
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    ds, _ = _memory_task(n=10, t=5)
+    group = [bc_rnn.Config(rnn_horizon=2, units=4, lr=lr, batch=4, modes=2) for lr in (1e-2, 3e-3)]
+    whole = bc_rnn.fit_group(ds, group, 7, seed=1)
+    with pytest.raises(Cut):
+        bc_rnn.fit_group(ds, group, 7, seed=1, log=_cut_after(2), checkpoint_dir=tmp_path)
+    files = [p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()]
+    assert [p.name for p in files] == ["carry.msgpack"]  # one file, overwritten each chunk, no temporary left
+    lines = []
+    resumed = bc_rnn.fit_group(ds, group, 7, seed=1, log=lines.append, checkpoint_dir=tmp_path)
+    assert _progress(lines) == ["6/7", "7/7"]  # on from the 4 steps saved, not from 0
+    for w, r in zip(whole, resumed):
+        _assert_same_params(w.params, r.params)
+        assert r.heldout_nll == w.heldout_nll and r.seconds > 0
+    saved = flax.serialization.msgpack_restore((tmp_path / files[0]).read_bytes())
+    assert set(saved) == {"params", "done", "seconds"} and saved["done"] == 7  # finished: no Adam state kept
+    lines = []  # a finished fit comes back from its checkpoint without a step
+    again = bc_rnn.fit_group(ds, group, 7, seed=1, log=lines.append, checkpoint_dir=tmp_path)
+    assert lines == [] and [f.heldout_nll for f in again] == [f.heldout_nll for f in whole]
+    _assert_same_params(again[1].params, whole[1].params)
+    assert [p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()] == files
+
+
+def test_a_fit_of_other_settings_or_demos_never_resumes_another_s_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    ds, _ = _memory_task(n=10, t=5)
+    cfg = bc_rnn.Config(rnn_horizon=2, units=4, lr=1e-2, batch=4, modes=2)
+    bc_rnn.fit(ds, cfg, 4, seed=0, checkpoint_dir=tmp_path)
+    others = ({"seed": 1}, {"cfg": dataclasses.replace(cfg, lr=3e-3)}, {"ds": _memory_task(n=10, t=5, seed=1)[0]},
+              {"steps": 6})
+    for other in others:
+        args = {"ds": ds, "cfg": cfg, "steps": 4, "seed": 0, **other}
+        lines = []
+        got = bc_rnn.fit(**args, log=lines.append, checkpoint_dir=tmp_path)
+        assert len(lines) == args["steps"] // 2, other  # every chunk trained, none taken from the first fit
+        fresh = bc_rnn.fit(**args)
+        _assert_same_params(got.params, fresh.params)
+        assert got.heldout_nll == fresh.heldout_nll
+    assert len(list(tmp_path.rglob("carry.msgpack"))) == 1 + len(others)
+    folder = bc_rnn.checkpoint_folder(tmp_path, ds, (cfg,), 4, 0)
+    assert (folder / "carry.msgpack").exists() and folder.parent == tmp_path
+
+
+def test_a_cut_tune_trains_no_finished_group_again(tmp_path, monkeypatch):
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    ds, _ = _memory_task(n=10, t=5)
+    configs = tuple(bc_rnn.Config(rnn_horizon=h, units=4, lr=lr, batch=4, modes=2)
+                    for h in (None, 2) for lr in (1e-2, 3e-3))
+    best, table = bc_rnn.tune(ds, configs, seed=0, steps=6)
+    with pytest.raises(Cut):  # cut after the first group's 3 chunks and the second's first
+        bc_rnn.tune(ds, configs, seed=0, steps=6, log=_cut_after(4), checkpoint_dir=tmp_path)
+    assert len(list(tmp_path.rglob("tuned.json"))) == len(list(tmp_path.rglob("carry.msgpack"))) == 1
+    lines = []
+    resumed, again = bc_rnn.tune(ds, configs, seed=0, steps=6, log=lines.append, checkpoint_dir=tmp_path)
+    assert _progress(lines) == ["4/6", "6/6"] and all("horizon 2," in line for line in lines)
+    assert resumed == best and [r["heldout_nll"] for r in again] == [r["heldout_nll"] for r in table]
+    assert [{k: v for k, v in r.items() if k != "fit_s"} for r in again] == \
+        [{k: v for k, v in r.items() if k != "fit_s"} for r in table]
+    assert all(r["fit_s"] > 0 for r in again)
+    # each finished group keeps its held-out NLLs alone, not its training state
+    assert len(list(tmp_path.rglob("tuned.json"))) == 2 and not list(tmp_path.rglob("carry.msgpack"))
+    lines = []
+    assert bc_rnn.tune(ds, configs, seed=0, steps=6, log=lines.append, checkpoint_dir=tmp_path) == (resumed, again)
+    assert lines == []
+
+
+def test_the_stages_row_resumes_from_a_folder_of_its_task_row_seed_and_demos(tmp_path, monkeypatch, capsys):
+    from experiments import stages
+
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    monkeypatch.setattr(bc_rnn, "TUNE_STEPS", 2)
+    monkeypatch.setattr(bc_rnn, "STEPS", 4)
+    monkeypatch.setattr(bc_rnn, "CONFIGS", tuple(bc_rnn.Config(rnn_horizon=h, units=4, lr=1e-2, batch=4, modes=2)
+                                                  for h in (None, 2)))
+    ds, _ = _memory_task(n=10, t=5)
+    opts = types.SimpleNamespace(checkpoints=str(tmp_path), progress=True)
+    first = stages.bc_rnn_row("patrol", stages.Data(ds, ds), (0, 1), opts)
+    assert len(_progress(capsys.readouterr().out.splitlines())) == 2 * (1 + 1 + 2)  # per seed: 2 groups, a fit
+    again = stages.bc_rnn_row("patrol", stages.Data(ds, ds), (0, 1), opts)
+    assert _progress(capsys.readouterr().out.splitlines()) == []  # all of it from the checkpoints
+    for a, b in zip(first, again):
+        _assert_same_params(a.params, b.params)
+    seeds = sorted((tmp_path / "patrol").glob("*/*"))
+    assert [p.parent.name for p in seeds] == ["BC_RNN_LSTM_2x400_GMM_5_reference"] * 2
+    assert [p.name.split("-")[0] for p in seeds] == ["s0", "s1"]
+    # experiments/gpu_stages.sh keeps the highest-numbered folder alone of a folder named checkpoints
+    assert not any("checkpoints" in p.relative_to(tmp_path).parts for p in tmp_path.rglob("*"))
+    stages.bc_rnn_row("patrol", stages.Data(_memory_task(n=10, t=5, seed=1)[0], ds), (0,), opts)  # other demos
+    assert len(_progress(capsys.readouterr().out.splitlines())) == 4
+    assert len(list((tmp_path / "patrol").glob("*/*"))) == 3
