@@ -16,11 +16,13 @@
 # the repository, so that a call can carry it; stages.py --checkpoints): a process the limit cuts
 # loses its row but not its fit. Its checkpoints come back as OUT/stages_checkpoints.tar.gz; unpack
 # it at the repository root, carry runs/stages_checkpoints in the next call with the same specs,
-# and each fit goes on from its last checkpoint. The GRU reference fits in one program per seed
-# with no checkpoint; BC-RNN checkpoints every chunk, but its state is large (47 MB per seed while
-# it tunes, 23 MB while it fits, 8 MB once fitted: experiments/bc_rnn.py). Give each process one seed.
+# and each fit goes on from its last checkpoint; the GRU reference's seeds too. BC-RNN checkpoints
+# every chunk, but its state is large (47 MB per seed while it tunes, 23 MB while it fits, 8 MB once
+# fitted: experiments/bc_rnn.py), more than a call can return or carry, so its checkpoints stay on
+# the machine: a BC-RNN process resumes only in a call that finds the machine warm (within 30 s of
+# the last). Give each process of the references one seed.
 # Usage (on the GPU machine, wheels installed):
-#   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (robomimic, reference)" ...
+#   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (LSTM 2x400, GMM 5, reference):0" ...
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shift 2
 [ $# -gt 0 ] || { echo "gpu_stages: no TASK:ROW[:SEEDS[:DATA]] given" >&2; exit 2; }
@@ -49,7 +51,7 @@ tar czf "$out/stages.tar.gz" -C "$out" stages && rm -rf "$out/stages"
 # (remade from the demos) or its metrics.jsonl (a resumed fit's history then starts at the
 # checkpoint, which no row reads): on patrol_long the metrics were 11-17 MB of a 5-seed fit's 21.
 if [ -n "$(ls -A "$ckpt")" ]; then
-  skip=(--exclude='features-*' --exclude=metrics.jsonl)
+  skip=(--exclude='features-*' --exclude=metrics.jsonl --exclude='BC_RNN_*')
   while IFS= read -r d; do
     for old in $(ls "$d" | grep -E '^[0-9]+$' | sort -n | head -n -1); do skip+=(--exclude="$d/$old"); done
   done < <(find "$ckpt" -type d -name checkpoints)

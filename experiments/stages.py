@@ -311,12 +311,15 @@ RECURRENT = "BC with memory (GRU, reference)"
 def recurrent_bc_row(task, data: Data, seeds, opts) -> list[Policy]:
     """BC whose policy carries a GRU state (experiments/recurrent_bc.py, its defaults), on the demos
     with the stage dropped. Not a learner of the library and not one of the paper's methods: a
-    reference for what a policy that may remember learns from the same demos, without options."""
+    reference for what a policy that may remember learns from the same demos, without options.
+    Under --checkpoints each seed's fit checkpoints (recurrent_bc.SAVE_EVERY) and resumes."""
     from experiments import recurrent_bc  # imported here: it loads flax modules only this row needs
 
     policies = []
     for seed in seeds:
-        model, params, norm, _ = recurrent_bc.fit(data.demos, recurrent_bc.STEPS, seed)
+        settings = (recurrent_bc.STEPS, recurrent_bc.HIDDEN)
+        folder = checkpointed(opts, task, RECURRENT, (seed,), settings, data.demos).get("out_dir")
+        model, params, norm, _ = recurrent_bc.fit(data.demos, recurrent_bc.STEPS, seed, checkpoint_dir=folder)
         init_carry, policy_fn = recurrent_bc.policy(model, norm)
         policies.append(Policy(envs.make(task), policy_fn, params, init_carry))
     return policies

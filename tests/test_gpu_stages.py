@@ -17,6 +17,8 @@ if os.environ.get("STUB_FITS"):  # a fit's checkpoint and feature cache, as stag
     for step in ("90", "100"):
         (fit / "checkpoints" / step).mkdir(parents=True, exist_ok=True); (fit / "checkpoints" / step / "state").write_text(step)
     (fit / "features-x.msgpack").write_text("cache"); (fit / "metrics.jsonl").write_text("{}")
+    big = fit.parent.parent / "BC_RNN_LSTM_2x400_GMM_5_reference" / "s0-key"  # tens of MB: stays on the machine
+    big.mkdir(parents=True, exist_ok=True); (big / "carry.msgpack").write_text("state")
 out = Path(a[a.index("--out") + 1]); out.mkdir(parents=True, exist_ok=True)
 rest = a[a.index("--seeds") + 1:] if "--seeds" in a else None
 seeds = None if rest is None else rest[:next(i for i, x in enumerate(rest) if x.startswith("--"))]

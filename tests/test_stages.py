@@ -651,6 +651,29 @@ def test_patrol_far_is_patrol_with_every_length_scaled_and_its_speeds_kept():
         patrol.Patrol(scale=0)
 
 
+def test_the_gru_row_fits_each_seed_in_a_checkpoint_folder_of_its_own(tmp_path, monkeypatch):
+    from experiments import recurrent_bc, stages
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def fit(ds, steps, seed, checkpoint_dir=None):
+        seen.append(checkpoint_dir)
+        if len(seen) == 2:
+            raise Stop
+        return None, None, None, None
+
+    monkeypatch.setattr(recurrent_bc, "fit", fit)
+    monkeypatch.setattr(recurrent_bc, "policy", lambda model, norm: (None, None))
+    with pytest.raises(Stop):
+        stages.recurrent_bc_row("patrol", stages.Data(_act_synthetic(), None), (0, 1),
+                                types.SimpleNamespace(checkpoints=str(tmp_path)))
+    assert [Path(d).parent for d in seen] == [tmp_path / "patrol" / "BC_with_memory_GRU_reference"] * 2
+    assert [Path(d).name.split("-")[0] for d in seen] == ["s0", "s1"]
+
+
 @pytest.mark.slow
 def test_patrol_far_expert_remembers_the_leg_over_hundreds_of_steps():
     """The far variant's point: the shipped task's proportions (its oracle copies the expert), with
