@@ -29,7 +29,8 @@ print("success 100 %")
 """
 
 
-def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
+def _run_with_stub(tmp_path, env: dict, *specs) -> Path:
+    """gpu_stages.sh in a copy of experiments/ whose stages.py is STUB; returns its OUT."""
     (tmp_path / "experiments").mkdir()
     for name in ("gpu_stages.sh", "gpu_share.sh"):
         shutil.copy(EXPERIMENTS / name, tmp_path / "experiments" / name)
@@ -37,10 +38,14 @@ def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     (bin_dir / "python3").symlink_to(sys.executable)
-    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "MPS": "0", "STAGES_ARGS": "--episodes 4"}
-    subprocess.run(["bash", "experiments/gpu_stages.sh", "out", "60", "patrol:SPFFO (library defaults):0,1",
-                    "cue:BC", "cue:BC:3:data/demos/draws/s1"], cwd=tmp_path, env=env, check=True, capture_output=True)
-    out = tmp_path / "out"
+    subprocess.run(["bash", "experiments/gpu_stages.sh", "out", "60", *specs], cwd=tmp_path,
+                   env={"PATH": f"{bin_dir}:/usr/bin:/bin", "MPS": "0", **env}, check=True, capture_output=True)
+    return tmp_path / "out"
+
+
+def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
+    out = _run_with_stub(tmp_path, {"STAGES_ARGS": "--episodes 4"}, "patrol:SPFFO (library defaults):0,1",
+                         "cue:BC", "cue:BC:3:data/demos/draws/s1")
     assert [p.name for p in out.iterdir()] == ["stages.tar.gz"]  # one of the 8 files a call returns
     with tarfile.open(out / "stages.tar.gz") as tar:
         rows = [json.loads(line) for line in tar.extractfile("stages/stages_runs.jsonl").read().splitlines()]
@@ -54,18 +59,9 @@ def test_each_spec_is_one_process_and_the_rows_come_back_in_one_file(tmp_path):
 
 
 def test_the_fits_latest_checkpoints_come_back_for_the_next_call_and_nothing_else(tmp_path):
-    (tmp_path / "experiments").mkdir()
-    for name in ("gpu_stages.sh", "gpu_share.sh"):
-        shutil.copy(EXPERIMENTS / name, tmp_path / "experiments" / name)
-    (tmp_path / "experiments" / "stages.py").write_text(STUB)
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "python3").symlink_to(sys.executable)
-    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "MPS": "0", "STUB_FITS": "1"}
-    subprocess.run(["bash", "experiments/gpu_stages.sh", "out", "60", "patrol:PFFO:0", "cue:BC"], cwd=tmp_path,
-                   env=env, check=True, capture_output=True)
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["stages.tar.gz", "stages_checkpoints.tar.gz"]
-    with tarfile.open(tmp_path / "out" / "stages_checkpoints.tar.gz") as tar:
+    out = _run_with_stub(tmp_path, {"STUB_FITS": "1"}, "patrol:PFFO:0", "cue:BC")
+    assert sorted(p.name for p in out.iterdir()) == ["stages.tar.gz", "stages_checkpoints.tar.gz"]
+    with tarfile.open(out / "stages_checkpoints.tar.gz") as tar:
         files = sorted(m.name for m in tar.getmembers() if m.isfile())
     # unpacked at the repository root, it is the folder the next call carries and resumes from
     assert files == ["runs/stages_checkpoints/cue/row/s0-key/checkpoints/100/state",
