@@ -232,7 +232,7 @@ def success_from_path(xy: np.ndarray, n_required: int = 4, **geometry) -> dict:
     return {"visits": visits, "prefix": prefix, "success": prefix >= n_required}
 
 
-def next_target_labels(ds) -> np.ndarray:
+def next_target_labels(ds, maze: P.Maze = P.Maze(), visit_radius: float = 0.1, hub_radius: float = 0.15) -> np.ndarray:
     """int [N, T]: the env's ``next_target`` at every step of patrol demos (the successor of the
     last target visited; before the first visit, the leg the episode starts with, ``ds.mode[:, 0]``).
 
@@ -246,7 +246,7 @@ def next_target_labels(ds) -> np.ndarray:
         length = int(ds.mask[n].sum())
         label, start = int(ds.mode[n, 0]), 0
         # obs[t] is the position before step t; the visit at step t is seen in obs[t + 1].
-        for t, k in visit_steps(ds.obs[n, 1:length, :2]):
+        for t, k in visit_steps(ds.obs[n, 1:length, :2], maze, visit_radius, hub_radius):
             out[n, start:t + 1] = label
             label, start = (k + 1) % NUM_TARGETS, t + 1
         out[n, start:length] = label

@@ -144,8 +144,8 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     if method.has_options:
         options = [np.asarray(method.segment(result, demos, i)) for i in seeds]
         observability = [options_observability(o, demos) for o in options]
-        if task in OPTION_LABELS:
-            match = [option_recovery(o[np.asarray(result.report_indices)], OPTION_LABELS[task](test), test.mask)["accuracy"]
+        if task in MATCH_LABELS:
+            match = [option_recovery(o[np.asarray(result.report_indices)], MATCH_LABELS[task](test), test.mask)["accuracy"]
                      for o in options]
     return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
                    observability[i]) for i in seeds]
@@ -201,6 +201,17 @@ def mode_labels(ds) -> np.ndarray:
 #: for next (on cue the cued goal, which is the demos' mode and constant over a trial).
 OPTION_LABELS = {"patrol": patrol.next_target_labels, "patrol_signal": patrol.next_target_labels,
                  "cue": mode_labels}
+
+
+def _far_labels(ds) -> np.ndarray:
+    """patrol_far's next target: patrol's labels with the variant's own trident and radii."""
+    env = envs.make("patrol_far")
+    return patrol.next_target_labels(ds, env.maze, env.visit_radius, env.hub_radius)
+
+
+#: The labels a fit's options are matched against (its rows' option match): OPTION_LABELS', and on
+#: patrol_far its own trident's (not a diagnostic row's column: the labelled row has no cell there).
+MATCH_LABELS = {**OPTION_LABELS, "patrol_far": _far_labels}
 LABELLED = "SPFFO on next-target labels (diagnostic)"
 
 

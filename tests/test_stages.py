@@ -689,6 +689,13 @@ def test_patrol_far_expert_remembers_the_leg_over_hundreds_of_steps():
     assert rate == 1.0 and np.median(spans) >= 500 and max(spans) <= 1500
     noisy = make_demos.staged_trajectories("patrol_far", 4, env.env.episode_length, 0, True, 0.2)
     assert noisy["success"].all()
+    # the labels its fits' options are matched against: the env's own next target, on its trident
+    from experiments import stages
+
+    ds = D.Demonstrations.create(noisy["obs"][..., :4], noisy["act"], mode=noisy["mode"])
+    labels = stages.MATCH_LABELS["patrol_far"](ds)
+    np.testing.assert_array_equal(labels[:, 1:], noisy["info"]["next_target"][:, :-1])
+    assert "patrol_far" not in stages.OPTION_LABELS  # no diagnostic row's cell there
 
 
 @pytest.mark.slow
