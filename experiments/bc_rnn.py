@@ -253,8 +253,9 @@ def checkpoint_folder(root, ds: D.Demonstrations, configs, steps: int, seed: int
     return Path(root) / h.hexdigest()[:16]
 
 
-def _write(path: Path, data: bytes):
-    """Atomically: a process cut mid-write leaves the previous file whole."""
+def write_atomic(path: Path, data: bytes):
+    """`data` as the file at `path`, atomically: a process cut mid-write leaves the previous file
+    whole (the recurrent references' checkpoints, here and in experiments/recurrent_bc.py)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
@@ -311,7 +312,7 @@ def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None, ch
         done += n
         if path is not None:  # saved before the log line, so that whatever stops the process then loses nothing
             state = {"carry": carry} if done < steps else {"params": carry[0]}  # a finished fit needs no Adam state
-            _write(path, serialization.to_bytes({**state, "done": done, "seconds": before + time.perf_counter() - t0}))
+            write_atomic(path, serialization.to_bytes({**state, "done": done, "seconds": before + time.perf_counter() - t0}))
         if log is not None:
             log(f"bc_rnn: horizon {cfg.rnn_horizon}, lr {[c.lr for c in configs]}: {done}/{steps} steps, "
                 f"{time.perf_counter() - t0:.0f} s")
@@ -364,7 +365,7 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
             fits = fit_group(ds, group, steps, seed, log, checkpoint_dir=checkpoint_dir)
             results = [{"heldout_nll": f.heldout_nll, "fit_s": round(f.seconds, 1)} for f in fits]
             if folder is not None:
-                _write(folder / "tuned.json", json.dumps(results).encode())
+                write_atomic(folder / "tuned.json", json.dumps(results).encode())
                 (folder / "carry.msgpack").unlink(missing_ok=True)
         for i, r in zip(members, results):
             rows[i] = {**dataclasses.asdict(configs[i]), **r}
