@@ -23,6 +23,8 @@ class Policy(NamedTuple):
     option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
     # ... and how well the current observation alone predicts those options (options_observability)
     option_observability: dict | None = None
+    # a reference that tunes (BC-RNN): the configuration its tuning chose, with its held-out NLL
+    chosen: dict | None = None
 
 
 def evaluate(policy: Policy, episodes: int, seed: int, trajectory: bool = False):

@@ -352,10 +352,11 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
         log = (lambda line: print(f"{task} seed {seed} {line}", flush=True)) if opts.progress else None
         settings = (bc_rnn.CONFIGS, bc_rnn.TUNE_STEPS, bc_rnn.STEPS)
         folder = checkpointed(opts, task, BC_RNN, (seed,), settings, data.demos).get("out_dir")
-        best, _ = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log, checkpoint_dir=folder)
+        best, tuned = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log, checkpoint_dir=folder)
         fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed, log=log, checkpoint_dir=folder)
         init_carry, policy_fn = bc_rnn.policy(fit)
-        policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry))
+        chosen = tuned[bc_rnn.CONFIGS.index(best)]  # its fields, held-out NLL after TUNE_STEPS, seconds
+        policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry, chosen=chosen))
     return policies
 
 

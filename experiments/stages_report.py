@@ -44,16 +44,29 @@ def per_seed(sel: dict) -> list[str]:
         facts = [f"{len(s.members)} seeds" + ("" if s.complete else f" x {s.episodes} episodes")]
         if s.cell.settings.get("nll_beta") is not None:
             facts[0] += f", nll_beta {s.cell.settings['nll_beta']:g}"
-        matches = [m for m in s.values("option_match") if m is not None]
-        if matches:
-            facts.append("options match the stage " + ", ".join(f"{m:.2f}" for m in matches))
-        obs = [o for o in s.values("option_observability") if o is not None]
-        if obs:
-            facts.append("the observation predicts the options at " + ", ".join(f"{o['accuracy']:.2f}" for o in obs)
-                         + " (majority " + ", ".join(f"{o['majority']:.2f}" for o in obs) + ")")
         lines.append(f"- {name}, {task}: " + ", ".join(f"{100 * r:.1f}" for r in s.values("success"))
-                     + f" ({'; '.join(facts)})")
+                     + f" ({'; '.join(facts + fit_facts(s))})")
     return lines
+
+
+def fit_facts(s) -> list[str]:
+    """What a cell's rows recorded of its fits beside success, per seed: how well the options
+    match the stage and how well one observation predicts them (fits with options), and the
+    configuration each seed's tuning chose (the references that tune)."""
+    facts = []
+    matches = [m for m in s.values("option_match") if m is not None]
+    if matches:
+        facts.append("options match the stage " + ", ".join(f"{m:.2f}" for m in matches))
+    obs = [o for o in s.values("option_observability") if o is not None]
+    if obs:
+        facts.append("the observation predicts the options at " + ", ".join(f"{o['accuracy']:.2f}" for o in obs)
+                     + " (majority " + ", ".join(f"{o['majority']:.2f}" for o in obs) + ")")
+    chosen = [c for c in s.values("chosen") if c is not None]
+    if chosen:
+        facts.append("tuning chose " + ", ".join(
+            f"horizon {c.get('rnn_horizon') or 'episode'} lr {c['lr']:g} (held-out NLL {c['heldout_nll']:.3f})"
+            for c in chosen))
+    return facts
 
 
 def write_markdown(path: Path, spec: dict, cells: list, rows: list[dict]) -> list[str]:

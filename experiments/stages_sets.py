@@ -33,6 +33,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from experiments import stages_report  # noqa: E402
 from experiments.stages import ORACLE  # noqa: E402
 from experiments.stages_store import SETS_SPEC, SPEC, table_cells  # noqa: E402
 from spffo_jax.reporting import render, store  # noqa: E402
@@ -154,8 +155,9 @@ def per_seed(columns, sel: dict) -> list[str]:
             continue
         for (row, task), s in sel[c.name].items():
             if task == c.task and s.members:
+                facts = [f"{len(s.members)} seeds x {s.episodes} episodes", *stages_report.fit_facts(s)]
                 lines.append(f"- {row}, {c.name}: " + ", ".join(f"{100 * v:.1f}" for v in s.values("success"))
-                             + f" ({len(s.members)} seeds x {s.episodes} episodes)")
+                             + f" ({'; '.join(facts)})")
     return lines
 
 

@@ -127,7 +127,8 @@ def task_options(opts, task: str) -> SimpleNamespace:
 
 def store_row(name: str, task: str, opts, seeds, values: dict, wall: float, prov: dict) -> dict:
     """The run store's row of one (task, method) of `run`: `values` per seed (success; the option
-    match and observability where the fit has options), `opts` the task's options."""
+    match and observability where the fit has options, the configuration a tuned reference chose),
+    `opts` the task's options."""
     return {"method": name, "task": task, "settings": row_settings(name, task, opts),
             "data": data_files(name, task, opts.data), "episodes": opts.episodes, "seeds": [int(s) for s in seeds],
             "values": {k: v for k, v in values.items() if k == "success" or any(x is not None for x in v)},
@@ -167,6 +168,7 @@ def run(tasks, names, seeds, opts, log=print, runs_path: Path | None = None) -> 
             if runs_path is not None:
                 store.add(runs_path, store_row(name, task, topts, seeds, {"success": [float(r) for r in rates],
                                                                          "option_match": matches,
-                                                                         "option_observability": observability},
+                                                                         "option_observability": observability,
+                                                                         "chosen": [p.chosen for p in policies]},
                                                wall, prov))
     return results, rollouts

@@ -328,7 +328,7 @@ def _stage_row(name, task, seeds, success, episodes=32, **options):
     """A row of the run store as stages.run writes it, with the table's options (`options` on top)."""
     from experiments import stages, stages_store
 
-    extra = {k: options.pop(k) for k in ("option_match", "option_observability") if k in options}
+    extra = {k: options.pop(k) for k in ("option_match", "option_observability", "chosen") if k in options}
     opts = types.SimpleNamespace(**{**stages_store.SPEC["settings"], **stages_store.TASK_OPTIONS.get(task, {}),
                                     **options, "data": str(stages.REPO_ROOT / "data" / "demos"), "episodes": episodes})
     return stages_store.store_row(name, task, opts, seeds, {"success": success, **extra}, 1.0, PROV)
@@ -385,9 +385,14 @@ def test_stages_per_seed_list_names_each_fits_nll_beta_and_options(tmp_path):
         _stage_row("PFFO", "cue", [1], [0.0], option_match=[0.25]),
         _stage_row("PFFO", "cue", [0], [0.0], option_match=[0.5]),
         _stage_row("SPFFO", "patrol", [1, 0], [0.0, 0.0], option_match=[0.4, 0.3],
-                   option_observability=[{"accuracy": 0.85, "majority": 0.4}, {"accuracy": 0.95, "majority": 0.5}])])
+                   option_observability=[{"accuracy": 0.85, "majority": 0.4}, {"accuracy": 0.95, "majority": 0.5}]),
+        _stage_row(stages.BC_RNN, "cue", [0, 1], [0.5, 0.0],
+                   chosen=[{"rnn_horizon": 10, "lr": 1e-3, "heldout_nll": -1.23456}, {"rnn_horizon": None, "lr": 1e-4,
+                                                                                     "heldout_nll": 0.5}])])
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
+    assert (f"- {stages.BC_RNN}, cue: 50.0, 0.0 (2 seeds x 32 episodes; tuning chose horizon 10 lr 0.001 (held-out NLL "
+            "-1.235), horizon episode lr 0.0001 (held-out NLL 0.500))") in text
     assert "- BC, patrol_signal: 0.0 (1 seeds x 32 episodes, nll_beta 0.5)" in text
     assert "- Expert, patrol_signal: 100.0 (1 seeds x 32 episodes)" in text  # the expert fits nothing
     assert "- PFFO, cue: 0.0, 0.0 (2 seeds x 32 episodes, nll_beta 0.5; options match the stage 0.50, 0.25)" in text
