@@ -53,7 +53,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -70,7 +69,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from spffo_jax import data as D  # noqa: E402
+from spffo_jax import atomic, data as D  # noqa: E402
 from spffo_jax.spffo.models import Normalizer  # noqa: E402
 
 MIN_STD = 1e-4  # robomimic's GMM min_std
@@ -253,15 +252,6 @@ def checkpoint_folder(root, ds: D.Demonstrations, configs, steps: int, seed: int
     return Path(root) / h.hexdigest()[:16]
 
 
-def write_atomic(path: Path, data: bytes):
-    """`data` as the file at `path`, atomically: a process cut mid-write leaves the previous file
-    whole (the recurrent references' checkpoints, here and in experiments/recurrent_bc.py)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None, checkpoint_dir=None) -> list[Fit]:
     """BC-RNNs of `configs` that differ in the learning rate alone, trained side by side (vmapped:
     one program, the same initialisation and batches) on the training part of
@@ -312,7 +302,7 @@ def fit_group(ds: D.Demonstrations, configs, steps: int, seed: int, log=None, ch
         done += n
         if path is not None:  # saved before the log line, so that whatever stops the process then loses nothing
             state = {"carry": carry} if done < steps else {"params": carry[0]}  # a finished fit needs no Adam state
-            write_atomic(path, serialization.to_bytes({**state, "done": done, "seconds": before + time.perf_counter() - t0}))
+            atomic.write_bytes(path, serialization.to_bytes({**state, "done": done, "seconds": before + time.perf_counter() - t0}))
         if log is not None:
             log(f"bc_rnn: horizon {cfg.rnn_horizon}, lr {[c.lr for c in configs]}: {done}/{steps} steps, "
                 f"{time.perf_counter() - t0:.0f} s")
@@ -365,7 +355,7 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
             fits = fit_group(ds, group, steps, seed, log, checkpoint_dir=checkpoint_dir)
             results = [{"heldout_nll": f.heldout_nll, "fit_s": round(f.seconds, 1)} for f in fits]
             if folder is not None:
-                write_atomic(folder / "tuned.json", json.dumps(results).encode())
+                atomic.write_bytes(folder / "tuned.json", json.dumps(results).encode())
                 (folder / "carry.msgpack").unlink(missing_ok=True)
         for i, r in zip(members, results):
             rows[i] = {**dataclasses.asdict(configs[i]), **r}

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -37,6 +36,7 @@ if str(REPO_ROOT) not in sys.path:
 
 import envs  # noqa: E402
 from envs import commands, experts  # noqa: E402
+from spffo_jax import atomic  # noqa: E402
 from spffo_jax.evaluation.summary import provenance  # noqa: E402
 
 FALL_TASKS = ("hopper", "walker2d", "ant", "humanoid")
@@ -114,9 +114,7 @@ def write_bars(task: str, experts_dir: Path, bars: dict) -> None:
     path = experts_dir / f"{task}.json"
     card = json.loads(path.read_text())
     card["bars"] = bars
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, json.dumps(card, indent=2) + "\n")
 
 
 def current(card: dict) -> dict | None:

@@ -13,6 +13,7 @@ import jax
 import numpy as np
 
 from envs import commands
+from spffo_jax import atomic
 
 
 def _scalar(x):
@@ -85,9 +86,7 @@ class CardWriter:
     def write(self):
         self.piece["wall_s"] = round(time.perf_counter() - self.start, 1)
         self.card["wall_s"] = round(self.wall_before + self.piece["wall_s"], 1)  # over all pieces
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.card, indent=2) + "\n")
-        os.replace(tmp, self.path)
+        atomic.write_text(self.path, json.dumps(self.card, indent=2) + "\n")
 
     def saved(self, step: int):
         self.card["env_steps"] = self.piece["env_steps_end"] = self.done + int(step)

@@ -38,9 +38,8 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 import envs  # noqa: E402
-from experiments.bc_rnn import write_atomic  # noqa: E402
 from experiments.stage_policy import Policy, emit, evaluate  # noqa: E402
-from spffo_jax import data as D  # noqa: E402
+from spffo_jax import atomic, data as D  # noqa: E402
 from spffo_jax.spffo.models import Normalizer  # noqa: E402
 
 
@@ -117,7 +116,7 @@ def fit(ds: D.Demonstrations, steps: int, seed: int, hidden: int = HIDDEN, lr: f
         b = rng.choice(train, min(batch, len(train)), replace=False)
         params, state, _ = update(params, state, x[b], act[b], mask[b])
         if path is not None and ((i + 1) % SAVE_EVERY == 0 or i + 1 == steps):
-            write_atomic(path, serialization.msgpack_serialize({
+            atomic.write_bytes(path, serialization.msgpack_serialize({
                 "params": serialization.to_state_dict(params), "opt_state": serialization.to_state_dict(state),
                 "rng": json.dumps(rng.bit_generator.state), "done": i + 1}))
     heldout = float(loss(params, x[held], act[held], mask[held]))

@@ -34,6 +34,7 @@ if str(REPO_ROOT) not in sys.path:
 import envs  # noqa: E402
 from envs import commands, experts  # noqa: E402
 from experiments.expert_cards import CardWriter, open_card  # noqa: E402
+from spffo_jax import atomic  # noqa: E402
 
 NOTEBOOK = "Brax training notebook (google/brax notebooks/training.ipynb), its train_fn table"
 
@@ -139,9 +140,7 @@ def _save_resume(path: Path, env_steps: int, params) -> None:
     """
     import flax.serialization
 
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(flax.serialization.to_bytes({"env_steps": np.int64(env_steps), "params": tuple(params)}))
-    os.replace(tmp, path)
+    atomic.write_bytes(path, flax.serialization.to_bytes({"env_steps": np.int64(env_steps), "params": tuple(params)}))
 
 
 def flax_from_bytes(template, data: bytes):

@@ -351,6 +351,46 @@ def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ["d.npz"]  # temp file removed
 
 
+def test_every_atomic_writer_keeps_the_old_file_when_the_write_fails(tmp_path, monkeypatch):
+    """spffo_jax.atomic is the one writer of checkpoints, caches, cards and logs: a failure between
+    the first byte and the rename leaves the previous file whole and no temporary beside it."""
+    import builtins
+
+    from spffo_jax import atomic
+    from spffo_jax.training import jsonl
+
+    path = tmp_path / "log.jsonl"
+    path.write_text('{"old": 1}\n')
+    real_open = builtins.open
+
+    class Cut:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, data):
+            self.f.write(data[:3])
+            raise OSError("killed mid-write")
+
+    monkeypatch.setattr(builtins, "open", lambda f, mode="r", *a, **k: Cut(real_open(f, mode, *a, **k))
+                        if "w" in mode else real_open(f, mode, *a, **k))
+    with pytest.raises(OSError, match="killed mid-write"):
+        jsonl.write(path, [{"new": 2}])
+    with pytest.raises(OSError, match="killed mid-write"):
+        atomic.write_bytes(tmp_path / "sub" / "blob", b"0123456789")
+    monkeypatch.undo()
+    assert path.read_text() == '{"old": 1}\n' and sorted(os.listdir(tmp_path)) == ["log.jsonl", "sub"]
+    assert os.listdir(tmp_path / "sub") == []  # the parent is made; the cut file is not left
+    jsonl.write(path, [{"new": 2}])
+    atomic.write_text(tmp_path / "sub" / "blob", "whole")
+    assert path.read_text() == '{"new": 2}\n' and (tmp_path / "sub" / "blob").read_text() == "whole"
+
+
 def test_save_validates_first(tmp_path):
     path = tmp_path / "sub" / "d.npz"
     with pytest.raises(DataError, match="meta"):

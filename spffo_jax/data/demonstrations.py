@@ -35,12 +35,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import secrets
 import sys
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from spffo_jax.atomic import atomic_write
 from spffo_jax.data.validation import DataError, coerce_mask, validate
 
 __all__ = ["DataError", "DemoBatch", "Demonstrations", "atomic_write", "load_or_exit"]
@@ -331,26 +331,6 @@ def load_or_exit(spec: str | os.PathLike) -> Demonstrations:
     except (DataError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-
-
-def atomic_write(path: str | os.PathLike, write) -> None:
-    """``write(tmp)`` to a new file beside ``path``, synced, then renamed over ``path``: an error
-    never leaves a half-written file (nor clobbers an existing one). Parents are created."""
-    path = os.fspath(path)
-    parent = os.path.dirname(os.path.abspath(path))
-    os.makedirs(parent, exist_ok=True)
-    # Same directory so the rename is atomic; a fresh name rather than mkstemp so the file gets
-    # the usual umask permissions, not mkstemp's 0600.
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:  # the data on disk before the rename makes it visible
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def checksums(*paths: str | os.PathLike) -> dict[str, str | None]:

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from spffo_jax import atomic
 from spffo_jax.data import Demonstrations
 from spffo_jax.spffo import constraints as cons
 from spffo_jax.spffo.objective import Batch, make_batch, with_features
@@ -64,11 +65,8 @@ def shared_dir() -> str | None:
 
 
 def _save(path: str, features) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.{os.getpid()}.tmp"  # then renamed: a kill mid-write, or two runs at once, leave no half file
-    with open(tmp, "wb") as f:
-        f.write(serialization.msgpack_serialize(jax.device_get(features)))
-    os.replace(tmp, path)
+    # a kill mid-write, or two runs writing one cache entry at once, leave no half file
+    atomic.write_bytes(path, serialization.msgpack_serialize(jax.device_get(features)))
 
 
 def train_batch(pieces: Demonstrations, constraints: Sequence[cons.Constraint], out_dir=None,

@@ -13,6 +13,8 @@ import os
 import warnings
 from typing import Callable
 
+from spffo_jax import atomic
+
 
 def read(path: str | os.PathLike) -> list[dict]:
     """The rows of the log at `path` ([] if it does not exist), a cut last line dropped."""
@@ -38,10 +40,7 @@ def read(path: str | os.PathLike) -> list[dict]:
 
 def write(path: str | os.PathLike, rows: list[dict]) -> None:
     """`rows` as the log at `path`, through a temporary file that replaces it."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.writelines(json.dumps(row) + "\n" for row in rows)
-    os.replace(tmp, path)
+    atomic.write_text(path, "".join(json.dumps(row) + "\n" for row in rows))
 
 
 def keep(path: str | os.PathLike, wanted: Callable[[dict], bool]) -> list[dict]:

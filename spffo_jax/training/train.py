@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from spffo_jax import cli, spffo
+from spffo_jax import atomic, cli, spffo
 from spffo_jax.data import DataError, Demonstrations, datasets
 from spffo_jax.evaluation import summary as summary_lib
 from spffo_jax.evaluation.metrics import option_recovery
@@ -171,10 +171,7 @@ def save_model(result: spffo.FitResult, path: str) -> None:
     from flax import serialization
 
     blob = serialization.to_bytes({"params": result.params, "normalizer": result.normalizer._asdict()})
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(blob)
-    os.replace(tmp, path)
+    atomic.write_bytes(path, blob)
 
 
 def load_model(run_dir: str | os.PathLike) -> spffo.FitResult:
