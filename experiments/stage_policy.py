@@ -23,7 +23,8 @@ class Policy(NamedTuple):
     option_match: float | None = None  # a fit with options: its Viterbi options against OPTION_LABELS, held out
     # ... and how well the current observation alone predicts those options (options_observability)
     option_observability: dict | None = None
-    # a reference that tunes (BC-RNN): the configuration its tuning chose, with its held-out NLL
+    # what the fit's selection chose: BC-RNN's tuned configuration with its held-out NLL; SPFFO's
+    # restart, its score and every restart's
     chosen: dict | None = None
 
 

@@ -141,6 +141,10 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     test = demos.subset(result.report_indices)
     seeds = range(len(result.seeds))
     match, observability = [None] * len(seeds), [None] * len(seeds)
+    # what the restart selection chose, per seed: its score and every restart's (SPFFO's fits)
+    chosen = [None] * len(seeds) if getattr(result, "restart_scores", None) is None else [
+        {"restart": int(result.chosen_restart[i]), "score": float(result.selection_score[i]),
+         "restart_scores": [float(x) for x in np.asarray(result.restart_scores[i])]} for i in seeds]
     if method.has_options:
         options = [np.asarray(method.segment(result, demos, i)) for i in seeds]
         observability = [options_observability(o, demos) for o in options]
@@ -148,7 +152,7 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
             match = [option_recovery(o[np.asarray(result.report_indices)], MATCH_LABELS[task](test), test.mask)["accuracy"]
                      for o in options]
     return [Policy(envs.make(task), policy_fn, jax.tree.map(lambda x: x[i], result.params), init_carry, match[i],
-                   observability[i]) for i in seeds]
+                   observability[i], chosen[i]) for i in seeds]
 
 
 def registry(key: str) -> Callable[..., list[Policy]]:
@@ -363,18 +367,29 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
 #: Rows of SPFFO fitted as a user would call it, `spffo.fit(demos, Config(**fields))`: none of the
 #: table's settings (K, epochs, pieces, split: the library's defaults), the fields below on top.
 LIBRARY = "SPFFO (library defaults)"
-LIBRARY_ROWS = {LIBRARY: {}}
+#: The defaults' fit started from the next target (MATCH_LABELS) instead of its own starts, one
+#: restart: not a learner. Its restart score beside the defaults' row (rows record both, `chosen`)
+#: asks whether the defaults' selection would keep options that carry the stage once a start
+#: reaches them, and its success whether such options, refined by EM at the defaults, still win.
+LIBRARY_LABELLED = "SPFFO (library defaults) from next-target labels (diagnostic)"
+LIBRARY_ROWS = {LIBRARY: {}, LIBRARY_LABELLED: {"restarts": 1}}
 
 
 def library_spffo(name: str) -> Callable[..., list[Policy]]:
     def fit(task, data: Data, seeds, opts) -> list[Policy]:
         method = methods.get("spffo")
         cfg = method.config(**LIBRARY_ROWS[name])
-        result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
+        labels = None
+        if name == LIBRARY_LABELLED:
+            if task not in MATCH_LABELS:
+                raise SystemExit(f"{name}: no option labels for {task} (only {', '.join(MATCH_LABELS)})")
+            labels = MATCH_LABELS[task](data.demos)
+        result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=labels,
                             **checkpointed(opts, task, name, seeds, cfg, data.demos, spffo_fit=True))
         return _deterministic_policies(method, result, task, data.demos)
 
-    fit.__doc__ = f"{name}: spffo.fit with Config({LIBRARY_ROWS[name]})"
+    fit.__doc__ = f"{name}: spffo.fit with Config({LIBRARY_ROWS[name]})" + (
+        ", started from the next target" if name == LIBRARY_LABELLED else "")
     return fit
 
 

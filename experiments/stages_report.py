@@ -51,8 +51,9 @@ def per_seed(sel: dict) -> list[str]:
 
 def fit_facts(s) -> list[str]:
     """What a cell's rows recorded of its fits beside success, per seed: how well the options
-    match the stage and how well one observation predicts them (fits with options), and the
-    configuration each seed's tuning chose (the references that tune)."""
+    match the stage and how well one observation predicts them (fits with options), and what the
+    selection chose: the configuration of a reference that tunes (BC-RNN), SPFFO's restart with
+    every restart's score."""
     facts = []
     matches = [m for m in s.values("option_match") if m is not None]
     if matches:
@@ -62,10 +63,16 @@ def fit_facts(s) -> list[str]:
         facts.append("the observation predicts the options at " + ", ".join(f"{o['accuracy']:.2f}" for o in obs)
                      + " (majority " + ", ".join(f"{o['majority']:.2f}" for o in obs) + ")")
     chosen = [c for c in s.values("chosen") if c is not None]
-    if chosen:
+    tuned = [c for c in chosen if "heldout_nll" in c]
+    if tuned:
         facts.append("tuning chose " + ", ".join(
             f"horizon {c.get('rnn_horizon') or 'episode'} lr {c['lr']:g} (held-out NLL {c['heldout_nll']:.3f})"
-            for c in chosen))
+            for c in tuned))
+    restarts = [c for c in chosen if "restart_scores" in c]
+    if restarts:
+        facts.append("restart scores " + ", ".join(
+            "/".join(("*" if r == c["restart"] else "") + f"{x:.4f}" for r, x in enumerate(c["restart_scores"]))
+            for c in restarts) + " (* kept)")
     return facts
 
 

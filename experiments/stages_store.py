@@ -15,9 +15,9 @@ import numpy as np
 
 from envs.registry import STAGED_NAMES, VARIANT_NAMES
 from experiments import stages, stages_report
-from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, LIBRARY_ROWS,
-                                METHODS, OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config, learner_config,
-                                num_stages, variant_config, variant_fields)
+from experiments.stages import (BC_RNN, DECISIONS, DWELL, DWELL_PRIOR, FLOORED, LABELLED, LEARNERS, LIBRARY_LABELLED,
+                                LIBRARY_ROWS, MATCH_LABELS, METHODS, OPTION_LABELS, ORACLE, RECURRENT, Data, bc_config,
+                                learner_config, num_stages, variant_config, variant_fields)
 from spffo_jax import data as D
 from spffo_jax.evaluation import summary
 from spffo_jax.pipeline import methods
@@ -37,7 +37,8 @@ def spec_of(tasks) -> dict:
             "columns": [{"column": t, "task": t, "settings": TASK_OPTIONS.get(t, {})} for t in tasks],
             "rows": [{"row": name, "method": name,
                       **({"columns": list(DWELL_PRIOR)} if name in (DWELL, FLOORED) else
-                         {"columns": list(OPTION_LABELS)} if name == LABELLED else {})} for name in METHODS]}
+                         {"columns": list(OPTION_LABELS)} if name == LABELLED else
+                         {"columns": list(MATCH_LABELS)} if name == LIBRARY_LABELLED else {})} for name in METHODS]}
 
 
 SPEC = spec_of(STAGED_NAMES)

@@ -388,11 +388,15 @@ def test_stages_per_seed_list_names_each_fits_nll_beta_and_options(tmp_path):
                    option_observability=[{"accuracy": 0.85, "majority": 0.4}, {"accuracy": 0.95, "majority": 0.5}]),
         _stage_row(stages.BC_RNN, "cue", [0, 1], [0.5, 0.0],
                    chosen=[{"rnn_horizon": 10, "lr": 1e-3, "heldout_nll": -1.23456}, {"rnn_horizon": None, "lr": 1e-4,
-                                                                                     "heldout_nll": 0.5}])])
+                                                                                     "heldout_nll": 0.5}]),
+        _stage_row(stages.LIBRARY, "patrol", [0], [1.0],
+                   chosen=[{"restart": 1, "score": 0.53612, "restart_scores": [0.51, 0.53612, 0.5]}])])
     assert stages.main(["--table-only", "--out", str(tmp_path)]) == 0
     text = (tmp_path / "stages.md").read_text()
     assert (f"- {stages.BC_RNN}, cue: 50.0, 0.0 (2 seeds x 32 episodes; tuning chose horizon 10 lr 0.001 (held-out NLL "
             "-1.235), horizon episode lr 0.0001 (held-out NLL 0.500))") in text
+    assert ("- SPFFO (library defaults), patrol: 100.0 (1 seeds x 32 episodes, nll_beta 0; restart scores 0.5100/*0.5361/0.5000 "
+            "(* kept))") in text
     assert "- BC, patrol_signal: 0.0 (1 seeds x 32 episodes, nll_beta 0.5)" in text
     assert "- Expert, patrol_signal: 100.0 (1 seeds x 32 episodes)" in text  # the expert fits nothing
     assert "- PFFO, cue: 0.0, 0.0 (2 seeds x 32 episodes, nll_beta 0.5; options match the stage 0.50, 0.25)" in text
@@ -542,7 +546,9 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     demos = D.Demonstrations.load(Path(stages.REPO_ROOT) / "data" / "demos" / "patrol.npz")
     test_idx = np.arange(demos.num_trajectories)[-8:]
     truth = stages.OPTION_LABELS["patrol"](demos)
-    result = types.SimpleNamespace(report_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))})
+    result = types.SimpleNamespace(report_indices=test_idx, seeds=(0, 1), params={"w": np.zeros((2, 1))},
+                                   restart_scores=np.array([[0.5, 0.7], [0.6, 0.4]]), chosen_restart=np.array([1, 0]),
+                                   selection_score=np.array([0.7, 0.6]))
 
     def method(has_options):
         def segment(res, ds, i):  # seed 0 segments any demos as their next target, seed 1 as one option
@@ -558,6 +564,8 @@ def test_policies_of_a_fit_with_options_carry_their_held_out_match_with_the_stag
     assert perfect.option_observability == {"accuracy": hidden["accuracy"], "majority": hidden["majority"]}
     assert perfect.option_observability["accuracy"] < hidden["majority"] + 0.2  # the stage stays hidden
     assert constant.option_observability == {"accuracy": 1.0, "majority": 1.0}
+    assert perfect.chosen == {"restart": 1, "score": 0.7, "restart_scores": [0.5, 0.7]}  # what the selection kept
+    assert constant.chosen == {"restart": 0, "score": 0.6, "restart_scores": [0.6, 0.4]}
     flat = stages._deterministic_policies(method(False), result, "patrol", demos)
     assert [p.option_match for p in flat] == [None, None] and [p.option_observability for p in flat] == [None, None]
 
@@ -641,6 +649,42 @@ def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp
                                        types.SimpleNamespace(progress=False, checkpoints=str(tmp_path)))
     assert seen["resume"] is True and seen["checkpoint_every"] == stages.CHECKPOINT_EPOCHS
     assert Path(seen["out_dir"]).parent == tmp_path / "patrol" / "SPFFO_library_defaults"
+
+
+def test_the_labelled_library_row_starts_the_defaults_one_restart_from_the_next_target(monkeypatch, tmp_path):
+    """The diagnostic beside the defaults' row: the same Config but one restart, every restart
+    started from MATCH_LABELS (the next target), in a checkpoint folder of its own; a task
+    without such labels is refused before anything is fitted."""
+    from experiments import stages
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    class Fake:
+        def config(self, **fields):
+            return types.SimpleNamespace(**fields)
+
+        def fit(self, ds, cfg, seeds, **run):
+            seen.update(run, cfg=cfg)
+            raise Stop
+
+    labels = np.zeros((3, 4), np.int32) + 2
+    monkeypatch.setattr(stages.methods, "get", lambda key: Fake())
+    monkeypatch.setitem(stages.MATCH_LABELS, "patrol", lambda ds: labels)
+    row = stages.METHODS[stages.LIBRARY_LABELLED]
+    opts = types.SimpleNamespace(progress=False, checkpoints=str(tmp_path))
+    with pytest.raises(Stop):
+        row("patrol", stages.Data(_act_synthetic(), None), (0,), opts)
+    assert seen["init_labels"] is labels and vars(seen["cfg"]) == {"restarts": 1}
+    assert Path(seen["out_dir"]).parent.name == "SPFFO_library_defaults_from_next_target_labels_diagnostic"
+    seen.clear()
+    with pytest.raises(Stop):  # the defaults' own row passes no labels
+        stages.METHODS[stages.LIBRARY]("patrol", stages.Data(_act_synthetic(), None), (0,), opts)
+    assert seen["init_labels"] is None and vars(seen["cfg"]) == {}
+    with pytest.raises(SystemExit, match="no option labels for swimmer"):
+        row("swimmer", stages.Data(_act_synthetic(), None), (0,), opts)
 
 
 def test_patrol_far_is_patrol_with_every_length_scaled_and_its_speeds_kept():
