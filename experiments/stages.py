@@ -82,13 +82,13 @@ def bc_config(opts) -> bc.Config:
                      nll_beta=opts.nll_beta, **SPLIT)
 
 
-#: Epochs between SPFFO's checkpoints under --checkpoints: ten chunks, not one. An orbax save of a
-#: small fit took 40 ms on the 2-core CPU, paid after every chunk otherwise; a cut process loses
-#: at most these epochs.
+#: Epochs between a library fit's checkpoints under --checkpoints (SPFFO's, the baselines', BC's):
+#: ten chunks, not one. An orbax save of a small fit took 40 ms on the 2-core CPU, paid after every
+#: chunk otherwise; a cut process loses at most these epochs.
 CHECKPOINT_EPOCHS = 100
 
 
-def checkpointed(opts, task: str, row: str, seeds, cfg, ds: D.Demonstrations, spffo_fit: bool = False) -> dict:
+def checkpointed(opts, task: str, row: str, seeds, cfg, ds: D.Demonstrations) -> dict:
     """The host loop's out_dir and resume for a row's fit under --checkpoints DIR, {} without it:
     one directory per (task, row, seeds, Config, demos), so that a process cut by a device call's
     time limit goes on from its last checkpoint in the next call (loop.run: the same parameters
@@ -100,7 +100,7 @@ def checkpointed(opts, task: str, row: str, seeds, cfg, ds: D.Demonstrations, sp
                          + np.ascontiguousarray(ds.act).tobytes()).hexdigest()[:12]
     name = "s" + "-".join(str(int(s)) for s in seeds) + f"-{key}"
     return {"out_dir": str(Path(root) / task / re.sub(r"[^A-Za-z0-9]+", "_", row).strip("_") / name),
-            "resume": True, **({"checkpoint_every": CHECKPOINT_EPOCHS} if spffo_fit else {})}
+            "resume": True, "checkpoint_every": CHECKPOINT_EPOCHS}
 
 
 def _bc_policies(ds: D.Demonstrations, env, seeds, opts, task: str, row: str) -> list[Policy]:
@@ -163,8 +163,7 @@ def registry(key: str) -> Callable[..., list[Policy]]:
         method = methods.get(key)
         cfg = learner_config(key, task, opts)
         result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress,
-                            **checkpointed(opts, task, method.label, seeds, cfg, data.demos,
-                                           spffo_fit=method.module == "spffo_jax.spffo"))
+                            **checkpointed(opts, task, method.label, seeds, cfg, data.demos))
         return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{key} through spffo_jax.pipeline.methods"
@@ -238,7 +237,7 @@ def _spffo_variant(task, data: Data, seeds, opts, fields: dict, row: str, init_l
     method = methods.get("spffo")
     cfg = variant_config(task, opts, fields)
     result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=init_labels,
-                        **checkpointed(opts, task, row, seeds, cfg, data.demos, spffo_fit=True))
+                        **checkpointed(opts, task, row, seeds, cfg, data.demos))
     return _deterministic_policies(method, result, task, data.demos)
 
 
@@ -385,7 +384,7 @@ def library_spffo(name: str) -> Callable[..., list[Policy]]:
                 raise SystemExit(f"{name}: no option labels for {task} (only {', '.join(MATCH_LABELS)})")
             labels = MATCH_LABELS[task](data.demos)
         result = method.fit(data.demos, cfg, seeds=seeds, progress=opts.progress, init_labels=labels,
-                            **checkpointed(opts, task, name, seeds, cfg, data.demos, spffo_fit=True))
+                            **checkpointed(opts, task, name, seeds, cfg, data.demos))
         return _deterministic_policies(method, result, task, data.demos)
 
     fit.__doc__ = f"{name}: spffo.fit with Config({LIBRARY_ROWS[name]})" + (

@@ -625,9 +625,24 @@ def test_a_checkpointed_row_resumes_its_own_fit_and_no_other(tmp_path, monkeypat
     assert stages.checkpointed(types.SimpleNamespace(checkpoints=None), "cue", "BC", (0,), None, ds) == {}
 
 
+def test_a_baselines_fit_checkpoints_at_the_cadence_it_is_given(tmp_path):
+    """The loss-based baselines' host loop (baselines._fit) takes checkpoint_every as SPFFO's fit
+    does: 40 epochs in chunks of 10 keep the checkpoints of epochs 20 and 40 at a cadence of 20,
+    and those of 30 and 40 (the last two of every chunk's) without one."""
+    from spffo_jax.baselines import bc
+
+    cfg = bc.Config(max_epochs=40, eval_every=10, patience=None)
+    bc.fit(_act_synthetic(), cfg, seeds=(0,), out_dir=str(tmp_path / "every20"), checkpoint_every=20)
+    bc.fit(_act_synthetic(), cfg, seeds=(0,), out_dir=str(tmp_path / "chunks"))
+    kept = {d: sorted(int(p.name) for p in (tmp_path / d / "checkpoints").iterdir() if p.name.isdigit())
+            for d in ("every20", "chunks")}
+    assert kept == {"every20": [20, 40], "chunks": [30, 40]}
+
+
 def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp_path):
-    """An orbax save per 10-epoch chunk would be paid 300 times in a default fit: SPFFO's rows
-    pass checkpoint_every, and the library-defaults row passes its checkpoint folder at all."""
+    """An orbax save per 10-epoch chunk would be paid 300 times in a default fit: every row of a
+    library fit (SPFFO's, the baselines', BC's) passes checkpoint_every, and the library-defaults
+    row passes its checkpoint folder at all."""
     from experiments import stages
 
     seen = {}
@@ -649,6 +664,13 @@ def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp
                                        types.SimpleNamespace(progress=False, checkpoints=str(tmp_path)))
     assert seen["resume"] is True and seen["checkpoint_every"] == stages.CHECKPOINT_EPOCHS
     assert Path(seen["out_dir"]).parent == tmp_path / "patrol" / "SPFFO_library_defaults"
+    seen.clear()
+    monkeypatch.setattr(stages.bc, "fit", Fake().fit)
+    with pytest.raises(Stop):
+        stages.flat_bc("patrol", stages.Data(_act_synthetic(), None), (0,),
+                       types.SimpleNamespace(progress=False, checkpoints=str(tmp_path), max_epochs=20, patience=None,
+                                             train_window=None, nll_beta=0.5))
+    assert seen["checkpoint_every"] == stages.CHECKPOINT_EPOCHS
 
 
 def test_the_labelled_library_row_starts_the_defaults_one_restart_from_the_next_target(monkeypatch, tmp_path):

@@ -108,12 +108,14 @@ def eval_batches(ds: Demonstrations, split: Split) -> tuple[DemoBatch, DemoBatch
 def fit(method: str, cfg, ds: Demonstrations, seeds: Sequence[int], train, init, loss, log_likelihood,
         normalizer: Normalizer, split: Split, *, desc: str, out_dir=None, resume: bool = False,
         evaluate=None, evaluate_every: int | None = None, progress: bool = False, callback=None,
-        log=None) -> FitResult:
+        log=None, checkpoint_every: int | None = None) -> FitResult:
     """Train a loss-based baseline with the host loop and return its FitResult: `log_likelihood`
-    of the validation split is the selection score."""
+    of the validation split is the selection score. With `out_dir`, a checkpoint every
+    `checkpoint_every` epochs (default every chunk), as SPFFO's fit (loop.LoopConfig)."""
     validation, test = eval_batches(ds, split)
     out = loop.run(adam_learner(cfg, init, loss, lambda params: log_likelihood(params, validation)),
-                   windowed(cfg, train), loop.LoopConfig.of(cfg), seeds, out_dir=out_dir, resume=resume,
+                   windowed(cfg, train), loop.LoopConfig.of(cfg, checkpoint_every=checkpoint_every), seeds,
+                   out_dir=out_dir, resume=resume,
                    progress=progress, desc=desc, evaluate=evaluate, evaluate_every=evaluate_every, callback=callback,
                    log=log)
     return from_loop(out, method=method, cfg=cfg, normalizer=normalizer, obs_dim=ds.obs_dim, act_dim=ds.act_dim,
