@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from spffo_jax import inference
-from spffo_jax.inference import parallel
+from spffo_jax.inference import chain, parallel
 
 jax.config.update("jax_enable_x64", False)
 
@@ -380,6 +380,21 @@ def test_parallel_pass_at_large_k_agrees_with_the_sequential_pass():
     np.testing.assert_allclose(np.exp(np.asarray(par.log_gamma)), np.exp(np.asarray(seq.log_gamma)), atol=1e-4)
     np.testing.assert_allclose(np.exp(np.asarray(par.log_xi)), np.exp(np.asarray(seq.log_xi)), atol=1e-4)
     np.testing.assert_allclose(float(par.log_likelihood), float(seq.log_likelihood), rtol=1e-5)
+
+
+@pytest.mark.parametrize("num_options", [3, 20])
+def test_scaled_pass_normalises_gamma_with_either_form_of_the_option_sum(num_options):
+    """chain._option_sum writes the sum over options out term by term up to 16 options and calls
+    jnp.sum above: both forms are the sum, and the scaled pass, padded, agrees with the log-space
+    one through each (K = 20 is the jnp.sum branch)."""
+    x = jax.random.uniform(jax.random.PRNGKey(3), (5, 7, num_options))
+    np.testing.assert_allclose(np.asarray(chain._option_sum(x)), np.asarray(x).sum(-1, keepdims=True), rtol=1e-6)
+    log_init, log_trans, log_emit, _ = _large_k_chain(40, num_options, seed=2)
+    mask = jnp.arange(40) < 33
+    seq, ref = FB(log_init, log_trans, log_emit, mask), FB_LOG(log_init, log_trans, log_emit, mask)
+    np.testing.assert_allclose(np.exp(np.asarray(seq.log_gamma)), np.exp(np.asarray(ref.log_gamma)), atol=1e-5)
+    np.testing.assert_allclose(np.exp(np.asarray(seq.log_xi)), np.exp(np.asarray(ref.log_xi)), atol=1e-5)
+    np.testing.assert_allclose(np.exp(np.asarray(seq.log_gamma))[:33].sum(-1), 1.0, atol=1e-5)
 
 
 @pytest.mark.slow

@@ -124,6 +124,14 @@ def _matvec(m: Array, v: Array) -> Array:
     return jnp.dot(m, v, precision=lax.Precision.HIGHEST)
 
 
+def _option_sum(x: Array) -> Array:
+    """x.sum(-1, keepdims=True), term by term up to 16 options: XLA's CPU runs a reduction over
+    [N, T, K] as a YNNPACK pass of its own, where K additions fuse into the passes that use it."""
+    if x.shape[-1] > 16:
+        return jnp.sum(x, axis=-1, keepdims=True)
+    return sum((x[..., k:k + 1] for k in range(1, x.shape[-1])), x[..., :1])
+
+
 def _check_shapes(log_init, log_trans, log_emit, mask) -> None:
     """Shape errors at trace time, with the offending argument named."""
     if log_emit.ndim != 2:
@@ -202,13 +210,17 @@ def _scaled_backward(alphas, preds, trans) -> Float[Array, "T K"]:
     if alphas.shape[0] == 1:  # nothing to smooth, and no pred_t to index
         return alphas
 
-    def _step(g, t):
+    def _step(g, inputs):
+        t, alpha, pred = inputs
         # Rows of A_t sum to 1 and g_t(j) / pred_t(j) <= g_t(j) / tiny: A_t (g_t / pred_t) stays finite.
-        alpha, back = alphas[t - 1], _matvec(trans[t], g / preds[t - 1])
+        back = _matvec(trans[t], g / pred)
         g_prev = _floor(alpha * back, (alpha > 0) & (back > 0))
         return g_prev, g_prev
 
-    _, gs = lax.scan(_step, alphas[-1], jnp.arange(1, alphas.shape[0]), reverse=True)
+    # alpha_{t-1}, pred_t scanned, not indexed: the forward scan stacks them time-major, and an index
+    # under vmap makes XLA copy both batch-major first (two more passes over [N, T, K]).
+    steps = jnp.arange(1, alphas.shape[0])
+    _, gs = lax.scan(_step, alphas[-1], (steps, alphas[:-1], preds), reverse=True)
     return jnp.concatenate([gs, alphas[-1:]])
 
 
@@ -236,7 +248,7 @@ def forward_backward(
     alphas, preds, log_lik = _scaled_forward(log_init, trans, emit)
     preds = jnp.maximum(preds, jnp.finfo(preds.dtype).tiny)
     gs = _scaled_backward(alphas, preds, trans)
-    total = jnp.sum(gs, axis=-1, keepdims=True)
+    total = _option_sum(gs)
     log_gamma = _log0(gs) - jnp.where(total > 0, _log0(total), 0.0)
     # The t = 0 row goes on the [T, K] factors: a concatenated [T, K, K] is slow on XLA's CPU.
     zero = jnp.zeros((1, num_options), log_emit.dtype)
