@@ -639,34 +639,42 @@ def test_a_baselines_fit_checkpoints_at_the_cadence_it_is_given(tmp_path):
     assert kept == {"every20": [20, 40], "chunks": [30, 40]}
 
 
-def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp_path):
-    """An orbax save per 10-epoch chunk would be paid 300 times in a default fit: every row of a
-    library fit (SPFFO's, the baselines', BC's) passes checkpoint_every, and the library-defaults
-    row passes its checkpoint folder at all."""
-    from experiments import stages
+class _Stop(Exception):
+    pass
 
+
+def _stopping_learner():
+    """(what its fit was given, a learner whose Config is a namespace of its fields and whose fit
+    records its Config and keywords, then stops): what a row hands the library, nothing fitted."""
     seen = {}
-
-    class Stop(Exception):
-        pass
 
     class Fake:
         def config(self, **fields):
             return types.SimpleNamespace(**fields)
 
         def fit(self, ds, cfg, seeds, **run):
-            seen.update(run)
-            raise Stop
+            seen.update(run, cfg=cfg)
+            raise _Stop
 
-    monkeypatch.setattr(stages.methods, "get", lambda key: Fake())
-    with pytest.raises(Stop):
+    return seen, Fake()
+
+
+def test_spffo_rows_checkpoint_every_ten_chunks_not_every_chunk(monkeypatch, tmp_path):
+    """An orbax save per 10-epoch chunk would be paid 300 times in a default fit: every row of a
+    library fit (SPFFO's, the baselines', BC's) passes checkpoint_every, and the library-defaults
+    row passes its checkpoint folder at all."""
+    from experiments import stages
+
+    seen, fake = _stopping_learner()
+    monkeypatch.setattr(stages.methods, "get", lambda key: fake)
+    with pytest.raises(_Stop):
         stages.METHODS[stages.LIBRARY]("patrol", stages.Data(_act_synthetic(), None), (0,),
                                        types.SimpleNamespace(progress=False, checkpoints=str(tmp_path)))
     assert seen["resume"] is True and seen["checkpoint_every"] == stages.CHECKPOINT_EPOCHS
     assert Path(seen["out_dir"]).parent == tmp_path / "patrol" / "SPFFO_library_defaults"
     seen.clear()
-    monkeypatch.setattr(stages.bc, "fit", Fake().fit)
-    with pytest.raises(Stop):
+    monkeypatch.setattr(stages.bc, "fit", fake.fit)
+    with pytest.raises(_Stop):
         stages.flat_bc("patrol", stages.Data(_act_synthetic(), None), (0,),
                        types.SimpleNamespace(progress=False, checkpoints=str(tmp_path), max_epochs=20, patience=None,
                                              train_window=None, nll_beta=0.5))
@@ -679,30 +687,18 @@ def test_the_labelled_library_row_starts_the_defaults_one_restart_from_the_next_
     without such labels is refused before anything is fitted."""
     from experiments import stages
 
-    seen = {}
-
-    class Stop(Exception):
-        pass
-
-    class Fake:
-        def config(self, **fields):
-            return types.SimpleNamespace(**fields)
-
-        def fit(self, ds, cfg, seeds, **run):
-            seen.update(run, cfg=cfg)
-            raise Stop
-
+    seen, fake = _stopping_learner()
     labels = np.zeros((3, 4), np.int32) + 2
-    monkeypatch.setattr(stages.methods, "get", lambda key: Fake())
+    monkeypatch.setattr(stages.methods, "get", lambda key: fake)
     monkeypatch.setitem(stages.MATCH_LABELS, "patrol", lambda ds: labels)
     row = stages.METHODS[stages.LIBRARY_LABELLED]
     opts = types.SimpleNamespace(progress=False, checkpoints=str(tmp_path))
-    with pytest.raises(Stop):
+    with pytest.raises(_Stop):
         row("patrol", stages.Data(_act_synthetic(), None), (0,), opts)
     assert seen["init_labels"] is labels and vars(seen["cfg"]) == {"restarts": 1}
     assert Path(seen["out_dir"]).parent.name == "SPFFO_library_defaults_from_next_target_labels_diagnostic"
     seen.clear()
-    with pytest.raises(Stop):  # the defaults' own row passes no labels
+    with pytest.raises(_Stop):  # the defaults' own row passes no labels
         stages.METHODS[stages.LIBRARY]("patrol", stages.Data(_act_synthetic(), None), (0,), opts)
     assert seen["init_labels"] is None and vars(seen["cfg"]) == {}
     with pytest.raises(SystemExit, match="no option labels for swimmer"):
