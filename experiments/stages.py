@@ -142,7 +142,7 @@ def _deterministic_policies(method, result, task, demos: D.Demonstrations) -> li
     seeds = range(len(result.seeds))
     match, observability = [None] * len(seeds), [None] * len(seeds)
     # what the restart selection chose, per seed: its score and every restart's (SPFFO's fits)
-    chosen = [None] * len(seeds) if getattr(result, "restart_scores", None) is None else [
+    chosen = [None] * len(seeds) if result.restart_scores is None else [
         {"restart": int(result.chosen_restart[i]), "score": float(result.selection_score[i]),
          "restart_scores": [float(x) for x in np.asarray(result.restart_scores[i])]} for i in seeds]
     if method.has_options:

@@ -128,8 +128,8 @@ def task_options(opts, task: str) -> SimpleNamespace:
 
 def store_row(name: str, task: str, opts, seeds, values: dict, wall: float, prov: dict) -> dict:
     """The run store's row of one (task, method) of `run`: `values` per seed (success; the option
-    match and observability where the fit has options, the configuration a tuned reference chose),
-    `opts` the task's options."""
+    match and observability where the fit has options, what its selection chose: BC-RNN's tuned
+    configuration, SPFFO's restart and every restart's score), `opts` the task's options."""
     return {"method": name, "task": task, "settings": row_settings(name, task, opts),
             "data": data_files(name, task, opts.data), "episodes": opts.episodes, "seeds": [int(s) for s in seeds],
             "values": {k: v for k, v in values.items() if k == "success" or any(x is not None for x in v)},

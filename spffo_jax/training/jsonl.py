@@ -2,7 +2,7 @@
 
 A kill can cut the last line mid-write: that line is dropped, with a warning. A bad line
 anywhere else is damage, not a kill, and an error. The rows a resume keeps are written to a
-new file that then replaces the old one (os.replace is atomic), so a second kill during the
+new file that then replaces the old one (spffo_jax.atomic), so a second kill during the
 rewrite leaves the old log whole.
 """
 
