@@ -333,21 +333,35 @@ def policy(f: Fit):
 
 
 def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE_STEPS, log=None,
-         checkpoint_dir=None):
+         checkpoint_dir=None, horizons=None):
     """(the configuration of least held-out NLL, one row per configuration: its fields, held-out
     NLL, seconds), each fitted for `steps` Adam steps on the same split. No evaluation episodes.
     Configurations that differ in lr alone train side by side (`fit_group`); a row's seconds are
     its group's. With `checkpoint_dir`, each group's fit checkpoints there and, once it ends, its rows
     (tuned.json) replace its training state, which nothing needs then: a resumed tune trains no
-    finished group again and goes on with a cut one from its last chunk."""
+    finished group again and goes on with a cut one from its last chunk.
+
+    `horizons` (a set of rnn_horizon values; needs `checkpoint_dir`): only those groups, and
+    (None, their rows). Why: the groups are independent and the whole-episode one alone takes
+    about half a seed's tuning (sequential LSTM steps), so a second process that trains it beside
+    the process tuning the rest in CONFIGS' order (whole episode last) leaves that one its
+    tuned.json to read, about halving a seed's wall time on a GPU shared through MPS."""
     if not 1 <= len(configs) <= 8:
         raise ValueError(f"tune takes 1 to 8 configurations, not {len(configs)}")
+    if horizons is not None:
+        unknown = set(horizons) - {c.rnn_horizon for c in configs}
+        if checkpoint_dir is None or unknown or not horizons:
+            raise ValueError(f"tune(horizons={sorted(horizons, key=str)}) trains groups for a later tune to read: "
+                             "it needs a checkpoint_dir and horizons of the configurations"
+                             + (f" ({sorted(unknown, key=str)} are none of them)" if unknown else ""))
     groups: dict = {}
     for i, cfg in enumerate(configs):
         groups.setdefault(dataclasses.replace(cfg, lr=0.0), []).append(i)
     rows: dict = {}
     for members in groups.values():
         group = [configs[i] for i in members]
+        if horizons is not None and group[0].rnn_horizon not in horizons:
+            continue
         folder = None if checkpoint_dir is None else checkpoint_folder(checkpoint_dir, ds, group, steps, seed)
         if folder is not None and (folder / "tuned.json").exists():
             results = json.loads((folder / "tuned.json").read_text())
@@ -359,6 +373,8 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
                 (folder / "carry.msgpack").unlink(missing_ok=True)
         for i, r in zip(members, results):
             rows[i] = {**dataclasses.asdict(configs[i]), **r}
+    if horizons is not None:
+        return None, [rows[i] for i in sorted(rows)]
     table = [rows[i] for i in range(len(configs))]
     scores = [r["heldout_nll"] if np.isfinite(r["heldout_nll"]) else np.inf for r in table]
     return configs[int(np.argmin(scores))], table

@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # One device call of staged-task rows (experiments/stages.py): one process per spec
-# TASK:ROW[:SEEDS[:DATA]] on the one GPU (tiny fits are latency-bound, so several share it well: MPS and
+# TASK:ROW[:SEEDS[:DATA[:FLAGS]]] on the one GPU (tiny fits are latency-bound, so several share it well: MPS and
 # one compilation cache, experiments/gpu_share.sh), each in OUT/stages/p<i>, its row written when
 # its fits and rollouts end; OUT/stages/stages_runs.jsonl gathers them. ROW is a row name of
 # stages.py (spaces allowed, no colon); SEEDS comma-separated (default: the table's 0-4); DATA a
 # demos folder other than data/demos (a fresh draw, e.g. data/demos/draws/s1: its rows name its
 # checksums, so they count only for that draw's table, `make stages ARGS="--table-only --data DIR --out DIR"`);
-# STAGES_ARGS: more flags of stages.py for every process (e.g. --episodes 32).
+# STAGES_ARGS: more flags of stages.py for every process (e.g. --episodes 32); a spec's fifth field,
+# more for that process alone: "patrol:$BC_RNN:0:data/demos/draws/s1:--bc-rnn-pretune episode" trains
+# that seed's whole-episode tuning group beside the process of the same spec without it, which
+# reads it when its own groups are done (experiments/bc_rnn.py tune: about half a seed's wall time).
 # A cell needs seeds 0-4, and rows of disjoint seeds of one cell combine, so a cell can be split
 # over processes: the processes of one task share its compiled programs through the cache.
 # Everything comes back as OUT/stages.tar.gz (rows, paths, logs: one returned file). Then, here:
@@ -25,7 +28,7 @@
 #   bash experiments/gpu_stages.sh OUT SECONDS "patrol:SPFFO (library defaults):0,1" "cue:BC-RNN (LSTM 2x400, GMM 5, reference):0" ...
 set -u
 out=${1:?out dir}; limit=${2:?seconds}; shift 2
-[ $# -gt 0 ] || { echo "gpu_stages: no TASK:ROW[:SEEDS[:DATA]] given" >&2; exit 2; }
+[ $# -gt 0 ] || { echo "gpu_stages: no TASK:ROW[:SEEDS[:DATA[:FLAGS]]] given" >&2; exit 2; }
 ckpt=${CKPT:-runs/stages_checkpoints}
 mkdir -p "$out/stages/logs" "$ckpt"
 # shellcheck source=experiments/gpu_share.sh
@@ -35,10 +38,10 @@ echo "gpu_stages: $# processes, $SPFFO_GPU_SHARING, ${limit} s"
 start=$(date +%s)
 i=0
 for spec in "$@"; do
-  IFS=: read -r task row seeds data <<< "$spec"
-  # shellcheck disable=SC2086  # the seeds and STAGES_ARGS are lists of words
+  IFS=: read -r task row seeds data flags <<< "$spec"
+  # shellcheck disable=SC2086  # the seeds, flags and STAGES_ARGS are lists of words
   timeout "$limit" python3 experiments/stages.py --tasks "$task" --methods "$row" ${seeds:+--seeds ${seeds//,/ }} ${data:+--data $data} \
-    --checkpoints "$ckpt" ${STAGES_ARGS:-} --out "$out/stages/p$i" > "$out/stages/logs/$i-$task.log" 2>&1 &
+    --checkpoints "$ckpt" ${STAGES_ARGS:-} ${flags:-} --out "$out/stages/p$i" > "$out/stages/logs/$i-$task.log" 2>&1 &
   i=$((i + 1))
 done
 wait

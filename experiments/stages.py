@@ -352,15 +352,34 @@ def bc_rnn_row(task, data: Data, seeds, opts) -> list[Policy]:
 
     policies = []
     for seed in seeds:
-        log = (lambda line: print(f"{task} seed {seed} {line}", flush=True)) if opts.progress else None
-        settings = (bc_rnn.CONFIGS, bc_rnn.TUNE_STEPS, bc_rnn.STEPS)
-        folder = checkpointed(opts, task, BC_RNN, (seed,), settings, data.demos).get("out_dir")
+        log, folder = _bc_rnn_seed(bc_rnn, task, data, seed, opts)
         best, tuned = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log, checkpoint_dir=folder)
         fit = bc_rnn.fit(data.demos, best, bc_rnn.STEPS, seed, log=log, checkpoint_dir=folder)
         init_carry, policy_fn = bc_rnn.policy(fit)
         chosen = tuned[bc_rnn.CONFIGS.index(best)]  # its fields, held-out NLL after TUNE_STEPS, seconds
         policies.append(Policy(envs.make(task), policy_fn, fit.params, init_carry, chosen=chosen))
     return policies
+
+
+def _bc_rnn_seed(bc_rnn, task, data: Data, seed: int, opts):
+    """(progress log or None, checkpoint folder or None) of BC-RNN's seed: one folder for its tuning
+    and fit, so that `bc_rnn_pretune`'s groups are the row's own."""
+    log = (lambda line: print(f"{task} seed {seed} {line}", flush=True)) if opts.progress else None
+    settings = (bc_rnn.CONFIGS, bc_rnn.TUNE_STEPS, bc_rnn.STEPS)
+    return log, checkpointed(opts, task, BC_RNN, (seed,), settings, data.demos).get("out_dir")
+
+
+def bc_rnn_pretune(task, data: Data, seeds, opts, horizons) -> None:
+    """BC-RNN's tuning groups of `horizons` alone, per seed, into the row's checkpoint folders
+    (--bc-rnn-pretune): a process beside the row's own, which then reads them (bc_rnn.tune)."""
+    from experiments import bc_rnn
+
+    for seed in seeds:
+        log, folder = _bc_rnn_seed(bc_rnn, task, data, seed, opts)
+        _, rows = bc_rnn.tune(data.demos, bc_rnn.CONFIGS, seed, bc_rnn.TUNE_STEPS, log=log, checkpoint_dir=folder,
+                              horizons=set(horizons))
+        print(f"{task} seed {seed}: BC-RNN tuning groups {sorted({r['rnn_horizon'] for r in rows}, key=str)} in {folder}",
+              flush=True)
 
 
 #: Rows of SPFFO fitted as a user would call it, `spffo.fit(demos, Config(**fields))`: none of the
@@ -410,6 +429,15 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
 }
 
 
+def _rnn_horizon(text: str) -> int | None:
+    """--bc-rnn-pretune's values: an rnn_horizon, 'episode' for None (experiments/bc_rnn.py)."""
+    if text == "episode":
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: a horizon is an integer >= 1 or 'episode'")
+    return int(text)
+
+
 @store.one_line_errors
 def main(argv=None) -> int:
     from experiments.stages_store import SPEC, TASK_OPTIONS, run, table_cells
@@ -446,9 +474,15 @@ def main(argv=None) -> int:
                    help="checkpoint every fit of the library's learners (BC, the oracle, SPFFO's rows, PFFO, HIPS) "
                         "under DIR, one folder per task, row, seeds, settings and demos, and resume from what is "
                         "there: a process cut by a time limit goes on where it stopped (experiments/gpu_stages.sh)")
+    p.add_argument("--bc-rnn-pretune", nargs="+", type=_rnn_horizon, default=None, metavar="H",
+                   help="write no row: train only the BC-RNN row's tuning groups of these horizons (an integer or "
+                        "'episode') into --checkpoints, for the process of that row beside this one to read")
     p.add_argument("--data", default=str(REPO_ROOT / "data" / "demos"))
     p.add_argument("--out", default=str(REPO_ROOT / "results"))
     opts = p.parse_args(argv)
+    if opts.bc_rnn_pretune is not None and (opts.methods != [BC_RNN] or not opts.checkpoints or opts.table_only):
+        p.error(f"--bc-rnn-pretune trains groups for another process's row: give --methods \"{BC_RNN}\" alone and "
+                "--checkpoints, without --table-only")
     opts.train_window = opts.train_window or None
     missing = [f"{t}{s}.npz" for t in opts.tasks for s in ("", "_markov") if not (Path(opts.data) / f"{t}{s}.npz").exists()]
     if missing and not opts.table_only:
@@ -457,6 +491,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
+    if opts.bc_rnn_pretune is not None:
+        for task in opts.tasks:
+            data = Data(D.Demonstrations.load(Path(opts.data) / f"{task}.npz"), None)
+            bc_rnn_pretune(task, data, tuple(opts.seeds), opts, opts.bc_rnn_pretune)
+        print(f"{time.perf_counter() - t0:.0f} s (BC-RNN tuning groups {opts.bc_rnn_pretune}, no row)")
+        return 0
     if not opts.table_only:
         run(opts.tasks, opts.methods, tuple(opts.seeds), opts, runs_path=out / "stages_runs.jsonl")
         print(f"{time.perf_counter() - t0:.0f} s (fits and rollouts, compilation included)")

@@ -378,3 +378,62 @@ def test_the_stages_row_resumes_from_a_folder_of_its_task_row_seed_and_demos(tmp
     stages.bc_rnn_row("patrol", stages.Data(_memory_task(n=10, t=5, seed=1)[0], ds), (0,), opts)  # other demos
     assert len(_progress(capsys.readouterr().out.splitlines())) == 4
     assert len(list((tmp_path / "patrol").glob("*/*"))) == 3
+
+
+def test_groups_pretrained_beside_the_tune_are_read_not_trained_again(tmp_path, monkeypatch):
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    ds, _ = _memory_task(n=10, t=5)
+    configs = tuple(bc_rnn.Config(rnn_horizon=h, units=4, lr=lr, batch=4, modes=2)
+                    for h in (2, None) for lr in (1e-2, 3e-3))
+    best, table = bc_rnn.tune(ds, configs, seed=0, steps=4)
+    lines = []  # the helper process: the whole-episode group alone, no choice made
+    none, part = bc_rnn.tune(ds, configs, seed=0, steps=4, log=lines.append, checkpoint_dir=tmp_path, horizons={None})
+    assert none is None and [r["rnn_horizon"] for r in part] == [None, None]
+    assert lines and all("horizon None," in line for line in lines)
+    assert len(list(tmp_path.rglob("tuned.json"))) == 1
+    lines = []  # the row's process trains only what is left, and chooses as an undivided tune does
+    got, again = bc_rnn.tune(ds, configs, seed=0, steps=4, log=lines.append, checkpoint_dir=tmp_path)
+    assert lines and all("horizon 2," in line for line in lines)
+    assert got == best and [r["heldout_nll"] for r in again] == [r["heldout_nll"] for r in table]
+
+
+@pytest.mark.parametrize("horizons, checkpoints, words", [({None}, False, "needs a checkpoint_dir"),
+                                                          ({7}, True, "[7] are none of them"),
+                                                          (set(), True, "horizons of the configurations")])
+def test_a_partial_tune_refuses_what_no_later_tune_could_read(tmp_path, horizons, checkpoints, words):
+    ds, _ = _memory_task(n=10, t=5)
+    configs = (bc_rnn.Config(rnn_horizon=None, units=4, lr=1e-2, batch=4, modes=2),)
+    with pytest.raises(ValueError, match=re.escape(words)):
+        bc_rnn.tune(ds, configs, seed=0, steps=2, checkpoint_dir=tmp_path if checkpoints else None, horizons=horizons)
+    assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def test_the_stages_pretune_fills_the_row_s_own_folders(tmp_path, monkeypatch, capsys):
+    from experiments import stages
+
+    monkeypatch.setattr(bc_rnn, "CHUNK", 2)
+    monkeypatch.setattr(bc_rnn, "TUNE_STEPS", 2)
+    monkeypatch.setattr(bc_rnn, "STEPS", 4)
+    monkeypatch.setattr(bc_rnn, "CONFIGS", tuple(bc_rnn.Config(rnn_horizon=h, units=4, lr=1e-2, batch=4, modes=2)
+                                                  for h in (2, None)))
+    ds, _ = _memory_task(n=10, t=5)
+    opts = types.SimpleNamespace(checkpoints=str(tmp_path), progress=True)
+    stages.bc_rnn_pretune("patrol", stages.Data(ds, None), (0,), opts, [None])
+    out = capsys.readouterr().out.splitlines()
+    assert len(_progress([x for x in out if "bc_rnn:" in x])) == 1  # the whole-episode group's one chunk
+    assert "BC-RNN tuning groups [None]" in out[-1]
+    stages.bc_rnn_row("patrol", stages.Data(ds, ds), (0,), opts)
+    lines = capsys.readouterr().out.splitlines()
+    assert len(_progress(lines)) == 1 + 2  # horizon 2's tuning chunk, then the chosen one's fit (2 chunks)
+    assert [x for x in lines if "/2 steps" in x and "horizon 2," not in x] == []  # no whole-episode tuning again
+
+
+@pytest.mark.parametrize("args", [["--bc-rnn-pretune", "episode"],  # no --checkpoints
+                                  ["--bc-rnn-pretune", "episode", "--checkpoints", "x", "--methods", "BC"],
+                                  ["--bc-rnn-pretune", "0", "--checkpoints", "x"]])
+def test_the_stages_pretune_refuses_flags_it_cannot_serve(args, capsys):
+    from experiments import stages
+
+    with pytest.raises(SystemExit) as e:
+        stages.main(["--tasks", "patrol", *(["--methods", stages.BC_RNN] if "--methods" not in args else []), *args])
+    assert e.value.code == 2 and "--bc-rnn-pretune" in capsys.readouterr().err

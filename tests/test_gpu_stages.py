@@ -72,3 +72,15 @@ def test_no_spec_is_an_error(tmp_path):
     r = subprocess.run(["bash", str(EXPERIMENTS / "gpu_stages.sh"), str(tmp_path / "out"), "60"],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "no TASK:ROW" in r.stderr
+
+
+def test_a_spec_s_fifth_field_is_flags_for_that_process_alone(tmp_path):
+    out = _run_with_stub(tmp_path, {}, "patrol:BC-RNN:0:data/demos/draws/s1:--bc-rnn-pretune episode",
+                         "patrol:BC-RNN:0:data/demos/draws/s1")
+    with tarfile.open(out / "stages.tar.gz") as tar:
+        rows = [json.loads(line) for line in tar.extractfile("stages/stages_runs.jsonl").read().splitlines()]
+    flagged = sorted("--bc-rnn-pretune" in r["argv"] for r in rows)
+    assert flagged == [False, True]
+    assert all(r["seeds"] == ["0"] and r["data"] == "data/demos/draws/s1" for r in rows)
+    assert [r["argv"][r["argv"].index("--bc-rnn-pretune") + 1] for r in rows if "--bc-rnn-pretune" in r["argv"]] == \
+        ["episode"]
