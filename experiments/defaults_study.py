@@ -80,6 +80,17 @@ def _where(data_dir) -> str:
     return str(where.relative_to(REPO_ROOT)) if where.is_relative_to(REPO_ROOT) else str(data_dir)
 
 
+def _seeds(seeds) -> str:
+    """'seed 3' or 'seeds 0-4': which training seeds a probe ran, so that a probe of one weak seed
+    of a 5-seed row reads as that seed's, not as seed 0's."""
+    seeds = list(seeds)
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    if seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"seeds {seeds[0]}-{seeds[-1]}"
+    return "seeds " + ", ".join(map(str, seeds))
+
+
 def report(rows: list[dict]) -> str:
     lines = ["# SPFFO's library defaults on the staged tasks: probes", "",
              "Written by `experiments/defaults_study.py --report` from `results/defaults_study.jsonl`. Each row: "
@@ -97,7 +108,7 @@ def report(rows: list[dict]) -> str:
         match = ", ".join("" if m is None else f"{m:.2f}" for m in r["option_match"])
         lines.append(f"| {r['task']} | {r.get('data_dir', 'data/demos')} | `{json.dumps(r['cfg'])}` | "
                      f"{r.get('window') or 'whole demos'} | {', '.join(f'{100 * x:.0f}' for x in r['success'])} "
-                     f"({len(r['seeds'])} x {r['episodes']}) | {match} | {scores} | {r['device']}, {r['commit']} |")
+                     f"({len(r['seeds'])} x {r['episodes']}; {_seeds(r['seeds'])}) | {match} | {scores} | {r['device']}, {r['commit']} |")
     if start_rows:
         lines += ["", "How well each warm start's labels match the stage before any EM (the training split, seed 0; "
                   "`--starts`; decision runs: decision_points' thresholds as fractions of its top spread, "

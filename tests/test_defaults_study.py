@@ -17,8 +17,16 @@ def _row(**over):
 def test_report_marks_each_seeds_kept_restart_and_names_the_pieces():
     text = defaults_study.report([_row(), _row(window=None, task="cue")])
     patrol = next(x for x in text.splitlines() if x.startswith("| patrol"))
-    assert "| 148 | 100, 50 (2 x 16) | 0.98,  | 0.5000, 0.6000*; 0.7000*, 0.4000 | cpu, abc1234 |" in patrol
+    assert "| 148 | 100, 50 (2 x 16; seeds 0-1) | 0.98,  | 0.5000, 0.6000*; 0.7000*, 0.4000 | cpu, abc1234 |" in patrol
     assert "| whole demos |" in next(x for x in text.splitlines() if x.startswith("| cue"))
+
+
+@pytest.mark.parametrize("seeds, words", [([3], "(1 x 16; seed 3)"), ([0, 1, 2, 3, 4], "(5 x 16; seeds 0-4)"),
+                                          ([1, 4], "(2 x 16; seeds 1, 4)")])
+def test_report_names_the_seeds_a_probe_ran(seeds, words):
+    row = _row(seeds=seeds, success=[1.0] * len(seeds), option_match=[0.9] * len(seeds),
+               chosen_restart=[0] * len(seeds), restart_scores=[[0.5]] * len(seeds))
+    assert words in defaults_study.report([row])
 
 
 @pytest.mark.parametrize("argv", [["--cfg", "{bad json"], ["--cfg", json.dumps({"init": "nope"})],
