@@ -91,6 +91,38 @@ def _seeds(seeds) -> str:
     return "seeds " + ", ".join(map(str, seeds))
 
 
+def _five_seed_table(rows: list[dict]) -> list[str]:
+    """The probes of 5 seeds or more side by side: one line per task and demo set, one column per
+    fields tried, success as mean ± population std (ddof 0) over the seeds. A later probe of the
+    same task, demos and fields replaces an earlier one in its cell (the list above keeps both)."""
+    wide = [r for r in rows if len(r["seeds"]) >= 5]
+    if not wide:
+        return []
+    fields = list(dict.fromkeys(json.dumps(r["cfg"]) for r in wide))
+    sets = sorted({(r["task"], r.get("data_dir", "data/demos")) for r in wide})
+    cells = {(r["task"], r.get("data_dir", "data/demos"), json.dumps(r["cfg"])): r for r in wide}
+    out = ["", "The probes of 5 or more seeds side by side (success %, mean ± population std over the seeds; "
+           "seeds x episodes and device in parentheses where they differ from the first; the defaults' own 5-seed "
+           "cells are `stages.md`'s and `stages_draws.md`'s \"SPFFO (library defaults)\" rows):", "",
+           "| task | demos | " + " | ".join(f"`{f}`" for f in fields) + " |", "|---|---|" + "---|" * len(fields)]
+    first = wide[0]
+    for task, demos in sets:
+        row = []
+        for f in fields:
+            r = cells.get((task, demos, f))
+            if r is None:
+                row.append("")
+                continue
+            v = 100 * np.asarray(r["success"], float)
+            note = "" if (len(r["seeds"]), r["episodes"], r["device"]) == (len(first["seeds"]), first["episodes"],
+                                                                          first["device"]) else \
+                f" ({len(r['seeds'])} x {r['episodes']}, {r['device']})"
+            row.append(f"{v.mean():.1f} ± {v.std():.1f}{note}")
+        out.append(f"| {task} | {demos} | " + " | ".join(row) + " |")
+    return out + ["", f"First: {len(first['seeds'])} seeds x {first['episodes']} episodes on {first['device']}, "
+                      f"commit {first['commit']}."]
+
+
 def report(rows: list[dict]) -> str:
     lines = ["# SPFFO's library defaults on the staged tasks: probes", "",
              "Written by `experiments/defaults_study.py --report` from `results/defaults_study.jsonl`. Each row: "
@@ -109,6 +141,7 @@ def report(rows: list[dict]) -> str:
         lines.append(f"| {r['task']} | {r.get('data_dir', 'data/demos')} | `{json.dumps(r['cfg'])}` | "
                      f"{r.get('window') or 'whole demos'} | {', '.join(f'{100 * x:.0f}' for x in r['success'])} "
                      f"({len(r['seeds'])} x {r['episodes']}; {_seeds(r['seeds'])}) | {match} | {scores} | {r['device']}, {r['commit']} |")
+    lines += _five_seed_table(rows)
     if start_rows:
         lines += ["", "How well each warm start's labels match the stage before any EM (the training split, seed 0; "
                   "`--starts`; decision runs: decision_points' thresholds as fractions of its top spread, "

@@ -46,3 +46,16 @@ def test_report_lists_the_starts_match_apart_from_the_fits():
     assert "| patrol | data/demos/draws/s1 | 4 | 0.2, 0.45 | linear_hmm 0.400, decision_points 0.657 | cpu, abc1234 |" in text
     other = {**starts, "decision": [0.3, 0.6]}
     assert "| 4 | 0.3, 0.6 | linear_hmm" in defaults_study.report([other])
+
+
+def test_five_seed_probes_are_tabled_side_by_side_and_one_seed_probes_are_not():
+    five = dict(seeds=[0, 1, 2, 3, 4], success=[1.0, 1.0, 0.0, 0.0, 0.5], option_match=[0.9] * 5,
+                chosen_restart=[0] * 5, restart_scores=[[0.5]] * 5, episodes=32, device="gpu")
+    rows = [_row(cfg={"min_std": 0.6}, **five), _row(cfg={"min_std": 0.5}, task="cue", **five),
+            _row(cfg={"min_std": 0.4})]  # one-seed probe: listed above, not in the side-by-side table
+    lines = defaults_study.report(rows).splitlines()
+    head = next(i for i, x in enumerate(lines) if x.startswith("| task | demos | `"))
+    assert lines[head] == '| task | demos | `{"min_std": 0.6}` | `{"min_std": 0.5}` |'
+    assert lines[head + 2:head + 4] == ["| cue | data/demos |  | 50.0 ± 44.7 |",  # population std: ddof 0
+                                        "| patrol | data/demos | 50.0 ± 44.7 |  |"]
+    assert defaults_study.report([_row()]).count("side by side") == 0
