@@ -345,7 +345,8 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
     (None, their rows). Why: the groups are independent and the whole-episode one alone takes
     about half a seed's tuning (sequential LSTM steps), so a second process that trains it beside
     the process tuning the rest in CONFIGS' order (whole episode last) leaves that one its
-    tuned.json to read, about halving a seed's wall time on a GPU shared through MPS."""
+    tuned.json to read: by the groups' times measured beside 13 processes on one H200
+    (results/timing.md), a seed's path goes from about 900 s to about 510 s. Not yet measured so."""
     if not 1 <= len(configs) <= 8:
         raise ValueError(f"tune takes 1 to 8 configurations, not {len(configs)}")
     if horizons is not None:
