@@ -102,7 +102,7 @@ def _five_seed_table(rows: list[dict]) -> list[str]:
     sets = sorted({(r["task"], r.get("data_dir", "data/demos")) for r in wide})
     cells = {(r["task"], r.get("data_dir", "data/demos"), json.dumps(r["cfg"])): r for r in wide}
     out = ["", "The probes of 5 or more seeds side by side (success %, mean ± population std over the seeds; "
-           "seeds x episodes and device in parentheses where they differ from the first; the defaults' own 5-seed "
+           "seeds x episodes, device and commit in parentheses where they differ from the first's; the defaults' own 5-seed "
            "cells are `stages.md`'s and `stages_draws.md`'s \"SPFFO (library defaults)\" rows):", "",
            "| task | demos | " + " | ".join(f"`{f}`" for f in fields) + " |", "|---|---|" + "---|" * len(fields)]
     first = wide[0]
@@ -114,9 +114,8 @@ def _five_seed_table(rows: list[dict]) -> list[str]:
                 row.append("")
                 continue
             v = 100 * np.asarray(r["success"], float)
-            note = "" if (len(r["seeds"]), r["episodes"], r["device"]) == (len(first["seeds"]), first["episodes"],
-                                                                          first["device"]) else \
-                f" ({len(r['seeds'])} x {r['episodes']}, {r['device']})"
+            how = lambda x: (len(x["seeds"]), x["episodes"], x["device"], x["commit"])  # noqa: E731
+            note = "" if how(r) == how(first) else f" ({len(r['seeds'])} x {r['episodes']}, {r['device']}, {r['commit']})"
             row.append(f"{v.mean():.1f} ± {v.std():.1f}{note}")
         out.append(f"| {task} | {demos} | " + " | ".join(row) + " |")
     return out + ["", f"First: {len(first['seeds'])} seeds x {first['episodes']} episodes on {first['device']}, "

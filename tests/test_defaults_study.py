@@ -59,3 +59,11 @@ def test_five_seed_probes_are_tabled_side_by_side_and_one_seed_probes_are_not():
     assert lines[head + 2:head + 4] == ["| cue | data/demos |  | 50.0 ± 44.7 |",  # population std: ddof 0
                                         "| patrol | data/demos | 50.0 ± 44.7 |  |"]
     assert defaults_study.report([_row()]).count("side by side") == 0
+
+
+def test_a_five_seed_cell_of_another_commit_or_device_says_so():
+    five = dict(seeds=[0, 1, 2, 3, 4], success=[1.0] * 5, option_match=[0.9] * 5, chosen_restart=[0] * 5,
+                restart_scores=[[0.5]] * 5, episodes=32, device="gpu")
+    text = defaults_study.report([_row(**five), _row(task="cue", **{**five, "commit": "def5678"})])
+    assert "| cue | data/demos | 100.0 ± 0.0 (5 x 32, gpu, def5678) |" in text
+    assert "| patrol | data/demos | 100.0 ± 0.0 |" in text
