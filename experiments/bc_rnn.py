@@ -381,7 +381,9 @@ def tune(ds: D.Demonstrations, configs=CONFIGS, seed: int = 0, steps: int = TUNE
     return configs[int(np.argmin(scores))], table
 
 
-def _horizon(text: str) -> int | None:
+def horizon_arg(text: str) -> int | None:
+    """An rnn_horizon from the command line (this file's --rnn-horizon, stages.py's --bc-rnn-pretune):
+    an integer >= 1, or 'episode' for None."""
     if text == "episode":
         return None
     try:
@@ -399,7 +401,7 @@ def main(argv=None) -> int:
     p.add_argument("--task", choices=("patrol", "cue", "patrol_signal"), default="patrol")
     p.add_argument("--seed", type=int, default=0, help="training seed (split, initialisation and batches)")
     p.add_argument("--steps", type=int, default=STEPS, help="Adam steps of the fit")
-    p.add_argument("--rnn-horizon", type=_horizon, default=default.rnn_horizon,
+    p.add_argument("--rnn-horizon", type=horizon_arg, default=default.rnn_horizon,
                    help="training sequence length and rollout reset period, or 'episode' (whole demos, no reset)")
     p.add_argument("--units", type=int, default=default.units, help="LSTM units per layer")
     p.add_argument("--lr", type=float, default=default.lr, help="Adam learning rate")

@@ -106,6 +106,7 @@ def _five_seed_table(rows: list[dict]) -> list[str]:
            "cells are `stages.md`'s and `stages_draws.md`'s \"SPFFO (library defaults)\" rows):", "",
            "| task | demos | " + " | ".join(f"`{f}`" for f in fields) + " |", "|---|---|" + "---|" * len(fields)]
     first = wide[0]
+    how = lambda x: (len(x["seeds"]), x["episodes"], x["device"], x["commit"])  # noqa: E731
     for task, demos in sets:
         row = []
         for f in fields:
@@ -114,7 +115,6 @@ def _five_seed_table(rows: list[dict]) -> list[str]:
                 row.append("")
                 continue
             v = 100 * np.asarray(r["success"], float)
-            how = lambda x: (len(x["seeds"]), x["episodes"], x["device"], x["commit"])  # noqa: E731
             note = "" if how(r) == how(first) else f" ({len(r['seeds'])} x {r['episodes']}, {r['device']}, {r['commit']})"
             row.append(f"{v.mean():.1f} ± {v.std():.1f}{note}")
         out.append(f"| {task} | {demos} | " + " | ".join(row) + " |")

@@ -430,12 +430,11 @@ METHODS: dict[str, Callable[..., list[Policy]]] = {
 
 
 def _rnn_horizon(text: str) -> int | None:
-    """--bc-rnn-pretune's values: an rnn_horizon, 'episode' for None (experiments/bc_rnn.py)."""
-    if text == "episode":
-        return None
-    if not text.isdigit() or int(text) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: a horizon is an integer >= 1 or 'episode'")
-    return int(text)
+    """--bc-rnn-pretune's values, parsed by bc_rnn.horizon_arg; imported only when the flag is given
+    (the module loads flax, which no other row of this file needs at start-up)."""
+    from experiments import bc_rnn
+
+    return bc_rnn.horizon_arg(text)
 
 
 @store.one_line_errors
